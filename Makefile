@@ -1,0 +1,28 @@
+# GeoCond-ROS: the two commands are `make demo` and `make test`; each sets up what it needs.
+SHELL := /bin/bash
+.SHELLFLAGS := -eo pipefail -c
+ENV := . scripts/env.sh
+PYTEST_ARGS ?=
+
+.PHONY: setup test demo bench lock clean help
+
+help:  ## list the targets
+	@grep -E '^[a-z]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
+
+setup:  ## create/refresh .venv, install pins, build msg_defs (idempotent)
+	@bash scripts/setup.sh
+
+test: setup  ## run the whole test suite
+	@$(ENV) && python -m pytest tests $(PYTEST_ARGS)
+
+demo: setup  ## run the main job on the bundled bag
+	@$(ENV) && bash scripts/demo.sh
+
+bench: setup  ## run every benchmark (each prints one JSON object)
+	@$(ENV) && for b in benchmarks/bench_*.py; do echo "== $$b"; python "$$b"; done
+
+lock:  ## re-resolve requirements.in into requirements.lock (needs the package registry)
+	@bash scripts/lock.sh
+
+clean:  ## remove the venv and build outputs
+	rm -rf .venv build *.egg-info
