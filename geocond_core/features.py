@@ -1,0 +1,310 @@
+"""The seven per-pair conditioning features of GeoCond (paper Sec. 3.3), batched over pairs.
+
+``phi_ij = [alpha, rho, b, theta, s_R, s_t, a]`` in the order of :data:`FEATURE_NAMES`:
+
+* ``parallax`` (degrees): median triangulation angle ``angle(X - c_i, X - c_j)`` over the
+  *mutually valid* sampled points ``X`` of both frames (points of i unprojected with i's depth
+  that land in front of j, on j's image and on a valid pixel of j; and the same for j -> i),
+  pooled over both directions; 0 when there is no such point.
+* ``covisibility`` ([0, 1]): fraction of valid sampled points of i that project in front of
+  j, inside j's image, onto a valid pixel of j (nearest pixel) whose depth agrees,
+  ``|z_j(X) - D_j| <= depth_rtol * D_j`` (default 5 %); averaged over both directions i -> j
+  and j -> i; 0 if none.
+* ``baseline`` (unitless): ``||c_i - c_j|| / m`` with ``m`` the median valid sampled depth over
+  the non-lost frames of the tuple, so it is invariant to a global scale of depth and
+  translations. Fallback when no depth is valid: ``m`` = mean centre distance over pairs of
+  non-lost frames (0 if that is 0).
+* ``rel_rotation`` (degrees): ``d_R(R_ij, I)``, the relative rotation angle (last iteration).
+* ``head_corr_rot`` (degrees): ``d_R`` between ``R_ij`` of the first and of the last camera-head
+  iteration; 0 when ``L == 1``.
+* ``head_corr_trans`` (degrees): translation-direction change ``d_t`` of the relative pose
+  between the first and the last iteration, averaged over the two directions (``t_ij`` and
+  ``t_ji``) so that it is symmetric; an undefined direction (zero translation) counts as 0;
+  0 when ``L == 1``.
+* ``native_conf`` ([-1, 0]): ``-(a_i + a_j) / 2``, ``a_i`` = mean normalised confidence over the
+  valid sampled pixels of i (0 if none); larger = less confident.
+
+Conventions: poses camera-from-world, ``T_ij = T_j inv(T_i)``; pixels are subsampled on the
+fixed centred grid :func:`geocond_core.geometry.pixel_grid` with ``stride`` (deterministic);
+projections look up the *full-resolution* depth/valid maps of the other frame at the nearest
+pixel. All seven features are symmetric in (i, j), invariant to a global SE(3) change of the
+world frame and to a global scale of depth and translations.
+
+Pairs involving a lost frame get the "no evidence / worst case" values of
+:data:`LOST_PAIR_FEATURES` (parallax 0, covisibility 0, baseline 0, rotation and head
+corrections 180 degrees); their ``native_conf`` is computed as usual (a lost frame has
+``a = 0``). Features are always finite.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import (
+    camera_centers,
+    invert_se3,
+    matrix_to_quat,
+    pixel_grid,
+    relative_poses,
+    rotation_angle_deg,
+    rotation_error_deg,
+    translation_angle_deg,
+)
+from .prediction import Prediction
+
+__all__ = [
+    "FEATURE_NAMES",
+    "PSI_NAMES",
+    "LOST_PAIR_FEATURES",
+    "DEFAULT_STRIDE",
+    "DEFAULT_DEPTH_RTOL",
+    "all_pairs",
+    "conditioning_features",
+    "pose_encoding",
+]
+
+FEATURE_NAMES: tuple[str, ...] = (
+    "parallax",
+    "covisibility",
+    "baseline",
+    "rel_rotation",
+    "head_corr_rot",
+    "head_corr_trans",
+    "native_conf",
+)
+"""Order of the columns of ``phi`` (paper Eq. 4)."""
+
+PSI_NAMES: tuple[str, ...] = ("qx", "qy", "qz", "qw", "tx", "ty", "tz")
+"""Order of the columns of :func:`pose_encoding`."""
+
+LOST_PAIR_FEATURES: dict[str, float] = {
+    "parallax": 0.0,
+    "covisibility": 0.0,
+    "baseline": 0.0,
+    "rel_rotation": 180.0,
+    "head_corr_rot": 180.0,
+    "head_corr_trans": 180.0,
+}
+"""Values used for pairs with a lost frame (``native_conf`` is computed normally)."""
+
+DEFAULT_STRIDE: int = 8
+"""Default pixel stride: 49 x 65 = 3185 samples per 392 x 518 frame. On the 2-core CPU a
+5-frame tuple (10 pairs) takes ~2 ms, and on the benchmark scene parallax / co-visibility stay
+within 0.03 deg / 0.006 of the every-pixel values (``benchmarks/bench_features.py``)."""
+DEFAULT_DEPTH_RTOL: float = 0.05
+"""Default relative depth tolerance of the co-visibility test."""
+_CHUNK_ELEMENTS = 1 << 21
+"""Pairs are processed in chunks of about this many (directed pair, sample) elements."""
+
+
+def all_pairs(S: int) -> np.ndarray:
+    """All unordered pairs ``(i, j)``, ``i < j``, of ``S`` frames in lexicographic order, ``(S(S-1)/2, 2)`` int64."""
+    if int(S) != S or S < 0:
+        raise ValueError(f"S: expected a non-negative integer, got {S!r}")
+    i, j = np.triu_indices(int(S), k=1)
+    return np.stack([i, j], axis=1).astype(np.int64)
+
+
+def _check_pairs(pairs: object, S: int) -> np.ndarray:
+    p = np.asarray(pairs)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"pairs: expected shape (P, 2), got {tuple(p.shape)}")
+    if p.size and p.dtype.kind not in "iu":
+        raise ValueError(f"pairs: expected integer frame indices, got dtype {p.dtype}")
+    p = p.astype(np.int64)
+    if p.size:
+        if p.min() < 0 or p.max() >= S:
+            raise ValueError(f"pairs: indices must lie in [0, {S}), got range [{p.min()}, {p.max()}]")
+        same = p[:, 0] == p[:, 1]
+        if same.any():
+            raise ValueError(f"pairs: row {int(np.argmax(same))} pairs frame {int(p[same][0, 0])} with itself")
+    return p
+
+
+def _masked_median(values: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row-wise median of ``values[mask]`` for ``(R, N)`` arrays; returns (median, count), 0 if empty."""
+    v = np.where(mask, values, np.inf)
+    v.sort(axis=1)
+    n = mask.sum(axis=1)
+    lo = np.maximum((n - 1) // 2, 0)
+    hi = np.maximum(n // 2, 0)
+    rows = np.arange(v.shape[0])
+    med = 0.5 * (v[rows, lo] + v[rows, hi])
+    return np.where(n > 0, med, 0.0), n
+
+
+def _parallax_covisibility(
+    pred: Prediction,
+    p: np.ndarray,
+    cc: np.ndarray,
+    rr: np.ndarray,
+    depth_s: np.ndarray,
+    valid_s: np.ndarray,
+    n_valid: np.ndarray,
+    Kinv: np.ndarray,
+    depth_rtol: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Parallax (deg) and co-visibility of pairs ``p (P, 2)`` from the grid samples ``(S, N)``."""
+    H, W = pred.H, pred.W
+    K, E = pred.intrinsics, pred.extrinsics
+    P = p.shape[0]
+    # Homogeneous pixels (u, v, 1) are applied as u * A[:, 0] + v * A[:, 1] + A[:, 2]:
+    # element-wise, so no multi-threaded BLAS call on these skinny products (slower here).
+    # ---- directed pairs a -> b: both orientations of every pair --------------------------
+    src = np.concatenate([p[:, 0], p[:, 1]])
+    dst = np.concatenate([p[:, 1], p[:, 0]])
+    T_ab = E[dst] @ invert_se3(E[src])  # (2P, 4, 4) camera a -> camera b
+    R_ab, t_ab = T_ab[:, :3, :3], T_ab[:, :3, 3]
+    # pixel of b (homogeneous, times depth): z_b [u_b, v_b, 1] = d_a * M pix + K_b t_ab
+    M = K[dst] @ R_ab @ Kinv[src]  # (2P, 3, 3)
+    q = M[:, :, 0:1] * cc + M[:, :, 1:2] * rr + M[:, :, 2:3]  # (2P, 3, N) = M [u, v, 1]^T
+    d_a = depth_s[src]  # (2P, N)
+    off = np.einsum("dij,dj->di", K[dst], t_ab)  # (2P, 3)
+    hz = d_a * q[:, 2] + off[:, 2:3]  # z in camera b
+    front = hz > 0.0
+    zs = np.where(front, hz, 1.0)
+    u = (d_a * q[:, 0] + off[:, 0:1]) / zs
+    v = (d_a * q[:, 1] + off[:, 1:2]) / zs
+    inside = front & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5) & valid_s[src]
+    col = np.clip(np.rint(u), 0, W - 1).astype(np.intp)
+    row = np.clip(np.rint(v), 0, H - 1).astype(np.intp)
+    lin = (dst[:, None] * H + row) * W + col
+    mutual = inside & pred.valid.reshape(-1)[lin]
+    D_b = pred.depth.reshape(-1)[lin].astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        agree = mutual & (np.abs(hz - D_b) <= depth_rtol * D_b)
+
+    # ---- co-visibility --------------------------------------------------------------------
+    frac = agree.sum(axis=1) / np.maximum(n_valid[src], 1)
+    covis = 0.5 * (frac[:P] + frac[P:])
+
+    # ---- parallax: angle between X - c_a and X - c_b in camera a, pooled over directions ---
+    # X = d * r (r = K_a^-1 pix), c = centre of b in camera a = -R_ab^T t_ab.
+    c_in_a = -np.einsum("dji,dj->di", R_ab, t_ab)  # (2P, 3)
+    us, inv = np.unique(src, return_inverse=True)
+    r = Kinv[us, :, 0:1] * cc + Kinv[us, :, 1:2] * rr + Kinv[us, :, 2:3]  # (U, 3, N) rays
+    rn2 = (r * r).sum(axis=1)  # (U, N) = |K_a^-1 pix|^2
+    w = np.einsum("dji,dj->di", Kinv[src], c_in_a)  # (2P, 3): r . c = pix . (K^-T c)
+    rc = d_a * (w[:, 0:1] * cc + w[:, 1:2] * rr + w[:, 2:3])  # (2P, N) = X . c
+    x2 = d_a * d_a * rn2[inv]  # |X|^2
+    c2 = np.einsum("di,di->d", c_in_a, c_in_a)[:, None]
+    sin_part = np.sqrt(np.maximum(x2 * c2 - rc * rc, 0.0))  # |X x c| = |X x (X - c)|
+    cos_part = x2 - rc  # X . (X - c)
+    ang = np.degrees(np.arctan2(sin_part, cos_part))
+    med, _ = _masked_median(
+        np.concatenate([ang[:P], ang[P:]], axis=1), np.concatenate([mutual[:P], mutual[P:]], axis=1)
+    )
+    return med, covis
+
+
+def conditioning_features(
+    pred: Prediction,
+    pairs: np.ndarray | None = None,
+    stride: int = DEFAULT_STRIDE,
+    depth_rtol: float = DEFAULT_DEPTH_RTOL,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Conditioning features ``phi`` for pairs of frames of one prediction.
+
+    Args:
+        pred: the backbone pass (:class:`~geocond_core.prediction.Prediction`).
+        pairs: ``(P, 2)`` integer frame *indices* (positions in the tuple, not frame ids);
+            default :func:`all_pairs` ``(pred.S)``.
+        stride: pixel stride of the sampling grid (positive int).
+        depth_rtol: relative depth tolerance of the co-visibility test (> 0).
+
+    Returns:
+        ``pairs (P, 2)`` int64 and ``phi (P, 7)`` float64 with columns :data:`FEATURE_NAMES`
+        (definitions in the module docstring). Deterministic, finite.
+    """
+    if not isinstance(pred, Prediction):
+        raise TypeError(f"pred: expected a Prediction, got {type(pred).__name__}")
+    S, H, W = pred.S, pred.H, pred.W
+    p = all_pairs(S) if pairs is None else _check_pairs(pairs, S)
+    if int(stride) != stride or stride < 1:
+        raise ValueError(f"stride: expected a positive integer, got {stride!r}")
+    if not (np.isfinite(depth_rtol) and depth_rtol > 0):
+        raise ValueError(f"depth_rtol: expected a positive number, got {depth_rtol!r}")
+    P = p.shape[0]
+    phi = np.zeros((P, len(FEATURE_NAMES)), dtype=np.float64)
+    if P == 0:
+        return p, phi
+
+    # ---- per-frame samples on the fixed grid ---------------------------------------------
+    rows, cols = pixel_grid(H, W, int(stride))
+    rr = np.repeat(rows, cols.size).astype(np.float64)
+    cc = np.tile(cols, rows.size).astype(np.float64)
+    sub = (slice(None), rows[:, None], cols[None, :])
+    valid_s = pred.valid[sub].reshape(S, -1)  # (S, N)
+    depth_s = np.where(valid_s, pred.depth[sub].reshape(S, -1), 0.0).astype(np.float64)
+    conf_s = pred.confidence[sub].reshape(S, -1).astype(np.float64)
+    n_valid = valid_s.sum(axis=1)  # (S,)
+
+    K = pred.intrinsics
+    Kinv = np.linalg.inv(K)  # (S, 3, 3)
+    E = pred.extrinsics
+
+    # ---- parallax and co-visibility, in chunks of pairs bounding the working memory -------
+    chunk = max(1, _CHUNK_ELEMENTS // (2 * depth_s.shape[1]))
+    for k0 in range(0, P, chunk):
+        sl = slice(k0, min(P, k0 + chunk))
+        phi[sl, 0], phi[sl, 1] = _parallax_covisibility(
+            pred, p[sl], cc, rr, depth_s, valid_s, n_valid, Kinv, float(depth_rtol)
+        )
+
+    # ---- baseline ------------------------------------------------------------------------
+    lost = pred.lost
+    centres = camera_centers(E)
+    dist = np.linalg.norm(centres[p[:, 0]] - centres[p[:, 1]], axis=1)
+    dv = depth_s[valid_s]
+    if dv.size:
+        scale = float(np.median(dv))
+    else:
+        ok = np.flatnonzero(~lost)
+        allp = all_pairs(ok.size)
+        scale = (
+            float(np.mean(np.linalg.norm(centres[ok[allp[:, 0]]] - centres[ok[allp[:, 1]]], axis=1)))
+            if allp.size
+            else 0.0
+        )
+    phi[:, 2] = dist / scale if scale > 0 else 0.0
+
+    # ---- rotation and camera-head corrections ---------------------------------------------
+    T1 = relative_poses(E, np.concatenate([p, p[:, ::-1]]))  # (2P, 4, 4): ij then ji
+    phi[:, 3] = rotation_angle_deg(T1[:P])
+    if pred.L > 1:
+        It = pred.iterations
+        T0 = relative_poses(It[0], np.concatenate([p, p[:, ::-1]]))  # (2P, 4, 4)
+        phi[:, 4] = rotation_error_deg(T0[:P], T1[:P])
+        dt = translation_angle_deg(T0[:, :3, 3], T1[:, :3, 3], undefined=0.0)
+        phi[:, 5] = 0.5 * (dt[:P] + dt[P:])
+
+    # ---- native confidence ----------------------------------------------------------------
+    a = np.where(n_valid > 0, (conf_s * valid_s).sum(axis=1) / np.maximum(n_valid, 1), 0.0)
+    phi[:, 6] = -0.5 * (a[p[:, 0]] + a[p[:, 1]])
+
+    # ---- lost frames ----------------------------------------------------------------------
+    bad = lost[p[:, 0]] | lost[p[:, 1]]
+    if bad.any():
+        for k, name in enumerate(FEATURE_NAMES):
+            if name in LOST_PAIR_FEATURES:
+                phi[bad, k] = LOST_PAIR_FEATURES[name]
+    return p, phi
+
+
+def pose_encoding(T_ij: np.ndarray) -> np.ndarray:
+    """Pose encoding ``psi(T_ij) = (q, t / ||t||)``: ``(*, 4, 4)`` -> ``(*, 7)`` float64.
+
+    ``q`` is the unit quaternion ``(x, y, z, w)`` of ``R_ij`` with ``w >= 0``; the translation
+    is normalised to unit length (all zeros where it is exactly zero). Columns
+    :data:`PSI_NAMES`.
+    """
+    T = np.asarray(T_ij, dtype=np.float64)
+    if T.ndim < 2 or T.shape[-2:] != (4, 4):
+        raise ValueError(f"T_ij: expected shape (*, 4, 4), got {tuple(T.shape)}")
+    if not np.isfinite(T).all():
+        raise ValueError("T_ij: non-finite values")
+    q = matrix_to_quat(T[..., :3, :3])
+    t = T[..., :3, 3]
+    n = np.linalg.norm(t, axis=-1, keepdims=True)
+    tu = np.where(n > 0, t / np.where(n > 0, n, 1.0), 0.0)
+    return np.concatenate([q, tu], axis=-1)
