@@ -1,0 +1,293 @@
+"""The offline evaluator: from a pair table to the paper's tables, as Markdown + JSON + PNG.
+
+Everything is computed on the pairs of one evaluation table (``P`` rows) against the
+feed-forward pose error ``err_ff`` (degrees):
+
+* uncertainty ranking: AUSE (lower is better) and Spearman (vs error) of every score
+  (paper Tables 3 and 4): ``geocond`` (the head's ``u``), the baselines of
+  :mod:`geocond_core.baselines` (native, parallax, inlier, orbit, cycle, and when a training
+  table is given: nll, ensemble, mcdropout, gt_head);
+* stratified tables by ground-truth overlap, parallax and rotation bins: n, median error,
+  catastrophic (> 30 deg) rate, AUSE native vs GeoCond (paper Table "strat");
+* final pose accuracy AUC@5/10/20/30 (integer-threshold variant) for four policies:
+  ``ff`` (feed-forward always), ``ba`` (BA always), ``gate`` (BA where ``g >= 0.5``) and
+  ``oracle`` (the better of the two per pair);
+* optionally the per-feature ablation (retrain without each feature group, 5 seeds).
+
+``metrics.json`` holds ``{"n_pairs", "ause": {score: value}, "spearman": {...},
+"auc": {policy: {"5", "10", "20", "30"}}, "strata": [...], "ablation": {...}}``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from . import baselines
+from .features import FEATURE_NAMES
+from .head import GeoCondModel
+from .metrics import auc, ause, sparsification_curve, spearman
+from .pairtable import PairTable
+from .train import TrainConfig, train_head
+
+__all__ = [
+    "AUC_TAUS",
+    "ABLATION_GROUPS",
+    "CATASTROPHIC_DEG",
+    "STRATA",
+    "auc_policies",
+    "evaluate",
+    "learned_baseline_scores",
+    "ranking_metrics",
+    "stratified_metrics",
+    "run_ablation",
+    "write_report",
+]
+
+AUC_TAUS = (5, 10, 20, 30)
+CATASTROPHIC_DEG = 30.0
+GATE_THRESHOLD = 0.5
+
+#: variable -> (column, bin edges, unit); bins are [lo, hi).
+STRATA: Mapping[str, tuple[str, tuple[float, ...], str]] = {
+    "overlap": ("gt_overlap", (0.0, 0.01, 0.2, 0.5, 1.01), ""),
+    "parallax": ("gt_parallax", (0.0, 1.0, 3.0, 10.0, 1e9), "deg"),
+    "rotation": ("gt_rotation", (0.0, 30.0, 90.0, 180.01), "deg"),
+}
+
+#: ablation name -> feature names removed (paper Table "ablation").
+ABLATION_GROUPS: Mapping[str, tuple[str, ...]] = {
+    "- parallax": ("parallax",),
+    "- covisibility": ("covisibility",),
+    "- baseline": ("baseline",),
+    "- relative rotation": ("rel_rotation",),
+    "- camera-head correction": ("head_corr_rot", "head_corr_trans"),
+    "- native confidence": ("native_conf",),
+    "native confidence only": tuple(n for n in FEATURE_NAMES if n != "native_conf"),
+    "geometry only": ("head_corr_rot", "head_corr_trans", "native_conf"),
+}
+
+
+def _finite(errors: np.ndarray, score: np.ndarray) -> np.ndarray:
+    return np.isfinite(errors) & np.isfinite(score)
+
+
+def ranking_metrics(errors: np.ndarray, scores: Mapping[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """``{score: {"ause", "spearman", "n"}}`` over pairs where the score is finite."""
+    out = {}
+    for name, s in scores.items():
+        ok = _finite(errors, s)
+        if ok.sum() < 2:
+            continue
+        out[name] = {"ause": float(ause(errors[ok], s[ok])), "spearman": float(spearman(s[ok], errors[ok])),
+                     "n": int(ok.sum())}
+    return out
+
+
+def auc_policies(err_ff: np.ndarray, err_ba: np.ndarray, gate: np.ndarray | None) -> dict[str, dict[str, float]]:
+    """AUC@5/10/20/30 of the final pose under each refinement policy."""
+    policies = {"ff": err_ff, "ba": err_ba, "oracle": np.minimum(err_ff, err_ba)}
+    if gate is not None:
+        policies["gate"] = np.where(gate >= GATE_THRESHOLD, err_ba, err_ff)
+    return {p: {str(t): float(auc(e, t)) for t in AUC_TAUS} for p, e in policies.items()}
+
+
+def stratified_metrics(table: PairTable, scores: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
+    """One row per (variable, bin): n, median error, catastrophic rate, AUSE of native/geocond."""
+    e = table["err_ff"]
+    rows = []
+    for var, (col, edges, unit) in STRATA.items():
+        v = table[col]
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            m = (v >= lo) & (v < hi) & np.isfinite(e)
+            row: dict[str, Any] = {"variable": var, "bin": _bin_label(lo, hi, unit), "n": int(m.sum())}
+            if m.sum() > 0:
+                row["median_err"] = float(np.median(e[m]))
+                row["catastrophic"] = float(np.mean(e[m] > CATASTROPHIC_DEG))
+                for name in ("native", "geocond"):
+                    if name in scores and m.sum() >= 5 and e[m].max() > 0:
+                        row[f"ause_{name}"] = float(ause(e[m], scores[name][m]))
+            rows.append(row)
+    return rows
+
+
+def _bin_label(lo: float, hi: float, unit: str) -> str:
+    hi_s = "inf" if hi >= 1e8 else f"{hi:g}"
+    return f"[{lo:g}, {hi_s}){' ' + unit if unit else ''}"
+
+
+def learned_baseline_scores(train_table: PairTable, eval_table: PairTable, *, max_epochs: int = 400,
+                            progress: Callable[[str], None] | None = None) -> dict[str, np.ndarray]:
+    """Train the learned baselines on ``train_table`` (its train/val splits) and score ``eval_table``."""
+    phi, psi = eval_table["phi"], eval_table["psi"]
+    say = progress or (lambda _msg: None)
+    nll_cfg = TrainConfig(teacher="gt", objective="nll", max_epochs=max_epochs)
+    say("training 5 heteroscedastic NLL heads (ensemble; member 0 is the nll and mcdropout baseline)")
+    members = [train_head(train_table, replace(nll_cfg, seed=k)).model for k in range(baselines.ENSEMBLE_SIZE)]
+    say("training the error-supervised head")
+    gt_head = train_head(train_table, TrainConfig(teacher="gt", max_epochs=max_epochs)).model
+    return {
+        "nll": baselines.nll_log_variance(members[0], phi, psi),
+        "ensemble": baselines.predictive_variance(members, phi, psi),
+        "mcdropout": baselines.mc_dropout_variance(members[0], phi, psi),
+        "gt_head": gt_head.predict(phi, psi).uncertainty,
+    }
+
+
+def run_ablation(train_table: PairTable, eval_tables: Mapping[str, PairTable], config: TrainConfig,
+                 seeds: Sequence[int] = (0, 1, 2, 3, 4), *, max_epochs: int | None = None,
+                 progress: Callable[[str], None] | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    """AUSE (mean, std over seeds, and paired delta vs the full head) per ablation and eval split."""
+    say = progress or (lambda _msg: None)
+    groups = {"all features": ()} | dict(ABLATION_GROUPS)
+    raw: dict[str, dict[str, list[float]]] = {g: {k: [] for k in eval_tables} for g in groups}
+    for group, drop in groups.items():
+        for seed in seeds:
+            say(f"ablation {group!r} seed {seed}")
+            cfg = replace(config, seed=seed, drop_features=drop,
+                          max_epochs=max_epochs if max_epochs is not None else config.max_epochs)
+            model = train_head(train_table, cfg).model
+            for split, t in eval_tables.items():
+                u = model.predict(t["phi"], t["psi"]).uncertainty
+                raw[group][split].append(float(ause(t["err_ff"], u)))
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for group in groups:
+        out[group] = {}
+        for split in eval_tables:
+            vals = np.array(raw[group][split])
+            delta = vals - np.array(raw["all features"][split])
+            out[group][split] = {"mean": float(vals.mean()), "std": float(vals.std()),
+                                 "delta": float(delta.mean())}
+    return out
+
+
+def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | None = None,
+             ablation: bool = False, ablation_seeds: Sequence[int] = (0, 1, 2, 3, 4),
+             max_epochs: int = 400, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """All metrics of the evaluator for ``table`` (every row is evaluated)."""
+    if len(table) == 0:
+        raise ValueError("evaluation table has no rows")
+    e = table["err_ff"]
+    out_head = model.predict(table["phi"], table["psi"])
+    scores = {"geocond": out_head.uncertainty} | baselines.table_scores(table)
+    if train_table is not None:
+        scores |= learned_baseline_scores(train_table, table, max_epochs=max_epochs, progress=progress)
+    ranking = ranking_metrics(e, scores)
+    metrics: dict[str, Any] = {
+        "n_pairs": int(len(table)),
+        "n_scenes": len(table.scenes),
+        "families": sorted(set(table["family"].tolist())),
+        "model_id": model.model_id,
+        "ause": {k: v["ause"] for k, v in ranking.items()},
+        "spearman": {k: v["spearman"] for k, v in ranking.items()},
+        "n_scored": {k: v["n"] for k, v in ranking.items()},
+        "auc": auc_policies(e, table["err_ba"], out_head.gate),
+        "strata": stratified_metrics(table, scores),
+        "median_err_ff": float(np.median(e)),
+        "catastrophic_rate": float(np.mean(e > CATASTROPHIC_DEG)),
+        "gate_rate": float(np.mean(out_head.gate >= GATE_THRESHOLD)),
+        "ba_helps_rate": float(np.mean(table["err_ba"] < e)),
+    }
+    if ablation:
+        if train_table is None:
+            raise ValueError("the ablation retrains heads: pass train_table")
+        cfg = TrainConfig(teacher=model.teacher, residual=model.residual)
+        metrics["ablation"] = run_ablation(train_table, {"eval": table}, cfg, ablation_seeds,
+                                           max_epochs=max_epochs, progress=progress)
+    metrics["_scores"] = scores  # for plots; dropped before JSON
+    metrics["_gate"] = out_head.gate
+    return metrics
+
+
+def _fmt(x: Any, nd: int = 3) -> str:
+    return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+
+
+def write_report(out_dir: str | Path, metrics: Mapping[str, Any], table: PairTable, title: str,
+                 command: str = "") -> dict[str, Path]:
+    """Write ``report.md``, ``metrics.json`` and PNG plots into ``out_dir``; returns the paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scores = metrics.get("_scores", {})
+    paths = {"report": out_dir / "report.md", "metrics": out_dir / "metrics.json"}
+    public = {k: v for k, v in metrics.items() if not k.startswith("_")}
+    paths["metrics"].write_text(json.dumps(public, indent=2, sort_keys=True) + "\n")
+    paths |= _plots(out_dir, table, scores)
+    lines = [f"# {title}", ""]
+    if command:
+        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    lines += [f"{public['n_pairs']} pairs from {public['n_scenes']} scenes ({', '.join(public['families'])}); "
+              f"model `{public['model_id']}`. Median feed-forward error {public['median_err_ff']:.2f} deg, "
+              f"{100 * public['catastrophic_rate']:.1f}% catastrophic (> {CATASTROPHIC_DEG:g} deg); BA helps on "
+              f"{100 * public['ba_helps_rate']:.1f}% of pairs, the gate refines {100 * public['gate_rate']:.1f}%.", ""]
+    lines += ["## Uncertainty ranking (AUSE lower is better)", "", "| score | AUSE | Spearman | n |", "|---|---|---|---|"]
+    for name in sorted(public["ause"], key=public["ause"].get):
+        lines.append(f"| {name} | {_fmt(public['ause'][name])} | {_fmt(public['spearman'][name])} | "
+                     f"{public['n_scored'][name]} |")
+    lines += ["", "## Final pose AUC (integer thresholds, higher is better)", "",
+              "| policy | " + " | ".join(f"AUC@{t}" for t in AUC_TAUS) + " |", "|---" * (len(AUC_TAUS) + 1) + "|"]
+    for policy, row in public["auc"].items():
+        lines.append(f"| {policy} | " + " | ".join(_fmt(row[str(t)], 1) for t in AUC_TAUS) + " |")
+    lines += ["", "## Stratified by ground-truth conditioning", "",
+              "| variable | bin | n | median err (deg) | catastrophic | AUSE native | AUSE GeoCond |",
+              "|---|---|---|---|---|---|---|"]
+    for r in public["strata"]:
+        lines.append(f"| {r['variable']} | {r['bin']} | {r['n']} | {_fmt(r.get('median_err'), 2)} | "
+                     f"{_fmt(r.get('catastrophic'), 2)} | {_fmt(r.get('ause_native'))} | {_fmt(r.get('ause_geocond'))} |")
+    if "ablation" in public:
+        lines += ["", "## Per-feature ablation (AUSE, mean +- std over seeds; delta vs all features)", "",
+                  "| input set | AUSE | delta |", "|---|---|---|"]
+        for group, per_split in public["ablation"].items():
+            r = per_split["eval"]
+            lines.append(f"| {group} | {r['mean']:.3f} +- {r['std']:.3f} | {r['delta']:+.3f} |")
+    lines += ["", "## Plots", ""] + [f"![{k}]({p.name})" for k, p in paths.items() if p.suffix == ".png"]
+    paths["report"].write_text("\n".join(lines) + "\n")
+    return paths
+
+
+def _plots(out_dir: Path, table: PairTable, scores: Mapping[str, np.ndarray]) -> dict[str, Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    e = table["err_ff"]
+    fractions = np.linspace(0.0, 0.9, 46)
+    paths = {}
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(*sparsification_curve(e, e, fractions), "k--", label="oracle")
+    for name in ("geocond", "native", "parallax", "inlier", "orbit", "ensemble"):
+        if name in scores and np.isfinite(scores[name]).all():
+            ax.plot(*sparsification_curve(e, scores[name], fractions), label=name)
+    ax.set_xlabel("fraction of pairs removed")
+    ax.set_ylabel("mean pose error of kept pairs (deg)")
+    ax.set_title("Sparsification curves")
+    ax.legend()
+    fig.tight_layout()
+    paths["sparsification"] = out_dir / "sparsification.png"
+    fig.savefig(paths["sparsification"], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    par = np.maximum(table["gt_parallax"], 1e-2)
+    ax.scatter(par, np.maximum(e, 1e-2), s=5, alpha=0.4, label="pairs")
+    edges = np.logspace(-2, 2, 13)
+    idx = np.digitize(par, edges)
+    med = [(np.sqrt(edges[k - 1] * edges[k]), np.median(e[idx == k])) for k in range(1, len(edges)) if (idx == k).sum() >= 5]
+    if med:
+        ax.plot(*zip(*med), "r-o", label="median")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("ground-truth parallax (deg)")
+    ax.set_ylabel("feed-forward pose error (deg)")
+    ax.set_title("Error vs parallax")
+    ax.legend()
+    fig.tight_layout()
+    paths["error_vs_parallax"] = out_dir / "error_vs_parallax.png"
+    fig.savefig(paths["error_vs_parallax"], dpi=110)
+    plt.close(fig)
+    return paths

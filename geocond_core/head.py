@@ -1,0 +1,225 @@
+"""The GeoCond head: a small MLP from conditioning features to (u, g, r) per pair (paper Sec. 3.5).
+
+Input per pair: the standardised conditioning vector ``phi`` (7, :data:`features.FEATURE_NAMES`)
+concatenated with the pose encoding ``psi = (q, t_hat)`` (7, :data:`features.PSI_NAMES`).
+A shared trunk (Linear -> LayerNorm -> GELU -> Dropout, twice) feeds three outputs:
+
+* ``u``: pose-level uncertainty (unbounded; trained on ``log(1 + target)`` for continuous
+  teachers, or a logit of failure for binary labels) — higher means less reliable;
+* ``g = sigmoid(.)``: refinement gate, the predicted probability that bundle adjustment lowers
+  the pose error of this pair;
+* ``r``: optional SE(3) residual ``(q (4, normalised), t direction (3, normalised))``.
+
+With the default width 128 the head has 20,105 parameters. A checkpoint is one file
+(``torch.save`` of plain tensors and Python scalars, loaded with ``weights_only=True``) holding
+the weights, the feature names and order, the standardisation statistics, the backbone it was
+trained for, the teacher, a training-data description, the seed, metrics, an optional
+calibration, and a format version. :func:`load_checkpoint` refuses a file of another format or
+version, a feature order that differs from the one asked for, or a corrupt file, with a
+:class:`CheckpointError` naming the problem.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .features import FEATURE_NAMES, PSI_NAMES
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "CheckpointError",
+    "GeoCondHead",
+    "GeoCondModel",
+    "HeadOutput",
+    "load_checkpoint",
+    "save_checkpoint",
+]
+
+CHECKPOINT_FORMAT = "geocond-head"
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: corrupt, of another format/version, or mismatched."""
+
+
+class GeoCondHead(nn.Module):
+    """Shared-trunk MLP: ``(*, D_in)`` standardised inputs -> ``(u (*,), g_logit (*,), r (*, 7))``."""
+
+    def __init__(self, in_dim: int = len(FEATURE_NAMES) + len(PSI_NAMES), hidden: int = 128,
+                 dropout: float = 0.1) -> None:
+        super().__init__()
+        self.in_dim, self.hidden, self.dropout = in_dim, hidden, dropout
+        self.trunk = nn.Sequential(
+            nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.GELU(), nn.Dropout(dropout),
+            nn.Linear(hidden, hidden), nn.LayerNorm(hidden), nn.GELU(), nn.Dropout(dropout),
+        )
+        self.u = nn.Linear(hidden, 1)
+        self.g = nn.Linear(hidden, 1)
+        self.r = nn.Linear(hidden, 7)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if x.shape[-1] != self.in_dim:
+            raise ValueError(f"x: expected last dimension {self.in_dim}, got {tuple(x.shape)}")
+        h = self.trunk(x)
+        return self.u(h).squeeze(-1), self.g(h).squeeze(-1), self.r(h)
+
+
+@dataclass(frozen=True)
+class HeadOutput:
+    """Per-pair outputs, all numpy ``(P,)`` except ``residual`` ``(P, 7)`` (q xyzw unit, t unit)."""
+
+    uncertainty: np.ndarray
+    gate: np.ndarray
+    residual: np.ndarray
+
+
+@dataclass
+class GeoCondModel:
+    """A trained head with everything needed to apply it: standardisation and provenance.
+
+    ``mean``/``std`` standardise the concatenated ``[phi, psi]`` inputs ``(D_in,)``.
+    ``calibration`` (optional) holds Platt parameters ``{"a", "b", "tau_deg"}`` mapping ``u`` to
+    ``P(e > tau)``.
+    """
+
+    head: GeoCondHead
+    mean: np.ndarray
+    std: np.ndarray
+    feature_names: tuple[str, ...] = FEATURE_NAMES
+    psi_names: tuple[str, ...] = PSI_NAMES
+    backbone: str = "unknown"
+    teacher: str = "unknown"
+    residual: bool = False
+    seed: int = 0
+    data: Mapping[str, Any] = field(default_factory=dict)
+    metrics: Mapping[str, Any] = field(default_factory=dict)
+    calibration: Mapping[str, float] | None = None
+
+    def inputs(self, phi: np.ndarray, psi: np.ndarray) -> torch.Tensor:
+        """Standardised float32 input tensor ``(P, D_in)`` from ``phi (P, 7)`` and ``psi (P, 7)``."""
+        phi = np.asarray(phi, dtype=np.float64)
+        psi = np.asarray(psi, dtype=np.float64)
+        if phi.ndim != 2 or phi.shape[1] != len(self.feature_names):
+            raise ValueError(f"phi: expected shape (P, {len(self.feature_names)}), got {phi.shape}")
+        if psi.shape != (phi.shape[0], len(self.psi_names)):
+            raise ValueError(f"psi: expected shape ({phi.shape[0]}, {len(self.psi_names)}), got {psi.shape}")
+        x = np.concatenate([phi, psi], axis=1)
+        if not np.isfinite(x).all():
+            bad = sorted({(self.feature_names + self.psi_names)[c] for c in np.nonzero(~np.isfinite(x))[1]})
+            raise ValueError(f"non-finite head inputs in {bad}")
+        return torch.from_numpy(((x - self.mean) / self.std).astype(np.float32))
+
+    @torch.no_grad()
+    def predict(self, phi: np.ndarray, psi: np.ndarray) -> HeadOutput:
+        """Deterministic (eval-mode) ``u``, ``g`` and normalised residual for ``P`` pairs."""
+        self.head.eval()
+        u, g_logit, r = self.head(self.inputs(phi, psi))
+        r = r.double().numpy()
+        q = r[:, :4] / np.maximum(np.linalg.norm(r[:, :4], axis=1, keepdims=True), 1e-12)
+        t = r[:, 4:] / np.maximum(np.linalg.norm(r[:, 4:], axis=1, keepdims=True), 1e-12)
+        return HeadOutput(u.double().numpy(), torch.sigmoid(g_logit).double().numpy(),
+                          np.concatenate([q, t], axis=1))
+
+    def failure_probability(self, u: np.ndarray) -> np.ndarray:
+        """Calibrated ``P(e > tau)`` from ``u`` ``(P,)``; raises if the model has no calibration."""
+        if not self.calibration:
+            raise ValueError("this checkpoint has no calibration (fit one with `geocond calibrate`)")
+        a, b = float(self.calibration["a"]), float(self.calibration["b"])
+        return 1.0 / (1.0 + np.exp(-(a * np.asarray(u, dtype=np.float64) + b)))
+
+    @property
+    def model_id(self) -> str:
+        """``teacher/backbone@<12 hex of the weights' sha256>``: names a checkpoint's content."""
+        h = hashlib.sha256()
+        for k, v in sorted(self.head.state_dict().items()):
+            h.update(k.encode())
+            h.update(v.detach().cpu().numpy().tobytes())
+        return f"geocond-{self.teacher}-{self.backbone}@{h.hexdigest()[:12]}"
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.head.parameters())
+
+
+def _payload(model: GeoCondModel) -> dict[str, Any]:
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_VERSION,
+        "feature_names": list(model.feature_names),
+        "psi_names": list(model.psi_names),
+        "mean": torch.from_numpy(np.asarray(model.mean, dtype=np.float64).copy()),
+        "std": torch.from_numpy(np.asarray(model.std, dtype=np.float64).copy()),
+        "config": {"in_dim": model.head.in_dim, "hidden": model.head.hidden, "dropout": model.head.dropout},
+        "state_dict": {k: v.detach().clone() for k, v in model.head.state_dict().items()},
+        "backbone": model.backbone,
+        "teacher": model.teacher,
+        "residual": bool(model.residual),
+        "seed": int(model.seed),
+        "data": dict(model.data),
+        "metrics": dict(model.metrics),
+        "calibration": dict(model.calibration) if model.calibration else None,
+    }
+
+
+def save_checkpoint(model: GeoCondModel, path: str | Path) -> Path:
+    """Write ``model`` to ``path`` atomically (temp file + rename); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save(_payload(model), buf)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(buf.getvalue())
+    tmp.replace(path)
+    return path
+
+
+def load_checkpoint(path: str | Path, feature_names: Sequence[str] | None = FEATURE_NAMES,
+                    backbone: str | None = None) -> GeoCondModel:
+    """Load a checkpoint; ``feature_names`` (default: this library's order) must match exactly.
+
+    Pass ``feature_names=None`` to accept any order (inspection only). ``backbone``, when given,
+    must equal the checkpoint's backbone. Raises :class:`CheckpointError` on any mismatch and
+    :class:`FileNotFoundError` for a missing file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises many types for corrupt files
+        raise CheckpointError(f"{path}: not a readable GeoCond checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a GeoCond head checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
+    if ckpt.get("format_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format version {ckpt.get('format_version')} is not supported "
+                              f"(this library reads version {CHECKPOINT_VERSION})")
+    names = tuple(ckpt["feature_names"])
+    if feature_names is not None and names != tuple(feature_names):
+        raise CheckpointError(f"{path}: feature order {list(names)} does not match the expected {list(feature_names)}")
+    if tuple(ckpt["psi_names"]) != PSI_NAMES:
+        raise CheckpointError(f"{path}: pose encoding {ckpt['psi_names']} does not match {list(PSI_NAMES)}")
+    if backbone is not None and ckpt["backbone"] != backbone:
+        raise CheckpointError(f"{path}: trained for backbone {ckpt['backbone']!r}, not {backbone!r}")
+    try:
+        cfg = ckpt["config"]
+        head = GeoCondHead(int(cfg["in_dim"]), int(cfg["hidden"]), float(cfg["dropout"]))
+        head.load_state_dict(ckpt["state_dict"])
+    except Exception as exc:  # noqa: BLE001
+        raise CheckpointError(f"{path}: weights do not fit the head architecture ({exc})") from exc
+    mean, std = ckpt["mean"].numpy(), ckpt["std"].numpy()
+    if mean.shape != (head.in_dim,) or std.shape != (head.in_dim,) or not (std > 0).all():
+        raise CheckpointError(f"{path}: standardisation statistics have the wrong shape or non-positive std")
+    head.eval()
+    return GeoCondModel(head=head, mean=mean, std=std, feature_names=names, psi_names=tuple(ckpt["psi_names"]),
+                        backbone=ckpt["backbone"], teacher=ckpt["teacher"], residual=bool(ckpt["residual"]),
+                        seed=int(ckpt["seed"]), data=ckpt["data"], metrics=ckpt["metrics"],
+                        calibration=ckpt["calibration"])

@@ -1,0 +1,100 @@
+"""Training of the GeoCond head: losses, early stopping, determinism, ablation inputs."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from geocond_core.metrics import ause
+from geocond_core.train import TrainConfig, teacher_target, train_head
+
+sys.path.insert(0, str(Path(__file__).parent))
+from synthetic_table import synthetic_table  # noqa: E402
+
+FAST = TrainConfig(max_epochs=60, patience=15)
+
+
+@pytest.fixture(scope="module")
+def table():
+    return synthetic_table()
+
+
+def test_training_lowers_validation_loss_and_ranks_errors(table):
+    result = train_head(table, TrainConfig(teacher="gt", max_epochs=60, patience=15))
+    hist = [h["val_L"] for h in result.history]
+    assert min(hist) < 0.5 * hist[0]
+    val = table.split("val")
+    u = result.model.predict(val["phi"], val["psi"]).uncertainty
+    assert ause(val["err_ff"], u) < 0.5 * ause(val["err_ff"], val["native"])
+
+
+def test_gate_learns_when_ba_helps(table):
+    model = train_head(table, TrainConfig(teacher="orbit", max_epochs=60, patience=15)).model
+    test = table.split("test")
+    g = model.predict(test["phi"], test["psi"]).gate
+    helps = test["err_ba"] < test["err_ff"]
+    assert np.mean((g >= 0.5) == helps) > 0.9
+
+
+def test_deterministic_for_a_seed(table):
+    a = train_head(table, TrainConfig(max_epochs=5, seed=3)).model
+    b = train_head(table, TrainConfig(max_epochs=5, seed=3)).model
+    c = train_head(table, TrainConfig(max_epochs=5, seed=4)).model
+    for (k, v), (_, w), (_, x) in zip(a.head.state_dict().items(), b.head.state_dict().items(), c.head.state_dict().items()):
+        assert torch.equal(v, w), k
+    assert any(not torch.equal(v, x) for v, x in zip(a.head.state_dict().values(), c.head.state_dict().values()))
+
+
+def test_early_stopping_returns_the_best_epoch(table):
+    result = train_head(table, TrainConfig(teacher="gt", max_epochs=200, patience=5, lr=0.05))
+    best = min(range(len(result.history)), key=lambda k: result.history[k]["val_L"])
+    assert result.best_epoch == best
+    assert len(result.history) <= best + 5 + 1
+    assert result.model.metrics["best_val_loss"] == pytest.approx(result.history[best]["val_L"])
+
+
+def test_dropped_features_carry_no_information(table):
+    model = train_head(table, TrainConfig(max_epochs=5, drop_features=("parallax", "native_conf"))).model
+    phi, psi = table["phi"][:20].copy(), table["psi"][:20]
+    base = model.predict(phi, psi).uncertainty
+    phi[:, 0] += 100.0
+    phi[:, 6] -= 50.0
+    np.testing.assert_array_equal(model.predict(phi, psi).uncertainty, base)
+    with pytest.raises(ValueError, match="unknown feature names"):
+        train_head(table, TrainConfig(max_epochs=1, drop_features=("nope",)))
+
+
+def test_teacher_targets(table):
+    y, ok = teacher_target(table, "orbit")
+    np.testing.assert_allclose(y, np.log1p(table["orbit"]))
+    y, ok = teacher_target(table, "gt-fail", tau_deg=10.0)
+    np.testing.assert_array_equal(y, (table["err_ff"] > 10.0).astype(float))
+    cyc = table.columns["cycle"].copy()
+    table.columns["cycle"][:5] = np.nan
+    try:
+        y, ok = teacher_target(table, "cycle")
+        assert not ok[:5].any() and ok[5:].all() and np.isfinite(y).all()
+    finally:
+        table.columns["cycle"][:] = cyc
+    with pytest.raises(ValueError, match="teacher must be one of"):
+        teacher_target(table, "magic")
+
+
+def test_binary_and_nll_objectives_train(table):
+    fail = train_head(table, TrainConfig(teacher="gt-fail", tau_deg=10.0, max_epochs=30, patience=10)).model
+    nll = train_head(table, TrainConfig(teacher="gt", objective="nll", max_epochs=30, patience=10)).model
+    val = table.split("val")
+    for m in (fail, nll):
+        u = m.predict(val["phi"], val["psi"]).uncertainty
+        assert ause(val["err_ff"], u) < ause(val["err_ff"], val["native"])
+    assert nll.teacher == "nll-gt"
+
+
+def test_residual_branch_learns_its_target(table):
+    result = train_head(table, TrainConfig(teacher="gt", residual=True, max_epochs=40, patience=10))
+    assert "val_L_r" in result.history[0]
+    assert result.history[result.best_epoch]["val_L_r"] < result.history[0]["val_L_r"]
