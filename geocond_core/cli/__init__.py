@@ -16,7 +16,7 @@ from typing import Sequence
 from geocond_core import __version__
 
 #: Modules of ``geocond_core.cli`` that define subcommands, in ``--help`` order.
-CORE_COMMANDS: tuple[str, ...] = ()
+CORE_COMMANDS: tuple[str, ...] = ("render", "dataset", "train", "eval")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,48 @@
+"""``geocond dataset build``: render scenes, run the backbone, BA and teachers, write a pair table."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from geocond_core.table_builder import BuildConfig, build_table
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("dataset", help="build pair tables for training and evaluation")
+    dsub = p.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
+    b = dsub.add_parser("build", help="render scenes and write one row per image pair",
+                        description="Render scenes, run the classical backbone (and its K frame permutations), "
+                                    "bundle adjustment and the teachers; write a resumable, scene-disjoint table.")
+    b.add_argument("--family", action="append", required=True,
+                   help="scene family: indoor, object or outdoor (repeatable)")
+    b.add_argument("--scenes", type=int, default=20, help="scenes per family (default 20)")
+    b.add_argument("--tuple-size", type=int, default=5, help="frames per backbone pass S (default 5)")
+    b.add_argument("--tuples-per-scene", type=int, default=4)
+    b.add_argument("--frames", type=int, default=14, help="frames rendered per scene")
+    b.add_argument("--trajectory", default="mixed")
+    b.add_argument("--width", type=int, default=320)
+    b.add_argument("--height", type=int, default=240)
+    b.add_argument("--permutations", type=int, default=6, help="K of the orbit teacher")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    b.add_argument("--out", type=Path, required=True, help="table folder (resumes if it exists)")
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=run_build)
+
+
+def run_build(args: argparse.Namespace) -> int:
+    config = BuildConfig(families=tuple(args.family), scenes=args.scenes, frames_per_scene=args.frames,
+                         tuple_size=args.tuple_size, tuples_per_scene=args.tuples_per_scene,
+                         trajectory=args.trajectory, width=args.width, height=args.height, seed=args.seed,
+                         orbit_permutations=args.permutations, name=args.out.name)
+    t0 = time.perf_counter()
+    table = build_table(args.out, config, workers=args.workers, progress=not args.quiet)
+    dt = time.perf_counter() - t0
+    splits = {s: int((table["split"] == s).sum()) for s in ("train", "val", "test")}
+    print(f"{args.out}: {len(table)} pairs from {len(table.scenes)} scenes {splits}; "
+          f"median FF error {np.median(table['err_ff']):.2f} deg; {dt:.0f} s")
+    return 0

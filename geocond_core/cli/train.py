@@ -1,0 +1,72 @@
+"""``geocond train TABLE --teacher T [--residual] --seed K --out MODEL``: fit a GeoCond head."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from geocond_core.calibration import PlattScaler
+from geocond_core.head import save_checkpoint
+from geocond_core.metrics import ause
+from geocond_core.pairtable import load_table
+from geocond_core.train import TEACHERS, TrainConfig, train_head
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a GeoCond head on a pair table",
+                       description="Train the GeoCond head (paper losses, early stopping on the val split), "
+                                   "Platt-calibrate P(e > tau) on the val split, and write one checkpoint file.")
+    p.add_argument("table", type=Path, help="pair table folder (from `geocond dataset build`)")
+    p.add_argument("--teacher", choices=TEACHERS, default="orbit",
+                   help="uncertainty target: orbit variance, GT pose error, GT failure labels, or cycle residual")
+    p.add_argument("--residual", action="store_true", help="also train the SE(3) residual branch (lambda_r = 2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True, help="checkpoint file to write (.pt)")
+    p.add_argument("--family", action="append", help="train on these families only (repeatable)")
+    p.add_argument("--max-epochs", type=int, default=TrainConfig.max_epochs)
+    p.add_argument("--tau", type=float, default=30.0, help="failure threshold of the calibration, degrees")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    table = load_table(args.table)
+    if args.family:
+        table = table.select(np.isin(table["family"], args.family))
+        table = type(table)(table.columns, dict(table.meta, families=sorted(args.family)))
+    cfg = TrainConfig(teacher=args.teacher, residual=args.residual, seed=args.seed,
+                      max_epochs=args.max_epochs, tau_deg=args.tau)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.max_epochs, desc=f"train ({args.teacher})", unit="epoch", file=sys.stderr)
+
+    def progress(epoch: int, rec: dict) -> None:
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(val_loss=f"{rec['val_L']:.4f}")
+
+    result = train_head(table, cfg, progress=progress)
+    if bar is not None:
+        bar.close()
+    model = result.model
+    val = table.split("val")
+    u_val = model.predict(val["phi"], val["psi"]).uncertainty
+    fail = (val["err_ff"] > args.tau).astype(int)
+    if 0 < fail.sum() < len(fail):
+        scaler = PlattScaler().fit(u_val, fail)
+        model.calibration = {"a": float(scaler.a), "b": float(scaler.b), "tau_deg": float(args.tau),
+                             "split": "val", "n": int(len(fail))}
+    else:
+        print(f"warning: val split has {'no' if fail.sum() == 0 else 'only'} failures > {args.tau} deg; "
+              "checkpoint left uncalibrated", file=sys.stderr)
+    model.metrics = dict(model.metrics, val_ause=float(ause(val["err_ff"], u_val)),
+                         val_ause_native=float(ause(val["err_ff"], val["native"])))
+    save_checkpoint(model, args.out)
+    print(f"wrote {args.out}: {model.model_id}, best epoch {result.best_epoch}, "
+          f"val AUSE {model.metrics['val_ause']:.3f} (native {model.metrics['val_ause_native']:.3f})")
+    return 0
