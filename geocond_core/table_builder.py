@@ -2,10 +2,11 @@
 
 For every scene of the plan (families x scenes) the builder renders one trajectory, cuts it into
 ``tuples_per_scene`` tuples of ``tuple_size`` consecutive frames (evenly spaced windows), and for
-every tuple runs the classical backbone once (features ``phi``, pose encoding ``psi``), bundle
-adjustment (``err_ba``, ``psi_ba``), the orbit teacher (K frame permutations), independent
-two-view edges for cycle residuals, and the ground-truth conditioning (features of a
-ground-truth "prediction" built from the rendered depth and poses). One row per pair.
+every tuple runs the orbit teacher (K backbone passes over frame permutations, the first in the
+original order, which is the feed-forward pass giving ``phi`` and ``psi``), bundle adjustment of
+that pass (``err_ba``, ``psi_ba``), cycle residuals over the pass's independent two-view edges,
+and the ground-truth conditioning (features of a ground-truth "prediction" built from the
+rendered depth and poses). One row per pair.
 
 Splits are scene-disjoint: within each family the scene indices are shuffled with the build seed
 and cut by ``split_fractions``. Each scene's seed is derived from ``(seed, family, index)`` with
@@ -115,7 +116,10 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     from . import teachers
     from .refine import bundle_adjust
 
-    result = backbone.run(list(images), K, frame_ids)
+    # Run 0 of the orbit ensemble is the original order: it doubles as the feed-forward pass.
+    orbit = teachers.orbit_variance(backbone, list(images), K, frame_ids, num_permutations=orbit_permutations,
+                                    seed=seed, include_identity=True)
+    result = orbit.results[0]
     pred = result.prediction
     pairs, phi = conditioning_features(pred)
     T_ff = relative_poses(pred.extrinsics, pairs)
@@ -124,10 +128,8 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     ba = bundle_adjust(result)
     T_ba = relative_poses(ba.extrinsics, pairs) if ba.success else T_ff
     err_ba = pose_error_deg(T_ba, T_gt)
-    orbit = teachers.orbit_variance(backbone, images, K, frame_ids, num_permutations=orbit_permutations,
-                                    seed=seed, pairs=pairs, features=result.features)
-    R_ind, ok_ind = teachers.independent_edges(backbone, result, pairs)
-    cycle = teachers.cycle_residuals(pairs, R_ind, len(frame_ids), valid=ok_ind)
+    edges = teachers.pairwise_edges_from_result(result, pairs)
+    cycle = teachers.cycle_residuals(pairs, edges.rotations, len(frame_ids), valid=edges.valid)
     if depth is not None and valid is not None:
         gt_phi = gt_conditioning(depth, valid, K, gt_T, frame_ids, pairs)
     else:
@@ -138,7 +140,7 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
         "frame_i": frame_ids[pairs[:, 0]].astype(np.int64), "frame_j": frame_ids[pairs[:, 1]].astype(np.int64),
         "phi": phi, "psi": pose_encoding(T_ff), "psi_ba": pose_encoding(T_ba), "native": phi[:, 6].copy(),
         "inlier_ratio": inlier.astype(np.float64), "err_ff": err_ff, "err_ba": err_ba,
-        "rot_err_ff": rot_ff, "trans_err_ff": trans_ff, "orbit": np.asarray(orbit, np.float64),
+        "rot_err_ff": rot_ff, "trans_err_ff": trans_ff, "orbit": orbit.u[pairs[:, 0], pairs[:, 1]],
         "cycle": np.asarray(cycle, np.float64), "gt_overlap": gt_phi[:, 1], "gt_parallax": gt_phi[:, 0],
         "gt_rotation": gt_phi[:, 3], "lost": pred.lost[pairs[:, 0]] | pred.lost[pairs[:, 1]],
     }

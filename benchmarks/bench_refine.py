@@ -1,0 +1,84 @@
+"""Benchmark of the light bundle adjustment (REFINE action): wall time per 5-frame tuple.
+
+Prints one JSON object. Target (issue 4) on the 2-core CPU: median <= 100 ms per tuple. The
+tuples (320 x 240, rendered once, untimed) cover well-conditioned (forward, orbit) and
+low-parallax (tiny_baseline) trajectories of the three scene families; the backbone runs once
+per tuple (untimed) and :func:`geocond_core.refine.bundle_adjust` is timed ``--runs`` times
+(median per tuple; median / p90 / max over tuples). Problem sizes and the reprojection error
+before / after are reported alongside.
+
+Usage: ``python benchmarks/bench_refine.py [--runs 3] [--seeds 2]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from geocond_core.backbones.classical import ClassicalBackbone  # noqa: E402
+from geocond_core.refine import bundle_adjust  # noqa: E402
+from geocond_core.synth import render_scene  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=2)
+    args = ap.parse_args()
+    bb = ClassicalBackbone()
+    results = []
+    for fam in ("indoor", "object", "outdoor"):
+        for tj in ("forward", "orbit", "tiny_baseline"):
+            for s in range(args.seeds):
+                seq = render_scene(fam, 5, tj, s)
+                results.append((tj, bb.run(list(seq.images), seq.K)))
+    bundle_adjust(results[0][1])  # warm-up
+    times, by_traj, obs, pts, ratio, passes = [], {}, [], [], [], []
+    for tj, res in results:
+        ts, ba = [], None
+        for _ in range(args.runs):
+            t = time.perf_counter()
+            ba = bundle_adjust(res)
+            ts.append(time.perf_counter() - t)
+        ms = statistics.median(ts) * 1e3
+        times.append(ms)
+        by_traj.setdefault(tj, []).append(ms)
+        obs.append(ba.num_observations)
+        pts.append(ba.num_points)
+        passes.append(ba.num_removed_points)
+        if ba.success:
+            ratio.append(ba.reprojection_error_after / ba.reprojection_error_before)
+    out = {
+        "benchmark": "bundle_adjustment_per_tuple",
+        "frames": 5,
+        "tuples": len(results),
+        "runs_per_tuple": args.runs,
+        "median_ms": round(statistics.median(times), 1),
+        "p90_ms": round(float(np.percentile(times, 90)), 1),
+        "max_ms": round(max(times), 1),
+        "median_ms_by_trajectory": {k: round(statistics.median(v), 1) for k, v in by_traj.items()},
+        "target_ms": 100.0,
+        "meets_time_target": statistics.median(times) <= 100.0,
+        "median_observations": int(np.median(obs)),
+        "median_points": int(np.median(pts)),
+        "median_removed_points": int(np.median(passes)),
+        "median_reprojection_ratio_after_over_before": round(float(np.median(ratio)), 4),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "cpu_count": os.cpu_count(),
+    }
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,155 @@
+"""Bundle adjustment: exact recovery on synthetic tracks, lower reprojection error on rendered
+tuples, gauge / lost-frame handling, input errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from geocond_core.backbones.classical import ClassicalBackbone
+from geocond_core.geometry import axis_angle_to_matrix, look_at, make_se3
+from geocond_core.refine import bundle_adjust, bundle_adjust_tracks, mean_reprojection_error
+from geocond_core.synth import render_scene
+from geocond_core.teachers import gt_pose_error
+
+H, W = 240, 320
+K0 = np.array([[280.0, 0.0, 159.5], [0.0, 280.0, 119.5], [0.0, 0.0, 1.0]])
+
+
+def _synthetic(S=5, n=300, noise_px=0.0, seed=0):
+    """GT poses looking at a point cloud, exact (or noisy) projections, full tracks."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform([-1.5, -1.0, 3.0], [1.5, 1.0, 6.0], (n, 3))
+    eyes = np.c_[np.linspace(0, 1.2, S), rng.normal(0, 0.05, S), np.linspace(0, 0.3, S)]
+    E = np.stack([look_at(e, np.array([0.0, 0.0, 4.5])) for e in eyes])
+    E = E @ np.linalg.inv(E[0])  # frame 0 at the origin
+    X = X @ E[0, :3, :3].T + E[0, :3, 3]
+    Xc = np.einsum("sij,nj->nsi", E[:, :3, :3], X) + E[None, :, :3, 3]
+    uv = (Xc @ K0.T)[..., :2] / Xc[..., 2:3]
+    uv = uv + rng.normal(0, noise_px, uv.shape)
+    keypoints = [uv[:, s] for s in range(S)]
+    tracks = np.tile(np.arange(n)[:, None], (1, S))
+    observed = (Xc[..., 2] > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
+    return E, np.repeat(K0[None], S, 0), keypoints, tracks, observed, X
+
+
+def _perturb(E, X, rng, deg=1.0, trans=0.03, pts=0.05):
+    E2 = E.copy()
+    for s in range(1, E.shape[0]):
+        dR = axis_angle_to_matrix(rng.normal(size=3), deg)
+        E2[s] = make_se3(dR, rng.normal(0, trans, 3)) @ E[s]
+    return E2, X + rng.normal(0, pts, X.shape)
+
+
+def test_exact_tracks_are_recovered():
+    E, K, kp, tr, ob, X = _synthetic()
+    rng = np.random.default_rng(1)
+    E0, X0 = _perturb(E, X, rng)
+    before = gt_pose_error(E0, E)
+    ba = bundle_adjust_tracks(E0, K, kp, tr, ob, X0, (H, W), loss="trivial", max_iterations=100)
+    assert ba.success and ba.num_frames == 5 and ba.num_removed_points == 0
+    assert ba.reprojection_error_before > 1.0
+    assert ba.reprojection_error_after < 1e-3
+    np.testing.assert_allclose(ba.extrinsics[0], E0[0], atol=1e-12)  # gauge frame held constant
+    e = gt_pose_error(ba.extrinsics, E)
+    assert np.median(before) > 0.5 and e.max() < 1e-3
+    np.testing.assert_allclose(ba.intrinsics, K)  # intrinsics fixed by default
+
+
+def test_noisy_tracks_reduce_pose_error_and_reach_noise_floor():
+    E, K, kp, tr, ob, X = _synthetic(noise_px=0.5, seed=2)
+    E0, X0 = _perturb(E, X, np.random.default_rng(3), deg=0.5)
+    ba = bundle_adjust_tracks(E0, K, kp, tr, ob, X0, (H, W))
+    assert ba.success
+    # mean |N(0, 0.5^2 I_2)| = 0.5 * sqrt(pi / 2) = 0.63; BA fits a little of the noise
+    assert 0.3 < ba.reprojection_error_after < 0.63
+    assert np.median(gt_pose_error(ba.extrinsics, E)) < 0.3 * np.median(gt_pose_error(E0, E))
+
+
+def test_mean_reprojection_error_closed_form():
+    E, K, kp, tr, ob, X = _synthetic(S=3, n=50)
+    assert mean_reprojection_error(E, K, kp, tr, ob, X) < 1e-9
+    shifted = [k + np.array([3.0, 4.0]) for k in kp]  # every observation off by 5 px
+    np.testing.assert_allclose(mean_reprojection_error(E, K, shifted, tr, ob, X), 5.0, rtol=1e-9)
+
+
+def test_unregistered_frames_are_left_alone():
+    E, K, kp, tr, ob, X = _synthetic()
+    E0, X0 = _perturb(E, X, np.random.default_rng(4))
+    reg = np.array([True, True, False, True, True])
+    ba = bundle_adjust_tracks(E0, K, kp, tr, ob, X0, (H, W), registered=reg)
+    assert ba.success and ba.num_frames == 4
+    np.testing.assert_array_equal(ba.extrinsics[2], E0[2])
+    assert gt_pose_error(ba.extrinsics[reg], E[reg]).max() < 1e-3
+    bad = bundle_adjust_tracks(E0, K, kp, tr, ob, X0, (H, W), registered=~np.eye(5, dtype=bool)[0])
+    assert not bad.success and "fixed frame" in bad.message
+    np.testing.assert_array_equal(bad.extrinsics, E0)
+
+
+def test_points_thrown_behind_a_camera_are_removed():
+    """A point placed behind the cameras reprojects mirrored; it is filtered, not trusted."""
+    E, K, kp, tr, ob, X = _synthetic(n=100)
+    X0 = X.copy()
+    X0[0] = -X0[0]  # through the origin: behind frame 0 and the others
+    ba = bundle_adjust_tracks(E, K, kp, tr, ob, X0, (H, W))
+    assert ba.success and ba.num_removed_points >= 1
+    assert np.isnan(ba.points3d[0]).all()
+    assert gt_pose_error(ba.extrinsics, E).max() < 1e-3
+
+
+def test_bad_input_raises():
+    E, K, kp, tr, ob, X = _synthetic(S=3, n=20)
+    Ks = K.copy()
+    Ks[:, 0, 1] = 1.0
+    with pytest.raises(ValueError, match="skew"):
+        bundle_adjust_tracks(E, Ks, kp, tr, ob, X, (H, W))
+    with pytest.raises(ValueError, match="tracks"):
+        bundle_adjust_tracks(E, K, kp, tr[:, :2], ob, X, (H, W))
+    with pytest.raises(ValueError, match="points3d"):
+        bundle_adjust_tracks(E, K, kp, tr, ob, X[:5], (H, W))
+    with pytest.raises(ValueError, match="loss"):
+        bundle_adjust_tracks(E, K, kp, tr, ob, X, (H, W), loss="l2")
+
+
+# --------------------------------------------------------------------------- on the backbone
+@pytest.fixture(scope="module")
+def tuples():
+    bb = ClassicalBackbone()
+    out = []
+    for fam, traj, seed in [("indoor", "forward", 2), ("object", "orbit", 1), ("outdoor", "forward", 1)]:
+        seq = render_scene(fam, 5, traj, seed)
+        out.append((seq, bb.run(list(seq.images), seq.K)))
+    return out
+
+
+def test_ba_lowers_reprojection_error_on_rendered_tuples(tuples):
+    e_ff, e_ba = [], []
+    for seq, res in tuples:
+        ba = bundle_adjust(res)
+        assert ba.success, ba.message
+        assert ba.reprojection_error_after < ba.reprojection_error_before
+        assert ba.num_observations > 100
+        np.testing.assert_allclose(ba.extrinsics[0], np.eye(4), atol=1e-12)
+        # the refined prediction: FF with extrinsics (= last iteration) replaced
+        assert np.array_equal(ba.prediction.extrinsics, ba.extrinsics)
+        assert np.array_equal(ba.prediction.iterations[0], res.prediction.iterations[0])
+        # same scale convention as the FF output (median depth of frame 0 kept)
+        t_ff = np.linalg.norm(res.prediction.extrinsics[1:, :3, 3], axis=1)
+        t_ba = np.linalg.norm(ba.extrinsics[1:, :3, 3], axis=1)
+        np.testing.assert_allclose(t_ba, t_ff, rtol=0.1)
+        e_ff.append(gt_pose_error(res.prediction, seq.cam_from_world))
+        e_ba.append(gt_pose_error(ba.prediction, seq.cam_from_world))
+    assert np.median(np.concatenate(e_ba)) <= 2.0
+    assert np.median(np.concatenate(e_ba)) <= np.median(np.concatenate(e_ff)) + 0.1
+
+
+def test_ba_keeps_lost_frames_lost(tuples):
+    seq, _ = tuples[1]
+    imgs = list(seq.images)
+    imgs[4] = np.zeros_like(imgs[4])
+    res = ClassicalBackbone().run(imgs, seq.K)
+    assert res.prediction.lost[4]
+    ba = bundle_adjust(res)
+    assert ba.success and ba.num_frames == 4
+    np.testing.assert_array_equal(ba.extrinsics[4], np.eye(4))
+    assert ba.prediction.lost[4]
