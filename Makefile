@@ -4,7 +4,7 @@ SHELL := /bin/bash
 ENV := . scripts/env.sh
 PYTEST_ARGS ?=
 
-.PHONY: setup test demo bench lock clean help
+.PHONY: setup test demo bench model lock clean help
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -20,6 +20,9 @@ demo: setup  ## run the main job on the bundled bag
 
 bench: setup  ## run every benchmark (each prints one JSON object)
 	@$(ENV) && for b in benchmarks/bench_*.py; do echo "== $$b"; python "$$b"; done
+
+model: setup  ## rebuild the training table and the shipped checkpoints + reports
+	@$(ENV) && bash scripts/make_model.sh
 
 lock:  ## re-resolve requirements.in into requirements.lock (needs the package registry)
 	@bash scripts/lock.sh

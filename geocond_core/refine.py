@@ -40,7 +40,7 @@ import numpy as np
 
 from .prediction import Prediction
 
-__all__ = ["BAResult", "bundle_adjust", "bundle_adjust_tracks", "mean_reprojection_error"]
+__all__ = ["BAResult", "bundle_adjust", "bundle_adjust_tracks", "mean_reprojection_error", "refine_from_images"]
 
 _LOSSES = ("trivial", "huber", "cauchy", "soft_l1")
 
@@ -317,3 +317,22 @@ def bundle_adjust(result, **kwargs) -> BAResult:
     )
     refined = pred.replace(extrinsics=ba.extrinsics) if ba.success else pred
     return BAResult(**{**ba.__dict__, "prediction": refined})
+
+
+def refine_from_images(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids: Sequence[int] | np.ndarray,
+                       backbone=None, **kwargs) -> BAResult:
+    """Refine a tuple from its images alone: classical tracks + bundle adjustment.
+
+    The REFINE action of the ROS predictor, which sees images and any backbone's output but not
+    that backbone's internals: the classical front-end (``backbone``, default
+    :class:`~geocond_core.backbones.classical.ClassicalBackbone`) builds tracks and an initial
+    reconstruction anchored on frame 0, and :func:`bundle_adjust` refines it. For the classical
+    backbone this is exactly its feed-forward pass followed by BA, as in the training table.
+    Refined poses are in that reconstruction's frame and scale (relative rotations and
+    translation directions are what consumers compare).
+    """
+    from .backbones.classical import ClassicalBackbone
+
+    backbone = backbone or ClassicalBackbone()
+    result = backbone.run(list(images), intrinsics, frame_ids)
+    return bundle_adjust(result, **kwargs)

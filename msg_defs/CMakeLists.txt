@@ -16,6 +16,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/EdgeReliabilityArray.msg"
   "msg/PoseGraphEstimate.msg"
   "msg/CaptureRequest.msg"
+  "msg/FramePoses.msg"
   DEPENDENCIES builtin_interfaces std_msgs geometry_msgs sensor_msgs
 )
 

@@ -76,7 +76,7 @@ def test_all_project_messages_registered():
     names = project_type_names()
     assert set(names) == {f"msg_defs/msg/{n}" for n in (
         "ImageBatch", "CameraHeadIteration", "BackboneOutput", "EdgeReliability",
-        "EdgeReliabilityArray", "PoseGraphEstimate", "CaptureRequest")}
+        "EdgeReliabilityArray", "PoseGraphEstimate", "CaptureRequest", "FramePoses")}
     store = project_typestore()
     assert all(n in store.types for n in names)
 

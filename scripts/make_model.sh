@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Reproduce the shipped GeoCond checkpoints and their evaluation reports (`make model`).
+#   1. one scene-disjoint table over the three rendered families (build/tables/mix, resumable),
+#   2. geocond_indoor.pt: orbit teacher, trained on the indoor family only,
+#      evaluated on held-out indoor scenes and zero-shot on object and outdoor,
+#   3. geocond_general.pt: orbit teacher, trained on the train split of all three families.
+# Reports go to reports/<name>/ (report.md, metrics.json, PNG plots).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+SCENES=${SCENES:-40}
+TABLE=build/tables/mix
+MODELS=geocond_core/models
+mkdir -p "$MODELS" reports
+
+geocond dataset build --family indoor --family object --family outdoor --scenes "$SCENES" \
+    --seed 0 --workers 2 --out "$TABLE"
+
+geocond train "$TABLE" --family indoor --teacher orbit --seed 0 --out "$MODELS/geocond_indoor.pt"
+geocond train "$TABLE" --teacher orbit --seed 0 --out "$MODELS/geocond_general.pt"
+
+geocond eval "$TABLE" --model "$MODELS/geocond_indoor.pt" --split test --family indoor \
+    --train-table "$TABLE" --report reports/indoor_in_domain --title "Indoor head, held-out indoor scenes"
+for fam in object outdoor; do
+  geocond eval "$TABLE" --model "$MODELS/geocond_indoor.pt" --split all --family "$fam" \
+      --report "reports/indoor_zero_shot_$fam" --title "Indoor head, zero-shot on $fam"
+done
+for fam in indoor object outdoor; do
+  geocond eval "$TABLE" --model "$MODELS/geocond_general.pt" --split test --family "$fam" \
+      --report "reports/general_$fam" --title "General head, held-out $fam scenes"
+done
