@@ -27,4 +27,11 @@
       <useBuiltinTransports>false</useBuiltinTransports>
     </rtps>
   </participant>
+  <!-- Reliable writers ask for acknowledgements every 100 ms (default 3 s), so a publisher that
+       waits for its tail to be acknowledged (bag player, wait_for_all_acked) exits promptly. -->
+  <data_writer profile_name="geocond_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>

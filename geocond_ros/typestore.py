@@ -45,3 +45,13 @@ def project_typestore() -> Typestore:
 def project_type_names() -> list[str]:
     """Fully qualified names (``msg_defs/msg/Name``) of the project's messages."""
     return [f"{PACKAGE}/msg/{p.stem}" for p in sorted(msg_dir().glob("*.msg"))]
+
+
+def canonical_cdr(msg: object, msgtype: str) -> bytes:
+    """CDR bytes of an rclpy message with zeroed alignment padding (rclpy/Fast-CDR leaves padding
+    uninitialised, so the same message can serialise to different bytes): serialise with rclpy,
+    re-serialise with rosbags, which writes zeros. Deterministic for equal contents."""
+    from rclpy.serialization import serialize_message
+
+    store = project_typestore()
+    return bytes(store.serialize_cdr(store.deserialize_cdr(serialize_message(msg), msgtype), msgtype))

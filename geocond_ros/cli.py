@@ -1,0 +1,31 @@
+"""``geocond play`` and ``geocond record``: the bag player and recorder nodes as subcommands.
+
+Registered through the ``geocond.commands`` entry-point group (``register(subparsers)``), so
+``geocond_core.cli`` never imports ROS::
+
+    geocond play BAG [--rate 2] [--loop] [--start-offset 1.5] [--remap /a:=/b] [--topics ...]
+    geocond record OUT --topic /geocond/edges [--topic /x:pkg/msg/T] [--all]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``play`` and ``record`` subcommands."""
+    from geocond_ros.nodes import bag_player, recorder
+
+    p = subparsers.add_parser(
+        "play", help="replay an MCAP rosbag2 bag into live ROS 2 topics",
+        description=bag_player.__doc__.split("\n\n")[0] if bag_player.__doc__ else None)
+    bag_player.add_arguments(p, positional_bag=True)
+    p.set_defaults(func=bag_player.run)
+
+    r = subparsers.add_parser(
+        "record", help="record ROS 2 topics into a new MCAP rosbag2 bag (stop with Ctrl-C)",
+        description=recorder.__doc__.split("\n\n")[0] if recorder.__doc__ else None)
+    recorder.add_arguments(r, positional_output=True)
+    r.set_defaults(func=recorder.run)

@@ -1,0 +1,155 @@
+"""One batch's messages -> reliability -> messages: shared by the predictor node and ``geocond eval BAG``.
+
+:func:`assess_batch` converts an ``ImageBatch`` and its ``BackboneOutput`` (rclpy messages, or
+rosbags-deserialised ones) to core objects, runs :func:`geocond_core.reliability.assess` and, by
+the refinement mode, bundle adjustment; :func:`edge_array_message` and :func:`markers_message`
+build the outputs. :func:`edges_from_message` reads an ``EdgeReliabilityArray`` back into arrays
+(for evaluation of recorded output).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from geocond_core.features import FEATURE_NAMES
+from geocond_core.geometry import relative_poses
+from geocond_core.head import GeoCondModel
+from geocond_core.prediction import Prediction
+from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
+from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
+                                     image_batch_to_arrays, matrix_to_transform, transform_to_matrix)
+
+__all__ = ["BatchInputError", "BatchResult", "assess_batch", "edge_array_message", "markers_message",
+           "edges_from_message"]
+
+
+class BatchInputError(ValueError):
+    """The batch's messages cannot be assessed; the message names the field."""
+
+
+@dataclass(frozen=True, eq=False)
+class BatchResult:
+    """``assessment`` of ``prediction``; ``T_refined (P,4,4)`` (None when BA did not run)."""
+
+    batch_id: int
+    prediction: Prediction
+    assessment: EdgeAssessment
+    policy: DecisionPolicy
+    T_refined: np.ndarray | None
+
+
+def _image_intrinsics(pred: Prediction, K_batch: np.ndarray | None, image_hw: tuple[int, int]) -> np.ndarray:
+    """Intrinsics in image pixels: the batch's camera_info, else the backbone's, rescaled from its depth grid."""
+    if K_batch is not None:
+        return K_batch
+    H, W = image_hw
+    sx, sy = W / pred.W, H / pred.H
+    S = np.diag([sx, sy, 1.0])
+    # pixel centres at integers: x_img + 0.5 = s (x_depth + 0.5)
+    S[0, 2], S[1, 2] = 0.5 * (sx - 1.0), 0.5 * (sy - 1.0)
+    return S @ pred.intrinsics
+
+
+def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionPolicy, refinement: str = "gated",
+                 *, stride: int | None = None) -> BatchResult:
+    """Assess one matched batch; raises :class:`BatchInputError` for bad input."""
+    try:
+        frame_ids, images, K_batch = image_batch_to_arrays(batch)
+        pred = backbone_output_to_prediction(output)
+    except MessageError as exc:
+        raise BatchInputError(str(exc)) from exc
+    if not np.array_equal(frame_ids, pred.frame_ids):
+        raise BatchInputError(f"BackboneOutput.frame_ids: {pred.frame_ids.tolist()} do not match "
+                              f"ImageBatch.frame_ids {frame_ids.tolist()} of batch {int(output.batch_id)}")
+    try:
+        a = assess(pred, model, policy, stride=stride)
+    except ValueError as exc:
+        raise BatchInputError(f"BackboneOutput: {exc}") from exc
+    T_ref = None
+    if refinement == "always" or (refinement == "gated" and (a.decision == REFINE).any()):
+        from geocond_core.refine import refine_from_images
+
+        K_img = _image_intrinsics(pred, K_batch, images[0].shape[:2])
+        ba = refine_from_images(images, K_img, frame_ids)
+        if ba.success and ba.prediction is not None and not ba.prediction.lost.any():
+            T_ref = relative_poses(ba.extrinsics, a.pairs)
+            # rescale to the feed-forward translation length: only directions are comparable
+            n_ff = np.linalg.norm(a.T_ff[:, :3, 3], axis=1)
+            n_ref = np.linalg.norm(T_ref[:, :3, 3], axis=1)
+            T_ref[:, :3, 3] *= np.where(n_ref > 0, n_ff / np.where(n_ref > 0, n_ref, 1.0), 0.0)[:, None]
+    return BatchResult(int(output.batch_id), pred, a, policy, T_ref)
+
+
+def edge_array_message(header: Any, result: BatchResult, model: GeoCondModel) -> Any:
+    """The ``msg_defs/EdgeReliabilityArray`` of a batch."""
+    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
+
+    a = result.assessment
+    n_t = np.linalg.norm(a.T_ff[:, :3, 3], axis=1)
+    cov = covariance_from_uncertainty(a.u, n_t)
+    msg = EdgeReliabilityArray(header=header, batch_id=result.batch_id, model_id=model.model_id,
+                               feature_names=list(FEATURE_NAMES),
+                               failure_threshold_deg=float(result.policy.failure_threshold_deg))
+    for k in range(len(a.u)):
+        refined = result.T_refined is not None
+        edge = EdgeReliability(
+            frame_i=int(a.frame_ids[k, 0]), frame_j=int(a.frame_ids[k, 1]),
+            ff_j_from_i=matrix_to_transform(a.T_ff[k]),
+            refined_j_from_i=matrix_to_transform(result.T_refined[k] if refined else a.T_ff[k]),
+            refined=refined, uncertainty=float(a.u[k]), gate=float(a.g[k]),
+            failure_probability=float(a.p_fail[k]) if np.isfinite(a.p_fail[k]) else float("nan"),
+            weight=float(a.weight[k]), decision=int(a.decision[k]),
+            features=[float(x) for x in a.phi[k]])
+        edge.covariance = cov[k].tolist()
+        msg.edges.append(edge)
+    return msg
+
+
+def markers_message(header: Any, result: BatchResult) -> Any:
+    """Camera centres (spheres) and edges (lines) coloured green (w = 1) -> red (pruned)."""
+    from geometry_msgs.msg import Point
+    from std_msgs.msg import ColorRGBA
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from geocond_core.geometry import camera_centers
+
+    a = result.assessment
+    centres = camera_centers(result.prediction.extrinsics)
+    ns = f"batch_{result.batch_id}"
+    cams = Marker(header=header, ns=ns, id=0, type=Marker.SPHERE_LIST, action=Marker.ADD)
+    cams.scale.x = cams.scale.y = cams.scale.z = 0.05
+    cams.color = ColorRGBA(r=0.2, g=0.4, b=1.0, a=1.0)
+    cams.points = [Point(x=float(c[0]), y=float(c[1]), z=float(c[2])) for c in centres]
+    lines = Marker(header=header, ns=ns, id=1, type=Marker.LINE_LIST, action=Marker.ADD)
+    lines.scale.x = 0.01
+    for k, (i, j) in enumerate(a.pairs):
+        pruned = a.decision[k] in (PRUNE, REQUEST_VIEWS)
+        w = 0.0 if pruned else float(np.clip(a.weight[k], 0.0, 1.0))
+        colour = ColorRGBA(r=1.0 - w, g=w, b=0.0, a=1.0)
+        for idx in (i, j):
+            c = centres[idx]
+            lines.points.append(Point(x=float(c[0]), y=float(c[1]), z=float(c[2])))
+            lines.colors.append(colour)
+    return MarkerArray(markers=[cams, lines])
+
+
+def edges_from_message(msg: Any) -> dict[str, np.ndarray]:
+    """Arrays of an ``EdgeReliabilityArray``: frame_ids (P,2), T_ff / T_refined (P,4,4), refined,
+    u, g, p_fail, weight, decision, features (P,7)."""
+    edges = list(msg.edges)
+    return {
+        "batch_id": np.full(len(edges), int(msg.batch_id), np.int64),
+        "frame_ids": np.array([[e.frame_i, e.frame_j] for e in edges], np.int64).reshape(-1, 2),
+        "T_ff": np.array([transform_to_matrix(e.ff_j_from_i) for e in edges]).reshape(-1, 4, 4),
+        "T_refined": np.array([transform_to_matrix(e.refined_j_from_i) for e in edges]).reshape(-1, 4, 4),
+        "refined": np.array([bool(e.refined) for e in edges], bool),
+        "u": np.array([e.uncertainty for e in edges], np.float64),
+        "g": np.array([e.gate for e in edges], np.float64),
+        "p_fail": np.array([e.failure_probability for e in edges], np.float64),
+        "weight": np.array([e.weight for e in edges], np.float64),
+        "decision": np.array([int(e.decision) for e in edges], np.uint8),
+        "features": np.array([list(e.features) for e in edges], np.float64).reshape(-1, len(FEATURE_NAMES)),
+    }

@@ -1,0 +1,126 @@
+"""GeoCond-ROS nodes, and the plumbing their entry points share.
+
+Every node module exposes ``main(argv=None) -> int`` (``python -m geocond_ros.nodes.<name>``):
+command-line flags (argparse) become parameter overrides, ``--ros-args ...`` goes to rclpy
+(``-p name:=value``, ``--params-file config/x.yaml``, ``-r old:=new``). Precedence: explicit
+command-line flag > ``--ros-args`` / params file > the declared default.
+
+Shutdown: :func:`init_context` installs no rclpy signal handlers; :class:`StopFlag` turns
+SIGINT / SIGTERM into a flag the node's loop polls, so a node finishes its work (a recorder
+closes its bag, a player waits for acknowledgements) and exits with ``128 + signal``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import signal
+import threading
+from typing import Any, Iterable, Mapping, Sequence
+
+__all__ = ["StopFlag", "init_context", "declare", "overrides_from_args", "msg_class", "add_ros_args"]
+
+
+class StopFlag:
+    """Set by SIGINT / SIGTERM once :meth:`install` ran (main thread only); poll with ``bool(flag)``."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def install(self, signals: Iterable[int] = (signal.SIGINT, signal.SIGTERM)) -> "StopFlag":
+        if threading.current_thread() is threading.main_thread():
+            for s in signals:
+                self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def restore(self) -> None:
+        """Put the previous handlers back."""
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+        self._previous.clear()
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        self.set(signum)
+
+    def set(self, signum: int | None = None) -> None:
+        if self.signum is None:
+            self.signum = signum
+        self._event.set()
+
+    def wait(self, timeout: float) -> bool:
+        return self._event.wait(timeout)
+
+    def __bool__(self) -> bool:
+        return self._event.is_set()
+
+    @property
+    def exit_code(self) -> int:
+        """``128 + signum`` after a signal (130 SIGINT, 143 SIGTERM), else 0."""
+        return 128 + self.signum if self.signum else 0
+
+
+def init_context(name: str, ros_args: Sequence[str] | None = None) -> Any:
+    """A fresh, initialised rclpy ``Context`` (domain from ``ROS_DOMAIN_ID``), no signal handlers."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    ctx = Context()
+    args = [name] + (["--ros-args", *ros_args] if ros_args else [])
+    rclpy.init(args=args, context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    return ctx
+
+
+def declare(node: Any, name: str, default: Any, description: str, *, read_only: bool = False) -> Any:
+    """Declare a described parameter and return its value; ``[]`` defaults are string arrays."""
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.exceptions import ParameterUninitializedException
+    from rclpy.parameter import Parameter
+
+    desc = ParameterDescriptor(description=description, read_only=read_only)
+    if isinstance(default, list) and not default:
+        node.declare_parameter(name, Parameter.Type.STRING_ARRAY, desc)
+        try:
+            return list(node.get_parameter(name).value)
+        except ParameterUninitializedException:
+            return []
+    value = node.declare_parameter(name, default, desc).value
+    return list(value) if isinstance(value, (list, tuple)) else value
+
+
+def overrides_from_args(args: argparse.Namespace, names: Mapping[str, str]) -> list[Any]:
+    """``rclpy.parameter.Parameter`` overrides for the flags given (``dest -> parameter name``;
+    a flag left at ``None`` or ``[]`` is not an override)."""
+    from rclpy.parameter import Parameter
+
+    out = []
+    for dest, pname in names.items():
+        v = getattr(args, dest, None)
+        if v is None or (isinstance(v, list) and not v):
+            continue
+        out.append(Parameter(pname, value=[str(x) for x in v] if isinstance(v, list) else v))
+    return out
+
+
+def msg_class(msgtype: str) -> type:
+    """``pkg/msg/Name`` (or ``pkg/Name``) -> the rclpy message class; ``ImportError`` if unknown."""
+    parts = msgtype.split("/")
+    if len(parts) == 2:
+        parts = [parts[0], "msg", parts[1]]
+    if len(parts) != 3 or not all(parts):
+        raise ImportError(f"message type {msgtype!r} is not of the form pkg/msg/Name")
+    pkg, kind, name = parts
+    try:
+        cls = getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+    except (ImportError, AttributeError) as exc:
+        raise ImportError(f"message type {msgtype!r} is not importable here ({exc})") from None
+    return cls
+
+
+def add_ros_args(parser: argparse.ArgumentParser) -> None:
+    """``--ros-args ...``: everything after it goes to rclpy (must come last)."""
+    parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=None,
+                        help="ROS arguments for rclpy, e.g. --ros-args -p rate:=2.0 --params-file C.yaml "
+                             "(must come last)")

@@ -1,0 +1,310 @@
+"""``bag_player``: replay an MCAP rosbag2 bag into live topics (raw CDR, reliable QoS).
+
+Usage::
+
+    python -m geocond_ros.nodes.bag_player --bag bags/demo [--topics /a /b] [--rate 1.0]
+        [--loop [--loop-count N]] [--start-offset S] [--remap /a:=/b ...]
+        [--wait-for-subscribers N [--wait-topics /x ...]] [--ros-args -p rate:=2.0 ...]
+
+Messages are read with :class:`geocond_ros.bag.BagReader` and published byte for byte
+(``Publisher.publish(bytes)``) in bag order, paced by their log times: ``rate`` 1.0 is real
+time, 2.0 twice as fast, 0 as fast as the subscribers acknowledge. ``start_offset`` skips the
+first seconds of the bag (relative to its first message). Publishers are RELIABLE with a
+KEEP_LAST ``qos_depth`` history (TRANSIENT_LOCAL for topics recorded as latched). Flow
+control: whenever ``qos_depth`` messages of a topic are unacknowledged (the writer history is
+full) the player waits for their acknowledgement before publishing more, so a fast replay never
+overwrites a sample a subscriber still needs; before exiting it waits for all of them. (Fast DDS
+piggybacks a heartbeat when the history fills, so these waits are short; the final wait for a
+tail of fewer than ``qos_depth`` messages lasts until the writer's next periodic heartbeat, 3 s
+by default.)
+
+Damaged bags: every intact message is replayed, each problem is printed on stderr
+(``bag_player: DAMAGED BAG: ...`` with file, byte offset and first affected message index),
+and the exit status is 1.
+
+``/diagnostics``: received = messages read from the bag, published = messages published,
+rejected = bag problems (and topics whose type cannot be imported), dropped = messages not
+acknowledged in time, latency = how late each publish was against its schedule (rate > 0).
+
+Exit status: 0 success; 1 damaged bag (intact messages replayed) or a topic whose type cannot
+be published; 2 bad arguments / unreadable bag / subscribers did not appear in time; 3 some
+messages were not acknowledged within ``ack_timeout``; 130 / 143 interrupted (SIGINT / SIGTERM).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from typing import Any, Sequence
+
+from geocond_ros.nodes import StopFlag, add_ros_args, declare, init_context, msg_class, overrides_from_args
+
+NODE_NAME = "bag_player"
+
+#: parameter -> (default, description)
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "bag": ("", "Bag to replay: a rosbag2 folder (metadata.yaml + .mcap) or one .mcap file."),
+    "topics": ([], "Topics to replay (bag names, before remapping); empty = every topic of the bag."),
+    "rate": (1.0, "Playback speed factor: 1.0 = real time, 2.0 = twice as fast, 0 = as fast as possible."),
+    "loop": (False, "Replay the bag repeatedly."),
+    "loop_count": (0, "With loop: number of passes (0 = until interrupted)."),
+    "start_offset": (0.0, "Seconds of the bag to skip, counted from its first message."),
+    "remap": ([], "Topic remappings 'bag_topic:=live_topic'."),
+    "wait_for_subscribers": (0, "Before playing, wait until every topic (or every wait_topics entry) has at "
+                                "least this many subscribers."),
+    "wait_topics": ([], "Live topic names wait_for_subscribers applies to; empty = every replayed topic."),
+    "wait_timeout": (30.0, "Seconds to wait for subscribers before giving up (exit status 2)."),
+    "settle_time": (0.3, "Seconds to wait after subscribers matched (lets both sides finish discovery)."),
+    "ack_timeout": (30.0, "Seconds to wait for acknowledgements (flow control and before exiting)."),
+    "qos_depth": (100, "KEEP_LAST depth of the reliable publishers."),
+    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
+}
+
+#: argparse dest -> parameter (flags given on the command line override the parameter)
+_CLI_TO_PARAM = {k: k for k in PARAMETERS if k != "diagnostics_period"}
+
+
+def parse_remaps(items: Sequence[str]) -> dict[str, str]:
+    """``['/a:=/b', ...]`` -> ``{'/a': '/b'}``; ``ValueError`` names a malformed entry."""
+    out = {}
+    for it in items:
+        if ":=" not in it:
+            raise ValueError(f"remap: {it!r} is not of the form /from:=/to")
+        a, b = it.split(":=", 1)
+        if not a or not b:
+            raise ValueError(f"remap: {it!r} has an empty side")
+        out[a] = b
+    return out
+
+
+def _node_class() -> type:
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from geocond_ros.bag import BagError, BagReader
+    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.qos import reliable_qos, rosbags_to_qos
+
+    class BagPlayer(Node):
+        """The player node; :meth:`play` runs the replay and returns the exit status."""
+
+        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
+            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
+            self.params = {k: declare(self, k, d, desc) for k, (d, desc) in PARAMETERS.items()}
+            self.stop = stop if stop is not None else StopFlag()
+            self.health = NodeHealth(self.get_fully_qualified_name(), "bag")
+            attach_diagnostics(self, self.health, float(self.params["diagnostics_period"]))
+            self.executor_ = SingleThreadedExecutor(context=context)
+            self.executor_.add_node(self)
+            self.published_count = 0
+            self.issues: list[Any] = []
+
+        # ------------------------------------------------------------- helpers
+        def _err(self, text: str) -> None:
+            print(f"{NODE_NAME}: error: {text}", file=sys.stderr, flush=True)
+
+        def _spin(self, seconds: float) -> None:
+            """Serve timers for ``seconds`` (0 = one non-blocking pass)."""
+            end = time.monotonic() + max(0.0, seconds)
+            while True:
+                self.executor_.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
+                if time.monotonic() >= end or self.stop:
+                    return
+
+        def _wait_acked(self, pub: Any) -> bool:
+            return bool(pub.wait_for_all_acked(Duration(seconds=float(self.params["ack_timeout"]))))
+
+        # ------------------------------------------------------------- main job
+        def play(self) -> int:  # noqa: C901 - one linear procedure
+            p = self.params
+            rate, depth = float(p["rate"]), int(p["qos_depth"])
+            if not p["bag"]:
+                self._err("no bag given (--bag or -p bag:=...)")
+                return 2
+            if not (math.isfinite(rate) and rate >= 0):
+                self._err(f"rate: {rate} must be >= 0 (0 = as fast as possible)")
+                return 2
+            if depth < 1 or float(p["start_offset"]) < 0 or int(p["loop_count"]) < 0:
+                self._err("qos_depth must be >= 1, start_offset and loop_count >= 0")
+                return 2
+            try:
+                remaps = parse_remaps(p["remap"])
+                reader = BagReader(p["bag"])
+                bag_topics = reader.topics
+            except (ValueError, BagError, OSError) as exc:
+                self._err(str(exc))
+                return 2
+            wanted = list(p["topics"]) or sorted(bag_topics)
+            unknown = [t for t in wanted if t not in bag_topics]
+            if unknown:
+                self._err(f"topics {unknown} are not in the bag (it has {sorted(bag_topics)})")
+                return 2
+            bad_remap = [a for a in remaps if a not in bag_topics]
+            if bad_remap:
+                self._err(f"remap: {bad_remap} are not topics of the bag")
+                return 2
+            status = 0
+            pubs: dict[str, Any] = {}
+            for t in wanted:
+                info = bag_topics[t]
+                try:
+                    cls = msg_class(info.msgtype)
+                except ImportError as exc:
+                    self._err(f"topic {t}: {exc}; not replayed")
+                    self.health.rejected(f"topic {t}: type {info.msgtype} not importable")
+                    status = 1
+                    continue
+                qos = rosbags_to_qos(info.offered_qos[0], depth) if info.offered_qos else reliable_qos(depth)
+                pubs[t] = self.create_publisher(cls, remaps.get(t, t), qos)
+            if not pubs:
+                self._err("nothing to replay")
+                return 2
+            n_subs = int(p["wait_for_subscribers"])
+            waited = list(pubs.values())
+            if p["wait_topics"]:
+                live = {pub.topic_name: pub for pub in pubs.values()}
+                missing = [t for t in p["wait_topics"] if t not in live]
+                if missing:
+                    self._err(f"wait_topics: {missing} are not replayed topics (live names: {sorted(live)})")
+                    return 2
+                waited = [live[t] for t in p["wait_topics"]]
+            if n_subs > 0:
+                deadline = time.monotonic() + float(p["wait_timeout"])
+                while any(pub.get_subscription_count() < n_subs for pub in waited):
+                    if self.stop:
+                        return self.stop.exit_code
+                    if time.monotonic() > deadline:
+                        missing = [pub.topic_name for pub in waited if pub.get_subscription_count() < n_subs]
+                        self._err(f"fewer than {n_subs} subscribers on {missing} after {p['wait_timeout']} s")
+                        return 2
+                    self._spin(0.02)
+                self._spin(float(p["settle_time"]))
+            passes = (int(p["loop_count"]) or math.inf) if p["loop"] else 1
+            t_wall = time.monotonic()
+            unacked = dict.fromkeys(pubs, 0)
+            chunk = depth  # history full -> Fast DDS piggybacks a heartbeat -> prompt acks
+            done = 0
+            first_issues: list[Any] | None = None
+            base = reader.start_time_ns
+            while done < passes and not self.stop:
+                start_ns = None if base is None else base + int(round(float(p["start_offset"]) * 1e9))
+                wall0 = t0 = None
+                last_spin = time.monotonic()
+                for m in reader.messages(list(pubs), start_ns=start_ns):
+                    if self.stop:
+                        break
+                    if base is None:  # bag without metadata: offsets count from the first message read
+                        base = m.log_time_ns
+                        start_ns = base + int(round(float(p["start_offset"]) * 1e9))
+                    if m.log_time_ns < start_ns:
+                        continue
+                    self.health.received()
+                    now = time.monotonic()
+                    if wall0 is None:
+                        wall0, t0 = now, m.log_time_ns
+                    if rate > 0:
+                        due = wall0 + max(0, m.log_time_ns - t0) / 1e9 / rate
+                        while now < due and not self.stop:
+                            self.executor_.spin_once(timeout_sec=min(0.05, due - now))
+                            now = time.monotonic()
+                        last_spin = now
+                        self.health.record_latency(max(0.0, now - due))
+                    elif now - last_spin > 0.1:
+                        self._spin(0.0)
+                        last_spin = now
+                    if self.stop:
+                        break
+                    pub = pubs[m.topic]
+                    pub.publish(m.data)
+                    self.published_count += 1
+                    self.health.published()
+                    unacked[m.topic] += 1
+                    if unacked[m.topic] >= chunk:
+                        if not self._wait_acked(pub):
+                            self.health.dropped(reason=f"{pub.topic_name}: not acknowledged within "
+                                                       f"{p['ack_timeout']} s")
+                        unacked[m.topic] = 0
+                if first_issues is None:
+                    first_issues = list(reader.issues)
+                    for issue in first_issues:
+                        print(f"{NODE_NAME}: DAMAGED BAG: {issue}", file=sys.stderr, flush=True)
+                        self.health.rejected(str(issue))
+                    if first_issues:
+                        status = 1
+                done += 1
+            self.issues = first_issues or []
+            acked = all([self._wait_acked(pub) for pub in pubs.values()])
+            if not acked:
+                self._err(f"not every message was acknowledged within {p['ack_timeout']} s")
+                self.health.dropped(reason="final acknowledgement timeout")
+                if status == 0:
+                    status = 3
+            self._spin(0.0)
+            print(f"{NODE_NAME}: published {self.published_count} messages on {len(pubs)} topics in "
+                  f"{time.monotonic() - t_wall:.2f} s ({done} pass{'es' if done != 1 else ''}, rate {rate:g}); "
+                  f"{len(self.issues)} bag issue(s); acknowledged: {acked}", flush=True)
+            if self.stop:
+                return self.stop.exit_code
+            return status
+
+    return BagPlayer
+
+
+def add_arguments(parser: argparse.ArgumentParser, *, positional_bag: bool = False) -> None:
+    """The player's flags (all optional overrides of the ROS parameters)."""
+    if positional_bag:
+        parser.add_argument("bag", metavar="BAG", help=PARAMETERS["bag"][1])
+    else:
+        parser.add_argument("--bag", default=None, help=PARAMETERS["bag"][1])
+    parser.add_argument("--topics", "--topic", dest="topics", nargs="+", action="extend", default=None,
+                        metavar="TOPIC", help=PARAMETERS["topics"][1])
+    parser.add_argument("--rate", type=float, default=None, help=PARAMETERS["rate"][1] + " Default 1.0.")
+    parser.add_argument("--loop", action="store_const", const=True, default=None, help=PARAMETERS["loop"][1])
+    parser.add_argument("--loop-count", dest="loop_count", type=int, default=None, help=PARAMETERS["loop_count"][1])
+    parser.add_argument("--start-offset", dest="start_offset", type=float, default=None,
+                        help=PARAMETERS["start_offset"][1])
+    parser.add_argument("--remap", action="append", default=None, metavar="FROM:=TO", help=PARAMETERS["remap"][1])
+    parser.add_argument("--wait-for-subscribers", dest="wait_for_subscribers", type=int, default=None,
+                        metavar="N", help=PARAMETERS["wait_for_subscribers"][1])
+    parser.add_argument("--wait-topics", dest="wait_topics", nargs="+", action="extend", default=None,
+                        metavar="TOPIC", help=PARAMETERS["wait_topics"][1])
+    parser.add_argument("--wait-timeout", dest="wait_timeout", type=float, default=None,
+                        help=PARAMETERS["wait_timeout"][1])
+    parser.add_argument("--settle-time", dest="settle_time", type=float, default=None,
+                        help=PARAMETERS["settle_time"][1])
+    parser.add_argument("--ack-timeout", dest="ack_timeout", type=float, default=None,
+                        help=PARAMETERS["ack_timeout"][1])
+    parser.add_argument("--qos-depth", dest="qos_depth", type=int, default=None, help=PARAMETERS["qos_depth"][1])
+    add_ros_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the player with parsed ``args``; returns the exit status."""
+    stop = StopFlag().install()
+    ctx = None
+    node = None
+    try:
+        ctx = init_context(NODE_NAME, args.ros_args)
+        node = _node_class()(ctx, overrides_from_args(args, _CLI_TO_PARAM), stop)
+        return node.play()
+    finally:
+        if node is not None:
+            node.executor_.shutdown()
+            node.destroy_node()
+        if ctx is not None:
+            ctx.try_shutdown()
+        stop.restore()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m geocond_ros.nodes.bag_player",
+                                     description="Replay an MCAP rosbag2 bag into live topics (raw CDR).")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

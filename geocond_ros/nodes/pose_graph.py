@@ -1,0 +1,261 @@
+"""``pose_graph``: accumulate reliability-weighted edges, publish global rotations.
+
+Usage::
+
+    python -m geocond_ros.nodes.pose_graph [--solver chordal_lm] [--window 0] [--ros-args ...]
+
+Subscribes to ``msg_defs/EdgeReliabilityArray``. Each edge ``(frame_i, frame_j)`` enters the graph
+with its feed-forward relative rotation (the refined one for REFINE edges that were refined) and
+weight ``w = exp(-gamma u)``; PRUNE / REQUEST_VIEWS edges are kept out. An edge seen again in a
+later batch is replaced when the new one has a lower uncertainty. ``window`` > 0 keeps the
+newest ``window`` frames only (sliding window); 0 keeps all. After every edge array the weighted
+rotation averaging of :mod:`geocond_core.posegraph` runs (``solver``: chordal_lm, shonan, gnc_tls)
+and the node publishes ``msg_defs/PoseGraphEstimate`` and a ``geometry_msgs/PoseArray`` (orientation
+= world-from-camera rotation; positions are zero: only rotations are averaged).
+
+With ``journal`` set, every accepted edge is appended to that file (one JSON line, flushed) and
+the graph is restored from it at start-up, so a restarted node loses no accepted edge.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from geocond_ros.nodes import StopFlag, add_ros_args, declare, init_context, overrides_from_args
+
+NODE_NAME = "pose_graph"
+
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "edges_topic": ("/geocond/edges", "Input msg_defs/EdgeReliabilityArray topic."),
+    "estimate_topic": ("/geocond/pose_graph", "Output msg_defs/PoseGraphEstimate topic."),
+    "poses_topic": ("/geocond/poses", "Output geometry_msgs/PoseArray topic (for viewers)."),
+    "solver": ("chordal_lm", "Rotation averaging solver: chordal_lm, shonan or gnc_tls."),
+    "window": (0, "Keep the newest N frames (0 = keep every frame)."),
+    "use_weights": (True, "Weight edges by exp(-gamma u) from the edge array (False = uniform)."),
+    "use_refined": (True, "Use the refined rotation of REFINE edges that were refined."),
+    "journal": ("", "Append-only JSON-lines file of accepted edges; restored at start-up ('' = off)."),
+    "frame_id": ("world", "frame_id of the published estimate."),
+    "qos_depth": (10, "KEEP_LAST depth of the subscription and publishers (reliable)."),
+    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
+}
+_CLI = {"solver": "solver", "window": "window", "journal": "journal"}
+
+
+class EdgeGraph:
+    """The accumulated graph: ``(i, j) -> (R_ij (3,3), weight, u, stamp order)``, ROS-free.
+
+    Keys are stored with ``i < j`` (a reversed edge is inverted on insertion).
+    """
+
+    def __init__(self, window: int = 0) -> None:
+        self.window = int(window)
+        self.edges: dict[tuple[int, int], tuple[np.ndarray, float, float]] = {}
+        self.node_order: dict[int, int] = {}
+        self._tick = 0
+
+    def add(self, i: int, j: int, R_ij: np.ndarray, weight: float, u: float) -> bool:
+        """Insert or improve an edge; returns whether it was accepted."""
+        if i == j or not np.isfinite(R_ij).all() or not np.isfinite(weight) or weight <= 0:
+            return False
+        if i > j:
+            i, j, R_ij = j, i, R_ij.T
+        key = (int(i), int(j))
+        old = self.edges.get(key)
+        if old is not None and old[2] <= u:
+            return False
+        self.edges[key] = (np.asarray(R_ij, np.float64), float(weight), float(u))
+        for n in key:
+            self._tick += 1
+            self.node_order[n] = self._tick
+        self._apply_window()
+        return True
+
+    def _apply_window(self) -> None:
+        if self.window <= 0 or len(self.node_order) <= self.window:
+            return
+        keep = set(sorted(self.node_order, key=self.node_order.get)[-self.window:])
+        self.node_order = {n: t for n, t in self.node_order.items() if n in keep}
+        self.edges = {k: v for k, v in self.edges.items() if k[0] in keep and k[1] in keep}
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(node_ids (N,), edges (P,2), R (P,3,3), weights (P,))`` in sorted node order."""
+        keys = sorted(self.edges)
+        nodes = np.array(sorted({n for k in keys for n in k}), np.int64)
+        if not keys:
+            return nodes, np.zeros((0, 2), np.int64), np.zeros((0, 3, 3)), np.zeros(0)
+        return (nodes, np.array(keys, np.int64), np.stack([self.edges[k][0] for k in keys]),
+                np.array([self.edges[k][1] for k in keys]))
+
+
+def _node_class() -> type:
+    from geometry_msgs.msg import Pose, PoseArray, Quaternion
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.serialization import deserialize_message
+
+    from geocond_core.geometry import matrix_to_quat
+    from geocond_core.posegraph import SOLVERS, average_rotations
+    from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS
+    from geocond_ros.conversions import MessageError, transform_to_matrix
+    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.qos import output_qos
+    from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
+
+    class PoseGraphNode(Node):
+        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
+            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
+            p = self.params = {k: declare(self, k, d, desc) for k, (d, desc) in PARAMETERS.items()}
+            if p["solver"] not in SOLVERS:
+                raise ValueError(f"solver: must be one of {SOLVERS}, got {p['solver']!r}")
+            if int(p["window"]) < 0:
+                raise ValueError(f"window: must be >= 0, got {p['window']}")
+            self.stop = stop if stop is not None else StopFlag()
+            self.graph = EdgeGraph(int(p["window"]))
+            self.health = NodeHealth(self.get_fully_qualified_name(), "cpu")
+            attach_diagnostics(self, self.health, float(p["diagnostics_period"]))
+            qos = output_qos(int(p["qos_depth"]))
+            self.pub_est = self.create_publisher(PoseGraphEstimate, p["estimate_topic"], qos)
+            self.pub_poses = self.create_publisher(PoseArray, p["poses_topic"], qos)
+            self.create_subscription(EdgeReliabilityArray, p["edges_topic"], self._on_edges, qos, raw=True)
+            self.journal = None
+            if p["journal"]:
+                self.journal = self._open_journal(Path(p["journal"]))
+            self.executor_ = SingleThreadedExecutor(context=context)
+            self.executor_.add_node(self)
+            self.last_stamp = None
+
+        def _open_journal(self, path: Path):
+            restored = 0
+            if path.is_file():
+                for n, line in enumerate(path.read_text().splitlines()):
+                    try:
+                        rec = json.loads(line)
+                        ok = self.graph.add(int(rec["i"]), int(rec["j"]), np.array(rec["R"], float).reshape(3, 3),
+                                            float(rec["w"]), float(rec["u"]))
+                        restored += int(ok)
+                    except (ValueError, KeyError, TypeError):
+                        self.health.rejected(f"journal {path}: line {n + 1} unreadable (torn write?)")
+            self.health.set_value("restored_edges", str(restored))
+            if restored:
+                print(f"{NODE_NAME}: restored {restored} edges from {path}", flush=True)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            return open(path, "a", encoding="utf-8")
+
+        def _on_edges(self, data: bytes) -> None:
+            t0 = time.perf_counter()
+            self.health.received()
+            try:
+                msg = deserialize_message(bytes(data), EdgeReliabilityArray)
+            except Exception as exc:  # noqa: BLE001
+                self.health.rejected(f"EdgeReliabilityArray: undecodable CDR ({exc})")
+                return
+            accepted = 0
+            for k, e in enumerate(msg.edges):
+                if e.decision in (PRUNE, REQUEST_VIEWS):
+                    continue
+                try:
+                    use_ref = self.params["use_refined"] and e.decision == REFINE and e.refined
+                    T = transform_to_matrix(e.refined_j_from_i if use_ref else e.ff_j_from_i,
+                                            name=f"EdgeReliabilityArray.edges[{k}]")
+                except MessageError as exc:
+                    self.health.rejected(str(exc))
+                    continue
+                u = float(e.uncertainty)
+                w = float(e.weight) if self.params["use_weights"] else 1.0
+                if not np.isfinite(u):
+                    self.health.rejected(f"EdgeReliabilityArray.edges[{k}].uncertainty: {u} is not finite")
+                    continue
+                if self.graph.add(int(e.frame_i), int(e.frame_j), T[:3, :3], w, u):
+                    accepted += 1
+                    if self.journal is not None:
+                        self.journal.write(json.dumps({"i": int(e.frame_i), "j": int(e.frame_j), "u": u, "w": w,
+                                                       "R": T[:3, :3].ravel().tolist()}) + "\n")
+            if self.journal is not None and accepted:
+                self.journal.flush()
+                os.fsync(self.journal.fileno())
+            self.last_stamp = msg.header.stamp
+            self._solve_and_publish(t0)
+
+        def _solve_and_publish(self, t0: float) -> None:
+            nodes, edges, R, w = self.graph.arrays()
+            if len(edges) == 0:
+                return
+            res = average_rotations(edges, R, w, solver=self.params["solver"], node_ids=nodes)
+            header = self.get_clock().now().to_msg()
+            est = PoseGraphEstimate(solver=res.solver, solve_time=float(res.solve_time_s),
+                                    edges_used=int(res.used.sum()), edges_pruned=int((~res.used).sum()))
+            est.header.stamp = self.last_stamp if self.last_stamp is not None else header
+            est.header.frame_id = self.params["frame_id"]
+            est.frame_ids = [int(n) for n in res.node_ids]
+            q = matrix_to_quat(res.rotations)
+            est.world_from_camera = [Quaternion(x=float(a[0]), y=float(a[1]), z=float(a[2]), w=float(a[3])) for a in q]
+            est.node_residual_deg = [float(x) if np.isfinite(x) else 0.0 for x in res.node_residual_deg]
+            est.component = [int(c) for c in res.labels]
+            arr = PoseArray(header=est.header)
+            arr.poses = [Pose(orientation=o) for o in est.world_from_camera]
+            self.pub_est.publish(est)
+            self.pub_poses.publish(arr)
+            self.health.published(2)
+            self.health.record_latency(time.perf_counter() - t0)
+            self.health.set_value("nodes", str(len(nodes)))
+            self.health.set_value("edges", str(len(edges)))
+            self.health.set_value("components", str(res.n_components))
+
+        def serve(self) -> int:
+            while not self.stop:
+                self.executor_.spin_once(timeout_sec=0.1)
+            return 0
+
+        def close(self) -> None:
+            if self.journal is not None:
+                self.journal.close()
+
+    return PoseGraphNode
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--solver", default=None, help=PARAMETERS["solver"][1])
+    parser.add_argument("--window", type=int, default=None, help=PARAMETERS["window"][1])
+    parser.add_argument("--journal", default=None, help=PARAMETERS["journal"][1])
+    add_ros_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = StopFlag().install()
+    ctx = node = None
+    try:
+        ctx = init_context(NODE_NAME, args.ros_args)
+        try:
+            node = _node_class()(ctx, overrides_from_args(args, _CLI), stop)
+        except (ValueError, OSError) as exc:
+            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+            return 2
+        print(f"{NODE_NAME}: ready, solver {node.params['solver']}", flush=True)
+        return node.serve()
+    finally:
+        if node is not None:
+            node.close()
+            node.executor_.shutdown()
+            node.destroy_node()
+        if ctx is not None:
+            ctx.try_shutdown()
+        stop.restore()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m geocond_ros.nodes.pose_graph",
+                                     description="Weighted rotation averaging over reliability-scored edges.")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

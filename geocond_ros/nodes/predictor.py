@@ -1,0 +1,233 @@
+"""``predictor``: ImageBatch + BackboneOutput -> per-edge reliability (EdgeReliabilityArray).
+
+Usage::
+
+    python -m geocond_ros.nodes.predictor [--model M.pt] [--refinement gated] [--ros-args ...]
+
+The two inputs are matched by ``batch_id`` in a bounded cache (``cache_size`` batches, oldest
+evicted first); a half that waits longer than ``match_timeout`` seconds is dropped. Each matched
+batch runs :func:`geocond_core.reliability.assess` (features -> head -> decisions, the same code
+as ``geocond eval BAG``), optional bundle-adjustment refinement, and publishes:
+
+* ``edges`` (``msg_defs/EdgeReliabilityArray``): every pair with u, g, calibrated failure
+  probability, weight, decision, features, feed-forward and refined ``j_from_i``, covariance;
+* ``edge_markers`` (``visualization_msgs/MarkerArray``): camera centres and edges coloured from
+  green (weight 1) to red (pruned), in the backbone's world frame;
+* ``capture_request`` (``msg_defs/CaptureRequest``) when fewer than ``min_trusted_edges`` edges
+  are trusted.
+
+Refinement (``refinement`` parameter): ``off``; ``gated`` (default) runs bundle adjustment on a
+batch when some edge is REFINE; ``always`` runs it on every batch (for BA-always evaluation).
+When it ran, every edge of the batch carries ``refined = true`` and its refined pose, rescaled to
+the feed-forward translation length; the decision says which pose to use.
+
+Bad input (a message that does not convert, non-finite values, wrong sizes) is rejected and
+counted on ``/diagnostics`` with the field named; the node keeps running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from geocond_ros.nodes import StopFlag, add_ros_args, declare, init_context, overrides_from_args
+
+NODE_NAME = "predictor"
+DEFAULT_MODEL = str(Path(__file__).resolve().parents[2] / "geocond_core" / "models" / "geocond_indoor.pt")
+
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "model": (DEFAULT_MODEL, "GeoCond checkpoint file (.pt); validated at start-up."),
+    "image_batch_topic": ("/geocond/image_batch", "Input msg_defs/ImageBatch topic."),
+    "backbone_output_topic": ("/geocond/backbone_output", "Input msg_defs/BackboneOutput topic."),
+    "edges_topic": ("/geocond/edges", "Output msg_defs/EdgeReliabilityArray topic."),
+    "markers_topic": ("/geocond/edge_markers", "Output visualization_msgs/MarkerArray topic."),
+    "capture_topic": ("/geocond/capture_request", "Output msg_defs/CaptureRequest topic."),
+    "qos_depth": (10, "KEEP_LAST depth of inputs and outputs (reliable)."),
+    "cache_size": (16, "Batches kept while waiting for their other half (oldest dropped first)."),
+    "match_timeout": (10.0, "Seconds a half-matched batch waits before it is dropped."),
+    "refinement": ("gated", "Bundle adjustment: off, gated (when an edge is REFINE) or always."),
+    "gate_threshold": (0.5, "REFINE when the gate g >= this."),
+    "prune_probability": (0.5, "PRUNE when the calibrated failure probability >= this."),
+    "prune_uncertainty": (float("inf"), "PRUNE when u >= this (used only without calibration)."),
+    "min_parallax_deg": (1.0, "A pruned edge below this parallax becomes REQUEST_VIEWS."),
+    "min_covisibility": (0.2, "A pruned edge below this co-visibility becomes REQUEST_VIEWS."),
+    "gamma": (1.0, "Fusion weight w = exp(-gamma u)."),
+    "min_trusted_edges": (3, "Fewer trusted (KEEP/REFINE) edges in a batch -> CaptureRequest."),
+    "feature_stride": (8, "Pixel stride of the conditioning features."),
+    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
+}
+_CLI = {"model": "model", "refinement": "refinement", "gamma": "gamma", "cache_size": "cache_size"}
+REFINEMENT_MODES = ("off", "gated", "always")
+
+
+def _node_class() -> type:
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from visualization_msgs.msg import MarkerArray
+
+    from geocond_core.head import load_checkpoint
+    from geocond_core.reliability import DecisionPolicy
+    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.qos import output_qos
+    from msg_defs.msg import BackboneOutput, CaptureRequest, EdgeReliabilityArray, ImageBatch
+
+    class Predictor(Node):
+        """The predictor node; construction validates the model (raises on a bad checkpoint)."""
+
+        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
+            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
+            p = self.params = {k: declare(self, k, d, desc) for k, (d, desc) in PARAMETERS.items()}
+            self.stop = stop if stop is not None else StopFlag()
+            if p["refinement"] not in REFINEMENT_MODES:
+                raise ValueError(f"refinement: must be one of {REFINEMENT_MODES}, got {p['refinement']!r}")
+            self.model = load_checkpoint(validated_model_path(p["model"]))
+            self.policy = DecisionPolicy(
+                gate_threshold=float(p["gate_threshold"]), prune_probability=float(p["prune_probability"]),
+                prune_uncertainty=float(p["prune_uncertainty"]), min_parallax_deg=float(p["min_parallax_deg"]),
+                min_covisibility=float(p["min_covisibility"]), gamma=float(p["gamma"]),
+                min_trusted_edges=int(p["min_trusted_edges"]),
+                failure_threshold_deg=float((self.model.calibration or {}).get("tau_deg", 30.0)))
+            self.health = NodeHealth(self.get_fully_qualified_name(), "cpu", stale_after_s=None)
+            self.health.set_value("model_id", self.model.model_id)
+            attach_diagnostics(self, self.health, float(p["diagnostics_period"]))
+            qos = output_qos(int(p["qos_depth"]))
+            self.pub_edges = self.create_publisher(EdgeReliabilityArray, p["edges_topic"], qos)
+            self.pub_markers = self.create_publisher(MarkerArray, p["markers_topic"], qos)
+            self.pub_capture = self.create_publisher(CaptureRequest, p["capture_topic"], qos)
+            self.create_subscription(ImageBatch, p["image_batch_topic"], self._on_batch, qos, raw=True)
+            self.create_subscription(BackboneOutput, p["backbone_output_topic"], self._on_output, qos, raw=True)
+            self.cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
+            self.create_timer(0.5, self._expire)
+            self.executor_ = SingleThreadedExecutor(context=context)
+            self.executor_.add_node(self)
+
+        # -- inputs --------------------------------------------------------------------------
+        def _on_batch(self, data: bytes) -> None:
+            self._arrive("batch", ImageBatch, data)
+
+        def _on_output(self, data: bytes) -> None:
+            self._arrive("output", BackboneOutput, data)
+
+        def _arrive(self, kind: str, cls: type, data: bytes) -> None:
+            from rclpy.serialization import deserialize_message
+
+            t0 = time.perf_counter()
+            self.health.received()
+            try:
+                msg = deserialize_message(bytes(data), cls)
+            except Exception as exc:  # noqa: BLE001 - malformed CDR
+                self.health.rejected(f"{cls.__name__}: undecodable CDR ({exc})")
+                return
+            entry = self.cache.setdefault(int(msg.batch_id), {"since": time.monotonic()})
+            if kind in entry:
+                self.health.rejected(f"{cls.__name__}.batch_id: duplicate batch id {msg.batch_id}")
+                return
+            entry[kind] = msg
+            entry["t0"] = t0
+            while len(self.cache) > int(self.params["cache_size"]):
+                old_id, _ = self.cache.popitem(last=False)
+                self.health.dropped(1, f"batch {old_id}: evicted from the match cache (cache_size)")
+            if "batch" in entry and "output" in entry:
+                del self.cache[int(msg.batch_id)]
+                self._process(entry["batch"], entry["output"], entry["t0"])
+
+        def _expire(self) -> None:
+            now = time.monotonic()
+            for bid in [b for b, e in self.cache.items() if now - e["since"] > float(self.params["match_timeout"])]:
+                entry = self.cache.pop(bid)
+                missing = "BackboneOutput" if "output" not in entry else "ImageBatch"
+                self.health.dropped(1, f"batch {bid}: no {missing} within {self.params['match_timeout']} s")
+
+        # -- work ----------------------------------------------------------------------------
+        def _process(self, batch: Any, output: Any, t0: float) -> None:
+            from geocond_ros.edges import BatchInputError, assess_batch, edge_array_message, markers_message
+
+            try:
+                result = assess_batch(batch, output, self.model, self.policy, self.params["refinement"],
+                                      stride=int(self.params["feature_stride"]))
+            except BatchInputError as exc:
+                self.health.rejected(str(exc))
+                return
+            self.pub_edges.publish(edge_array_message(output.header, result, self.model))
+            self.pub_markers.publish(markers_message(output.header, result))
+            published = 2
+            if result.assessment.request_views:
+                self.pub_capture.publish(capture_message(output.header, result))
+                published += 1
+            self.health.published(published)
+            self.health.record_latency(time.perf_counter() - t0)
+            self.health.set_value("last_batch", str(output.batch_id))
+            self.health.set_value("last_decisions", str(result.assessment.summary()))
+
+        def serve(self) -> int:
+            while not self.stop:
+                self.executor_.spin_once(timeout_sec=0.1)
+            return 0
+
+    def capture_message(header: Any, result: Any) -> CaptureRequest:
+        a = result.assessment
+        need = np.unique(a.frame_ids[~a.trusted].ravel()) if (~a.trusted).any() else np.unique(a.frame_ids.ravel())
+        return CaptureRequest(header=header, batch_id=int(result.batch_id), frame_ids=[int(f) for f in need],
+                              reason=f"{int(a.trusted.sum())} of {len(a.u)} edges trusted "
+                                     f"(min {result.policy.min_trusted_edges})",
+                              set_uncertainty=float(a.set_uncertainty))
+
+    return Predictor
+
+
+def validated_model_path(value: str) -> Path:
+    """A checkpoint path parameter: a ``.pt`` file that exists (never a URL or directory)."""
+    path = Path(str(value)).expanduser()
+    if "://" in str(value):
+        raise ValueError(f"model: {value!r} is a URL; only local checkpoint files are loaded")
+    if path.suffix != ".pt":
+        raise ValueError(f"model: {value!r} is not a .pt checkpoint file")
+    if not path.is_file():
+        raise FileNotFoundError(f"model: checkpoint {str(path)!r} does not exist")
+    return path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default=None, help=PARAMETERS["model"][1])
+    parser.add_argument("--refinement", default=None, choices=REFINEMENT_MODES, help=PARAMETERS["refinement"][1])
+    parser.add_argument("--gamma", type=float, default=None, help=PARAMETERS["gamma"][1])
+    parser.add_argument("--cache-size", dest="cache_size", type=int, default=None, help=PARAMETERS["cache_size"][1])
+    add_ros_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = StopFlag().install()
+    ctx = node = None
+    try:
+        ctx = init_context(NODE_NAME, args.ros_args)
+        try:
+            node = _node_class()(ctx, overrides_from_args(args, _CLI), stop)
+        except (ValueError, FileNotFoundError) as exc:
+            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+            return 2
+        print(f"{NODE_NAME}: ready, model {node.model.model_id}, refinement {node.params['refinement']}", flush=True)
+        return node.serve()
+    finally:
+        if node is not None:
+            node.executor_.shutdown()
+            node.destroy_node()
+        if ctx is not None:
+            ctx.try_shutdown()
+        stop.restore()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m geocond_ros.nodes.predictor",
+                                     description="Per-edge pose reliability from ImageBatch + BackboneOutput.")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
