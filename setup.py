@@ -32,6 +32,8 @@ setup(
         "console_scripts": [
             "geocond = geocond_core.cli:main",
         ],
-        "geocond.commands": [],
+        "geocond.commands": [
+            "ros = geocond_ros.cli:register",
+        ],
     },
 )

@@ -7,11 +7,11 @@ Scores are "higher = less reliable", one per pair, shape ``(P,)``:
 * ``inlier``: ``-RANSAC inlier ratio`` of the classical front-end;
 * ``orbit``: orbit variance over K = 6 frame permutations (the teacher; K + 1 backbone passes);
 * ``cycle``: cycle residual of the pair's independent edge (NaN where it has no triangle);
-* ``nll``: log-variance of a heteroscedastic Gaussian-NLL head on ``log(1 + e)``;
-* ``ensemble``: predictive variance of 5 NLL heads (seeds 0..4), ``mean(sigma^2) + var(mu)``
-  (Lakshminarayanan et al. 2017);
-* ``mcdropout``: the same predictive variance over 20 dropout samples of one NLL head
-  (Gal & Ghahramani 2016);
+* ``nll``: predicted log-variance ``s`` of a heteroscedastic Gaussian-NLL head, which models the
+  feed-forward pose error as zero-mean Gaussian (:mod:`geocond_core.train`, ``objective="nll"``);
+* ``ensemble``: 5 NLL heads (seeds 0..4), ``mean_m sigma_m^2 + var_m sigma_m`` (aleatoric plus
+  the members' disagreement; Lakshminarayanan et al. 2017);
+* ``mcdropout``: the same over 20 dropout samples of one NLL head (Gal & Ghahramani 2016);
 * ``gt_head``: the error-supervised GeoCond head (teacher ``gt``).
 """
 
@@ -43,36 +43,37 @@ def table_scores(table: PairTable) -> dict[str, np.ndarray]:
     }
 
 
-def _mu_logvar(model: GeoCondModel, phi: np.ndarray, psi: np.ndarray, train_mode: bool = False,
-               ) -> tuple[np.ndarray, np.ndarray]:
+def _log_variance(model: GeoCondModel, phi: np.ndarray, psi: np.ndarray, train_mode: bool = False) -> np.ndarray:
     x = model.inputs(phi, psi)
     model.head.train(train_mode)
     with torch.no_grad():
-        mu, s, _ = model.head(x)
+        _, s, _ = model.head(x)
     model.head.eval()
-    return mu.double().numpy(), s.clamp(-12.0, 12.0).double().numpy()
+    return s.clamp(-12.0, 12.0).double().numpy()
 
 
 def nll_log_variance(model: GeoCondModel, phi: np.ndarray, psi: np.ndarray) -> np.ndarray:
     """Predicted log-variance ``s`` of an NLL head (``objective="nll"``), ``(P,)``."""
-    return _mu_logvar(model, phi, psi)[1]
+    return _log_variance(model, phi, psi)
+
+
+def _spread(s: np.ndarray) -> np.ndarray:
+    """``mean sigma^2 + var sigma`` over the first axis of log-variances ``s (M, P)``."""
+    return np.exp(s).mean(0) + np.exp(s / 2).var(0)
 
 
 def predictive_variance(models: Sequence[GeoCondModel], phi: np.ndarray, psi: np.ndarray) -> np.ndarray:
-    """Deep-ensemble predictive variance ``mean_m sigma_m^2 + var_m mu_m``, ``(P,)``."""
-    mus, variances = zip(*(_mu_logvar(m, phi, psi) for m in models))
-    mu, s = np.stack(mus), np.stack(variances)
-    return np.exp(s).mean(0) + mu.var(0)
+    """Deep-ensemble score ``mean_m sigma_m^2 + var_m sigma_m``, ``(P,)``."""
+    return _spread(np.stack([_log_variance(m, phi, psi) for m in models]))
 
 
 def mc_dropout_variance(model: GeoCondModel, phi: np.ndarray, psi: np.ndarray, samples: int = MC_SAMPLES,
                         seed: int = 0) -> np.ndarray:
-    """MC-dropout predictive variance over ``samples`` stochastic passes (seeded), ``(P,)``."""
+    """MC-dropout score ``mean sigma^2 + var sigma`` over ``samples`` stochastic passes (seeded), ``(P,)``."""
     state = torch.random.get_rng_state()
     torch.manual_seed(seed)
     try:
-        mus, variances = zip(*(_mu_logvar(model, phi, psi, train_mode=True) for _ in range(samples)))
+        s = np.stack([_log_variance(model, phi, psi, train_mode=True) for _ in range(samples)])
     finally:
         torch.random.set_rng_state(state)
-    mu, s = np.stack(mus), np.stack(variances)
-    return np.exp(s).mean(0) + mu.var(0)
+    return _spread(s)

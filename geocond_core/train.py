@@ -10,9 +10,10 @@
 * ``L_r = (1 - |q~ . q*|) + (1 - t~ . t*)`` with ``(q*, t*)`` the better of the feed-forward
   and bundle-adjusted relative poses; ``lambda_r = 2`` with ``residual=True``, else 0.
 
-``objective="nll"`` trains the heteroscedastic Gaussian-NLL baseline instead: the ``u`` output is
-the mean ``mu`` and the gate output the log-variance ``s`` of ``y_u``, with
-``L = 0.5 (exp(-s) (y_u - mu)^2 + s)`` (Kendall & Gal 2017); no gate or residual loss.
+``objective="nll"`` trains the heteroscedastic Gaussian-NLL baseline instead (Kendall & Gal 2017):
+the feed-forward pose is the regression's mean, so its error ``e`` (the teacher's target, in
+radians) is modelled as zero-mean Gaussian with a predicted log-variance ``s`` (the gate output),
+``L = 0.5 (exp(-s) e^2 + s)``; no gate or residual loss. ``sigma = exp(s / 2)`` is its uncertainty.
 
 Early stopping on the validation split's total loss (patience in epochs); Adam with weight decay;
 deterministic for a seed on the CPU (``torch.manual_seed`` and a seeded batch order).
@@ -102,9 +103,9 @@ def _standardisation(x: np.ndarray, drop: Sequence[str]) -> tuple[np.ndarray, np
 def _losses(head: GeoCondHead, x: torch.Tensor, yu: torch.Tensor, has_u: torch.Tensor, yg: torch.Tensor,
             yr: torch.Tensor, binary: bool, lambda_r: float, nll: bool = False) -> tuple[torch.Tensor, dict[str, float]]:
     u, g_logit, r = head(x)
-    if nll:
+    if nll:  # yu holds the raw target in radians here
         s = g_logit.clamp(-12.0, 12.0)
-        per = 0.5 * (torch.exp(-s) * (yu - u) ** 2 + s)
+        per = 0.5 * (torch.exp(-s) * yu**2 + s)
         loss = (per * has_u).sum() / has_u.sum().clamp(min=1.0)
         return loss, {"L_nll": float(loss.detach()), "L": float(loss.detach())}
     if binary:
@@ -148,6 +149,8 @@ def train_head(table: PairTable, config: TrainConfig = TrainConfig(), *,
     def tensors(t: PairTable):
         x = np.concatenate([t["phi"], t["psi"]], axis=1)
         yu, has_u = teacher_target(t, config.teacher, config.tau_deg)
+        if nll:
+            yu = np.radians(np.expm1(yu))
         yg = (t["err_ba"] < t["err_ff"]).astype(np.float64)
         return x, yu, has_u, yg, _residual_target(t)
 

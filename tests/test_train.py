@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from geocond_core.baselines import nll_log_variance
 from geocond_core.metrics import ause
 from geocond_core.train import TrainConfig, teacher_target, train_head
 
@@ -88,9 +89,10 @@ def test_binary_and_nll_objectives_train(table):
     fail = train_head(table, TrainConfig(teacher="gt-fail", tau_deg=10.0, max_epochs=30, patience=10)).model
     nll = train_head(table, TrainConfig(teacher="gt", objective="nll", max_epochs=30, patience=10)).model
     val = table.split("val")
-    for m in (fail, nll):
-        u = m.predict(val["phi"], val["psi"]).uncertainty
-        assert ause(val["err_ff"], u) < ause(val["err_ff"], val["native"])
+    u_fail = fail.predict(val["phi"], val["psi"]).uncertainty
+    s_nll = nll_log_variance(nll, val["phi"], val["psi"])
+    for score in (u_fail, s_nll):
+        assert ause(val["err_ff"], score) < 0.5 * ause(val["err_ff"], val["native"])
     assert nll.teacher == "nll-gt"
 
 
