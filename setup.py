@@ -35,5 +35,8 @@ setup(
         "geocond.commands": [
             "ros = geocond_ros.cli:register",
         ],
+        "geocond.eval_sources": [
+            "bag = geocond_ros.offline:EVAL_SOURCE",
+        ],
     },
 )

@@ -40,6 +40,7 @@ __all__ = [
     "CATASTROPHIC_DEG",
     "STRATA",
     "auc_policies",
+    "conditioning_law",
     "evaluate",
     "learned_baseline_scores",
     "ranking_metrics",
@@ -201,6 +202,26 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
     metrics["_scores"] = scores  # for plots; dropped before JSON
     metrics["_gate"] = out_head.gate
     return metrics
+
+
+LOW_PARALLAX_DEG = 1.0
+HIGH_PARALLAX_DEG = 3.0
+
+
+def conditioning_law(table: PairTable, model: GeoCondModel) -> list[dict[str, Any]]:
+    """The paper's Table 1 per family: n, median error below ``LOW_PARALLAX_DEG`` and at or above
+    ``HIGH_PARALLAX_DEG`` ground-truth parallax, and AUSE of GeoCond vs native confidence."""
+    rows = []
+    for fam in sorted(set(table["family"].tolist())):
+        t = table.family(fam)
+        e, par = t["err_ff"], t["gt_parallax"]
+        u = model.predict(t["phi"], t["psi"]).uncertainty
+        low, high = par < LOW_PARALLAX_DEG, par >= HIGH_PARALLAX_DEG
+        rows.append({"family": fam, "n": int(len(t)), "n_low": int(low.sum()), "n_high": int(high.sum()),
+                     "err_low": float(np.median(e[low])) if low.any() else float("nan"),
+                     "err_high": float(np.median(e[high])) if high.any() else float("nan"),
+                     "ause_geocond": float(ause(e, u)), "ause_native": float(ause(e, t["native"]))})
+    return rows
 
 
 def _fmt(x: Any, nd: int = 3) -> str:

@@ -1,4 +1,9 @@
-"""``geocond eval DATA --model MODEL --report DIR``: the paper's tables for a table or a scene folder."""
+"""``geocond eval DATA --model MODEL --report DIR``: the paper's tables for a table or a scene folder.
+
+Other kinds of DATA come from packages outside the core through the ``geocond.eval_sources``
+entry-point group: an object with ``accepts(path) -> bool`` and ``run(args) -> int`` (e.g.
+``geocond_ros`` evaluates MCAP bags), so the core never imports ROS.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from importlib.metadata import entry_points
+
 from geocond_core.evaluate import evaluate, write_report
 from geocond_core.head import load_checkpoint
 from geocond_core.pairtable import PairTable, load_table
@@ -17,11 +24,16 @@ DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "geocond_ind
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    register_eval(sub)
+    register_law(sub)
+
+
+def register_eval(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate GeoCond and the baselines offline",
                        description="Evaluate on DATA: a pair table folder (from `geocond dataset build`) or a scene "
                                    "folder in the user dataset format (runs the backbone, BA and teachers). Writes "
                                    "report.md, metrics.json and PNG plots into --report.")
-    p.add_argument("data", type=Path, help="pair table folder or scene folder (scene.json)")
+    p.add_argument("data", type=Path, help="pair table folder, scene folder (scene.json) or MCAP bag")
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help=f"checkpoint (default: the shipped {DEFAULT_MODEL.name})")
     p.add_argument("--backbone", default="sift", choices=["sift"], help="backbone for scene folders")
     p.add_argument("--report", type=Path, required=True, help="output folder")
@@ -34,6 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, default=5, help="seeds of the ablation (default 5)")
     p.add_argument("--max-epochs", type=int, default=400)
     p.add_argument("--tuple-size", type=int, default=5, help="S for scene folders without tuples")
+    p.add_argument("--refinement", default="gated", choices=["off", "gated", "always"],
+                   help="bags: bundle adjustment policy, as the predictor's parameter (default gated)")
     p.add_argument("--title", default=None)
     p.set_defaults(func=run)
 
@@ -58,6 +72,10 @@ def _load_data(args: argparse.Namespace) -> PairTable:
 
 
 def run(args: argparse.Namespace) -> int:
+    for ep in entry_points(group="geocond.eval_sources"):
+        source = ep.load()
+        if source.accepts(args.data):
+            return int(source.run(args))
     model = load_checkpoint(args.model)
     table = _load_data(args)
     train = load_table(args.train_table) if args.train_table else None
@@ -72,4 +90,30 @@ def run(args: argparse.Namespace) -> int:
     print(f"{metrics['n_pairs']} pairs: AUSE geocond {a['geocond']:.3f}, native {a['native']:.3f}, "
           f"orbit {a.get('orbit', float('nan')):.3f}; AUC@30 ff {metrics['auc']['ff']['30']:.1f} "
           f"ba {metrics['auc']['ba']['30']:.1f} gate {metrics['auc']['gate']['30']:.1f}; report {paths['report']}")
+    return 0
+
+
+def register_law(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("law", help="the conditioning law (paper Table 1) of a pair table",
+                       description="Median pose error at low vs high ground-truth parallax and AUSE of GeoCond vs "
+                                   "native confidence, per scene family, as a Markdown table.")
+    p.add_argument("table", type=Path, help="pair table folder")
+    p.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    p.add_argument("--split", default="all", choices=["train", "val", "test", "all"])
+    p.set_defaults(func=run_law)
+
+
+def run_law(args: argparse.Namespace) -> int:
+    from geocond_core.evaluate import HIGH_PARALLAX_DEG, LOW_PARALLAX_DEG, conditioning_law
+
+    table = load_table(args.table)
+    if args.split != "all":
+        table = table.split(args.split)
+    rows = conditioning_law(table, load_checkpoint(args.model))
+    print(f"| family | n | err low par. (< {LOW_PARALLAX_DEG:g} deg) | err high par. (>= {HIGH_PARALLAX_DEG:g} deg) "
+          "| GeoCond AUSE | native AUSE |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['family']} | {r['n']} | {r['err_low']:.1f} (n={r['n_low']}) | {r['err_high']:.1f} (n={r['n_high']}) "
+              f"| {r['ause_geocond']:.3f} | {r['ause_native']:.3f} |")
     return 0

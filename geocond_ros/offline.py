@@ -1,0 +1,163 @@
+"""Offline evaluation of a bag without a ROS graph: ``geocond eval BAG``.
+
+Reads the bag's ``ImageBatch``, ``BackboneOutput`` and ``FramePoses`` ground truth (matched by
+``batch_id``), runs exactly the predictor's code (:func:`geocond_ros.edges.assess_batch`, and the
+same ``EdgeReliabilityArray`` construction, so float32 rounding is identical too), and summarises
+the run against ground truth (:func:`geocond_core.run_summary.summarize_run`). The live graph
+on the same bag produces equal per-edge outputs and summary (``tests/test_equivalence.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from geocond_core.head import GeoCondModel
+from geocond_core.reliability import DECISION_NAMES, DecisionPolicy
+from geocond_core.run_summary import edge_errors, summarize_run
+
+__all__ = ["BAG_TOPICS", "BagRun", "read_bag_batches", "evaluate_bag", "ground_truth_from_bag", "concat_edges",
+           "write_run_report", "EVAL_SOURCE"]
+
+BAG_TOPICS = {"batch": "/geocond/image_batch", "output": "/geocond/backbone_output", "gt": "/geocond/ground_truth"}
+
+
+def is_bag(path: Path) -> bool:
+    return path.suffix == ".mcap" or (path.is_dir() and (any(path.glob("*.mcap")) or (path / "metadata.yaml").is_file()))
+
+
+def read_bag_batches(bag: str | Path, topics: dict[str, str] = BAG_TOPICS) -> Iterator[dict[str, Any]]:
+    """Yield ``{"batch", "output", "gt"}`` rclpy messages per batch id, in bag order of the outputs."""
+    from rclpy.serialization import deserialize_message
+
+    from geocond_ros.bag import BagReader
+    from msg_defs.msg import BackboneOutput, FramePoses, ImageBatch
+
+    classes = {"batch": ImageBatch, "output": BackboneOutput, "gt": FramePoses}
+    by_topic = {t: k for k, t in topics.items()}
+    pending: dict[int, dict[str, Any]] = {}
+    reader = BagReader(bag)
+    for m in reader.messages(list(topics.values())):
+        kind = by_topic[m.topic]
+        msg = deserialize_message(bytes(m.data), classes[kind])
+        entry = pending.setdefault(int(msg.batch_id), {})
+        entry[kind] = msg
+        if "batch" in entry and "output" in entry and "gt" in entry:
+            yield pending.pop(int(msg.batch_id))
+    if reader.issues:
+        raise ValueError(f"{bag}: damaged bag: " + "; ".join(str(i) for i in reader.issues))
+
+
+def ground_truth_from_bag(bag: str | Path) -> dict[int, np.ndarray]:
+    """Frame id -> ground-truth camera-from-world (4, 4) from the bag's ``FramePoses``."""
+    from geocond_ros.conversions import pose_to_matrix
+
+    gt: dict[int, np.ndarray] = {}
+    for entry in read_bag_batches(bag):
+        for fid, pose in zip(entry["gt"].frame_ids, entry["gt"].cam_from_world):
+            gt[int(fid)] = pose_to_matrix(pose)
+    return gt
+
+
+def concat_edges(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+@dataclass
+class BagRun:
+    """Per-edge arrays of a run (keys of :func:`geocond_ros.edges.edges_from_message`), ground truth
+    by frame id and the summary."""
+
+    edges: dict[str, np.ndarray]
+    gt: dict[int, np.ndarray]
+    summary: dict[str, Any]
+
+
+def evaluate_bag(bag: str | Path, model: GeoCondModel, policy: DecisionPolicy = DecisionPolicy(),
+                 refinement: str = "gated", stride: int | None = None) -> BagRun:
+    """Run the predictor's computation over every batch of ``bag`` and summarise it."""
+    from geocond_ros.conversions import pose_to_matrix
+    from geocond_ros.edges import assess_batch, edge_array_message, edges_from_message
+
+    parts, gt = [], {}
+    for entry in read_bag_batches(bag):
+        result = assess_batch(entry["batch"], entry["output"], model, policy, refinement, stride=stride)
+        parts.append(edges_from_message(edge_array_message(entry["output"].header, result, model)))
+        for fid, pose in zip(entry["gt"].frame_ids, entry["gt"].cam_from_world):
+            gt[int(fid)] = pose_to_matrix(pose)
+    if not parts:
+        raise ValueError(f"{bag}: no complete batch (needs {', '.join(BAG_TOPICS.values())})")
+    edges = concat_edges(parts)
+    return BagRun(edges, gt, summarize_run(edges, gt))
+
+
+def edge_table_rows(run: BagRun) -> list[dict[str, Any]]:
+    """One dict per edge: batch, frames, decision, u, g, p_fail, weight, FF error vs ground truth."""
+    e = run.edges
+    err = edge_errors(e["frame_ids"], e["T_ff"], run.gt)
+    return [{"batch": int(e["batch_id"][k]), "i": int(e["frame_ids"][k, 0]), "j": int(e["frame_ids"][k, 1]),
+             "decision": DECISION_NAMES[int(e["decision"][k])], "u": float(e["u"][k]), "g": float(e["g"][k]),
+             "p_fail": float(e["p_fail"][k]), "weight": float(e["weight"][k]), "err_ff_deg": float(err[k])}
+            for k in range(len(err))]
+
+
+def format_summary(summary: dict[str, Any]) -> list[str]:
+    """The compact summary as text lines."""
+    a, auc30, ra = summary["ause"], summary["auc30"], summary["rotation_averaging_median_deg"]
+    lines = [f"{summary['n_batches']} batches, {summary['n_edges']} edges: " +
+             ", ".join(f"{k} {v}" for k, v in summary["decisions"].items()),
+             f"AUSE (lower is better): GeoCond {a['geocond']:.3f} | native confidence {a['native']:.3f}",
+             "AUC@30: " + " | ".join(f"{k} {v:.1f}" for k, v in auc30.items()),
+             f"rotation averaging, median global error: uniform {ra['uniform']:.2f} deg | "
+             f"GeoCond-weighted {ra['geocond']:.2f} deg"]
+    return lines
+
+
+def write_run_report(out: str | Path, run: BagRun, title: str, command: str = "") -> Path:
+    """``report.md``, ``metrics.json`` (the summary) and ``edges.csv`` in ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(run.summary, indent=2, sort_keys=True) + "\n")
+    rows = edge_table_rows(run)
+    with open(out / "edges.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    lines = [f"# {title}", ""] + ([f"Regenerate with `{command}`.", ""] if command else [])
+    lines += ["```"] + format_summary(run.summary) + ["```", "", "| batch | i | j | decision | u | g | P(fail) | weight | FF err (deg) |",
+                                                          "|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['batch']} | {r['i']} | {r['j']} | {r['decision']} | {r['u']:.2f} | {r['g']:.2f} | "
+              f"{r['p_fail']:.2f} | {r['weight']:.2f} | {r['err_ff_deg']:.1f} |" for r in rows]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return out / "report.md"
+
+
+class _BagEvalSource:
+    """``geocond eval BAG``: the entry point ``geocond.eval_sources`` -> ``bag``."""
+
+    name = "bag"
+
+    @staticmethod
+    def accepts(path: Path) -> bool:
+        return is_bag(Path(path))
+
+    @staticmethod
+    def run(args: argparse.Namespace) -> int:
+        from geocond_core.head import load_checkpoint
+
+        model = load_checkpoint(args.model)
+        run = evaluate_bag(args.data, model, refinement=getattr(args, "refinement", "gated"))
+        report = write_run_report(args.report, run, args.title or f"GeoCond on bag {Path(args.data).name}",
+                                  command=f"geocond eval {args.data} --report {args.report}")
+        print("\n".join(format_summary(run.summary)))
+        print(f"report {report}")
+        return 0
+
+
+EVAL_SOURCE = _BagEvalSource()
