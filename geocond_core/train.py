@@ -199,6 +199,7 @@ def train_head(table: PairTable, config: TrainConfig = TrainConfig(), *,
         data={"table": str(table.meta.get("name", "")), "families": list(table.meta.get("families", [])),
               "n_train": int(n), "n_val": int(len(val)), "n_train_scenes": len(train.scenes),
               "n_val_scenes": len(val.scenes), "drop_features": list(config.drop_features)},
-        metrics={"best_epoch": best[1], "best_val_loss": float(best[0])},
+        metrics={"best_epoch": best[1], "best_val_loss": float(best[0]),
+                 "first_val_loss": float(history[0]["val_L"])},
     )
     return TrainResult(model=model, history=history, best_epoch=best[1])

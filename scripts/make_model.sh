@@ -18,10 +18,13 @@ geocond dataset build --family indoor --family object --family outdoor --scenes 
 geocond train "$TABLE" --family indoor --teacher orbit --seed 0 --out "$MODELS/geocond_indoor.pt"
 geocond train "$TABLE" --teacher orbit --seed 0 --out "$MODELS/geocond_general.pt"
 
+# learned baselines and ablation heads are trained on the indoor train/val scenes, like the head
 geocond eval "$TABLE" --model "$MODELS/geocond_indoor.pt" --split test --family indoor \
-    --train-table "$TABLE" --report reports/indoor_in_domain --title "Indoor head, held-out indoor scenes"
+    --train-table "$TABLE" --train-family indoor --ablation \
+    --report reports/indoor_in_domain --title "Indoor head, held-out indoor scenes"
 for fam in object outdoor; do
   geocond eval "$TABLE" --model "$MODELS/geocond_indoor.pt" --split all --family "$fam" \
+      --train-table "$TABLE" --train-family indoor --ablation \
       --report "reports/indoor_zero_shot_$fam" --title "Indoor head, zero-shot on $fam"
 done
 for fam in indoor object outdoor; do

@@ -42,6 +42,9 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--family", action="append", help="evaluate these families only (repeatable)")
     p.add_argument("--train-table", type=Path,
                    help="table whose train/val splits train the learned baselines (nll, ensemble, mcdropout, gt_head)")
+    p.add_argument("--train-family", action="append",
+                   help="train the learned baselines and ablation heads on these families only (repeatable); "
+                        "use the checkpoint's training families for a fair comparison")
     p.add_argument("--ablation", action="store_true", help="per-feature ablation (needs --train-table)")
     p.add_argument("--seeds", type=int, default=5, help="seeds of the ablation (default 5)")
     p.add_argument("--max-epochs", type=int, default=400)
@@ -79,6 +82,8 @@ def run(args: argparse.Namespace) -> int:
     model = load_checkpoint(args.model)
     table = _load_data(args)
     train = load_table(args.train_table) if args.train_table else None
+    if train is not None and args.train_family:
+        train = train.select(np.isin(train["family"], args.train_family))
     metrics = evaluate(table, model, train_table=train, ablation=args.ablation,
                        ablation_seeds=tuple(range(args.seeds)), max_epochs=args.max_epochs,
                        progress=lambda msg: print(msg, file=sys.stderr))

@@ -1,0 +1,61 @@
+"""End to end through the CLI: render -> dataset build -> train -> eval (table and scene folder)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from geocond_core.cli import main
+from geocond_core.head import load_checkpoint
+from geocond_core.metrics import ause
+from geocond_core.pairtable import load_table
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("cli")
+    assert main(["dataset", "build", "--family", "indoor", "--scenes", "8", "--frames", "8", "--tuple-size", "4",
+                 "--tuples-per-scene", "2", "--permutations", "3", "--width", "240", "--height", "180",
+                 "--workers", "2", "--quiet", "--seed", "1", "--out", str(d / "table")]) == 0
+    assert main(["train", str(d / "table"), "--teacher", "gt", "--seed", "0", "--max-epochs", "80", "--quiet",
+                 "--out", str(d / "head.pt")]) == 0
+    return d
+
+
+def test_trained_head_beats_native_confidence_on_validation(workdir: Path):
+    model = load_checkpoint(workdir / "head.pt")
+    val = load_table(workdir / "table").split("val")
+    u = model.predict(val["phi"], val["psi"]).uncertainty
+    assert ause(val["err_ff"], u) < ause(val["err_ff"], val["native"])
+    assert model.metrics["best_val_loss"] < model.metrics["first_val_loss"]
+    assert model.data["n_train_scenes"] >= 1 and model.teacher == "gt"
+
+
+def test_eval_on_a_table_writes_the_report(workdir: Path):
+    rep = workdir / "rep"
+    assert main(["eval", str(workdir / "table"), "--model", str(workdir / "head.pt"), "--split", "all",
+                 "--report", str(rep)]) == 0
+    metrics = json.loads((rep / "metrics.json").read_text())
+    assert metrics["n_pairs"] == len(load_table(workdir / "table"))
+    assert {"geocond", "native", "parallax", "inlier", "orbit"} <= set(metrics["ause"])
+    assert set(metrics["auc"]) == {"ff", "ba", "gate", "oracle"}
+    assert (rep / "sparsification.png").is_file() and "| geocond |" in (rep / "report.md").read_text()
+
+
+def test_eval_on_a_rendered_scene_folder(workdir: Path):
+    scene = workdir / "scene"
+    assert main(["render", str(scene), "--family", "object", "--frames", "5", "--trajectory", "orbit",
+                 "--seed", "3", "--width", "240", "--height", "180"]) == 0
+    rep = workdir / "rep_scene"
+    assert main(["eval", str(scene), "--model", str(workdir / "head.pt"), "--tuple-size", "4",
+                 "--report", str(rep)]) == 0
+    metrics = json.loads((rep / "metrics.json").read_text())
+    assert metrics["n_pairs"] == 2 * 6  # two sliding windows of 4 frames
+    assert metrics["families"] == ["object"]
+
+
+def test_eval_refuses_unknown_data(tmp_path: Path, workdir: Path):
+    with pytest.raises(SystemExit, match="neither a pair table"):
+        main(["eval", str(tmp_path), "--model", str(workdir / "head.pt"), "--report", str(tmp_path / "r")])
