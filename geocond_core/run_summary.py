@@ -4,8 +4,9 @@ Inputs are the per-edge arrays a run produced (live from recorded ``EdgeReliabil
 messages, or offline from a bag) and the ground-truth camera-from-world poses by frame id:
 
 * uncertainty ranking: AUSE of GeoCond ``u`` and of the native-confidence feature;
-* final accuracy AUC@30 of three policies: feed-forward always, BA always (needs every edge
-  refined) and the gate (the refined pose where the decision is REFINE);
+* final accuracy AUC@30 of three policies: feed-forward always, BA always (reported when BA ran
+  on every batch; an edge BA could not place keeps its feed-forward pose) and the gate (the
+  refined pose where the decision is REFINE);
 * rotation averaging: median global rotation error (degrees, gauge aligned per connected
   component) with uniform weights over every edge vs GeoCond weights (pruned edges out). An edge
   seen in several batches enters once: with GeoCond weights its lowest-uncertainty measurement,
@@ -72,7 +73,8 @@ def summarize_run(edges: Mapping[str, np.ndarray], gt: Mapping[int, np.ndarray])
     e_ref = np.where(refined, edge_errors(fid, edges["T_refined"], gt), e_ff)
     gate = np.where((edges["decision"] == REFINE) & refined, e_ref, e_ff)
     out["auc30"] = {"ff": float(auc(e_ff, 30)), "gate": float(auc(gate, 30))}
-    if refined.all():
+    batches = edges["batch_id"]
+    if all(refined[batches == b].any() for b in np.unique(batches)):  # BA ran on every batch
         out["auc30"]["ba"] = float(auc(e_ref, 30))
     R = edges["T_ff"][:, :3, :3]
     pruned = np.isin(edges["decision"], (PRUNE, REQUEST_VIEWS))

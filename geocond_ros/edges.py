@@ -32,13 +32,15 @@ class BatchInputError(ValueError):
 
 @dataclass(frozen=True, eq=False)
 class BatchResult:
-    """``assessment`` of ``prediction``; ``T_refined (P,4,4)`` (None when BA did not run)."""
+    """``assessment`` of ``prediction``; ``T_refined (P,4,4)`` and ``refined (P,)``: the bundle-adjusted
+    relative pose of each edge whose two frames BA placed (elsewhere the feed-forward pose, False)."""
 
     batch_id: int
     prediction: Prediction
     assessment: EdgeAssessment
     policy: DecisionPolicy
-    T_refined: np.ndarray | None
+    T_refined: np.ndarray
+    refined: np.ndarray
 
 
 def _image_intrinsics(pred: Prediction, K_batch: np.ndarray | None, image_hw: tuple[int, int]) -> np.ndarray:
@@ -68,19 +70,22 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
         a = assess(pred, model, policy, stride=stride)
     except ValueError as exc:
         raise BatchInputError(f"BackboneOutput: {exc}") from exc
-    T_ref = None
+    T_ref, refined = a.T_ff.copy(), np.zeros(len(a.u), bool)
     if refinement == "always" or (refinement == "gated" and (a.decision == REFINE).any()):
         from geocond_core.refine import refine_from_images
 
         K_img = _image_intrinsics(pred, K_batch, images[0].shape[:2])
         ba = refine_from_images(images, K_img, frame_ids)
-        if ba.success and ba.prediction is not None and not ba.prediction.lost.any():
-            T_ref = relative_poses(ba.extrinsics, a.pairs)
+        if ba.success and ba.prediction is not None:
+            placed = ~ba.prediction.lost
+            refined = placed[a.pairs[:, 0]] & placed[a.pairs[:, 1]]
+            T_ba = relative_poses(ba.extrinsics, a.pairs)
             # rescale to the feed-forward translation length: only directions are comparable
             n_ff = np.linalg.norm(a.T_ff[:, :3, 3], axis=1)
-            n_ref = np.linalg.norm(T_ref[:, :3, 3], axis=1)
-            T_ref[:, :3, 3] *= np.where(n_ref > 0, n_ff / np.where(n_ref > 0, n_ref, 1.0), 0.0)[:, None]
-    return BatchResult(int(output.batch_id), pred, a, policy, T_ref)
+            n_ba = np.linalg.norm(T_ba[:, :3, 3], axis=1)
+            T_ba[:, :3, 3] *= np.where(n_ba > 0, n_ff / np.where(n_ba > 0, n_ba, 1.0), 0.0)[:, None]
+            T_ref[refined] = T_ba[refined]
+    return BatchResult(int(output.batch_id), pred, a, policy, T_ref, refined)
 
 
 def edge_array_message(header: Any, result: BatchResult, model: GeoCondModel) -> Any:
@@ -94,12 +99,11 @@ def edge_array_message(header: Any, result: BatchResult, model: GeoCondModel) ->
                                feature_names=list(FEATURE_NAMES),
                                failure_threshold_deg=float(result.policy.failure_threshold_deg))
     for k in range(len(a.u)):
-        refined = result.T_refined is not None
         edge = EdgeReliability(
             frame_i=int(a.frame_ids[k, 0]), frame_j=int(a.frame_ids[k, 1]),
             ff_j_from_i=matrix_to_transform(a.T_ff[k]),
-            refined_j_from_i=matrix_to_transform(result.T_refined[k] if refined else a.T_ff[k]),
-            refined=refined, uncertainty=float(a.u[k]), gate=float(a.g[k]),
+            refined_j_from_i=matrix_to_transform(result.T_refined[k]),
+            refined=bool(result.refined[k]), uncertainty=float(a.u[k]), gate=float(a.g[k]),
             failure_probability=float(a.p_fail[k]) if np.isfinite(a.p_fail[k]) else float("nan"),
             weight=float(a.weight[k]), decision=int(a.decision[k]),
             features=[float(x) for x in a.phi[k]])

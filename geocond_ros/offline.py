@@ -2,7 +2,8 @@
 
 Reads the bag's ``ImageBatch``, ``BackboneOutput`` and ``FramePoses`` ground truth (matched by
 ``batch_id``), runs exactly the predictor's code (:func:`geocond_ros.edges.assess_batch`, and the
-same ``EdgeReliabilityArray`` construction, so float32 rounding is identical too), and summarises
+same ``EdgeReliabilityArray`` construction, passed through CDR so float32 rounding is identical
+too), and summarises
 the run against ground truth (:func:`geocond_core.run_summary.summarize_run`). The live graph
 on the same bag produces equal per-edge outputs and summary (``tests/test_equivalence.py``).
 """
@@ -82,13 +83,19 @@ class BagRun:
 def evaluate_bag(bag: str | Path, model: GeoCondModel, policy: DecisionPolicy = DecisionPolicy(),
                  refinement: str = "gated", stride: int | None = None) -> BagRun:
     """Run the predictor's computation over every batch of ``bag`` and summarise it."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
     from geocond_ros.conversions import pose_to_matrix
     from geocond_ros.edges import assess_batch, edge_array_message, edges_from_message
+    from msg_defs.msg import EdgeReliabilityArray
 
     parts, gt = [], {}
     for entry in read_bag_batches(bag):
         result = assess_batch(entry["batch"], entry["output"], model, policy, refinement, stride=stride)
-        parts.append(edges_from_message(edge_array_message(entry["output"].header, result, model)))
+        msg = edge_array_message(entry["output"].header, result, model)
+        # through CDR, as a subscriber receives it (float32 fields rounded the same way)
+        msg = deserialize_message(serialize_message(msg), EdgeReliabilityArray)
+        parts.append(edges_from_message(msg))
         for fid, pose in zip(entry["gt"].frame_ids, entry["gt"].cam_from_world):
             gt[int(fid)] = pose_to_matrix(pose)
     if not parts:

@@ -15,10 +15,25 @@ from __future__ import annotations
 import argparse
 import importlib
 import signal
+import sys
 import threading
 from typing import Any, Iterable, Mapping, Sequence
 
 __all__ = ["StopFlag", "init_context", "declare", "overrides_from_args", "msg_class", "add_ros_args"]
+
+
+def _preload_signal_thieves() -> None:
+    """Import pycolmap (when installed) before our handlers go in: its import installs glog's
+    failure-signal handler for SIGTERM at the C level (a stack trace, then death), which would
+    silently replace a handler installed earlier -- e.g. when a node's first bundle adjustment
+    imports it lazily. Imported first, it is overridden by :meth:`StopFlag.install` (~0.1 s)."""
+    import importlib.util
+
+    if "pycolmap" not in sys.modules and importlib.util.find_spec("pycolmap") is not None:
+        try:
+            importlib.import_module("pycolmap")
+        except Exception:  # noqa: BLE001 - a broken optional package must not stop a node
+            pass
 
 
 class StopFlag:
@@ -31,9 +46,19 @@ class StopFlag:
 
     def install(self, signals: Iterable[int] = (signal.SIGINT, signal.SIGTERM)) -> "StopFlag":
         if threading.current_thread() is threading.main_thread():
+            _preload_signal_thieves()
             for s in signals:
                 self._previous[s] = signal.signal(s, self._handle)
         return self
+
+    def reinstall(self) -> None:
+        """Put this flag's handlers back at the C level (main thread only).
+
+        ``import pycolmap`` installs glog's failure-signal handler for SIGTERM (it prints a stack
+        trace and kills the process) behind Python's back; call this after such an import."""
+        if threading.current_thread() is threading.main_thread():
+            for s in self._previous:
+                signal.signal(s, self._handle)
 
     def restore(self) -> None:
         """Put the previous handlers back."""

@@ -5,8 +5,10 @@ Usage::
     python -m geocond_ros.nodes.predictor [--model M.pt] [--refinement gated] [--ros-args ...]
 
 The two inputs are matched by ``batch_id`` in a bounded cache (``cache_size`` batches, oldest
-evicted first); a half that waits longer than ``match_timeout`` seconds is dropped. Each matched
-batch runs :func:`geocond_core.reliability.assess` (features -> head -> decisions, the same code
+evicted first); a half that waits longer than ``match_timeout`` seconds is dropped. Subscription
+callbacks only decode and match (so the DDS reader queues never overflow unseen); matched batches
+wait in a bounded work queue (``queue_size``; when it is full the oldest waiting batch is dropped
+and counted) for the worker thread. Each matched batch runs :func:`geocond_core.reliability.assess` (features -> head -> decisions, the same code
 as ``geocond eval BAG``), optional bundle-adjustment refinement, and publishes:
 
 * ``edges`` (``msg_defs/EdgeReliabilityArray``): every pair with u, g, calibrated failure
@@ -29,8 +31,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -50,6 +53,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "capture_topic": ("/geocond/capture_request", "Output msg_defs/CaptureRequest topic."),
     "qos_depth": (10, "KEEP_LAST depth of inputs and outputs (reliable)."),
     "cache_size": (16, "Batches kept while waiting for their other half (oldest dropped first)."),
+    "queue_size": (32, "Matched batches waiting for processing (oldest dropped first when full)."),
     "match_timeout": (10.0, "Seconds a half-matched batch waits before it is dropped."),
     "refinement": ("gated", "Bundle adjustment: off, gated (when an edge is REFINE) or always."),
     "gate_threshold": (0.5, "REFINE when the gate g >= this."),
@@ -103,6 +107,8 @@ def _node_class() -> type:
             self.create_subscription(ImageBatch, p["image_batch_topic"], self._on_batch, qos, raw=True)
             self.create_subscription(BackboneOutput, p["backbone_output_topic"], self._on_output, qos, raw=True)
             self.cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
+            self.work: deque[tuple[Any, Any, float]] = deque()
+            self.work_ready = threading.Condition()
             self.create_timer(0.5, self._expire)
             self.executor_ = SingleThreadedExecutor(context=context)
             self.executor_.add_node(self)
@@ -135,7 +141,12 @@ def _node_class() -> type:
                 self.health.dropped(1, f"batch {old_id}: evicted from the match cache (cache_size)")
             if "batch" in entry and "output" in entry:
                 del self.cache[int(msg.batch_id)]
-                self._process(entry["batch"], entry["output"], entry["t0"])
+                with self.work_ready:
+                    if len(self.work) >= int(self.params["queue_size"]):
+                        old = self.work.popleft()
+                        self.health.dropped(1, f"batch {old[1].batch_id}: work queue full (queue_size), oldest dropped")
+                    self.work.append((entry["batch"], entry["output"], entry["t0"]))
+                    self.work_ready.notify()
 
         def _expire(self) -> None:
             now = time.monotonic()
@@ -165,9 +176,25 @@ def _node_class() -> type:
             self.health.set_value("last_batch", str(output.batch_id))
             self.health.set_value("last_decisions", str(result.assessment.summary()))
 
+        def _worker(self) -> None:
+            while True:
+                with self.work_ready:
+                    while not self.work and not self.stop:
+                        self.work_ready.wait(0.1)
+                    if not self.work:
+                        return  # stopped and nothing left
+                    batch, output, t0 = self.work.popleft()
+                try:
+                    self._process(batch, output, t0)
+                except Exception as exc:  # noqa: BLE001 - a bug must not kill the node; count it
+                    self.health.rejected(f"batch {output.batch_id}: processing failed ({type(exc).__name__}: {exc})")
+
         def serve(self) -> int:
+            worker = threading.Thread(target=self._worker, name="predictor-worker", daemon=True)
+            worker.start()
             while not self.stop:
                 self.executor_.spin_once(timeout_sec=0.1)
+            worker.join(timeout=30.0)  # finish the batches already matched
             return 0
 
     def capture_message(header: Any, result: Any) -> CaptureRequest:

@@ -1,0 +1,427 @@
+"""``batcher``: a live camera stream (sensor_msgs/Image + CameraInfo) -> ``msg_defs/ImageBatch``.
+
+Usage::
+
+    python -m geocond_ros.nodes.batcher [--image-topic /camera/image_raw] [--batch-size 5]
+        [--stride 2] [--keyframe-policy motion --min-motion 4] [--ros-args ...]
+
+Pipeline per received image (in arrival order):
+
+1. **Validation** (:func:`geocond_ros.conversions.image_to_array`): colour encodings only
+   (``rgb8``, ``bgr8``, ``rgba8``, ``bgra8``, ``mono8``), sides in ``1..MAX_IMAGE_DIM``,
+   ``step`` / ``len(data)`` consistent, and the size of the stream (the first accepted image sets
+   it; ``size_reset_count`` consecutive images of one new size restart the stream at that size).
+   A bad image is rejected and counted on ``/diagnostics`` with the field named
+   (e.g. ``Image.encoding: unknown encoding 'yuv422'``); it consumes no frame id.
+2. **Intrinsics** (``camera_info_topic`` non-empty): ``camera_info_match`` = ``stamp`` takes the
+   CameraInfo with the image's exact stamp; ``latest`` the most recent one; ``stamp_or_latest``
+   (default) the exact one when already received, else the most recent. An image with no usable
+   CameraInfo waits (FIFO, order kept) up to ``camera_info_timeout`` seconds, then is dropped
+   (counted). CameraInfo messages are validated on arrival (``k`` a pinhole with fx, fy > 0, size
+   equal to the images' when set). ``camera_info_topic`` = ``''``: batches carry no camera_info.
+3. **Keyframe policy** (``keyframe_policy``): ``all``; ``every_k`` (every ``keyframe_every``-th
+   valid frame, the first included); ``motion`` (a frame becomes a keyframe when the mean
+   absolute grey-level difference, 0..255, between its ``motion_thumbnail``-pixel-wide grey
+   thumbnail and the last keyframe's is at least ``min_motion`` -- a cheap image-difference proxy
+   of pixel motion; the first frame is a keyframe).
+4. **Frame ids**: keyframe ``n`` (0-based, counted since start) gets frame id
+   ``first_frame_id + n`` (a running counter, stream-wide unique).
+5. **Batching**: batch ``b`` holds keyframes ``b * stride .. b * stride + S - 1``
+   (``S = batch_size``): ``stride < S`` gives overlapping batches, ``stride = S`` disjoint ones,
+   ``stride > S`` skips keyframes between batches. Batch ids count from ``first_batch_id``.
+
+Output ``ImageBatch``: ``header.stamp`` = newest frame's stamp, ``header.frame_id`` = the
+``frame_id`` parameter or the images' frame id; the images are the received messages as they
+came (``rgb8`` / ``bgr8`` / ``mono8``; ``rgba8`` / ``bgra8`` are converted to ``rgb8``), each with
+its own header, and their CameraInfo messages.
+
+QoS: the camera subscriptions are best effort by default (``input_reliable`` false), which matches
+both reliable and best-effort camera drivers; the batch publisher is reliable with bounded depth
+(:func:`geocond_ros.qos.batch_qos`). ``/diagnostics``: received = images + camera infos taken,
+published = batches, rejected = invalid images / camera infos, dropped = images that got no
+CameraInfo in time or overflowed the wait queue; values ``keyframes``, ``batches``,
+``last_frame_id``, ``image_size``, ``pending``. Warns after ``stale_after`` seconds without input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from geocond_ros.nodes import StopFlag, add_ros_args, declare, init_context, overrides_from_args
+
+NODE_NAME = "batcher"
+KEYFRAME_POLICIES = ("all", "every_k", "motion")
+CAMERA_INFO_MATCHES = ("stamp", "latest", "stamp_or_latest")
+
+#: parameter -> (default, description)
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "image_topic": ("/camera/image_raw", "Input sensor_msgs/Image topic."),
+    "camera_info_topic": ("/camera/camera_info",
+                          "Input sensor_msgs/CameraInfo topic ('' = none: batches carry no camera_info)."),
+    "batch_topic": ("/geocond/image_batch", "Output msg_defs/ImageBatch topic."),
+    "batch_size": (5, "Frames per batch S (>= 2)."),
+    "stride": (2, "Keyframes between the first frames of consecutive batches (>= 1; < batch_size overlaps)."),
+    "keyframe_policy": ("all", "Which valid frames become keyframes: all, every_k or motion."),
+    "keyframe_every": (1, "every_k: keep every k-th valid frame (the first one included)."),
+    "min_motion": (4.0, "motion: minimum mean absolute grey-level difference (0..255) between the thumbnails "
+                        "of a frame and of the last keyframe."),
+    "motion_thumbnail": (64, "motion: width in pixels of the grey thumbnails compared."),
+    "camera_info_match": ("stamp_or_latest", "CameraInfo for an image: stamp (exact stamp), latest, or "
+                                             "stamp_or_latest (exact when already received, else latest)."),
+    "camera_info_timeout": (0.5, "Seconds an image waits for its CameraInfo before it is dropped."),
+    "first_frame_id": (0, "Frame id of the first keyframe (ids count up from it)."),
+    "first_batch_id": (0, "Batch id of the first batch (ids count up from it)."),
+    "frame_id": ("", "header.frame_id of the batches ('' = the images' frame_id)."),
+    "input_reliable": (False, "Subscribe to the camera with reliable QoS (default best effort: matches any "
+                              "camera driver)."),
+    "input_depth": (10, "KEEP_LAST depth of the camera subscriptions."),
+    "qos_depth": (10, "KEEP_LAST depth of the reliable ImageBatch publisher."),
+    "size_reset_count": (10, "Consecutive images of one new size that restart the stream at that size "
+                             "(0 = never: other sizes are always rejected)."),
+    "stale_after": (5.0, "Seconds without input before /diagnostics warns (0 = never)."),
+    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
+}
+
+#: argparse dest -> parameter (flags given on the command line override the parameter)
+_CLI = {k: k for k in ("image_topic", "camera_info_topic", "batch_topic", "batch_size", "stride",
+                       "keyframe_policy", "keyframe_every", "min_motion", "first_frame_id", "first_batch_id")}
+
+
+# --------------------------------------------------------------------------- ROS-free logic
+def grey_thumbnail(rgb: np.ndarray, width: int) -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB -> ``(h, width)`` float32 grey thumbnail (area-averaged, 0..255)."""
+    import cv2
+
+    H, W = rgb.shape[:2]
+    w = max(1, min(int(width), W))
+    h = max(1, int(round(H * w / W)))
+    grey = rgb.astype(np.float32).mean(axis=2)
+    return cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
+
+
+class KeyframeSelector:
+    """Decides which valid frames become keyframes (see module docstring, step 3)."""
+
+    def __init__(self, policy: str = "all", every: int = 1, min_motion: float = 4.0, thumbnail: int = 64) -> None:
+        if policy not in KEYFRAME_POLICIES:
+            raise ValueError(f"keyframe_policy: must be one of {KEYFRAME_POLICIES}, got {policy!r}")
+        if int(every) < 1:
+            raise ValueError(f"keyframe_every: must be >= 1, got {every}")
+        if not (np.isfinite(min_motion) and min_motion >= 0):
+            raise ValueError(f"min_motion: must be finite and >= 0, got {min_motion}")
+        if int(thumbnail) < 4:
+            raise ValueError(f"motion_thumbnail: must be >= 4 pixels, got {thumbnail}")
+        self.policy, self.every, self.min_motion, self.thumbnail = policy, int(every), float(min_motion), int(thumbnail)
+        self.reset()
+
+    def reset(self) -> None:
+        self.n_seen = 0
+        self._last: np.ndarray | None = None
+        self.last_motion = float("nan")
+
+    def __call__(self, rgb: np.ndarray) -> bool:
+        """Whether this frame (``(H, W, 3)`` uint8 RGB) is a keyframe; updates the state."""
+        k = self.n_seen
+        self.n_seen += 1
+        if self.policy == "all":
+            return True
+        if self.policy == "every_k":
+            return k % self.every == 0
+        thumb = grey_thumbnail(rgb, self.thumbnail)
+        if self._last is None or self._last.shape != thumb.shape:
+            self._last = thumb
+            self.last_motion = float("inf")
+            return True
+        self.last_motion = float(np.abs(thumb - self._last).mean())
+        if self.last_motion >= self.min_motion:
+            self._last = thumb
+            return True
+        return False
+
+
+class BatchWindow:
+    """Groups consecutive keyframes into batches of ``size`` whose starts are ``stride`` apart.
+
+    :meth:`add` takes keyframe ``n`` (0, 1, 2, ...) and returns the items of a batch when
+    keyframe ``n`` completes one (batch ``b`` = keyframes ``b*stride .. b*stride+size-1``), else
+    ``None``. At most ``size`` items are held.
+    """
+
+    def __init__(self, size: int, stride: int) -> None:
+        if int(size) < 2:
+            raise ValueError(f"batch_size: must be >= 2, got {size}")
+        if int(stride) < 1:
+            raise ValueError(f"stride: must be >= 1, got {stride}")
+        self.size, self.stride = int(size), int(stride)
+        self.frames: deque[tuple[int, Any]] = deque()
+        self.count = 0
+        self.next_start = 0
+
+    def add(self, item: Any) -> list[Any] | None:
+        idx = self.count
+        self.count += 1
+        if idx < self.next_start:
+            return None  # between batches (stride > size)
+        self.frames.append((idx, item))
+        if len(self.frames) < self.size:
+            return None
+        batch = [it for _, it in self.frames]
+        self.next_start += self.stride
+        while self.frames and self.frames[0][0] < self.next_start:
+            self.frames.popleft()
+        return batch
+
+    def reset(self) -> None:
+        """Forget the held frames; the next keyframe starts a new batch."""
+        self.frames.clear()
+        self.next_start = self.count
+
+
+@dataclass
+class _Pending:
+    msg: Any          # the Image to put in the batch
+    rgb: np.ndarray   # (H, W, 3) uint8 RGB, for the keyframe policy
+    stamp_ns: int
+    since: float
+
+
+def _node_class() -> type:
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from geocond_ros.conversions import (COLOR_ENCODINGS, MessageError, array_to_image, camera_info_to_K,
+                                         image_to_array, make_header, stamp_to_ns)
+    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.qos import batch_qos, camera_input_qos
+    from msg_defs.msg import ImageBatch
+
+    class Batcher(Node):
+        """The batcher node; construction validates the parameters (``ValueError`` names one)."""
+
+        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
+            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
+            p = self.params = {k: declare(self, k, d, desc) for k, (d, desc) in PARAMETERS.items()}
+            self.stop = stop if stop is not None else StopFlag()
+            if p["camera_info_match"] not in CAMERA_INFO_MATCHES:
+                raise ValueError(f"camera_info_match: must be one of {CAMERA_INFO_MATCHES}, "
+                                 f"got {p['camera_info_match']!r}")
+            for name in ("camera_info_timeout", "stale_after"):
+                if not float(p[name]) >= 0:
+                    raise ValueError(f"{name}: must be >= 0, got {p[name]}")
+            if int(p["first_frame_id"]) < 0 or int(p["first_batch_id"]) < 0:
+                raise ValueError("first_frame_id and first_batch_id must be >= 0")
+            if int(p["size_reset_count"]) < 0:
+                raise ValueError(f"size_reset_count: must be >= 0, got {p['size_reset_count']}")
+            if not p["image_topic"] or not p["batch_topic"]:
+                raise ValueError("image_topic and batch_topic must not be empty")
+            self.window = BatchWindow(int(p["batch_size"]), int(p["stride"]))
+            self.selector = KeyframeSelector(p["keyframe_policy"], int(p["keyframe_every"]),
+                                             float(p["min_motion"]), int(p["motion_thumbnail"]))
+            stale = float(p["stale_after"])
+            self.health = NodeHealth(self.get_fully_qualified_name(), "camera", stale_after_s=stale or None)
+            attach_diagnostics(self, self.health, float(p["diagnostics_period"]))
+            self.pub = self.create_publisher(ImageBatch, p["batch_topic"], batch_qos(int(p["qos_depth"])))
+            in_qos = camera_input_qos(int(p["input_depth"]), reliable=bool(p["input_reliable"]))
+            self.create_subscription(Image, p["image_topic"], self._on_image, in_qos)
+            self.use_info = bool(p["camera_info_topic"])
+            if self.use_info:
+                self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_info, in_qos)
+                self.create_timer(0.05, self._pump)
+            self.infos: deque[tuple[int, Any]] = deque(maxlen=64)  # (stamp ns, CameraInfo), newest last
+            self.pending: deque[_Pending] = deque()
+            self.size: tuple[int, int] | None = None  # (H, W) of the stream
+            self._new_size: tuple[int, int] | None = None
+            self._new_size_count = 0
+            self.keyframes = 0
+            self.batch_id = int(p["first_batch_id"])
+            self.executor_ = SingleThreadedExecutor(context=context)
+            self.executor_.add_node(self)
+
+        # -- inputs ------------------------------------------------------------------------
+        def _on_info(self, msg: Any) -> None:
+            self.health.received()
+            try:
+                camera_info_to_K(msg, name="CameraInfo")
+                stamp = stamp_to_ns(msg.header.stamp)
+            except MessageError as exc:
+                self.health.rejected(exc)
+                return
+            self.infos.append((stamp, msg))
+            self._pump()
+
+        def _check_size(self, H: int, W: int) -> None:
+            """Raise ``MessageError`` for an image of another size than the stream's (see module doc)."""
+            if self.size is None:
+                self.size = (H, W)
+                self.health.set_value("image_size", f"{W}x{H}")
+                return
+            if (H, W) == self.size:
+                self._new_size, self._new_size_count = None, 0
+                return
+            self._new_size_count = self._new_size_count + 1 if self._new_size == (H, W) else 1
+            self._new_size = (H, W)
+            n = int(self.params["size_reset_count"])
+            if n and self._new_size_count >= n:
+                old = self.size
+                self.size, self._new_size, self._new_size_count = (H, W), None, 0
+                self.window.reset()
+                self.selector.reset()
+                self.pending.clear()
+                self.health.set_value("image_size", f"{W}x{H}")
+                self.health.set_warning(f"image size changed from {old[1]}x{old[0]} to {W}x{H}; stream restarted")
+                return
+            field = "width" if W != self.size[1] else "height"
+            raise MessageError(f"Image.{field}: image {W}x{H} does not match the stream's {self.size[1]}x{self.size[0]} "
+                               f"(width x height)")
+
+        def _on_image(self, msg: Any) -> None:
+            t0 = time.perf_counter()
+            self.health.received()
+            try:
+                if str(msg.encoding) not in COLOR_ENCODINGS:
+                    raise MessageError(f"Image.encoding: {msg.encoding!r} is not a colour encoding "
+                                       f"({', '.join(COLOR_ENCODINGS)})")
+                rgb = image_to_array(msg, name="Image")
+                stamp = stamp_to_ns(msg.header.stamp)
+                self._check_size(int(rgb.shape[0]), int(rgb.shape[1]))
+            except MessageError as exc:
+                self.health.rejected(exc)
+                return
+            out = msg if msg.encoding in ("rgb8", "bgr8", "mono8") else array_to_image(rgb, "rgb8", msg.header)
+            self.pending.append(_Pending(out, rgb, stamp, time.monotonic()))
+            limit = max(2 * int(self.params["input_depth"]), 4)
+            while len(self.pending) > limit:
+                old = self.pending.popleft()
+                self.health.dropped(1, f"image stamped {old.stamp_ns} ns: wait queue full (no CameraInfo)")
+            self._pump()
+            self.health.record_latency(time.perf_counter() - t0)
+
+        # -- matching and batching ---------------------------------------------------------
+        def _info_for(self, stamp: int) -> Any:
+            mode = self.params["camera_info_match"]
+            if mode != "latest":
+                for s, info in reversed(self.infos):
+                    if s == stamp:
+                        return info
+            if mode != "stamp" and self.infos:
+                return self.infos[-1][1]
+            return None
+
+        def _pump(self) -> None:
+            """Move resolvable images from the wait queue (in order) into the keyframe stream."""
+            timeout = float(self.params["camera_info_timeout"])
+            now = time.monotonic()
+            while self.pending:
+                head = self.pending[0]
+                info = self._info_for(head.stamp_ns) if self.use_info else None
+                if self.use_info and info is None:
+                    if now - head.since <= timeout:
+                        break
+                    self.pending.popleft()
+                    self.health.dropped(1, f"image stamped {head.stamp_ns} ns: no matching CameraInfo within "
+                                           f"{timeout} s ({self.params['camera_info_match']})")
+                    continue
+                self.pending.popleft()
+                if info is not None and (int(info.width), int(info.height)) not in (
+                        (0, 0), (int(head.msg.width), int(head.msg.height))):
+                    self.health.rejected(f"CameraInfo.width: size {info.width}x{info.height} does not match the "
+                                         f"image {head.msg.width}x{head.msg.height} (width x height)")
+                    continue
+                self._frame(head, info)
+            self.health.set_value("pending", str(len(self.pending)))
+
+        def _frame(self, item: _Pending, info: Any) -> None:
+            if not self.selector(item.rgb):
+                return
+            fid = int(self.params["first_frame_id"]) + self.keyframes
+            self.keyframes += 1
+            self.health.set_value("keyframes", str(self.keyframes))
+            self.health.set_value("last_frame_id", str(fid))
+            batch = self.window.add((fid, item, info))
+            if batch is not None:
+                self._publish(batch)
+
+        def _publish(self, frames: list[tuple[int, _Pending, Any]]) -> None:
+            import array
+
+            newest = max(frames, key=lambda f: f[1].stamp_ns)[1]
+            frame_id = self.params["frame_id"] or str(newest.msg.header.frame_id)
+            msg = ImageBatch(header=make_header(newest.msg.header.stamp, frame_id), batch_id=self.batch_id,
+                             images=[it.msg for _, it, _ in frames],
+                             camera_info=[info for _, _, info in frames] if self.use_info else [])
+            msg.frame_ids = array.array("Q", [fid for fid, _, _ in frames])
+            self.pub.publish(msg)
+            self.health.published()
+            self.health.set_value("batches", str(self.batch_id - int(self.params["first_batch_id"]) + 1))
+            self.batch_id += 1
+
+        def serve(self) -> int:
+            while not self.stop:
+                self.executor_.spin_once(timeout_sec=0.1)
+            return 0
+
+    return Batcher
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The batcher's flags (all optional overrides of the ROS parameters)."""
+    parser.add_argument("--image-topic", dest="image_topic", default=None, help=PARAMETERS["image_topic"][1])
+    parser.add_argument("--camera-info-topic", dest="camera_info_topic", default=None,
+                        help=PARAMETERS["camera_info_topic"][1])
+    parser.add_argument("--batch-topic", dest="batch_topic", default=None, help=PARAMETERS["batch_topic"][1])
+    parser.add_argument("--batch-size", "-S", dest="batch_size", type=int, default=None,
+                        help=PARAMETERS["batch_size"][1])
+    parser.add_argument("--stride", type=int, default=None, help=PARAMETERS["stride"][1])
+    parser.add_argument("--keyframe-policy", dest="keyframe_policy", choices=KEYFRAME_POLICIES, default=None,
+                        help=PARAMETERS["keyframe_policy"][1])
+    parser.add_argument("--keyframe-every", dest="keyframe_every", type=int, default=None,
+                        help=PARAMETERS["keyframe_every"][1])
+    parser.add_argument("--min-motion", dest="min_motion", type=float, default=None, help=PARAMETERS["min_motion"][1])
+    parser.add_argument("--first-frame-id", dest="first_frame_id", type=int, default=None,
+                        help=PARAMETERS["first_frame_id"][1])
+    parser.add_argument("--first-batch-id", dest="first_batch_id", type=int, default=None,
+                        help=PARAMETERS["first_batch_id"][1])
+    add_ros_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the batcher with parsed ``args`` until SIGINT / SIGTERM; returns the exit status."""
+    stop = StopFlag().install()
+    ctx = node = None
+    try:
+        ctx = init_context(NODE_NAME, args.ros_args)
+        try:
+            node = _node_class()(ctx, overrides_from_args(args, _CLI), stop)
+        except ValueError as exc:
+            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+            return 2
+        p = node.params
+        print(f"{NODE_NAME}: ready, {p['image_topic']} -> {p['batch_topic']}, S={p['batch_size']} "
+              f"stride={p['stride']} keyframes={p['keyframe_policy']}", flush=True)
+        return node.serve()
+    finally:
+        if node is not None:
+            node.executor_.shutdown()
+            node.destroy_node()
+        if ctx is not None:
+            ctx.try_shutdown()
+        stop.restore()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m geocond_ros.nodes.batcher",
+                                     description="Group a camera stream into ImageBatch messages of S frames.")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

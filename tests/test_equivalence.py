@@ -1,0 +1,136 @@
+"""The live node graph on the bundled bag == ``geocond eval BAG`` offline, edge by edge.
+
+Real processes over DDS on loopback: predictor and pose_graph nodes, the bag player, a recorder,
+and a plain rclpy subscriber in this process written as a SLAM stack would write it.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+sys.path.insert(0, str(Path(__file__).parent))
+from graph_helpers import BAG, NodeProcess  # noqa: E402
+
+N_BATCHES = 12
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory):
+    """Run the graph once on the bag; returns (edge arrays, pose-graph estimates, recorded bag path)."""
+    import os
+
+    from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
+
+    os.environ["ROS_DOMAIN_ID"] = "77"
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=77)
+    node = rclpy.create_node("slam_stack", context=ctx)
+    edges: list = []
+    estimates: list = []
+    qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(EdgeReliabilityArray, "/geocond/edges", edges.append, qos)
+    node.create_subscription(PoseGraphEstimate, "/geocond/pose_graph", estimates.append, qos)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    rec_dir = tmp_path_factory.mktemp("rec") / "outputs"
+    procs = []
+    try:
+        pred = NodeProcess("predictor", "--refinement", "always")
+        graph = NodeProcess("pose_graph")
+        rec = NodeProcess("recorder", "--output", str(rec_dir), "--topic",
+                          "/geocond/edges:msg_defs/msg/EdgeReliabilityArray",
+                          "/geocond/pose_graph:msg_defs/msg/PoseGraphEstimate")
+        procs = [pred, graph, rec]
+        pred.wait_for("ready")
+        graph.wait_for("ready")
+        rec.wait_for("recording /geocond/edges")
+        player = NodeProcess("bag_player", "--bag", str(BAG), "--rate", "0", "--wait-for-subscribers", "1",
+                             "--topics", "/geocond/image_batch", "/geocond/backbone_output")
+        procs.append(player)
+        deadline = time.monotonic() + 180
+        while (len(edges) < N_BATCHES or len(estimates) < N_BATCHES) and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.1)
+        assert player.stop(timeout=60) == 0, player.output()
+        time.sleep(1.5)  # let the recorder take the last arrays
+        assert rec.stop() == 0, rec.output()
+        for p in (pred, graph):
+            p.stop()
+    finally:
+        for p in procs:
+            if p.proc.poll() is None:
+                p.proc.kill()
+        ex.shutdown()
+        node.destroy_node()
+        ctx.try_shutdown()
+    return edges, estimates, rec_dir
+
+
+def test_one_edge_array_per_batch_and_a_pose_graph_estimate(live_run):
+    edges, estimates, _ = live_run
+    assert sorted(m.batch_id for m in edges) == list(range(N_BATCHES))
+    assert all(len(m.edges) == 10 for m in edges)  # S = 5: all 10 pairs
+    assert len(estimates) >= N_BATCHES
+    last = estimates[-1]
+    assert len(last.frame_ids) == len(last.world_from_camera) == len(last.node_residual_deg) > 10
+    assert last.solver == "chordal_lm" and last.edges_used > 0
+
+
+def test_slam_subscriber_decodes_the_edges(live_run):
+    edges, _, _ = live_run
+    m = edges[0]
+    assert m.feature_names[0] == "parallax" and m.failure_threshold_deg == pytest.approx(30.0)
+    e = m.edges[0]
+    q = e.ff_j_from_i.rotation
+    assert abs(q.x**2 + q.y**2 + q.z**2 + q.w**2 - 1) < 1e-6
+    cov = np.array(e.covariance).reshape(6, 6)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    assert e.decision in (e.KEEP, e.REFINE, e.PRUNE, e.REQUEST_VIEWS)
+    assert len(e.features) == 7 and 0.0 <= e.gate <= 1.0
+    # refinement "always": every edge whose frames bundle adjustment placed is refined
+    assert sum(x.refined for m in edges for x in m.edges) > 0.5 * sum(len(m.edges) for m in edges)
+
+
+def test_recording_reopens_with_rosbags_and_mcap(live_run):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.rosbag2 import Reader
+
+    from geocond_ros.typestore import project_typestore
+
+    _, _, rec_dir = live_run
+    store = project_typestore()
+    with Reader(rec_dir) as r:
+        arrays = [store.deserialize_cdr(bytes(d), c.msgtype) for c, _, d in r.messages()
+                  if c.topic == "/geocond/edges"]
+    assert sorted(a.batch_id for a in arrays) == list(range(N_BATCHES))
+    with open(next(rec_dir.glob("*.mcap")), "rb") as f:
+        ids = [dec.batch_id for _, _, _, dec in make_reader(f, decoder_factories=[DecoderFactory()])
+               .iter_decoded_messages(topics=["/geocond/edges"])]
+    assert sorted(ids) == list(range(N_BATCHES))
+
+
+def test_live_equals_offline(live_run):
+    from geocond_core.head import load_checkpoint
+    from geocond_core.run_summary import summarize_run
+    from geocond_ros.edges import edges_from_message
+    from geocond_ros.nodes.predictor import DEFAULT_MODEL
+    from geocond_ros.offline import concat_edges, evaluate_bag
+
+    edges, _, _ = live_run
+    live = concat_edges([edges_from_message(m) for m in sorted(edges, key=lambda m: m.batch_id)])
+    offline = evaluate_bag(BAG, load_checkpoint(DEFAULT_MODEL), refinement="always")
+    for key in ("frame_ids", "decision", "refined"):
+        np.testing.assert_array_equal(live[key], offline.edges[key], err_msg=key)
+    for key in ("u", "g", "p_fail", "weight", "features", "T_ff", "T_refined"):
+        np.testing.assert_array_equal(live[key], offline.edges[key], err_msg=key)
+    assert summarize_run(live, offline.gt) == offline.summary
