@@ -9,6 +9,7 @@ build the outputs. :func:`edges_from_message` reads an ``EdgeReliabilityArray`` 
 
 from __future__ import annotations
 
+import array
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,7 +21,7 @@ from geocond_core.head import GeoCondModel
 from geocond_core.prediction import Prediction
 from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
 from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
-                                     image_batch_to_arrays, matrix_to_transform, transform_to_matrix)
+                                     image_batch_to_arrays, transform_to_matrix)
 
 __all__ = ["BatchInputError", "BatchResult", "assess_batch", "edge_array_message", "markers_message",
            "edges_from_message"]
@@ -88,26 +89,41 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
     return BatchResult(int(output.batch_id), pred, a, policy, T_ref, refined)
 
 
+def _transforms(T: np.ndarray) -> list[Any]:
+    """``(P, 4, 4)`` rigid transforms -> ``geometry_msgs/Transform`` list (one batched quaternion call)."""
+    from geometry_msgs.msg import Quaternion, Transform, Vector3
+
+    from geocond_core.geometry import matrix_to_quat
+
+    q = matrix_to_quat(T[:, :3, :3])
+    t = T[:, :3, 3]
+    return [Transform(translation=Vector3(x=float(a[0]), y=float(a[1]), z=float(a[2])),
+                      rotation=Quaternion(x=float(b[0]), y=float(b[1]), z=float(b[2]), w=float(b[3])))
+            for a, b in zip(t, q)]
+
+
 def edge_array_message(header: Any, result: BatchResult, model: GeoCondModel) -> Any:
     """The ``msg_defs/EdgeReliabilityArray`` of a batch."""
     from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
 
     a = result.assessment
+    if not (np.isfinite(a.T_ff).all() and np.isfinite(result.T_refined).all()):
+        raise BatchInputError(f"batch {result.batch_id}: non-finite relative pose")
     n_t = np.linalg.norm(a.T_ff[:, :3, 3], axis=1)
     cov = covariance_from_uncertainty(a.u, n_t)
+    ff, ref = _transforms(a.T_ff), _transforms(result.T_refined)
+    phi = a.phi.astype(np.float32)
     msg = EdgeReliabilityArray(header=header, batch_id=result.batch_id, model_id=model.model_id,
                                feature_names=list(FEATURE_NAMES),
                                failure_threshold_deg=float(result.policy.failure_threshold_deg))
     for k in range(len(a.u)):
         edge = EdgeReliability(
-            frame_i=int(a.frame_ids[k, 0]), frame_j=int(a.frame_ids[k, 1]),
-            ff_j_from_i=matrix_to_transform(a.T_ff[k]),
-            refined_j_from_i=matrix_to_transform(result.T_refined[k]),
-            refined=bool(result.refined[k]), uncertainty=float(a.u[k]), gate=float(a.g[k]),
-            failure_probability=float(a.p_fail[k]) if np.isfinite(a.p_fail[k]) else float("nan"),
-            weight=float(a.weight[k]), decision=int(a.decision[k]),
-            features=[float(x) for x in a.phi[k]])
-        edge.covariance = cov[k].tolist()
+            frame_i=int(a.frame_ids[k, 0]), frame_j=int(a.frame_ids[k, 1]), ff_j_from_i=ff[k],
+            refined_j_from_i=ref[k], refined=bool(result.refined[k]), uncertainty=float(a.u[k]),
+            gate=float(a.g[k]), failure_probability=float(a.p_fail[k]), weight=float(a.weight[k]),
+            decision=int(a.decision[k]))
+        edge.features = array.array("f", phi[k].tobytes())
+        edge.covariance = cov[k]
         msg.edges.append(edge)
     return msg
 

@@ -91,6 +91,9 @@ def _node_class() -> type:
             if p["refinement"] not in REFINEMENT_MODES:
                 raise ValueError(f"refinement: must be one of {REFINEMENT_MODES}, got {p['refinement']!r}")
             self.model = load_checkpoint(validated_model_path(p["model"]))
+            import torch
+
+            torch.set_num_threads(1)  # a 20k-parameter MLP on 10 pairs: threads only add jitter
             self.policy = DecisionPolicy(
                 gate_threshold=float(p["gate_threshold"]), prune_probability=float(p["prune_probability"]),
                 prune_uncertainty=float(p["prune_uncertainty"]), min_parallax_deg=float(p["min_parallax_deg"]),
