@@ -31,6 +31,12 @@ setup(
     entry_points={
         "console_scripts": [
             "geocond = geocond_core.cli:main",
+            "batcher = geocond_ros.nodes.batcher:main",
+            "frontend = geocond_ros.nodes.frontend:main",
+            "predictor = geocond_ros.nodes.predictor:main",
+            "pose_graph = geocond_ros.nodes.pose_graph:main",
+            "bag_player = geocond_ros.nodes.bag_player:main",
+            "recorder = geocond_ros.nodes.recorder:main",
         ],
         "geocond.commands": [
             "ros = geocond_ros.cli:register",

@@ -39,7 +39,8 @@ the player, then the processing nodes, then the recorder (so it drains what the 
 closes its bag) -- each group waited for up to ``stop_timeout`` seconds, then killed (SIGKILL).
 With ``--exit-when-done`` the graph is stopped (SIGTERM, same order) once the player has finished
 and the outputs are drained: every other node has reported unchanged counters on
-``/diagnostics`` for ``drain_quiet`` seconds after the player's exit (at most ``drain_timeout``).
+``/diagnostics`` for ``drain_quiet`` seconds after the player's exit, with no work in hand (a
+status value ``queued`` or ``pending`` > 0 counts as a change), at most ``drain_timeout``.
 
 **Status.** A one-line status (node state, received/published counts and level from
 ``/diagnostics``, restarts) is redrawn in place on a terminal, or printed when it changes
@@ -432,7 +433,11 @@ class Supervisor:
             counts = tuple(int(values.get(k, 0)) for k in ("received", "published", "rejected", "dropped"))
         except ValueError:
             counts = c.counts or (0, 0, 0, 0)
-        if counts != c.counts:
+        try:
+            busy = int(values.get("queued", 0)) > 0 or int(values.get("pending", 0)) > 0
+        except ValueError:
+            busy = False
+        if counts != c.counts or busy:
             c.counts, c.counts_since = counts, now  # type: ignore[assignment]
         c.last_report, c.level = now, level
         if c.state == "starting":
@@ -660,7 +665,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ready-timeout", type=float, default=30.0,
                         help="seconds to wait for the nodes to come up before starting the player")
     parser.add_argument("--status-period", type=float, default=1.0, help="seconds between status updates (0 = off)")
-    parser.add_argument("--log-dir", default=None, help="node logs and the pose-graph journal (default: a new temp dir)")
+    parser.add_argument("--log-dir", default=None,
+                        help="node logs and the pose-graph journal (default: a new temp dir)")
     parser.add_argument("--no-diagnostics", dest="use_diagnostics", action="store_false",
                         help="do not listen to /diagnostics (states from the processes only)")
     parser.add_argument("--dry-run", action="store_true", help="print the node commands and exit")

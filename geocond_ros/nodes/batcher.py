@@ -29,6 +29,15 @@ Pipeline per received image (in arrival order):
 5. **Batching**: batch ``b`` holds keyframes ``b * stride .. b * stride + S - 1``
    (``S = batch_size``): ``stride < S`` gives overlapping batches, ``stride = S`` disjoint ones,
    ``stride > S`` skips keyframes between batches. Batch ids count from ``first_batch_id``.
+   With ``eviction_policy`` set (a name of :data:`geocond_core.streaming.POLICY_NAMES`, options
+   in ``eviction_options`` JSON), keyframes go instead into a bounded
+   :class:`geocond_core.streaming.FrameBuffer` of capacity S: when it overflows the policy evicts
+   one frame, and the buffer (arrival order) is published as a batch when it first fills and then
+   after every ``stride`` further keyframes (``fifo`` reproduces the plain window for
+   ``stride <= S``). Score policies read the edge scores of buffered pairs from the predictor's
+   ``edges_topic`` (``msg_defs/EdgeReliabilityArray``): ``u`` = uncertainty, ``p_geocond`` =
+   calibrated failure probability, ``weight``, and every feature by its ``feature_names`` entry;
+   a frame without scored edges is never preferred, no scores at all evicts the oldest.
 
 Output ``ImageBatch``: ``header.stamp`` = newest frame's stamp, ``header.frame_id`` = the
 ``frame_id`` parameter or the images' frame id; the images are the received messages as they
@@ -40,12 +49,14 @@ both reliable and best-effort camera drivers; the batch publisher is reliable wi
 (:func:`geocond_ros.qos.batch_qos`). ``/diagnostics``: received = images + camera infos taken,
 published = batches, rejected = invalid images / camera infos, dropped = images that got no
 CameraInfo in time or overflowed the wait queue; values ``keyframes``, ``batches``,
-``last_frame_id``, ``image_size``, ``pending``. Warns after ``stale_after`` seconds without input.
+``last_frame_id``, ``image_size``, ``size_changes``, ``pending`` (and ``edges_observed``, ``evicted`` with an
+eviction policy; edge arrays count as received). Warns after ``stale_after`` seconds without input.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections import deque
@@ -73,6 +84,11 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "min_motion": (4.0, "motion: minimum mean absolute grey-level difference (0..255) between the thumbnails "
                         "of a frame and of the last keyframe."),
     "motion_thumbnail": (64, "motion: width in pixels of the grey thumbnails compared."),
+    "eviction_policy": ("", "'' = sliding window with stride; else a bounded buffer of batch_size frames with this "
+                            "geocond_core.streaming eviction policy (uncertainty, native, fusion, overlap, uniform, "
+                            "reservoir, fifo)."),
+    "eviction_options": ("{}", "JSON object of keyword arguments of the eviction policy (e.g. {\"k\": 3})."),
+    "edges_topic": ("/geocond/edges", "Input msg_defs/EdgeReliabilityArray topic: edge scores for eviction policies."),
     "camera_info_match": ("stamp_or_latest", "CameraInfo for an image: stamp (exact stamp), latest, or "
                                              "stamp_or_latest (exact when already received, else latest)."),
     "camera_info_timeout": (0.5, "Seconds an image waits for its CameraInfo before it is dropped."),
@@ -91,7 +107,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 
 #: argparse dest -> parameter (flags given on the command line override the parameter)
 _CLI = {k: k for k in ("image_topic", "camera_info_topic", "batch_topic", "batch_size", "stride",
-                       "keyframe_policy", "keyframe_every", "min_motion", "first_frame_id", "first_batch_id")}
+                       "keyframe_policy", "keyframe_every", "min_motion", "first_frame_id", "first_batch_id",
+                       "eviction_policy")}
 
 
 # --------------------------------------------------------------------------- ROS-free logic
@@ -164,7 +181,8 @@ class BatchWindow:
         self.count = 0
         self.next_start = 0
 
-    def add(self, item: Any) -> list[Any] | None:
+    def add(self, item: Any, frame_id: int | None = None) -> list[Any] | None:
+        """Add the next keyframe's ``item`` (``frame_id`` unused: same signature as :class:`EvictionWindow`)."""
         idx = self.count
         self.count += 1
         if idx < self.next_start:
@@ -184,6 +202,61 @@ class BatchWindow:
         self.next_start = self.count
 
 
+class EvictionWindow:
+    """Batches from a bounded, policy-evicted frame buffer (module docstring, step 5).
+
+    ``policy`` / ``options``: :func:`geocond_core.streaming.make_eviction_policy` arguments; the
+    buffer (:class:`geocond_core.streaming.FrameBuffer`) holds ``size`` frames.
+    """
+
+    def __init__(self, size: int, stride: int, policy: str, options: dict[str, Any] | None = None) -> None:
+        from geocond_core.streaming import FrameBuffer
+
+        if int(size) < 2:
+            raise ValueError(f"batch_size: must be >= 2, got {size}")
+        if int(stride) < 1:
+            raise ValueError(f"stride: must be >= 1, got {stride}")
+        self.size, self.stride = int(size), int(stride)
+        self.buffer = FrameBuffer(self.size, policy, **(options or {}))
+        self.items: dict[int, Any] = {}
+        self._since: int | None = None  # keyframes since the last batch (None: none emitted yet)
+
+    @property
+    def evicted(self) -> int:
+        return len(self.buffer.evicted)
+
+    def add(self, item: Any, frame_id: int | None = None) -> list[Any] | None:
+        """Push keyframe ``frame_id`` (required) with ``item``; returns a batch's items or ``None``."""
+        if frame_id is None:
+            raise ValueError("frame_id: EvictionWindow needs the keyframe's id")
+        fid = int(frame_id)
+        victim = self.buffer.push(fid)
+        self.items[fid] = item
+        if victim is not None:
+            self.items.pop(victim, None)
+        if len(self.buffer) < self.size:
+            return None
+        if self._since is not None:
+            self._since += 1
+            if self._since < self.stride:
+                return None
+        self._since = 0
+        return [self.items[f] for f in self.buffer.frame_ids]
+
+    def observe_edge(self, frame_i: int, frame_j: int, **scores: float) -> None:
+        """Scores of an edge between two buffered frames (others are ignored)."""
+        if frame_i != frame_j:
+            self.buffer.observe_edge(int(frame_i), int(frame_j), **scores)
+
+    def reset(self) -> None:
+        """Forget the buffered frames (a new stream)."""
+        from geocond_core.streaming import FrameBuffer
+
+        self.buffer = FrameBuffer(self.size, self.buffer.policy)
+        self.items.clear()
+        self._since = None
+
+
 @dataclass
 class _Pending:
     msg: Any          # the Image to put in the batch
@@ -200,8 +273,8 @@ def _node_class() -> type:
     from geocond_ros.conversions import (COLOR_ENCODINGS, MessageError, array_to_image, camera_info_to_K,
                                          image_to_array, make_header, stamp_to_ns)
     from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
-    from geocond_ros.qos import batch_qos, camera_input_qos
-    from msg_defs.msg import ImageBatch
+    from geocond_ros.qos import batch_qos, camera_input_qos, output_qos
+    from msg_defs.msg import EdgeReliabilityArray, ImageBatch
 
     class Batcher(Node):
         """The batcher node; construction validates the parameters (``ValueError`` names one)."""
@@ -222,7 +295,16 @@ def _node_class() -> type:
                 raise ValueError(f"size_reset_count: must be >= 0, got {p['size_reset_count']}")
             if not p["image_topic"] or not p["batch_topic"]:
                 raise ValueError("image_topic and batch_topic must not be empty")
-            self.window = BatchWindow(int(p["batch_size"]), int(p["stride"]))
+            if p["eviction_policy"]:
+                try:
+                    options = json.loads(p["eviction_options"] or "{}")
+                except json.JSONDecodeError as exc:
+                    raise ValueError(f"eviction_options: not valid JSON ({exc})") from None
+                if not isinstance(options, dict):
+                    raise ValueError("eviction_options: must be a JSON object")
+                self.window: Any = EvictionWindow(int(p["batch_size"]), int(p["stride"]), p["eviction_policy"], options)
+            else:
+                self.window = BatchWindow(int(p["batch_size"]), int(p["stride"]))
             self.selector = KeyframeSelector(p["keyframe_policy"], int(p["keyframe_every"]),
                                              float(p["min_motion"]), int(p["motion_thumbnail"]))
             stale = float(p["stale_after"])
@@ -235,11 +317,16 @@ def _node_class() -> type:
             if self.use_info:
                 self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_info, in_qos)
                 self.create_timer(0.05, self._pump)
+            self.edges_observed = 0
+            if isinstance(self.window, EvictionWindow):
+                self.create_subscription(EdgeReliabilityArray, p["edges_topic"], self._on_edges,
+                                         output_qos(int(p["qos_depth"])))
             self.infos: deque[tuple[int, Any]] = deque(maxlen=64)  # (stamp ns, CameraInfo), newest last
             self.pending: deque[_Pending] = deque()
             self.size: tuple[int, int] | None = None  # (H, W) of the stream
             self._new_size: tuple[int, int] | None = None
             self._new_size_count = 0
+            self.size_changes = 0
             self.keyframes = 0
             self.batch_id = int(p["first_batch_id"])
             self.executor_ = SingleThreadedExecutor(context=context)
@@ -256,6 +343,17 @@ def _node_class() -> type:
                 return
             self.infos.append((stamp, msg))
             self._pump()
+
+        def _on_edges(self, msg: Any) -> None:
+            self.health.received()
+            names = [str(n) for n in msg.feature_names]
+            for e in msg.edges:
+                scores = {"u": float(e.uncertainty), "p_geocond": float(e.failure_probability),
+                          "weight": float(e.weight)}
+                scores.update({n: float(v) for n, v in zip(names, e.features)})
+                self.window.observe_edge(int(e.frame_i), int(e.frame_j), **scores)
+                self.edges_observed += 1
+            self.health.set_value("edges_observed", str(self.edges_observed))
 
         def _check_size(self, H: int, W: int) -> None:
             """Raise ``MessageError`` for an image of another size than the stream's (see module doc)."""
@@ -274,12 +372,18 @@ def _node_class() -> type:
                 self.size, self._new_size, self._new_size_count = (H, W), None, 0
                 self.window.reset()
                 self.selector.reset()
-                self.pending.clear()
+                if self.pending:
+                    self.health.dropped(len(self.pending), "image size changed: waiting images of the old size")
+                    self.pending.clear()
+                self.size_changes += 1
                 self.health.set_value("image_size", f"{W}x{H}")
-                self.health.set_warning(f"image size changed from {old[1]}x{old[0]} to {W}x{H}; stream restarted")
+                self.health.set_value("size_changes", str(self.size_changes))
+                print(f"{NODE_NAME}: image size changed from {old[1]}x{old[0]} to {W}x{H}; stream restarted",
+                      flush=True)
                 return
             field = "width" if W != self.size[1] else "height"
-            raise MessageError(f"Image.{field}: image {W}x{H} does not match the stream's {self.size[1]}x{self.size[0]} "
+            raise MessageError(f"Image.{field}: image {W}x{H} does not match the stream's "
+                               f"{self.size[1]}x{self.size[0]} "
                                f"(width x height)")
 
         def _on_image(self, msg: Any) -> None:
@@ -345,7 +449,9 @@ def _node_class() -> type:
             self.keyframes += 1
             self.health.set_value("keyframes", str(self.keyframes))
             self.health.set_value("last_frame_id", str(fid))
-            batch = self.window.add((fid, item, info))
+            batch = self.window.add((fid, item, info), fid)
+            if isinstance(self.window, EvictionWindow):
+                self.health.set_value("evicted", str(self.window.evicted))
             if batch is not None:
                 self._publish(batch)
 
@@ -385,6 +491,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keyframe-every", dest="keyframe_every", type=int, default=None,
                         help=PARAMETERS["keyframe_every"][1])
     parser.add_argument("--min-motion", dest="min_motion", type=float, default=None, help=PARAMETERS["min_motion"][1])
+    parser.add_argument("--eviction-policy", dest="eviction_policy", default=None,
+                        help=PARAMETERS["eviction_policy"][1])
     parser.add_argument("--first-frame-id", dest="first_frame_id", type=int, default=None,
                         help=PARAMETERS["first_frame_id"][1])
     parser.add_argument("--first-batch-id", dest="first_batch_id", type=int, default=None,
@@ -405,7 +513,8 @@ def run(args: argparse.Namespace) -> int:
             return 2
         p = node.params
         print(f"{NODE_NAME}: ready, {p['image_topic']} -> {p['batch_topic']}, S={p['batch_size']} "
-              f"stride={p['stride']} keyframes={p['keyframe_policy']}", flush=True)
+              f"stride={p['stride']} keyframes={p['keyframe_policy']}"
+              + (f" eviction={p['eviction_policy']}" if p["eviction_policy"] else ""), flush=True)
         return node.serve()
     finally:
         if node is not None:

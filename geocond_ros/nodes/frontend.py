@@ -25,7 +25,8 @@ at a time between executor spins, so ``/diagnostics`` keeps reporting during lon
 validation (the field is named, e.g. ``ImageBatch.images: 2 images for 3 frame_ids``), dropped =
 batches lost to the queue, to gaps in the batch ids (samples lost upstream) or to backbone errors
 (also counted in the value ``backbone_errors``, with ``last_backbone_error``); latency = receive ->
-publish. The node keeps running after any of them.
+publish; value ``queued`` = batches accepted and not finished (the supervisor's drain test). The
+node keeps running after any of them.
 
 Exit status: 0 after SIGINT / SIGTERM; 2 bad parameters (unknown backbone, missing weights).
 """
@@ -65,17 +66,31 @@ _CLI = {k: k for k in ("backbone", "weights", "device", "backbone_options", "inp
                        "queue_size")}
 
 
+def needs_weights(backbone: str) -> bool:
+    """Whether ``backbone`` needs a checkpoint (the registry's ``needs_weights``; without the registry:
+    all but classical). ``ValueError`` for a name the registry does not know."""
+    try:
+        from geocond_core.backbones import BACKBONES
+    except ImportError:
+        return backbone != CLASSICAL
+    spec = BACKBONES.get(str(backbone).strip().lower())
+    if spec is None:
+        raise ValueError(f"backbone: unknown {backbone!r}; expected one of {tuple(BACKBONES)}")
+    return bool(spec.needs_weights)
+
+
 def validated_weights_path(value: str, backbone: str) -> Path | None:
     """The ``weights`` parameter: ``None`` when empty and not required, else an existing local path.
 
-    Required by every backbone except ``classical``. Raises ``ValueError`` (URL, missing but
-    required) or ``FileNotFoundError`` (no such file or folder).
+    Required by every backbone that :func:`needs_weights` (all but ``classical``). Raises
+    ``ValueError`` (URL, unknown backbone, missing but required) or ``FileNotFoundError`` (no such
+    file or folder).
     """
     text = str(value).strip()
     if "://" in text:
         raise ValueError(f"weights: {text!r} is a URL; only local checkpoint files are loaded (nothing is downloaded)")
     if not text:
-        if backbone != CLASSICAL:
+        if needs_weights(backbone):
             raise ValueError(f"weights: backbone {backbone!r} needs a local checkpoint file (-p weights:=PATH)")
         return None
     path = Path(text).expanduser()
@@ -97,7 +112,11 @@ def parse_options(text: str) -> dict[str, Any]:
 
 def build_backbone(name: str, weights: Path | None, device: str = "cpu",
                    options: dict[str, Any] | None = None) -> Callable[..., Any]:
-    """A backbone callable ``(images, intrinsics, frame_ids) -> Prediction`` (``ValueError`` if unknown)."""
+    """A backbone callable ``(images, intrinsics, frame_ids) -> Prediction``.
+
+    Raises ``ValueError`` for an unknown name or bad options and
+    ``geocond_core.backbones.BackboneUnavailableError`` when a model's package or weights are missing.
+    """
     opts = dict(options or {})
     try:
         from geocond_core.backbones import make_backbone  # the registry, when present
@@ -106,10 +125,7 @@ def build_backbone(name: str, weights: Path | None, device: str = "cpu",
     if make_backbone is not None:
         if name != CLASSICAL:
             opts.setdefault("device", device)
-        try:
-            return make_backbone(name, weights=None if weights is None else str(weights), **opts)
-        except KeyError as exc:
-            raise ValueError(f"backbone: {exc}") from None
+        return make_backbone(name, weights=None if weights is None else str(weights), **opts)
     if name == CLASSICAL:
         from geocond_core.backbones.classical import ClassicalBackbone
 
@@ -165,7 +181,8 @@ def _node_class() -> type:
             self.health.received()
             if len(self.queue) >= int(self.params["queue_size"]):
                 self.queue.popleft()
-                self.health.dropped(1, f"queue full ({self.params['queue_size']} batches): oldest waiting batch dropped")
+                self.health.dropped(1, f"queue full ({self.params['queue_size']} batches): oldest waiting batch "
+                                       "dropped")
             self.queue.append((bytes(data), time.perf_counter()))
             self.health.set_value("queued", str(len(self.queue)))
 
@@ -218,8 +235,9 @@ def _node_class() -> type:
                 self.executor_.spin_once(timeout_sec=0.0 if self.queue else 0.1)
                 if self.queue and not self.stop:
                     data, t0 = self.queue.popleft()
-                    self.health.set_value("queued", str(len(self.queue)))
+                    self.health.set_value("queued", str(len(self.queue) + 1))  # waiting + this one
                     self.process(data, t0)
+                    self.health.set_value("queued", str(len(self.queue)))
                     self.stop.reinstall()  # lazily imported backbone code may have replaced them
             return 0
 

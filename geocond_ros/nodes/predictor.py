@@ -187,10 +187,14 @@ def _node_class() -> type:
                     if not self.work:
                         return  # stopped and nothing left
                     batch, output, t0 = self.work.popleft()
+                    self.health.set_value("queued", str(len(self.work) + 1))  # + the one in hand
                 try:
                     self._process(batch, output, t0)
                 except Exception as exc:  # noqa: BLE001 - a bug must not kill the node; count it
                     self.health.rejected(f"batch {output.batch_id}: processing failed ({type(exc).__name__}: {exc})")
+                finally:
+                    with self.work_ready:
+                        self.health.set_value("queued", str(len(self.work)))
 
         def serve(self) -> int:
             worker = threading.Thread(target=self._worker, name="predictor-worker", daemon=True)
