@@ -1,4 +1,5 @@
-# GeoCond-ROS parameters of every node, ROS 2 params-file format:
+# GeoCond-ROS parameters of every node, ROS 2 params-file format (config/demo.yaml is this file with
+# the predictor's refinement set to "always", so the demo can report BA-always accuracy):
 #   python -m geocond_ros.nodes.<node> --ros-args --params-file config/geocond.yaml
 #   geocond launch --config config/geocond.yaml      ros2 launch geocond_ros geocond.launch.py
 # One section per node name (its ros__parameters); `/**` applies to every node. Values equal the

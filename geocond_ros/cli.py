@@ -16,7 +16,7 @@ __all__ = ["register"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``play``, ``record`` and ``launch`` subcommands."""
+    """Add the ``play``, ``record``, ``launch`` and ``demo`` subcommands."""
     from geocond_ros import supervisor
     from geocond_ros.nodes import bag_player, recorder
 
@@ -37,3 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=supervisor.__doc__.split("\n\n")[0] if supervisor.__doc__ else None)
     supervisor.add_arguments(la)
     la.set_defaults(func=supervisor.run)
+
+    from geocond_ros import demo
+
+    demo.register(subparsers)
