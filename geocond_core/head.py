@@ -121,9 +121,19 @@ class GeoCondModel:
 
     @torch.no_grad()
     def predict(self, phi: np.ndarray, psi: np.ndarray) -> HeadOutput:
-        """Deterministic (eval-mode) ``u``, ``g`` and normalised residual for ``P`` pairs."""
+        """Deterministic (eval-mode) ``u``, ``g`` and normalised residual for ``P`` pairs.
+
+        Runs on one torch thread, so results are bit-identical whatever the process's thread
+        setting (a multi-threaded matmul may sum in another order); for ~20k parameters threads
+        only add overhead anyway.
+        """
         self.head.eval()
-        u, g_logit, r = self.head(self.inputs(phi, psi))
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            u, g_logit, r = self.head(self.inputs(phi, psi))
+        finally:
+            torch.set_num_threads(threads)
         r = r.double().numpy()
         q = r[:, :4] / np.maximum(np.linalg.norm(r[:, :4], axis=1, keepdims=True), 1e-12)
         t = r[:, 4:] / np.maximum(np.linalg.norm(r[:, 4:], axis=1, keepdims=True), 1e-12)

@@ -54,6 +54,13 @@ def live_run(tmp_path_factory):
         pred.wait_for("ready")
         graph.wait_for("ready")
         rec.wait_for("recording /geocond/edges")
+        # outputs are volatile: every subscriber (this node, the recorder) must be matched first
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (
+                node.count_publishers("/geocond/edges") >= 1 and node.count_publishers("/geocond/pose_graph") >= 1
+                and node.count_subscribers("/geocond/edges") >= 3 and node.count_subscribers("/geocond/pose_graph") >= 2):
+            ex.spin_once(timeout_sec=0.1)  # edges: this node, the recorder, pose_graph; estimates: this node, recorder
+        time.sleep(0.5)
         player = NodeProcess("bag_player", "--bag", str(BAG), "--rate", "0", "--wait-for-subscribers", "1",
                              "--topics", "/geocond/image_batch", "/geocond/backbone_output")
         procs.append(player)
