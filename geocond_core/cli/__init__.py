@@ -16,7 +16,7 @@ from typing import Sequence
 from geocond_core import __version__
 
 #: Modules of ``geocond_core.cli`` that define subcommands, in ``--help`` order.
-CORE_COMMANDS: tuple[str, ...] = ("render", "dataset", "train", "eval")
+CORE_COMMANDS: tuple[str, ...] = ("render", "dataset", "train", "eval", "control")
 
 
 def build_parser() -> argparse.ArgumentParser:
