@@ -4,7 +4,7 @@ SHELL := /bin/bash
 ENV := . scripts/env.sh
 PYTEST_ARGS ?=
 
-.PHONY: setup test demo bench model lock clean help
+.PHONY: setup test demo bench model control lock clean help
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -23,6 +23,9 @@ bench: setup  ## run every benchmark (each prints one JSON object)
 
 model: setup  ## rebuild the training table and the shipped checkpoints + reports
 	@$(ENV) && bash scripts/make_model.sh
+
+control: setup  ## the control-signal experiments (pose-graph fusion, calibration, curation, capture, streaming)
+	@$(ENV) && bash scripts/control.sh
 
 lock:  ## re-resolve requirements.in into requirements.lock (needs the package registry)
 	@bash scripts/lock.sh

@@ -85,6 +85,8 @@ predictor:
     min_covisibility: 0.2  # A pruned edge below this co-visibility becomes REQUEST_VIEWS.
     gamma: 1.0  # Fusion weight w = exp(-gamma u).
     min_trusted_edges: 3  # Fewer trusted (KEEP/REFINE) edges in a batch -> CaptureRequest.
+    # CaptureRequest when the batch's mean calibrated failure probability exceeds this (adaptive capture).
+    capture_threshold: 0.5
     feature_stride: 8  # Pixel stride of the conditioning features.
 
 pose_graph:

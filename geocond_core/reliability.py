@@ -18,7 +18,9 @@ of S frames and every pair (i < j):
 
 * a fusion weight ``w = exp(-gamma u)``, 0 for pruned edges;
 * the tuple's capture verdict: request more views when fewer than ``min_trusted_edges`` edges
-  are KEEP or REFINE.
+  are KEEP or REFINE, or (with calibration) when the adaptive-capture rule
+  :func:`geocond_core.capture.should_request_views` says so: the mean calibrated failure
+  probability of the tuple's edges exceeds ``capture_threshold``.
 
 Decision codes equal the ``msg_defs/EdgeReliability`` constants.
 """
@@ -52,6 +54,7 @@ class DecisionPolicy:
     min_covisibility: float = 0.2
     gamma: float = 1.0
     min_trusted_edges: int = 3
+    capture_threshold: float = 0.5
     failure_threshold_deg: float = 30.0
 
     def __post_init__(self) -> None:
@@ -124,7 +127,11 @@ def assess(pred: Prediction, model: GeoCondModel, policy: DecisionPolicy = Decis
     decision = decide(phi, u, g, p_fail, lost_pair, policy)
     weight = np.where((decision == PRUNE) | (decision == REQUEST_VIEWS), 0.0, np.exp(-policy.gamma * u))
     trusted = int(((decision == KEEP) | (decision == REFINE)).sum())
+    request = trusted < min(policy.min_trusted_edges, len(pairs))
+    if model.calibration:
+        from .capture import should_request_views
+
+        request = request or should_request_views(p_fail, policy.capture_threshold)
     return EdgeAssessment(pairs=pairs, frame_ids=pred.frame_ids[pairs], T_ff=T_ff, phi=phi, psi=psi, u=u, g=g,
-                          p_fail=p_fail, weight=weight, decision=decision,
-                          request_views=trusted < min(policy.min_trusted_edges, len(pairs)),
+                          p_fail=p_fail, weight=weight, decision=decision, request_views=request,
                           set_uncertainty=float(np.mean(u)))

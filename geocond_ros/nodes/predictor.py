@@ -63,6 +63,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "min_covisibility": (0.2, "A pruned edge below this co-visibility becomes REQUEST_VIEWS."),
     "gamma": (1.0, "Fusion weight w = exp(-gamma u)."),
     "min_trusted_edges": (3, "Fewer trusted (KEEP/REFINE) edges in a batch -> CaptureRequest."),
+    "capture_threshold": (0.5, "CaptureRequest when the batch's mean calibrated failure probability exceeds this "
+                               "(adaptive-capture rule; a conformal threshold from `geocond control capture`)."),
     "feature_stride": (8, "Pixel stride of the conditioning features."),
     "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
 }
@@ -98,7 +100,7 @@ def _node_class() -> type:
                 gate_threshold=float(p["gate_threshold"]), prune_probability=float(p["prune_probability"]),
                 prune_uncertainty=float(p["prune_uncertainty"]), min_parallax_deg=float(p["min_parallax_deg"]),
                 min_covisibility=float(p["min_covisibility"]), gamma=float(p["gamma"]),
-                min_trusted_edges=int(p["min_trusted_edges"]),
+                min_trusted_edges=int(p["min_trusted_edges"]), capture_threshold=float(p["capture_threshold"]),
                 failure_threshold_deg=float((self.model.calibration or {}).get("tau_deg", 30.0)))
             self.health = NodeHealth(self.get_fully_qualified_name(), "cpu", stale_after_s=None)
             self.health.set_value("model_id", self.model.model_id)

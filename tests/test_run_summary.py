@@ -1,0 +1,60 @@
+"""The run summary: errors against ground truth, policies, rotation averaging of the edge stream."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geocond_core.geometry import axis_angle_to_matrix, make_se3
+from geocond_core.reliability import KEEP, PRUNE, REFINE
+from geocond_core.run_summary import summarize_run
+
+
+def _stream(seed: int = 0):
+    rng = np.random.default_rng(seed)
+    N = 8
+    R = axis_angle_to_matrix(rng.normal(size=(N, 3)), rng.uniform(5, 60, N))
+    gt = {i: make_se3(R[i], rng.normal(size=3)) for i in range(N)}
+    pairs = np.array([(i, j) for i in range(N) for j in range(i + 1, min(N, i + 4))])
+    T = np.stack([gt[j] @ np.linalg.inv(gt[i]) for i, j in pairs])
+    return gt, pairs, T
+
+
+def _edges(pairs, T, u, decision, refined_T=None):
+    P = len(pairs)
+    return {"batch_id": np.zeros(P, np.int64), "frame_ids": pairs, "T_ff": T,
+            "T_refined": T if refined_T is None else refined_T, "refined": np.ones(P, bool), "u": u,
+            "weight": np.where(decision == PRUNE, 0.0, np.exp(-u)), "decision": decision,
+            "features": np.zeros((P, 7))}
+
+
+def test_exact_edges_give_zero_errors():
+    gt, pairs, T = _stream()
+    s = summarize_run(_edges(pairs, T, np.zeros(len(pairs)), np.full(len(pairs), KEEP, np.uint8)), gt)
+    assert s["median_err_ff"] < 1e-6
+    assert s["auc30"]["ff"] == s["auc30"]["ba"] == s["auc30"]["gate"] == 100.0
+    assert s["rotation_averaging_median_deg"]["uniform"] < 1e-4
+
+
+def test_weights_remove_a_corrupted_edge():
+    gt, pairs, T = _stream(1)
+    bad = T.copy()
+    bad[3, :3, :3] = axis_angle_to_matrix(np.array([1.0, 0, 0]), np.array(90.0)) @ bad[3, :3, :3]
+    u = np.zeros(len(pairs))
+    u[3] = 10.0
+    decision = np.full(len(pairs), KEEP, np.uint8)
+    decision[3] = PRUNE
+    s = summarize_run(_edges(pairs, bad, u, decision), gt)
+    ra = s["rotation_averaging_median_deg"]
+    assert ra["uniform"] > 1.0 and ra["geocond"] < 1e-4
+    assert s["ause"]["geocond"] < 1e-9  # u ranks the one bad edge first
+
+
+def test_gate_uses_the_refined_pose_only_where_refine():
+    gt, pairs, T = _stream(2)
+    noisy = T.copy()
+    noisy[:, :3, :3] = axis_angle_to_matrix(np.tile([0, 0, 1.0], (len(T), 1)), np.full(len(T), 40.0)) @ T[:, :3, :3]
+    decision = np.full(len(pairs), KEEP, np.uint8)
+    decision[::2] = REFINE
+    s = summarize_run(_edges(pairs, noisy, np.zeros(len(pairs)), decision, refined_T=T), gt)
+    assert s["auc30"]["ff"] == 0.0 and s["auc30"]["ba"] == 100.0
+    assert abs(s["auc30"]["gate"] - 100.0 * (decision == REFINE).mean()) < 1e-9
