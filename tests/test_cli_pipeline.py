@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from geocond_core.cli import main
@@ -59,3 +60,15 @@ def test_eval_on_a_rendered_scene_folder(workdir: Path):
 def test_eval_refuses_unknown_data(tmp_path: Path, workdir: Path):
     with pytest.raises(SystemExit, match="neither a pair table"):
         main(["eval", str(tmp_path), "--model", str(workdir / "head.pt"), "--report", str(tmp_path / "r")])
+
+
+def test_eval_with_the_posegraph_experiment(workdir: Path):
+    rep = workdir / "rep_pg"
+    val_err = np.sort(load_table(workdir / "table").split("val")["err_ff"])
+    tau = 0.5 * (val_err[len(val_err) // 2 - 1] + val_err[len(val_err) // 2])  # failures and successes in val
+    assert main(["eval", str(workdir / "table"), "--model", str(workdir / "head.pt"), "--split", "test",
+                 "--posegraph", "--posegraph-family", "indoor", "--posegraph-sets", "2", "--posegraph-tau", f"{tau:.6f}",
+                 "--report", str(rep)]) == 0
+    metrics = json.loads((rep / "metrics.json").read_text())
+    assert {"uniform", "geocond", "oracle", "gnc", "gnc_geocond"} <= set(metrics["posegraph"])
+    assert (rep / "posegraph" / "report.md").is_file() and "## Pose-graph fusion" in (rep / "report.md").read_text()

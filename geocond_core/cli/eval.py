@@ -47,6 +47,13 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
                         "use the checkpoint's training families for a fair comparison")
     p.add_argument("--ablation", action="store_true", help="per-feature ablation (needs --train-table)")
     p.add_argument("--seeds", type=int, default=5, help="seeds of the ablation (default 5)")
+    p.add_argument("--posegraph", action="store_true",
+                   help="also run the pose-graph experiment (view sets rendered from --posegraph-family; "
+                        "the same as `geocond control posegraph`), report in REPORT/posegraph")
+    p.add_argument("--posegraph-family", default="outdoor", help="scene family of the view sets (default outdoor)")
+    p.add_argument("--posegraph-sets", type=int, default=80, help="view sets of N = 6 frames (default 80)")
+    p.add_argument("--posegraph-tau", type=float, default=None,
+                   help="failure threshold (deg) of the weights' calibration (default: the checkpoint's)")
     p.add_argument("--max-epochs", type=int, default=400)
     p.add_argument("--tuple-size", type=int, default=5, help="S for scene folders without tuples")
     p.add_argument("--refinement", default="gated", choices=["off", "gated", "always"],
@@ -91,11 +98,41 @@ def run(args: argparse.Namespace) -> int:
     command = "geocond eval " + " ".join(shlex.quote(a) for a in argv) if argv else ""
     title = args.title or f"GeoCond evaluation: {args.data.name} ({args.split})"
     paths = write_report(args.report, metrics, table, title, command=command)
+    if args.posegraph:
+        if train is None and not (args.data / "meta.json").is_file():
+            raise SystemExit("geocond eval --posegraph: needs a pair table (or --train-table) for the calibration")
+        cal_table = train if train is not None else load_table(args.data)
+        fams = list(model.data.get("families", []) or [])
+        if fams:
+            cal_table = cal_table.select(np.isin(cal_table["family"], fams))
+        _run_posegraph(args, model, cal_table, paths)
     a = metrics["ause"]
     print(f"{metrics['n_pairs']} pairs: AUSE geocond {a['geocond']:.3f}, native {a['native']:.3f}, "
           f"orbit {a.get('orbit', float('nan')):.3f}; AUC@30 ff {metrics['auc']['ff']['30']:.1f} "
           f"ba {metrics['auc']['ba']['30']:.1f} gate {metrics['auc']['gate']['30']:.1f}; report {paths['report']}")
     return 0
+
+
+def _run_posegraph(args: argparse.Namespace, model, cal_table: PairTable, paths: dict) -> None:
+    """The view-set pose-graph experiment (geocond_core.viewsets); the native score's Platt scaling is
+    fitted on ``cal_table``'s val split (the model's own calibration is used for GeoCond)."""
+    import json
+
+    from geocond_core.curation import fit_failure_calibration
+    from geocond_core.viewsets import ViewSetConfig, posegraph_experiment, write_posegraph_report
+
+    cal = fit_failure_calibration(model, cal_table, args.posegraph_tau)
+    res = posegraph_experiment(model, cal, ViewSetConfig(family=args.posegraph_family, n_sets=args.posegraph_sets),
+                               workers=2, progress=lambda msg: print(msg, file=sys.stderr))
+    pg = write_posegraph_report(args.report / "posegraph", res, f"Pose-graph fusion ({args.posegraph_family})",
+                                "geocond eval ... --posegraph")
+    metrics = json.loads(paths["metrics"].read_text())
+    metrics["posegraph"] = {k: v["median"] for k, v in res["methods"].items()}
+    paths["metrics"].write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    with open(paths["report"], "a") as f:
+        f.write(f"\n## Pose-graph fusion\n\nMedian global rotation error (deg) over {res['n_sets']} view sets: "
+                + ", ".join(f"{k} {v['median']:.3f}" for k, v in res["methods"].items())
+                + f". Details: [posegraph/{pg['report'].name}](posegraph/{pg['report'].name}).\n")
 
 
 def register_law(sub: argparse._SubParsersAction) -> None:
