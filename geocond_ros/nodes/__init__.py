@@ -19,7 +19,7 @@ import sys
 import threading
 from typing import Any, Iterable, Mapping, Sequence
 
-__all__ = ["StopFlag", "init_context", "declare", "overrides_from_args", "msg_class", "add_ros_args"]
+__all__ = ["StopFlag", "init_context", "declare", "overrides_from_args", "msg_class", "add_ros_args", "run_node"]
 
 
 def _preload_signal_thieves() -> None:
@@ -149,3 +149,39 @@ def add_ros_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=None,
                         help="ROS arguments for rclpy, e.g. --ros-args -p rate:=2.0 --params-file C.yaml "
                              "(must come last)")
+
+
+def run_node(name: str, node_class: type, args: argparse.Namespace, cli_params: Mapping[str, str], *,
+             work: str = "serve", start_errors: tuple[type[BaseException], ...] = (),
+             ready: Any = None) -> int:
+    """The lifecycle every node process shares; returns its exit status.
+
+    Installs the :class:`StopFlag`, creates the rclpy context (``--ros-args`` of ``args``), builds
+    ``node_class(context, overrides, stop)`` — an exception in ``start_errors`` (bad parameters, a
+    refused checkpoint) prints ``<name>: error: ...`` and exits 2 —, prints ``<name>: ready, ...``
+    when ``ready(node)`` gives a text, runs ``node.<work>()`` and always shuts down cleanly
+    (``node.close()`` if it has one, executor, node, context, signal handlers).
+    """
+    import sys
+
+    stop = StopFlag().install()
+    ctx = node = None
+    try:
+        ctx = init_context(name, args.ros_args)
+        try:
+            node = node_class(ctx, overrides_from_args(args, cli_params), stop)
+        except start_errors as exc:
+            print(f"{name}: error: {exc}", file=sys.stderr, flush=True)
+            return 2
+        if ready is not None:
+            print(f"{name}: ready, {ready(node)}", flush=True)
+        return int(getattr(node, work)())
+    finally:
+        if node is not None:
+            if hasattr(node, "close"):
+                node.close()
+            node.executor_.shutdown()
+            node.destroy_node()
+        if ctx is not None:
+            ctx.try_shutdown()
+        stop.restore()

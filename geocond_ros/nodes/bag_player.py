@@ -39,7 +39,7 @@ import sys
 import time
 from typing import Any, Sequence
 
-from geocond_ros.nodes import StopFlag, add_ros_args, declare, init_context, msg_class, overrides_from_args
+from geocond_ros.nodes import add_ros_args, declare, msg_class, run_node, StopFlag
 
 NODE_NAME = "bag_player"
 
@@ -283,20 +283,7 @@ def add_arguments(parser: argparse.ArgumentParser, *, positional_bag: bool = Fal
 
 def run(args: argparse.Namespace) -> int:
     """Run the player with parsed ``args``; returns the exit status."""
-    stop = StopFlag().install()
-    ctx = None
-    node = None
-    try:
-        ctx = init_context(NODE_NAME, args.ros_args)
-        node = _node_class()(ctx, overrides_from_args(args, _CLI_TO_PARAM), stop)
-        return node.play()
-    finally:
-        if node is not None:
-            node.executor_.shutdown()
-            node.destroy_node()
-        if ctx is not None:
-            ctx.try_shutdown()
-        stop.restore()
+    return run_node(NODE_NAME, _node_class(), args, _CLI_TO_PARAM, work="play")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

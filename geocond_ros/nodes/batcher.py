@@ -65,7 +65,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import StopFlag, add_ros_args, declare, init_context, overrides_from_args
+from geocond_ros.nodes import add_ros_args, declare, run_node, StopFlag
 
 NODE_NAME = "batcher"
 KEYFRAME_POLICIES = ("all", "every_k", "motion")
@@ -502,27 +502,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the batcher with parsed ``args`` until SIGINT / SIGTERM; returns the exit status."""
-    stop = StopFlag().install()
-    ctx = node = None
-    try:
-        ctx = init_context(NODE_NAME, args.ros_args)
-        try:
-            node = _node_class()(ctx, overrides_from_args(args, _CLI), stop)
-        except ValueError as exc:
-            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
-            return 2
+    def ready(node) -> str:
         p = node.params
-        print(f"{NODE_NAME}: ready, {p['image_topic']} -> {p['batch_topic']}, S={p['batch_size']} "
-              f"stride={p['stride']} keyframes={p['keyframe_policy']}"
-              + (f" eviction={p['eviction_policy']}" if p["eviction_policy"] else ""), flush=True)
-        return node.serve()
-    finally:
-        if node is not None:
-            node.executor_.shutdown()
-            node.destroy_node()
-        if ctx is not None:
-            ctx.try_shutdown()
-        stop.restore()
+        return (f"{p['image_topic']} -> {p['batch_topic']}, S={p['batch_size']} stride={p['stride']} "
+                f"keyframes={p['keyframe_policy']}" + (f" eviction={p['eviction_policy']}" if p["eviction_policy"] else ""))
+
+    return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(ValueError,), ready=ready)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

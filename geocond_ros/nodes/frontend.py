@@ -41,7 +41,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from geocond_ros.nodes import StopFlag, add_ros_args, declare, init_context, overrides_from_args
+from geocond_ros.nodes import add_ros_args, declare, run_node, StopFlag
 
 NODE_NAME = "frontend"
 CLASSICAL = "classical"
@@ -259,25 +259,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the front-end with parsed ``args`` until SIGINT / SIGTERM; returns the exit status."""
-    stop = StopFlag().install()
-    ctx = node = None
-    try:
-        ctx = init_context(NODE_NAME, args.ros_args)
-        try:
-            node = _node_class()(ctx, overrides_from_args(args, _CLI), stop)
-        except Exception as exc:  # noqa: BLE001 - bad parameters, unavailable backbone
-            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
-            return 2
-        print(f"{NODE_NAME}: ready, backbone {node.params['backbone']}, {node.params['input_topic']} -> "
-              f"{node.params['output_topic']}", flush=True)
-        return node.serve()
-    finally:
-        if node is not None:
-            node.executor_.shutdown()
-            node.destroy_node()
-        if ctx is not None:
-            ctx.try_shutdown()
-        stop.restore()
+    return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(Exception,),  # bad parameters, no backbone
+                    ready=lambda n: f"backbone {n.params['backbone']}, {n.params['input_topic']} -> "
+                                    f"{n.params['output_topic']}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

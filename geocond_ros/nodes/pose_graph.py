@@ -29,7 +29,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import StopFlag, add_ros_args, declare, init_context, overrides_from_args
+from geocond_ros.nodes import add_ros_args, declare, run_node, StopFlag
 
 NODE_NAME = "pose_graph"
 
@@ -229,25 +229,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    stop = StopFlag().install()
-    ctx = node = None
-    try:
-        ctx = init_context(NODE_NAME, args.ros_args)
-        try:
-            node = _node_class()(ctx, overrides_from_args(args, _CLI), stop)
-        except (ValueError, OSError) as exc:
-            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
-            return 2
-        print(f"{NODE_NAME}: ready, solver {node.params['solver']}", flush=True)
-        return node.serve()
-    finally:
-        if node is not None:
-            node.close()
-            node.executor_.shutdown()
-            node.destroy_node()
-        if ctx is not None:
-            ctx.try_shutdown()
-        stop.restore()
+    """Run the pose-graph node with parsed ``args`` until SIGINT / SIGTERM; returns the exit status."""
+    return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(ValueError, OSError),
+                    ready=lambda n: f"solver {n.params['solver']}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

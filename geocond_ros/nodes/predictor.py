@@ -39,7 +39,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import StopFlag, add_ros_args, declare, init_context, overrides_from_args
+from geocond_ros.nodes import add_ros_args, declare, run_node, StopFlag
 
 NODE_NAME = "predictor"
 DEFAULT_MODEL = str(Path(__file__).resolve().parents[2] / "geocond_core" / "models" / "geocond_indoor.pt")
@@ -238,24 +238,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    stop = StopFlag().install()
-    ctx = node = None
-    try:
-        ctx = init_context(NODE_NAME, args.ros_args)
-        try:
-            node = _node_class()(ctx, overrides_from_args(args, _CLI), stop)
-        except (ValueError, FileNotFoundError) as exc:
-            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
-            return 2
-        print(f"{NODE_NAME}: ready, model {node.model.model_id}, refinement {node.params['refinement']}", flush=True)
-        return node.serve()
-    finally:
-        if node is not None:
-            node.executor_.shutdown()
-            node.destroy_node()
-        if ctx is not None:
-            ctx.try_shutdown()
-        stop.restore()
+    """Run the predictor with parsed ``args`` until SIGINT / SIGTERM; a refused model exits 2."""
+    return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(ValueError, FileNotFoundError),
+                    ready=lambda n: f"model {n.model.model_id}, refinement {n.params['refinement']}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
