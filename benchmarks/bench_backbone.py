@@ -27,7 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core.backbones.classical import ClassicalBackbone  # noqa: E402
 from geocond_core.synth import render_scene  # noqa: E402
-from geocond_core.teachers import all_pairs, gt_pose_error  # noqa: E402
+from geocond_core.features import all_pairs  # noqa: E402
+from geocond_core.teachers import gt_pose_error  # noqa: E402
 
 
 def main() -> None:

@@ -26,13 +26,13 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from .features import all_pairs
 from .geometry import relative_poses, rotation_angle_deg, rotation_error_deg, translation_angle_deg
 from .prediction import Prediction
 
 __all__ = [
     "OrbitVariance",
     "PairwiseEdges",
-    "all_pairs",
     "orbit_variance",
     "orbit_variance_from_extrinsics",
     "gt_pose_error",
@@ -43,12 +43,6 @@ __all__ = [
 ]
 
 Backbone = Callable[..., Prediction]
-
-
-def all_pairs(S: int) -> np.ndarray:
-    """All index pairs ``(i, j)``, ``i < j``, of a tuple of ``S`` frames, ``(S(S-1)/2, 2)`` int64."""
-    i, j = np.triu_indices(int(S), k=1)
-    return np.stack([i, j], axis=1).astype(np.int64)
 
 
 # --------------------------------------------------------------------------- orbit variance
