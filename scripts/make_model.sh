@@ -7,8 +7,8 @@
 # Reports go to reports/<name>/ (report.md, metrics.json, PNG plots).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-SCENES=${SCENES:-40}
-TABLE=build/tables/mix
+SCENES=${SCENES:-80}
+TABLE=build/tables/mix-$SCENES
 MODELS=geocond_core/models
 mkdir -p "$MODELS" reports
 
