@@ -1,10 +1,21 @@
-"""The bundled bag is what its committed generator makes, bit for bit, and stays small."""
+"""The bundled bag is what its committed generator makes, and stays small.
+
+Rendered images, camera info and ground truth are numpy arithmetic and regenerate bit for bit on
+any x86-64 machine. The classical backbone's outputs go through pycolmap RANSAC and Ceres, whose
+vectorised floating point differs across CPUs (AVX2 vs AVX-512) in the last bits; measured
+between two machines: poses up to 5e-5, depths up to 6e-4 (relative 1e-4), the [0, 1] confidence
+up to 1.7e-3 (it is a function of reprojection residuals). So backbone outputs
+are compared field by field with those tolerances (x20), everything else byte for byte, and a
+second run on the same machine must be byte-identical to the first.
+"""
 
 from __future__ import annotations
 
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from geocond_ros.bag import BagReader
 
@@ -22,10 +33,50 @@ def test_bundled_bag_content_and_size():
     assert sum(p.stat().st_size for p in BAG.iterdir()) <= 20 * 2**20
 
 
-def test_regeneration_is_bit_for_bit(tmp_path: Path):
-    out = tmp_path / "demo"  # same folder name: the MCAP file is named after it
+def _generate(out: Path) -> None:
     proc = subprocess.run([sys.executable, str(ROOT / "bags" / "generate.py"), "--out", str(out)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
+
+
+def _backbone_fields(data: bytes) -> tuple[dict, dict]:
+    """(exact fields, float arrays) of a raw BackboneOutput."""
+    from rclpy.serialization import deserialize_message
+
+    from geocond_ros.conversions import backbone_output_to_prediction
+    from msg_defs.msg import BackboneOutput
+
+    msg = deserialize_message(data, BackboneOutput)
+    pred = backbone_output_to_prediction(msg)
+    exact = {"batch_id": msg.batch_id, "backbone": (msg.backbone_name, msg.backbone_version),
+             "frame_ids": list(msg.frame_ids), "lost": pred.lost.tolist(), "valid": pred.valid.tolist(),
+             "shape": pred.depth.shape, "stamp": (msg.header.stamp.sec, msg.header.stamp.nanosec)}
+    floats = {"extrinsics": pred.extrinsics, "iterations": pred.iterations, "intrinsics": pred.intrinsics,
+              "depth": pred.depth, "confidence": pred.confidence}
+    return exact, floats
+
+
+def test_regeneration_matches_the_bundled_bag(tmp_path: Path):
+    out = tmp_path / "demo"  # same folder name: the MCAP file is named after it
+    _generate(out)
+    assert (out / "metadata.yaml").read_bytes() == (BAG / "metadata.yaml").read_bytes()
+    new, old = list(BagReader(out).messages()), list(BagReader(BAG).messages())
+    assert [(m.topic, m.log_time_ns) for m in new] == [(m.topic, m.log_time_ns) for m in old]
+    for a, b in zip(new, old):
+        if a.topic != "/geocond/backbone_output":
+            assert bytes(a.data) == bytes(b.data), a.topic
+            continue
+        (ea, fa), (eb, fb) = _backbone_fields(bytes(a.data)), _backbone_fields(bytes(b.data))
+        assert ea == eb
+        np.testing.assert_allclose(fa["extrinsics"], fb["extrinsics"], rtol=0, atol=1e-3)
+        np.testing.assert_allclose(fa["iterations"], fb["iterations"], rtol=0, atol=1e-3)
+        np.testing.assert_allclose(fa["intrinsics"], fb["intrinsics"], rtol=1e-6, atol=0)
+        np.testing.assert_allclose(fa["depth"], fb["depth"], rtol=2e-3, atol=1e-6)
+        np.testing.assert_allclose(fa["confidence"], fb["confidence"], rtol=0, atol=0.02)  # [0, 1]; 1.7e-3 seen
+
+
+def test_regeneration_is_bit_for_bit_on_one_machine(tmp_path: Path):
+    _generate(tmp_path / "a" / "demo")
+    _generate(tmp_path / "b" / "demo")
     for name in ("demo.mcap", "metadata.yaml"):
-        assert (out / name).read_bytes() == (BAG / name).read_bytes(), name
+        assert (tmp_path / "a" / "demo" / name).read_bytes() == (tmp_path / "b" / "demo" / name).read_bytes(), name
