@@ -34,6 +34,31 @@ Pairs involving a lost frame get the "no evidence / worst case" values of
 :data:`LOST_PAIR_FEATURES` (parallax 0, covisibility 0, baseline 0, rotation and head
 corrections 180 degrees); their ``native_conf`` is computed as usual (a lost frame has
 ``a = 0``). Features are always finite.
+
+Degenerate geometry (each case finite, with this meaning; ``tests/test_numerical_robustness.py``):
+
+* all cameras identical (same pose): parallax 0, baseline 0, rel_rotation 0, head corrections
+  0 (or their iteration-to-iteration change), co-visibility = the fraction of points whose depth
+  agrees in the other frame (1 for equal depth maps) -- "no parallax at all";
+* collinear centres: nothing special; parallax is measured on the points off the common line
+  (a purely forward-moving pair has a small but positive parallax away from the image centre);
+* points at infinity (huge depth, e.g. 1e30 against unit baselines): parallax and baseline -> 0
+  (they scale as baseline / depth), co-visibility as for identical cameras;
+* a single valid pixel: it counts only when it lies on the sampling grid; then parallax is that
+  one point's angle (if it is mutually visible) and co-visibility 0 or 1 over it, else as below;
+* no valid pixel in a frame (depth all invalid, frame not lost): its pairs get parallax 0 and
+  co-visibility 0 (no mutually valid point), its confidence term ``a`` is 0, and if no frame has
+  a valid pixel the baseline uses the centre-distance fallback above (0 for identical cameras);
+* a zero translation: ``pose_encoding`` gives a zero direction, ``head_corr_trans`` counts an
+  undefined direction as 0.
+
+Range: the computation squares translations, depths and pixel rays ``K^-1 x`` in float64, so
+inputs beyond about 1e150 in magnitude (or focal lengths below about 1e-150) overflow. Then
+:func:`conditioning_features` raises ``ValueError`` naming the affected features instead of
+returning NaN / inf, so no NaN ever reaches the head (which also refuses non-finite inputs
+itself, :meth:`geocond_core.head.GeoCondModel.inputs`). Finite but absurd features (a baseline of
+1e29 from depths of 1e-30) are valid features; the head saturates its standardised inputs
+(:data:`geocond_core.head.INPUT_CLIP`).
 """
 
 from __future__ import annotations
@@ -215,7 +240,31 @@ def conditioning_features(
     Returns:
         ``pairs (P, 2)`` int64 and ``phi (P, 7)`` float64 with columns :data:`FEATURE_NAMES`
         (definitions in the module docstring). Deterministic, finite.
+
+    Raises:
+        ValueError: bad ``pairs`` / ``stride`` / ``depth_rtol``; or inputs so large (or focal
+            lengths so small) that float64 overflows (see "Degenerate geometry" in the module
+            docstring) -- the message names the affected features, no NaN / inf is returned.
     """
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        p, phi = _conditioning_features(pred, pairs, stride, depth_rtol)
+    bad = ~np.isfinite(phi)
+    if bad.any():
+        cols = sorted({FEATURE_NAMES[c] for c in np.nonzero(bad)[1]}, key=FEATURE_NAMES.index)
+        rows = np.flatnonzero(bad.any(axis=1))
+        raise ValueError(f"pred: non-finite conditioning features {cols} for pairs {p[rows[:3]].tolist()}: "
+                         f"translations, depths or 1 / focal length beyond the float64 range of the "
+                         f"computation (|value| ~1e150)")
+    return p, phi
+
+
+def _conditioning_features(
+    pred: Prediction,
+    pairs: np.ndarray | None = None,
+    stride: int = DEFAULT_STRIDE,
+    depth_rtol: float = DEFAULT_DEPTH_RTOL,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`conditioning_features` without the float-range guard."""
     if not isinstance(pred, Prediction):
         raise TypeError(f"pred: expected a Prediction, got {type(pred).__name__}")
     S, H, W = pred.S, pred.H, pred.W

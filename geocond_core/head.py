@@ -37,6 +37,7 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
     "CheckpointError",
+    "INPUT_CLIP",
     "GeoCondHead",
     "GeoCondModel",
     "HeadOutput",
@@ -46,6 +47,14 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "geocond-head"
 CHECKPOINT_VERSION = 1
+INPUT_CLIP: float = 1e4
+"""Standardised head inputs are clipped to ``[-INPUT_CLIP, INPUT_CLIP]`` standard deviations.
+
+Real features lie within tens of standard deviations of the training data. A finite but absurd
+value -- e.g. a baseline of 1e29 from depths of 1e-30 -- would overflow the float32 trunk
+(LayerNorm squares ~1e29) and give NaN outputs; saturated, the pair reads as "further out than
+anything seen in training" and the outputs stay finite. Values inside the range are untouched
+(bit for bit)."""
 
 
 class CheckpointError(ValueError):
@@ -106,7 +115,10 @@ class GeoCondModel:
     calibration: Mapping[str, float] | None = None
 
     def inputs(self, phi: np.ndarray, psi: np.ndarray) -> torch.Tensor:
-        """Standardised float32 input tensor ``(P, D_in)`` from ``phi (P, 7)`` and ``psi (P, 7)``."""
+        """Standardised float32 input tensor ``(P, D_in)`` from ``phi (P, 7)`` and ``psi (P, 7)``.
+
+        Raises ``ValueError`` naming the columns for non-finite (NaN / inf) inputs; finite ones
+        are standardised and clipped to ``+-INPUT_CLIP`` (see :data:`INPUT_CLIP`)."""
         phi = np.asarray(phi, dtype=np.float64)
         psi = np.asarray(psi, dtype=np.float64)
         if phi.ndim != 2 or phi.shape[1] != len(self.feature_names):
@@ -117,7 +129,8 @@ class GeoCondModel:
         if not np.isfinite(x).all():
             bad = sorted({(self.feature_names + self.psi_names)[c] for c in np.nonzero(~np.isfinite(x))[1]})
             raise ValueError(f"non-finite head inputs in {bad}")
-        return torch.from_numpy(((x - self.mean) / self.std).astype(np.float32))
+        z = np.clip((x - self.mean) / self.std, -INPUT_CLIP, INPUT_CLIP)
+        return torch.from_numpy(z.astype(np.float32))
 
     @torch.no_grad()
     def predict(self, phi: np.ndarray, psi: np.ndarray) -> HeadOutput:
@@ -134,6 +147,8 @@ class GeoCondModel:
             u, g_logit, r = self.head(self.inputs(phi, psi))
         finally:
             torch.set_num_threads(threads)
+        if not (torch.isfinite(u).all() and torch.isfinite(g_logit).all() and torch.isfinite(r).all()):
+            raise ValueError("head: non-finite outputs for finite inputs (corrupt weights?)")
         r = r.double().numpy()
         q = r[:, :4] / np.maximum(np.linalg.norm(r[:, :4], axis=1, keepdims=True), 1e-12)
         t = r[:, 4:] / np.maximum(np.linalg.norm(r[:, 4:], axis=1, keepdims=True), 1e-12)

@@ -305,7 +305,8 @@ def _quat(name: str, q: Any) -> np.ndarray:
     v = np.array([float(q.x), float(q.y), float(q.z), float(q.w)])
     if not np.isfinite(v).all():
         raise MessageError(f"{name}: non-finite quaternion {v.tolist()}")
-    n = float(np.linalg.norm(v))
+    with np.errstate(over="ignore"):  # a huge component: norm inf, refused below
+        n = float(np.linalg.norm(v))
     if abs(n - 1.0) > QUAT_NORM_TOL:
         raise MessageError(f"{name}: quaternion norm {n:.6g} is not 1 (tolerance {QUAT_NORM_TOL:g})")
     return v / n
@@ -328,8 +329,9 @@ def _rt(name: str, T: Any) -> tuple[np.ndarray, np.ndarray]:
     if M.shape == (4, 4) and np.abs(M[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-6:
         raise MessageError(f"{name}: last row must be (0, 0, 0, 1), got {M[3].tolist()}")
     R = M[:3, :3]
-    orth = float(np.linalg.norm(R.T @ R - np.eye(3)))
-    if orth > ROTATION_TOL:
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries: inf / nan, refused below
+        orth = float(np.linalg.norm(R.T @ R - np.eye(3)))
+    if not orth <= ROTATION_TOL:
         raise MessageError(f"{name}: rotation not orthonormal (||R^T R - I||_F = {orth:.3g} > {ROTATION_TOL:g})")
     if np.linalg.det(R) <= 0:
         raise MessageError(f"{name}: rotation is a reflection (det <= 0)")
@@ -381,7 +383,8 @@ def poses_to_matrices(poses: Sequence[Any], *, name: str = "poses") -> np.ndarra
     bad = ~np.isfinite(qp).all(axis=1)
     if bad.any():
         raise MessageError(f"{name}[{int(np.argmax(bad))}]: non-finite pose {qp[int(np.argmax(bad))].tolist()}")
-    norm = np.linalg.norm(qp[:, :4], axis=1)
+    with np.errstate(over="ignore"):  # a huge component: norm inf, refused below
+        norm = np.linalg.norm(qp[:, :4], axis=1)
     off = np.abs(norm - 1.0) > QUAT_NORM_TOL
     if off.any():
         k = int(np.argmax(off))

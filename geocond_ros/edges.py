@@ -19,9 +19,12 @@ from geocond_core.features import FEATURE_NAMES
 from geocond_core.geometry import relative_poses
 from geocond_core.head import GeoCondModel
 from geocond_core.prediction import Prediction
-from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
+from geocond_core.reliability import KEEP, PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
 from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
                                      image_batch_to_arrays, transform_to_matrix)
+
+_INT64_MAX = 2**63 - 1
+_DECISIONS = (KEEP, REFINE, PRUNE, REQUEST_VIEWS)
 
 __all__ = ["BatchInputError", "BatchResult", "assess_batch", "edge_array_message", "markers_message",
            "edges_from_message"]
@@ -156,20 +159,61 @@ def markers_message(header: Any, result: BatchResult) -> Any:
     return MarkerArray(markers=[cams, lines])
 
 
-def edges_from_message(msg: Any) -> dict[str, np.ndarray]:
+def edges_from_message(msg: Any, *, name: str = "EdgeReliabilityArray") -> dict[str, np.ndarray]:
     """Arrays of an ``EdgeReliabilityArray``: frame_ids (P,2), T_ff / T_refined (P,4,4), refined,
-    u, g, p_fail, weight, decision, features (P,7)."""
+    u, g, p_fail, weight, decision, features (P,7).
+
+    Validates what a recorded or received array may get wrong and raises
+    :class:`~geocond_ros.conversions.MessageError` naming the field (``{name}.edges[k].<field>``):
+    frame ids outside the int64 range of core frame ids or equal (``frame_i == frame_j``),
+    transforms that are not rigid (quaternion tolerance of :mod:`geocond_ros.conversions`), a
+    decision other than KEEP / REFINE / PRUNE / REQUEST_VIEWS, non-finite ``uncertainty``, a
+    ``gate`` outside [0, 1], a ``weight`` that is not finite and >= 0, a ``failure_probability``
+    outside [0, 1] (NaN is allowed: the model has no calibration), ``features`` not of length 7
+    or not finite.
+    """
     edges = list(msg.edges)
-    return {
+    nf = len(FEATURE_NAMES)
+    ids = np.zeros((len(edges), 2), np.int64)
+    for k, e in enumerate(edges):
+        f = f"{name}.edges[{k}]"
+        for col, field in enumerate(("frame_i", "frame_j")):
+            v = int(getattr(e, field))
+            if not 0 <= v <= _INT64_MAX:
+                raise MessageError(f"{f}.{field}: {v} outside the int64 range of core frame ids")
+            ids[k, col] = v
+        if ids[k, 0] == ids[k, 1]:
+            raise MessageError(f"{f}.frame_j: edge joins frame {int(ids[k, 0])} to itself")
+        if int(e.decision) not in _DECISIONS:
+            raise MessageError(f"{f}.decision: {int(e.decision)} is not KEEP/REFINE/PRUNE/REQUEST_VIEWS (0..3)")
+        if len(e.features) != nf:
+            raise MessageError(f"{f}.features: length {len(e.features)}, expected {nf} ({', '.join(FEATURE_NAMES)})")
+    out = {
         "batch_id": np.full(len(edges), int(msg.batch_id), np.int64),
-        "frame_ids": np.array([[e.frame_i, e.frame_j] for e in edges], np.int64).reshape(-1, 2),
-        "T_ff": np.array([transform_to_matrix(e.ff_j_from_i) for e in edges]).reshape(-1, 4, 4),
-        "T_refined": np.array([transform_to_matrix(e.refined_j_from_i) for e in edges]).reshape(-1, 4, 4),
+        "frame_ids": ids,
+        "T_ff": np.array([transform_to_matrix(e.ff_j_from_i, name=f"{name}.edges[{k}].ff_j_from_i")
+                          for k, e in enumerate(edges)]).reshape(-1, 4, 4),
+        "T_refined": np.array([transform_to_matrix(e.refined_j_from_i, name=f"{name}.edges[{k}].refined_j_from_i")
+                               for k, e in enumerate(edges)]).reshape(-1, 4, 4),
         "refined": np.array([bool(e.refined) for e in edges], bool),
         "u": np.array([e.uncertainty for e in edges], np.float64),
         "g": np.array([e.gate for e in edges], np.float64),
         "p_fail": np.array([e.failure_probability for e in edges], np.float64),
         "weight": np.array([e.weight for e in edges], np.float64),
         "decision": np.array([int(e.decision) for e in edges], np.uint8),
-        "features": np.array([list(e.features) for e in edges], np.float64).reshape(-1, len(FEATURE_NAMES)),
+        "features": np.array([list(e.features) for e in edges], np.float64).reshape(-1, nf),
     }
+    with np.errstate(invalid="ignore"):
+        checks = (("uncertainty", ~np.isfinite(out["u"]), "is not finite"),
+                  ("gate", ~((out["g"] >= 0) & (out["g"] <= 1)), "is not in [0, 1]"),
+                  ("weight", ~(np.isfinite(out["weight"]) & (out["weight"] >= 0)), "is not finite and >= 0"),
+                  ("failure_probability", ~(np.isnan(out["p_fail"]) | ((out["p_fail"] >= 0) & (out["p_fail"] <= 1))),
+                   "is not in [0, 1] (or NaN: uncalibrated)"),
+                  ("features", ~np.isfinite(out["features"]).all(axis=1), "has non-finite values"))
+    key = {"uncertainty": "u", "gate": "g", "weight": "weight", "failure_probability": "p_fail"}
+    for field, bad, what in checks:
+        if bad.any():
+            k = int(np.argmax(bad))
+            value = out["features"][k].tolist() if field == "features" else float(out[key[field]][k])
+            raise MessageError(f"{name}.edges[{k}].{field}: {value} {what}")
+    return out

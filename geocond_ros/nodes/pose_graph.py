@@ -32,6 +32,7 @@ import numpy as np
 from geocond_ros.nodes import add_ros_args, declare, run_node, StopFlag
 
 NODE_NAME = "pose_graph"
+_INT64_MAX = 2**63 - 1
 
 PARAMETERS: dict[str, tuple[Any, str]] = {
     "edges_topic": ("/geocond/edges", "Input msg_defs/EdgeReliabilityArray topic."),
@@ -62,7 +63,12 @@ class EdgeGraph:
         self._tick = 0
 
     def add(self, i: int, j: int, R_ij: np.ndarray, weight: float, u: float) -> bool:
-        """Insert or improve an edge; returns whether it was accepted."""
+        """Insert or improve an edge; returns whether it was accepted.
+
+        Raises ``ValueError`` for a frame id outside the int64 range of core frame ids (e.g. a
+        journal line written by a version that did not check)."""
+        if not (0 <= int(i) <= _INT64_MAX and 0 <= int(j) <= _INT64_MAX):
+            raise ValueError(f"frame ids ({i}, {j}) outside the int64 range of core frame ids")
         if i == j or not np.isfinite(R_ij).all() or not np.isfinite(weight) or weight <= 0:
             return False
         if i > j:
@@ -103,7 +109,7 @@ def _node_class() -> type:
 
     from geocond_core.geometry import matrix_to_quat
     from geocond_core.posegraph import SOLVERS, average_rotations
-    from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS
+    from geocond_core.reliability import KEEP, PRUNE, REFINE, REQUEST_VIEWS
     from geocond_ros.conversions import MessageError, transform_to_matrix
     from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
     from geocond_ros.qos import output_qos
@@ -157,21 +163,48 @@ def _node_class() -> type:
             except Exception as exc:  # noqa: BLE001
                 self.health.rejected(f"EdgeReliabilityArray: undecodable CDR ({exc})")
                 return
+            try:
+                self._add_edges(msg)
+                self.last_stamp = msg.header.stamp
+                self._solve_and_publish(t0)
+            except Exception as exc:  # noqa: BLE001 - a bug must not kill the node; count it
+                self.health.rejected(f"EdgeReliabilityArray (batch {msg.batch_id}): processing failed "
+                                     f"({type(exc).__name__}: {exc})")
+
+        def _edge_error(self, k: int, e: Any, w: float, u: float) -> str:
+            """Why edge ``k`` cannot enter the graph ('' if it can); the text names the field."""
+            f = f"EdgeReliabilityArray.edges[{k}]"
+            for field in ("frame_i", "frame_j"):
+                v = int(getattr(e, field))
+                if v > _INT64_MAX:
+                    return f"{f}.{field}: {v} outside the int64 range of core frame ids"
+            if int(e.frame_i) == int(e.frame_j):
+                return f"{f}.frame_j: edge joins frame {int(e.frame_i)} to itself"
+            if int(e.decision) not in (KEEP, REFINE):
+                return f"{f}.decision: {int(e.decision)} is not KEEP/REFINE/PRUNE/REQUEST_VIEWS (0..3)"
+            if not np.isfinite(u):
+                return f"{f}.uncertainty: {u} is not finite"
+            if not (np.isfinite(w) and w > 0):
+                return f"{f}.weight: {w} is not finite and > 0"
+            return ""
+
+        def _add_edges(self, msg: Any) -> None:
             accepted = 0
             for k, e in enumerate(msg.edges):
                 if e.decision in (PRUNE, REQUEST_VIEWS):
                     continue
-                try:
-                    use_ref = self.params["use_refined"] and e.decision == REFINE and e.refined
-                    T = transform_to_matrix(e.refined_j_from_i if use_ref else e.ff_j_from_i,
-                                            name=f"EdgeReliabilityArray.edges[{k}]")
-                except MessageError as exc:
-                    self.health.rejected(str(exc))
-                    continue
+                use_ref = self.params["use_refined"] and e.decision == REFINE and e.refined
+                field = "refined_j_from_i" if use_ref else "ff_j_from_i"
                 u = float(e.uncertainty)
                 w = float(e.weight) if self.params["use_weights"] else 1.0
-                if not np.isfinite(u):
-                    self.health.rejected(f"EdgeReliabilityArray.edges[{k}].uncertainty: {u} is not finite")
+                why = self._edge_error(k, e, w, u)
+                if not why:
+                    try:
+                        T = transform_to_matrix(getattr(e, field), name=f"EdgeReliabilityArray.edges[{k}].{field}")
+                    except MessageError as exc:
+                        why = str(exc)
+                if why:
+                    self.health.rejected(why)
                     continue
                 if self.graph.add(int(e.frame_i), int(e.frame_j), T[:3, :3], w, u):
                     accepted += 1
@@ -181,8 +214,6 @@ def _node_class() -> type:
             if self.journal is not None and accepted:
                 self.journal.flush()
                 os.fsync(self.journal.fileno())
-            self.last_stamp = msg.header.stamp
-            self._solve_and_publish(t0)
 
         def _solve_and_publish(self, t0: float) -> None:
             nodes, edges, R, w = self.graph.arrays()
