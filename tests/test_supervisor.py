@@ -238,7 +238,8 @@ def test_exit_when_done_on_a_bag_records_every_output(ros_domain, small_bag, tmp
     for m in BagReader(rec).messages():
         counts[m.topic] = counts.get(m.topic, 0) + 1
     assert counts["/geocond/edges"] == 2 and counts["/geocond/edge_markers"] == 2
-    assert counts["/geocond/pose_graph"] == 2 and counts["/geocond/poses"] == 2
+    # one estimate per array, or one for both when the second arrived during the first solve
+    assert 1 <= counts["/geocond/pose_graph"] <= 2 and counts["/geocond/poses"] == counts["/geocond/pose_graph"]
     assert (tmp_path / "logs" / "predictor.log").read_text().startswith("predictor: ready")
 
 

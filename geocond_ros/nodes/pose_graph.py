@@ -8,10 +8,19 @@ Subscribes to ``msg_defs/EdgeReliabilityArray``. Each edge ``(frame_i, frame_j)`
 with its feed-forward relative rotation (the refined one for REFINE edges that were refined) and
 weight ``w = exp(-gamma u)``; PRUNE / REQUEST_VIEWS edges are kept out. An edge seen again in a
 later batch is replaced when the new one has a lower uncertainty. ``window`` > 0 keeps the
-newest ``window`` frames only (sliding window); 0 keeps all. After every edge array the weighted
-rotation averaging of :mod:`geocond_core.posegraph` runs (``solver``: chordal_lm, shonan, gnc_tls)
-and the node publishes ``msg_defs/PoseGraphEstimate`` and a ``geometry_msgs/PoseArray`` (orientation
-= world-from-camera rotation; positions are zero: only rotations are averaged).
+newest ``window`` frames only (sliding window); 0 keeps all. Once the arrays that have arrived are
+in the graph, the weighted rotation averaging of :mod:`geocond_core.posegraph` runs (``solver``:
+chordal_lm, shonan, gnc_tls) and the node publishes ``msg_defs/PoseGraphEstimate`` and a
+``geometry_msgs/PoseArray`` (orientation = world-from-camera rotation; positions are zero: only
+rotations are averaged).
+
+**Under load** nothing is dropped: the subscription callback only decodes and inserts edges (about
+a millisecond), so the DDS reader queue is drained faster than any publisher fills it; the solve
+runs when no array is waiting and covers all arrays received since the last one. Arrays that
+arrive during a solve are *coalesced* into the next estimate (one estimate for several arrays;
+counted as ``coalesced`` on ``/diagnostics``). ``latency`` is measured from the receipt of the
+oldest array an estimate covers to its publication. With ``window`` = 0 the solve time grows with
+the graph; a streaming deployment bounds it with ``window``.
 
 With ``journal`` set, every accepted edge is appended to that file (one JSON line, flushed) and
 the graph is restored from it at start-up, so a restarted node loses no accepted edge.
@@ -137,6 +146,11 @@ def _node_class() -> type:
             self.executor_ = SingleThreadedExecutor(context=context)
             self.executor_.add_node(self)
             self.last_stamp = None
+            self.decoded = 0  # edge arrays decoded so far
+            self.pending = 0  # decoded arrays not yet covered by a published estimate
+            self.pending_since = 0.0  # perf_counter() at the receipt of the oldest pending array
+            self.coalesced = 0
+            self.health.set_value("coalesced", "0")
 
         def _open_journal(self, path: Path):
             restored = 0
@@ -165,11 +179,15 @@ def _node_class() -> type:
                 return
             try:
                 self._add_edges(msg)
-                self.last_stamp = msg.header.stamp
-                self._solve_and_publish(t0)
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the node; count it
                 self.health.rejected(f"EdgeReliabilityArray (batch {msg.batch_id}): processing failed "
                                      f"({type(exc).__name__}: {exc})")
+                return
+            self.last_stamp = msg.header.stamp
+            self.decoded += 1
+            if self.pending == 0:
+                self.pending_since = t0
+            self.pending += 1
 
         def _edge_error(self, k: int, e: Any, w: float, u: float) -> str:
             """Why edge ``k`` cannot enter the graph ('' if it can); the text names the field."""
@@ -215,7 +233,13 @@ def _node_class() -> type:
                 self.journal.flush()
                 os.fsync(self.journal.fileno())
 
-        def _solve_and_publish(self, t0: float) -> None:
+        def _solve_and_publish(self) -> None:
+            """Solve the graph as it is now and publish; covers every pending array."""
+            t0, n = self.pending_since, self.pending
+            self.pending = 0
+            if n > 1:
+                self.coalesced += n - 1
+                self.health.set_value("coalesced", str(self.coalesced))
             nodes, edges, R, w = self.graph.arrays()
             if len(edges) == 0:
                 return
@@ -242,7 +266,13 @@ def _node_class() -> type:
 
         def serve(self) -> int:
             while not self.stop:
-                self.executor_.spin_once(timeout_sec=0.1)
+                before = self.decoded
+                self.executor_.spin_once(timeout_sec=0.0 if self.pending else 0.1)
+                if self.pending and self.decoded == before:  # nothing more waiting: solve
+                    try:
+                        self._solve_and_publish()
+                    except Exception as exc:  # noqa: BLE001 - a bug must not kill the node; count it
+                        self.health.rejected(f"pose graph solve failed ({type(exc).__name__}: {exc})")
             return 0
 
         def close(self) -> None:
