@@ -151,10 +151,14 @@ class NodeSpec:
         return out
 
     def ros_args(self, config: str | Path | None) -> list[str]:
-        """``--params-file C`` and the ``-p`` overrides (without the leading ``--ros-args``)."""
+        """``--params-file C`` and the ``-p`` overrides (without the leading ``--ros-args``).
+
+        Overrides are node-qualified (``-p node:name:=value``): rcl gives a params file's
+        node section precedence over a plain ``-p name:=value`` (which is a ``/**`` wildcard), so
+        a plain override of a value the file sets would be silently ignored."""
         out = ["--params-file", str(config)] if config else []
         for k, v in self.params:
-            out += ["-p", f"{k}:={ros_value(v)}"]
+            out += ["-p", f"{self.name}:{k}:={ros_value(v)}"]
         return out
 
     def command(self, config: str | Path | None, attempt: int = 0, python: str = sys.executable) -> list[str]:

@@ -62,9 +62,24 @@ def test_node_command_and_parameter_values():
                                                            ("min_motion", 2.0), ("exclude", ["/a", "/b"])))
     assert spec.command("C.yaml", python="py") == [
         "py", "-u", "-m", "geocond_ros.nodes.batcher", "--stride", "3", "--ros-args", "--params-file", "C.yaml",
-        "-p", "input_reliable:=true", "-p", 'frame_id:="123"', "-p", "min_motion:=2.0", "-p", 'exclude:=["/a", "/b"]']
+        "-p", "batcher:input_reliable:=true", "-p", 'batcher:frame_id:="123"', "-p", "batcher:min_motion:=2.0",
+        "-p", 'batcher:exclude:=["/a", "/b"]']
     assert ros_value(math.inf) == ".inf" and ros_value(3) == "3"
     assert NodeSpec("predictor").command(None, python="py") == ["py", "-u", "-m", "geocond_ros.nodes.predictor"]
+
+
+def test_launcher_overrides_win_over_the_params_file():
+    """A value the params file sets (pose_graph.window: 0) is overridden by the launcher's -p."""
+    from geocond_ros.nodes import init_context
+    from geocond_ros.nodes.pose_graph import _node_class
+
+    ctx = init_context("pose_graph", NodeSpec("pose_graph", params=(("window", 200),)).ros_args(DEFAULT_CONFIG))
+    try:
+        node = _node_class()(ctx, [], None)
+        assert node.params["window"] == 200
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()
 
 
 def test_launch_files_compile_and_use_the_shared_graph():

@@ -15,10 +15,10 @@ chordal_lm, shonan, gnc_tls) and the node publishes ``msg_defs/PoseGraphEstimate
 rotations are averaged).
 
 **Under load** nothing is dropped: the subscription callback only decodes and inserts edges (about
-a millisecond), so the DDS reader queue is drained faster than any publisher fills it; the solve
-runs when no array is waiting and covers all arrays received since the last one. Arrays that
-arrive during a solve are *coalesced* into the next estimate (one estimate for several arrays;
-counted as ``coalesced`` on ``/diagnostics``). ``latency`` is measured from the receipt of the
+a millisecond), and the solve runs on a worker thread, so the DDS reader queue (where an overrun
+would overwrite arrays unseen) is drained while a solve runs. Each solve covers every array
+received before it started; arrays that arrive during a solve are *coalesced* into the next
+estimate (one estimate for several arrays; counted as ``coalesced`` on ``/diagnostics``). ``latency`` is measured from the receipt of the
 oldest array an estimate covers to its publication. With ``window`` = 0 the solve time grows with
 the graph; a streaming deployment bounds it with ``window``.
 
@@ -32,6 +32,7 @@ import argparse
 import json
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -146,11 +147,12 @@ def _node_class() -> type:
             self.executor_ = SingleThreadedExecutor(context=context)
             self.executor_.add_node(self)
             self.last_stamp = None
-            self.decoded = 0  # edge arrays decoded so far
             self.pending = 0  # decoded arrays not yet covered by a published estimate
             self.pending_since = 0.0  # perf_counter() at the receipt of the oldest pending array
             self.coalesced = 0
             self.health.set_value("coalesced", "0")
+            self.lock = threading.Lock()  # the graph and the pending counters: callback vs solver thread
+            self.wake = threading.Event()
 
         def _open_journal(self, path: Path):
             restored = 0
@@ -177,17 +179,18 @@ def _node_class() -> type:
             except Exception as exc:  # noqa: BLE001
                 self.health.rejected(f"EdgeReliabilityArray: undecodable CDR ({exc})")
                 return
-            try:
-                self._add_edges(msg)
-            except Exception as exc:  # noqa: BLE001 - a bug must not kill the node; count it
-                self.health.rejected(f"EdgeReliabilityArray (batch {msg.batch_id}): processing failed "
-                                     f"({type(exc).__name__}: {exc})")
-                return
-            self.last_stamp = msg.header.stamp
-            self.decoded += 1
-            if self.pending == 0:
-                self.pending_since = t0
-            self.pending += 1
+            with self.lock:
+                try:
+                    self._add_edges(msg)
+                except Exception as exc:  # noqa: BLE001 - a bug must not kill the node; count it
+                    self.health.rejected(f"EdgeReliabilityArray (batch {msg.batch_id}): processing failed "
+                                         f"({type(exc).__name__}: {exc})")
+                    return
+                self.last_stamp = msg.header.stamp
+                if self.pending == 0:
+                    self.pending_since = t0
+                self.pending += 1
+            self.wake.set()
 
         def _edge_error(self, k: int, e: Any, w: float, u: float) -> str:
             """Why edge ``k`` cannot enter the graph ('' if it can); the text names the field."""
@@ -234,20 +237,21 @@ def _node_class() -> type:
                 os.fsync(self.journal.fileno())
 
         def _solve_and_publish(self) -> None:
-            """Solve the graph as it is now and publish; covers every pending array."""
-            t0, n = self.pending_since, self.pending
-            self.pending = 0
+            """Solve the graph as it is now and publish; covers every pending array (solver thread)."""
+            with self.lock:
+                t0, n, stamp = self.pending_since, self.pending, self.last_stamp
+                self.pending = 0
+                nodes, edges, R, w = self.graph.arrays()
             if n > 1:
                 self.coalesced += n - 1
                 self.health.set_value("coalesced", str(self.coalesced))
-            nodes, edges, R, w = self.graph.arrays()
             if len(edges) == 0:
                 return
             res = average_rotations(edges, R, w, solver=self.params["solver"], node_ids=nodes)
             header = self.get_clock().now().to_msg()
             est = PoseGraphEstimate(solver=res.solver, solve_time=float(res.solve_time_s),
                                     edges_used=int(res.used.sum()), edges_pruned=int((~res.used).sum()))
-            est.header.stamp = self.last_stamp if self.last_stamp is not None else header
+            est.header.stamp = stamp if stamp is not None else header
             est.header.frame_id = self.params["frame_id"]
             est.frame_ids = [int(n) for n in res.node_ids]
             q = matrix_to_quat(res.rotations)
@@ -264,15 +268,27 @@ def _node_class() -> type:
             self.health.set_value("edges", str(len(edges)))
             self.health.set_value("components", str(res.n_components))
 
+        def _solver(self) -> None:
+            while True:
+                self.wake.wait(0.1)
+                self.wake.clear()
+                with self.lock:
+                    pending = self.pending
+                if not pending:
+                    if self.stop:
+                        return
+                    continue
+                try:
+                    self._solve_and_publish()
+                except Exception as exc:  # noqa: BLE001 - a bug must not kill the node; count it
+                    self.health.rejected(f"pose graph solve failed ({type(exc).__name__}: {exc})")
+
         def serve(self) -> int:
+            solver = threading.Thread(target=self._solver, name="pose-graph-solver", daemon=True)
+            solver.start()
             while not self.stop:
-                before = self.decoded
-                self.executor_.spin_once(timeout_sec=0.0 if self.pending else 0.1)
-                if self.pending and self.decoded == before:  # nothing more waiting: solve
-                    try:
-                        self._solve_and_publish()
-                    except Exception as exc:  # noqa: BLE001 - a bug must not kill the node; count it
-                        self.health.rejected(f"pose graph solve failed ({type(exc).__name__}: {exc})")
+                self.executor_.spin_once(timeout_sec=0.1)
+            solver.join(timeout=30.0)  # publish the estimate of what was received
             return 0
 
         def close(self) -> None:
