@@ -2,7 +2,7 @@
 
 Usage::
 
-    geocond launch [--bag B] [--config C] [--record OUT] [--no-frontend] [--rate R] [--exit-when-done]
+    geocond launch [--bag B [--loop]] [--config C] [--record OUT] [--no-frontend] [--rate R] [--exit-when-done]
                    [--max-restarts N] [--stop-timeout S] [--log-dir DIR] [--dry-run]
     python -m geocond_ros.supervisor ...            (the same)
 
@@ -195,8 +195,10 @@ def bag_topic_types(bag: str | Path) -> dict[str, str]:
 
 def build_graph(bag: str | Path | None = None, *, record: str | Path | None = None, frontend: bool = True,
                 rate: float | None = None, journal: str | Path | None = None,
-                bag_topics: Mapping[str, str] | None = None) -> list[NodeSpec]:
+                bag_topics: Mapping[str, str] | None = None, loop: bool = False) -> list[NodeSpec]:
     """The node graph for a mode (see module docstring), in start order (the player last).
+
+    ``loop`` replays the bag repeatedly (the player's ``--loop``) until the graph is stopped.
 
     ``bag_topics`` (``{topic: type}``) skips reading the bag. ``ValueError`` when a bag has
     neither image batches nor an image topic, or several image topics.
@@ -239,6 +241,8 @@ def build_graph(bag: str | Path | None = None, *, record: str | Path | None = No
         args = ["--bag", str(bag), "--wait-for-subscribers", "1", "--wait-topics", *wait_topics]
         if rate is not None:
             args += ["--rate", repr(float(rate))]
+        if loop:
+            args += ["--loop"]
         specs.append(NodeSpec("bag_player", tuple(args), restart=False, oneshot=True, start_after_ready=True))
     return specs
 
@@ -656,6 +660,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-frontend", dest="frontend", action="store_false",
                         help="do not run the backbone front-end (outputs come from the bag or elsewhere)")
     parser.add_argument("--rate", type=float, default=None, help="bag replay rate (0 = as fast as acknowledged)")
+    parser.add_argument("--loop", action="store_true",
+                        help="replay the bag repeatedly until the graph is stopped (soak runs)")
     parser.add_argument("--exit-when-done", action="store_true",
                         help="stop the graph once the bag is replayed and the outputs are drained")
     parser.add_argument("--max-restarts", type=int, default=3, help="restarts per node (default 3)")
@@ -687,6 +693,8 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"--config: {config!r} is not a file")
     if args.exit_when_done and args.bag is None:
         return fail("--exit-when-done needs --bag (a live graph never finishes)")
+    if args.loop and (args.bag is None or args.exit_when_done):
+        return fail("--loop needs --bag and cannot be combined with --exit-when-done (a looped bag never finishes)")
     if args.record is not None and Path(args.record).exists():
         return fail(f"--record: {args.record!r} exists (the recorder creates a new bag)")
     if args.bag is not None and not Path(args.bag).exists():
@@ -699,7 +707,7 @@ def run(args: argparse.Namespace) -> int:
         log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="geocond_launch_"))
     try:
         specs = build_graph(args.bag, record=args.record, frontend=args.frontend, rate=args.rate,
-                            journal=log_dir / "pose_graph.journal.jsonl")
+                            journal=log_dir / "pose_graph.journal.jsonl", loop=args.loop)
     except ValueError as exc:
         return fail(str(exc))
     if args.bag is not None and not args.frontend and BACKBONE_OUTPUT not in bag_topic_types(args.bag):

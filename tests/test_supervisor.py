@@ -236,6 +236,11 @@ def test_geocond_launch_dry_run_prints_the_graph(small_bag, tmp_path, capsys):
     bad = subprocess.run([sys.executable, "-m", "geocond_ros.supervisor", "--exit-when-done"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--exit-when-done needs --bag" in bad.stderr
+    assert geocond(["launch", "--bag", str(small_bag), "--loop", "--exit-when-done"]) == 2
+    assert "--loop needs --bag and cannot be combined with --exit-when-done" in capsys.readouterr().err
+    looped = build_graph(small_bag, loop=True)
+    assert looped[-1].name == "bag_player" and "--loop" in looped[-1].argv()
+    assert "--loop" not in build_graph(small_bag)[-1].argv()
 
 
 def test_exit_when_done_on_a_bag_records_every_output(ros_domain, small_bag, tmp_path):
