@@ -12,6 +12,9 @@ the next goes out, so the test checks message by message, without timing assumpt
   ``last_rejection`` naming the offending field; batch halves that never match are counted in
   ``dropped``;
 * the node is alive at the end, has counted every message it received, and exits 0 on SIGTERM.
+
+Plus seeded random CDR damage (byte flips, truncations) fed to a live predictor, each mutant
+followed by a valid batch that must be answered.
 """
 
 from __future__ import annotations
@@ -184,6 +187,47 @@ def test_predictor_rejects_bad_input_and_loses_no_valid_batch(rclpy_context, bag
         probe.spin_until(lambda: int(_health(probe, name).get("received", -1)) >= tx.sent, WAIT, proc)
         h = _health(probe, name)
         assert int(h["received"]) == tx.sent and int(h["rejected"]) == rejected and int(h["dropped"]) == dropped, h
+        assert proc.poll() is None, "predictor died"
+    finally:
+        probe.close()
+        rc, out = stop(proc)
+    assert rc == 0, out
+    assert "Traceback" not in out, out
+
+
+def test_predictor_survives_random_cdr_mutations(rclpy_context, bag_batches):
+    """Seeded random damage to raw BackboneOutput CDR (byte flips in the structural head of the
+    message, where lengths and shapes live, and truncations), each followed by a valid batch:
+    whatever a mutant does (undecodable, invalid, or still valid), the node stays up, counts every
+    message it received, and the next valid batch is answered."""
+    name, IB, BO = "/predictor", "/geocond/image_batch", "/geocond/backbone_output"
+    proc = start_node("predictor", "--refinement", "off",
+                      ros_args=("-p", "diagnostics_period:=0.1", "-p", "match_timeout:=0.5"))
+    probe = Probe(rclpy_context)
+    rng = np.random.default_rng(20261215)
+    try:
+        probe.collect("/geocond/edges", EdgeReliabilityArray, output_qos(50))
+        edges = probe.got["/geocond/edges"]
+        tx = _Sender(probe, {IB: ImageBatch, BO: BackboneOutput}, proc)
+        src = bag_batches[0]
+        for k in range(25):
+            bid = 1000 + k
+            mutant = bytearray(_renumbered(src["output"], BackboneOutput, bid))
+            if k % 5 == 4:
+                mutant = mutant[: int(rng.integers(8, len(mutant)))]
+            else:
+                for pos in rng.integers(4, 4096, size=int(rng.integers(1, 6))):
+                    mutant[pos] = int(rng.integers(0, 256))
+            tx.send(IB, _renumbered(src["batch"], ImageBatch, bid))
+            tx.send(BO, bytes(mutant))
+            good = 5000 + k
+            tx.send(IB, _renumbered(src["batch"], ImageBatch, good))
+            tx.send(BO, _renumbered(src["output"], BackboneOutput, good))
+            assert probe.spin_until(lambda: any(m.batch_id == good for m in edges), WAIT, proc), \
+                f"valid batch {good} after mutant {k} not answered; predictor: {_health(probe, name)}"
+        assert probe.spin_until(lambda: int(_health(probe, name).get("received", -1)) >= tx.sent, WAIT, proc)
+        h = _health(probe, name)
+        assert int(h["received"]) == tx.sent and int(h["rejected"]) > 0, h
         assert proc.poll() is None, "predictor died"
     finally:
         probe.close()
