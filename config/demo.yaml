@@ -100,7 +100,10 @@ pose_graph:
     use_weights: true  # Weight edges by exp(-gamma u) from the edge array (False = uniform).
     use_refined: true  # Use the refined rotation of REFINE edges that were refined.
     frame_id: "world"  # frame_id of the published estimate.
-    qos_depth: 10  # KEEP_LAST depth of the subscription and publishers (reliable).
+    qos_depth: 10  # KEEP_LAST depth of the publishers (reliable).
+    # KEEP_LAST depth of the edge-array subscription (reliable; arrays are small, a deep reader queue absorbs
+    # bursts while a solve holds the interpreter).
+    input_depth: 100
 
 bag_player:
   ros__parameters:

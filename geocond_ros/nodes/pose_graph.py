@@ -54,7 +54,9 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "use_refined": (True, "Use the refined rotation of REFINE edges that were refined."),
     "journal": ("", "Append-only JSON-lines file of accepted edges; restored at start-up ('' = off)."),
     "frame_id": ("world", "frame_id of the published estimate."),
-    "qos_depth": (10, "KEEP_LAST depth of the subscription and publishers (reliable)."),
+    "qos_depth": (10, "KEEP_LAST depth of the publishers (reliable)."),
+    "input_depth": (100, "KEEP_LAST depth of the edge-array subscription (reliable; arrays are small, a deep "
+                         "reader queue absorbs bursts while a solve holds the interpreter)."),
     "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
 }
 _CLI = {"solver": "solver", "window": "window", "journal": "journal"}
@@ -140,7 +142,8 @@ def _node_class() -> type:
             qos = output_qos(int(p["qos_depth"]))
             self.pub_est = self.create_publisher(PoseGraphEstimate, p["estimate_topic"], qos)
             self.pub_poses = self.create_publisher(PoseArray, p["poses_topic"], qos)
-            self.create_subscription(EdgeReliabilityArray, p["edges_topic"], self._on_edges, qos, raw=True)
+            self.create_subscription(EdgeReliabilityArray, p["edges_topic"], self._on_edges,
+                                     output_qos(int(p["input_depth"])), raw=True)
             self.journal = None
             if p["journal"]:
                 self.journal = self._open_journal(Path(p["journal"]))
