@@ -306,7 +306,9 @@ def _quat(name: str, q: Any) -> np.ndarray:
     if not np.isfinite(v).all():
         raise MessageError(f"{name}: non-finite quaternion {v.tolist()}")
     with np.errstate(over="ignore"):  # a huge component: norm inf, refused below
-        n = float(np.linalg.norm(v))
+        # the row-wise reduction of poses_to_matrices, so both agree bit for bit (a 1-D norm is a
+        # BLAS dot product whose rounding depends on the CPU)
+        n = float(np.linalg.norm(v[None], axis=1)[0])
     if abs(n - 1.0) > QUAT_NORM_TOL:
         raise MessageError(f"{name}: quaternion norm {n:.6g} is not 1 (tolerance {QUAT_NORM_TOL:g})")
     return v / n

@@ -210,11 +210,11 @@ def test_pose_and_transform_readers_accept_only_rigid_transforms(items):
             assert _rigid(res[1]) and np.array_equal(res[1], res_t[1])
         singles.append(res)
     batch = outcome(cv.poses_to_matrices, poses, name="Poses", root="Poses")
-    if batch[0] == "ok":  # vectorised reader == one by one (to rounding: the norms are summed differently)
+    if batch[0] == "ok":  # vectorised reader == one by one, bit for bit
         assert all(s[0] == "ok" for s in singles)
         assert batch[1].shape == (len(poses), 4, 4)
         for T, s in zip(batch[1], singles):
-            np.testing.assert_allclose(T, s[1], rtol=0, atol=1e-12)
+            assert np.array_equal(T, s[1])
     else:
         assert any(s[0] == "error" for s in singles)
 

@@ -20,6 +20,7 @@ followed by a valid batch that must be answered.
 from __future__ import annotations
 
 import array
+import contextlib
 import math
 import re
 import struct
@@ -98,6 +99,29 @@ def _expect_rejection(probe: Probe, name: str, n: int, pattern: str, proc) -> No
     assert re.search(pattern, h["last_rejection"]), (pattern, h["last_rejection"])
 
 
+@contextlib.contextmanager
+def _running(context, node: str, *args: str, ros_args: tuple[str, ...] = ()):
+    """``(process, probe)`` of a node started with ``args``; it must be alive at the end of the block
+    and then stop cleanly on SIGTERM (exit 0, no traceback)."""
+    proc = start_node(node, *args, ros_args=("-p", "diagnostics_period:=0.1", *ros_args))
+    probe = Probe(context)
+    try:
+        yield proc, probe
+        assert proc.poll() is None, f"{node} died"
+    finally:
+        probe.close()
+        rc, out = stop(proc)
+    assert rc == 0 and "Traceback" not in out, out
+
+
+def _all_counted(probe: Probe, name: str, tx: _Sender, proc) -> dict[str, str]:
+    """Wait until the node has counted every message sent; returns its last diagnostics."""
+    probe.spin_until(lambda: int(_health(probe, name).get("received", -1)) >= tx.sent, WAIT, proc)
+    h = _health(probe, name)
+    assert int(h["received"]) == tx.sent, h
+    return h
+
+
 # --------------------------------------------------------------------------- predictor
 @pytest.fixture(scope="module")
 def bag_batches():
@@ -106,10 +130,8 @@ def bag_batches():
 
 def test_predictor_rejects_bad_input_and_loses_no_valid_batch(rclpy_context, bag_batches):
     name, IB, BO = "/predictor", "/geocond/image_batch", "/geocond/backbone_output"
-    proc = start_node("predictor", "--refinement", "off",
-                      ros_args=("-p", "diagnostics_period:=0.1", "-p", "match_timeout:=1.0"))
-    probe = Probe(rclpy_context)
-    try:
+    with _running(rclpy_context, "predictor", "--refinement", "off", ros_args=("-p", "match_timeout:=1.0")) \
+            as (proc, probe):
         probe.collect("/geocond/edges", EdgeReliabilityArray, output_qos(50))
         edges = probe.got["/geocond/edges"]
         tx = _Sender(probe, {IB: ImageBatch, BO: BackboneOutput}, proc)
@@ -183,16 +205,8 @@ def test_predictor_rejects_bad_input_and_loses_no_valid_batch(rclpy_context, bag
         # every valid batch produced exactly one edge array of all S(S-1)/2 pairs; nothing else came out
         assert sorted(m.batch_id for m in edges) == sorted(valid_ids)
         assert all(len(m.edges) == 10 for m in edges)
-        h = _health(probe, name)
-        probe.spin_until(lambda: int(_health(probe, name).get("received", -1)) >= tx.sent, WAIT, proc)
-        h = _health(probe, name)
-        assert int(h["received"]) == tx.sent and int(h["rejected"]) == rejected and int(h["dropped"]) == dropped, h
-        assert proc.poll() is None, "predictor died"
-    finally:
-        probe.close()
-        rc, out = stop(proc)
-    assert rc == 0, out
-    assert "Traceback" not in out, out
+        h = _all_counted(probe, name, tx, proc)
+        assert int(h["rejected"]) == rejected and int(h["dropped"]) == dropped, h
 
 
 def test_predictor_survives_random_cdr_mutations(rclpy_context, bag_batches):
@@ -201,11 +215,9 @@ def test_predictor_survives_random_cdr_mutations(rclpy_context, bag_batches):
     whatever a mutant does (undecodable, invalid, or still valid), the node stays up, counts every
     message it received, and the next valid batch is answered."""
     name, IB, BO = "/predictor", "/geocond/image_batch", "/geocond/backbone_output"
-    proc = start_node("predictor", "--refinement", "off",
-                      ros_args=("-p", "diagnostics_period:=0.1", "-p", "match_timeout:=0.5"))
-    probe = Probe(rclpy_context)
     rng = np.random.default_rng(20261215)
-    try:
+    with _running(rclpy_context, "predictor", "--refinement", "off", ros_args=("-p", "match_timeout:=0.5")) \
+            as (proc, probe):
         probe.collect("/geocond/edges", EdgeReliabilityArray, output_qos(50))
         edges = probe.got["/geocond/edges"]
         tx = _Sender(probe, {IB: ImageBatch, BO: BackboneOutput}, proc)
@@ -225,15 +237,7 @@ def test_predictor_survives_random_cdr_mutations(rclpy_context, bag_batches):
             tx.send(BO, _renumbered(src["output"], BackboneOutput, good))
             assert probe.spin_until(lambda: any(m.batch_id == good for m in edges), WAIT, proc), \
                 f"valid batch {good} after mutant {k} not answered; predictor: {_health(probe, name)}"
-        assert probe.spin_until(lambda: int(_health(probe, name).get("received", -1)) >= tx.sent, WAIT, proc)
-        h = _health(probe, name)
-        assert int(h["received"]) == tx.sent and int(h["rejected"]) > 0, h
-        assert proc.poll() is None, "predictor died"
-    finally:
-        probe.close()
-        rc, out = stop(proc)
-    assert rc == 0, out
-    assert "Traceback" not in out, out
+        assert int(_all_counted(probe, name, tx, proc)["rejected"]) > 0
 
 
 # --------------------------------------------------------------------------- pose_graph
@@ -275,9 +279,7 @@ def _max_relative_error_deg(est: PoseGraphEstimate) -> float:
 
 def test_pose_graph_rejects_bad_edges_and_keeps_every_valid_one(rclpy_context):
     name, topic = "/pose_graph", "/geocond/edges"
-    proc = start_node("pose_graph", ros_args=("-p", "diagnostics_period:=0.1"))
-    probe = Probe(rclpy_context)
-    try:
+    with _running(rclpy_context, "pose_graph") as (proc, probe):
         probe.collect("/geocond/pose_graph", PoseGraphEstimate, output_qos(50))
         est = probe.got["/geocond/pose_graph"]
         tx = _Sender(probe, {topic: EdgeReliabilityArray}, proc)
@@ -323,12 +325,5 @@ def test_pose_graph_rejects_bad_edges_and_keeps_every_valid_one(rclpy_context):
         last = est[-1]
         assert sorted(last.frame_ids) == list(range(10)) and last.edges_used == len(valid_edges) == 10
         assert _max_relative_error_deg(last) < 1e-4  # exact, consistent rotations: recovered exactly
-        probe.spin_until(lambda: int(_health(probe, name).get("received", -1)) >= tx.sent, WAIT, proc)
-        h = _health(probe, name)
-        assert int(h["received"]) == tx.sent and int(h["rejected"]) == rejected and int(h["dropped"]) == 0, h
-        assert proc.poll() is None, "pose_graph died"
-    finally:
-        probe.close()
-        rc, out = stop(proc)
-    assert rc == 0, out
-    assert "Traceback" not in out, out
+        h = _all_counted(probe, name, tx, proc)
+        assert int(h["rejected"]) == rejected and int(h["dropped"]) == 0, h
