@@ -19,12 +19,9 @@ from geocond_core.features import FEATURE_NAMES
 from geocond_core.geometry import relative_poses
 from geocond_core.head import GeoCondModel
 from geocond_core.prediction import Prediction
-from geocond_core.reliability import KEEP, PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
+from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
 from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
-                                     image_batch_to_arrays, transform_to_matrix)
-
-_INT64_MAX = 2**63 - 1
-_DECISIONS = (KEEP, REFINE, PRUNE, REQUEST_VIEWS)
+                                     edge_identity_error, image_batch_to_arrays, transform_to_matrix)
 
 __all__ = ["BatchInputError", "BatchResult", "assess_batch", "edge_array_message", "markers_message",
            "edges_from_message"]
@@ -177,15 +174,10 @@ def edges_from_message(msg: Any, *, name: str = "EdgeReliabilityArray") -> dict[
     ids = np.zeros((len(edges), 2), np.int64)
     for k, e in enumerate(edges):
         f = f"{name}.edges[{k}]"
-        for col, field in enumerate(("frame_i", "frame_j")):
-            v = int(getattr(e, field))
-            if not 0 <= v <= _INT64_MAX:
-                raise MessageError(f"{f}.{field}: {v} outside the int64 range of core frame ids")
-            ids[k, col] = v
-        if ids[k, 0] == ids[k, 1]:
-            raise MessageError(f"{f}.frame_j: edge joins frame {int(ids[k, 0])} to itself")
-        if int(e.decision) not in _DECISIONS:
-            raise MessageError(f"{f}.decision: {int(e.decision)} is not KEEP/REFINE/PRUNE/REQUEST_VIEWS (0..3)")
+        why = edge_identity_error(e, f)
+        if why:
+            raise MessageError(why)
+        ids[k] = int(e.frame_i), int(e.frame_j)
         if len(e.features) != nf:
             raise MessageError(f"{f}.features: length {len(e.features)}, expected {nf} ({', '.join(FEATURE_NAMES)})")
     out = {

@@ -375,3 +375,12 @@ def test_covariance_from_uncertainty_closed_form():
         cv.covariance_from_uncertainty(0.1, -1.0)
     with pytest.raises(MessageError, match=r"^angular_std_deg: "):
         cv.covariance_from_uncertainty(0.1, angular_std_deg=-2.0)
+
+
+def test_edge_decisions_are_the_message_constants():
+    from geocond_core import reliability
+    from msg_defs.msg import EdgeReliability
+
+    assert cv.EDGE_DECISIONS == (EdgeReliability.KEEP, EdgeReliability.REFINE, EdgeReliability.PRUNE,
+                                 EdgeReliability.REQUEST_VIEWS)
+    assert cv.EDGE_DECISIONS == (reliability.KEEP, reliability.REFINE, reliability.PRUNE, reliability.REQUEST_VIEWS)

@@ -18,8 +18,9 @@ rotations are averaged).
 a millisecond), and the solve runs on a worker thread, so the DDS reader queue (where an overrun
 would overwrite arrays unseen) is drained while a solve runs. Each solve covers every array
 received before it started; arrays that arrive during a solve are *coalesced* into the next
-estimate (one estimate for several arrays; counted as ``coalesced`` on ``/diagnostics``). ``latency`` is measured from the receipt of the
-oldest array an estimate covers to its publication. With ``window`` = 0 the solve time grows with
+estimate (one estimate for several arrays; counted as ``coalesced`` on ``/diagnostics``).
+``latency`` is measured from the receipt of the oldest array an estimate covers to its
+publication. With ``window`` = 0 the solve time grows with
 the graph; a streaming deployment bounds it with ``window``.
 
 With ``journal`` set, every accepted edge is appended to that file (one JSON line, flushed) and
@@ -121,8 +122,8 @@ def _node_class() -> type:
 
     from geocond_core.geometry import matrix_to_quat
     from geocond_core.posegraph import SOLVERS, average_rotations
-    from geocond_core.reliability import KEEP, PRUNE, REFINE, REQUEST_VIEWS
-    from geocond_ros.conversions import MessageError, transform_to_matrix
+    from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS
+    from geocond_ros.conversions import MessageError, edge_identity_error, transform_to_matrix
     from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
     from geocond_ros.qos import output_qos
     from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
@@ -198,14 +199,9 @@ def _node_class() -> type:
         def _edge_error(self, k: int, e: Any, w: float, u: float) -> str:
             """Why edge ``k`` cannot enter the graph ('' if it can); the text names the field."""
             f = f"EdgeReliabilityArray.edges[{k}]"
-            for field in ("frame_i", "frame_j"):
-                v = int(getattr(e, field))
-                if v > _INT64_MAX:
-                    return f"{f}.{field}: {v} outside the int64 range of core frame ids"
-            if int(e.frame_i) == int(e.frame_j):
-                return f"{f}.frame_j: edge joins frame {int(e.frame_i)} to itself"
-            if int(e.decision) not in (KEEP, REFINE):
-                return f"{f}.decision: {int(e.decision)} is not KEEP/REFINE/PRUNE/REQUEST_VIEWS (0..3)"
+            why = edge_identity_error(e, f)
+            if why:
+                return why
             if not np.isfinite(u):
                 return f"{f}.uncertainty: {u} is not finite"
             if not (np.isfinite(w) and w > 0):
