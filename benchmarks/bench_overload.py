@@ -93,16 +93,13 @@ class Driver:
             self.ex.spin_once(timeout_sec=0.005)
         return cond()
 
-    def paced(self, rate: float, seconds: float, send, rss: list, pid: int) -> int:
+    def paced(self, rate: float, seconds: float, send) -> int:
         """Call ``send(k)`` at ``rate`` Hz for ``seconds`` while spinning; returns the count."""
-        n, t0, next_rss = int(rate * seconds), time.perf_counter(), 0.0
+        n, t0 = int(rate * seconds), time.perf_counter()
         for k in range(n):
             while time.perf_counter() < t0 + k / rate:
                 self.ex.spin_once(timeout_sec=0.0005)
             send(k)
-            if time.perf_counter() > next_rss:
-                rss.append(_rss_kib(pid)[0])
-                next_rss = time.perf_counter() + 0.5
         return n
 
     def close(self) -> None:
@@ -130,14 +127,14 @@ def _batch_id_offset(raw: bytes, cls: type) -> int:
 
 # --------------------------------------------------------------------------- predictor
 def bench_predictor(args) -> dict:
+    from rclpy.serialization import deserialize_message
+
     from geocond_ros.bag import BagReader
     from geocond_ros.qos import output_qos
-    from msg_defs.msg import BackboneOutput, ImageBatch
+    from msg_defs.msg import BackboneOutput, EdgeReliabilityArray, ImageBatch
 
     pairs: dict[int, dict[str, bytes]] = {}
     kinds = {"/geocond/image_batch": ImageBatch, "/geocond/backbone_output": BackboneOutput}
-    from rclpy.serialization import deserialize_message
-
     for m in BagReader(BAG).messages(list(kinds)):
         bid = int(deserialize_message(bytes(m.data), kinds[m.topic]).batch_id)
         pairs.setdefault(bid, {})[m.topic] = bytes(m.data)
@@ -155,8 +152,6 @@ def bench_predictor(args) -> dict:
         def on_edges(msg) -> None:
             answered.setdefault(int(msg.batch_id), time.perf_counter())
             order.append(int(msg.batch_id))
-
-        from msg_defs.msg import EdgeReliabilityArray
 
         d.node.create_subscription(EdgeReliabilityArray, "/geocond/edges", on_edges, qos)
         assert d.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in pubs.values())
@@ -189,12 +184,11 @@ def bench_predictor(args) -> dict:
         received0 = int(d.diag["received"])
 
         # overload
-        rss: list[int] = []
         first = next_id[0]
-        n = d.paced(args.factor * capacity, args.seconds, send, rss, proc.pid)
+        n = d.paced(args.factor * capacity, args.seconds, send)
         over = range(first, first + n)
         queue = int(d.diag.get("queued", 0) or 0)
-        d.spin_until(lambda: False, 32 / capacity + 5)  # the queue drains
+        d.spin_for(32 / capacity + 5)  # the queue (32) drains
         d.spin_for(1.5)
         drops_over = int(d.diag["dropped"]) - drops0
         received = int(d.diag["received"]) - received0  # both halves of each batch
@@ -204,7 +198,7 @@ def bench_predictor(args) -> dict:
         in_order = all(a < b for a, b in zip(order, order[1:]))
         # recovery
         first_r = next_id[0]
-        nr = d.paced(0.5 * capacity, args.recovery, send, rss, proc.pid)
+        nr = d.paced(0.5 * capacity, args.recovery, send)
         rec = range(first_r, first_r + nr)
         d.spin_until(lambda: all(b in answered for b in rec), 30)
         d.spin_for(1.5)
@@ -310,9 +304,8 @@ def bench_pose_graph(args) -> dict:
         coalesced0 = int(d.diag.get("coalesced", 0))
         received0 = int(d.diag["received"])
         rss0, _ = _rss_kib(proc.pid)
-        rss: list[int] = []
         first = len(sent_at)
-        n = d.paced(rate, args.seconds, send, rss, proc.pid)
+        n = d.paced(rate, args.seconds, send)
         last = first + n - 1
         d.spin_until(lambda: est and est[-1][1] >= last, 30)
         d.spin_for(1.5)
@@ -334,7 +327,7 @@ def bench_pose_graph(args) -> dict:
 
         lat_over, missing_over = latencies(first, last)
         first_r = len(sent_at)
-        nr = d.paced(0.5 * capacity, args.recovery, send, rss, proc.pid)
+        nr = d.paced(0.5 * capacity, args.recovery, send)
         last_r = first_r + nr - 1
         d.spin_until(lambda: est and est[-1][1] >= last_r, 30)
         d.spin_for(1.5)

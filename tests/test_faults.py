@@ -9,7 +9,6 @@ Already covered elsewhere: a truncated bag through the player and a recorder sto
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import shutil

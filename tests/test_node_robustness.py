@@ -29,7 +29,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rclpy
 from rclpy.duration import Duration
 from rclpy.serialization import deserialize_message, serialize_message
 
