@@ -40,7 +40,7 @@ from geocond_core.prediction import Prediction, PredictionError
 
 __all__ = [
     "EDGE_DECISIONS",
-    "edge_identity_error",
+    "edge_frame_ids",
     "MessageError",
     "QUAT_NORM_TOL",
     "ROTATION_TOL",
@@ -702,19 +702,15 @@ def covariance_from_uncertainty(u: Any, translation_norm: Any = 1.0, *, angular_
 EDGE_DECISIONS: tuple[int, ...] = (0, 1, 2, 3)
 """``EdgeReliability`` KEEP, REFINE, PRUNE, REQUEST_VIEWS (the message's constants;
 :mod:`geocond_core.reliability` uses the same values)."""
-_INT64_MAX = 2**63 - 1
 
 
-def edge_identity_error(e: Any, prefix: str) -> str:
-    """Why an ``EdgeReliability`` cannot be an edge at all ('' if it can), naming the field under
-    ``prefix``: a frame id outside the int64 range of core frame ids, a self-edge, or a decision
-    other than KEEP / REFINE / PRUNE / REQUEST_VIEWS."""
-    for field in ("frame_i", "frame_j"):
-        v = int(getattr(e, field))
-        if not 0 <= v <= _INT64_MAX:
-            return f"{prefix}.{field}: {v} outside the int64 range of core frame ids"
-    if int(e.frame_i) == int(e.frame_j):
-        return f"{prefix}.frame_j: edge joins frame {int(e.frame_i)} to itself"
+def edge_frame_ids(e: Any, prefix: str) -> tuple[int, int]:
+    """``(frame_i, frame_j)`` of an ``EdgeReliability``; :class:`MessageError` naming the field
+    under ``prefix`` for a frame id outside the int64 range of core frame ids, a self-edge, or a
+    decision other than KEEP / REFINE / PRUNE / REQUEST_VIEWS."""
+    i, j = _int_id(f"{prefix}.frame_i", e.frame_i), _int_id(f"{prefix}.frame_j", e.frame_j)
+    if i == j:
+        raise MessageError(f"{prefix}.frame_j: edge joins frame {i} to itself")
     if int(e.decision) not in EDGE_DECISIONS:
-        return f"{prefix}.decision: {int(e.decision)} is not KEEP/REFINE/PRUNE/REQUEST_VIEWS (0..3)"
-    return ""
+        raise MessageError(f"{prefix}.decision: {int(e.decision)} is not KEEP/REFINE/PRUNE/REQUEST_VIEWS (0..3)")
+    return i, j

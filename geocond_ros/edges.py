@@ -21,7 +21,7 @@ from geocond_core.head import GeoCondModel
 from geocond_core.prediction import Prediction
 from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
 from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
-                                     edge_identity_error, image_batch_to_arrays, transform_to_matrix)
+                                     edge_frame_ids, image_batch_to_arrays, transform_to_matrix)
 
 __all__ = ["BatchInputError", "BatchResult", "assess_batch", "edge_array_message", "markers_message",
            "edges_from_message"]
@@ -174,10 +174,7 @@ def edges_from_message(msg: Any, *, name: str = "EdgeReliabilityArray") -> dict[
     ids = np.zeros((len(edges), 2), np.int64)
     for k, e in enumerate(edges):
         f = f"{name}.edges[{k}]"
-        why = edge_identity_error(e, f)
-        if why:
-            raise MessageError(why)
-        ids[k] = int(e.frame_i), int(e.frame_j)
+        ids[k] = edge_frame_ids(e, f)
         if len(e.features) != nf:
             raise MessageError(f"{f}.features: length {len(e.features)}, expected {nf} ({', '.join(FEATURE_NAMES)})")
     out = {
@@ -195,17 +192,17 @@ def edges_from_message(msg: Any, *, name: str = "EdgeReliabilityArray") -> dict[
         "decision": np.array([int(e.decision) for e in edges], np.uint8),
         "features": np.array([list(e.features) for e in edges], np.float64).reshape(-1, nf),
     }
+    u, g, w, p, feats = out["u"], out["g"], out["weight"], out["p_fail"], out["features"]
     with np.errstate(invalid="ignore"):
-        checks = (("uncertainty", ~np.isfinite(out["u"]), "is not finite"),
-                  ("gate", ~((out["g"] >= 0) & (out["g"] <= 1)), "is not in [0, 1]"),
-                  ("weight", ~(np.isfinite(out["weight"]) & (out["weight"] >= 0)), "is not finite and >= 0"),
-                  ("failure_probability", ~(np.isnan(out["p_fail"]) | ((out["p_fail"] >= 0) & (out["p_fail"] <= 1))),
+        checks = (("uncertainty", u, ~np.isfinite(u), "is not finite"),
+                  ("gate", g, ~((g >= 0) & (g <= 1)), "is not in [0, 1]"),
+                  ("weight", w, ~(np.isfinite(w) & (w >= 0)), "is not finite and >= 0"),
+                  ("failure_probability", p, ~(np.isnan(p) | ((p >= 0) & (p <= 1))),
                    "is not in [0, 1] (or NaN: uncalibrated)"),
-                  ("features", ~np.isfinite(out["features"]).all(axis=1), "has non-finite values"))
-    key = {"uncertainty": "u", "gate": "g", "weight": "weight", "failure_probability": "p_fail"}
-    for field, bad, what in checks:
+                  ("features", feats, ~np.isfinite(feats).all(axis=1), "has non-finite values"))
+    for field, values, bad, what in checks:
         if bad.any():
             k = int(np.argmax(bad))
-            value = out["features"][k].tolist() if field == "features" else float(out[key[field]][k])
+            value = values[k].tolist() if values.ndim == 2 else float(values[k])
             raise MessageError(f"{name}.edges[{k}].{field}: {value} {what}")
     return out

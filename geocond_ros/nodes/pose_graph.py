@@ -123,7 +123,7 @@ def _node_class() -> type:
     from geocond_core.geometry import matrix_to_quat
     from geocond_core.posegraph import SOLVERS, average_rotations
     from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS
-    from geocond_ros.conversions import MessageError, edge_identity_error, transform_to_matrix
+    from geocond_ros.conversions import MessageError, edge_frame_ids, transform_to_matrix
     from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
     from geocond_ros.qos import output_qos
     from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
@@ -196,18 +196,6 @@ def _node_class() -> type:
                 self.pending += 1
             self.wake.set()
 
-        def _edge_error(self, k: int, e: Any, w: float, u: float) -> str:
-            """Why edge ``k`` cannot enter the graph ('' if it can); the text names the field."""
-            f = f"EdgeReliabilityArray.edges[{k}]"
-            why = edge_identity_error(e, f)
-            if why:
-                return why
-            if not np.isfinite(u):
-                return f"{f}.uncertainty: {u} is not finite"
-            if not (np.isfinite(w) and w > 0):
-                return f"{f}.weight: {w} is not finite and > 0"
-            return ""
-
         def _add_edges(self, msg: Any) -> None:
             accepted = 0
             for k, e in enumerate(msg.edges):
@@ -215,21 +203,23 @@ def _node_class() -> type:
                     continue
                 use_ref = self.params["use_refined"] and e.decision == REFINE and e.refined
                 field = "refined_j_from_i" if use_ref else "ff_j_from_i"
+                f = f"EdgeReliabilityArray.edges[{k}]"
                 u = float(e.uncertainty)
                 w = float(e.weight) if self.params["use_weights"] else 1.0
-                why = self._edge_error(k, e, w, u)
-                if not why:
-                    try:
-                        T = transform_to_matrix(getattr(e, field), name=f"EdgeReliabilityArray.edges[{k}].{field}")
-                    except MessageError as exc:
-                        why = str(exc)
-                if why:
-                    self.health.rejected(why)
+                try:
+                    i, j = edge_frame_ids(e, f)
+                    if not np.isfinite(u):
+                        raise MessageError(f"{f}.uncertainty: {u} is not finite")
+                    if not (np.isfinite(w) and w > 0):
+                        raise MessageError(f"{f}.weight: {w} is not finite and > 0")
+                    T = transform_to_matrix(getattr(e, field), name=f"{f}.{field}")
+                except MessageError as exc:
+                    self.health.rejected(str(exc))
                     continue
-                if self.graph.add(int(e.frame_i), int(e.frame_j), T[:3, :3], w, u):
+                if self.graph.add(i, j, T[:3, :3], w, u):
                     accepted += 1
                     if self.journal is not None:
-                        self.journal.write(json.dumps({"i": int(e.frame_i), "j": int(e.frame_j), "u": u, "w": w,
+                        self.journal.write(json.dumps({"i": i, "j": j, "u": u, "w": w,
                                                        "R": T[:3, :3].ravel().tolist()}) + "\n")
             if self.journal is not None and accepted:
                 self.journal.flush()
