@@ -294,6 +294,34 @@ def test_player_replays_intact_messages_of_damaged_bags(rclpy_context, big_bag, 
     assert f"published {n_intact} messages" in out
 
 
+def test_player_replays_every_intact_message_of_a_bag_with_a_corrupt_record(rclpy_context, tmp_path):
+    pad = "x" * 60_000  # ~60 kB strings: several chunks
+    msgs = [(TXT, "std_msgs/msg/String", T0 + k * 1_000_000, serialize_message(String(data=f"{k} {pad}")))
+            for k in range(60)]
+    src = write_bag(tmp_path / "src", msgs)
+    mcap = next(src.glob("*.mcap"))
+    intact = list(BagReader(src).messages())
+    victim = intact[25]  # a message record in the middle of the bag
+    data = bytearray(mcap.read_bytes())
+    data[victim.offset] = 0x77  # invalid opcode
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    reader = BagReader(bad)
+    survivors = [m.data for m in reader.messages()]
+    assert 0 < len(survivors) < len(msgs) and reader.issues and reader.issues[0].kind == "corrupt"
+    sink = _Sink(rclpy_context, {TXT: String})
+    try:
+        rc, out, err = sink.run(_player(bad, "--rate", "0"))
+    finally:
+        sink.close()
+    got = sink.data(TXT)
+    assert rc == 1, err
+    assert len(got) == len(survivors) and all(g[: len(s)] == s for g, s in zip(got, survivors))
+    assert re.search(rf"DAMAGED BAG: .*bad\.mcap at byte offset {victim.offset}, first affected message index 25", err), err
+    assert "invalid record opcode 0x77" in err
+    assert f"published {len(survivors)} messages" in out
+
+
 def test_player_rejects_bad_arguments(ros_domain, text_bag, tmp_path):
     path, _ = text_bag
     env = dict(os.environ)

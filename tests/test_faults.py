@@ -1,10 +1,10 @@
 """Faults (issue 9): a corrupt or mismatched checkpoint refused at predictor start-up (exit 2, a
 message naming why); the pose_graph node SIGKILLed mid-run and restarted on its journal restores
-every accepted edge (a torn last line included); a bag with a corrupt record replayed by the
-player: every intact message published, the damage reported with its byte offset, exit 1.
+every accepted edge (a torn last line included).
 
-Already covered elsewhere: a truncated bag through the player and a recorder stopped by SIGTERM
-(``tests/test_bag.py``), the supervisor restarting a SIGKILLed node (``tests/test_supervisor.py``).
+Covered beside their twins elsewhere: truncated bags and a bag with a corrupt record through the
+player, a recorder stopped by SIGTERM (``tests/test_bag.py``), the supervisor restarting a
+SIGKILLed node (``tests/test_supervisor.py``).
 """
 
 from __future__ import annotations
@@ -205,59 +205,3 @@ def test_pose_graph_killed_with_sigkill_restores_every_accepted_edge_from_its_jo
             side2.probe.close()
         if ctx2 is not None:
             ctx2.try_shutdown()
-
-
-# --------------------------------------------------------------------------- damaged bag through the player
-def test_player_replays_every_intact_message_of_a_bag_with_a_corrupt_record(rclpy_context, tmp_path):
-    import time
-
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from rclpy.serialization import serialize_message
-    from std_msgs.msg import String
-
-    from geocond_ros.bag import BagReader, write_bag
-
-    T0 = 1_700_000_000_000_000_000
-    pad = "x" * 60_000  # ~60 kB strings: several chunks
-    msgs = [("/t", "std_msgs/msg/String", T0 + k * 1_000_000, serialize_message(String(data=f"{k} {pad}")))
-            for k in range(60)]
-    src = write_bag(tmp_path / "src", msgs)
-    mcap = next(src.glob("*.mcap"))
-    intact = list(BagReader(src).messages())
-    victim = intact[25]  # a message record in the middle of the bag
-    data = bytearray(mcap.read_bytes())
-    data[victim.offset] = 0x77  # invalid opcode
-    bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data))
-    reader = BagReader(bad)
-    survivors = [m.data for m in reader.messages()]
-    assert 0 < len(survivors) < len(msgs) and reader.issues and reader.issues[0].kind == "corrupt"
-
-    node = __import__("rclpy").create_node("sink", context=rclpy_context)
-    got: list[bytes] = []
-    node.create_subscription(String, "/t", got.append, QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE),
-                             raw=True)
-    ex = SingleThreadedExecutor(context=rclpy_context)
-    ex.add_node(node)
-    proc = subprocess.Popen([sys.executable, "-m", "geocond_ros.nodes.bag_player", "--bag", str(bad), "--rate", "0",
-                             "--wait-for-subscribers", "1", "--wait-timeout", "30"], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + WAIT
-        while proc.poll() is None and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.01)
-        end = time.monotonic() + 0.5
-        while time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.01)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        ex.shutdown()
-        node.destroy_node()
-    assert proc.returncode == 1, err
-    assert len(got) == len(survivors) and all(g[: len(s)] == s for g, s in zip(got, survivors))
-    assert re.search(rf"DAMAGED BAG: .*bad\.mcap at byte offset {victim.offset}, first affected message index 25", err), err
-    assert "invalid record opcode 0x77" in err
-    assert f"published {len(survivors)} messages" in out
