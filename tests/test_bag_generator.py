@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from geocond_ros.bag import BagReader
 
@@ -56,9 +57,15 @@ def _backbone_fields(data: bytes) -> tuple[dict, dict]:
     return exact, floats
 
 
-def test_regeneration_matches_the_bundled_bag(tmp_path: Path):
-    out = tmp_path / "demo"  # same folder name: the MCAP file is named after it
+@pytest.fixture(scope="module")
+def regenerated(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("regen") / "demo"  # same folder name: the MCAP file is named after it
     _generate(out)
+    return out
+
+
+def test_regeneration_matches_the_bundled_bag(regenerated: Path):
+    out = regenerated
     assert (out / "metadata.yaml").read_bytes() == (BAG / "metadata.yaml").read_bytes()
     new, old = list(BagReader(out).messages()), list(BagReader(BAG).messages())
     assert [(m.topic, m.log_time_ns) for m in new] == [(m.topic, m.log_time_ns) for m in old]
@@ -75,8 +82,7 @@ def test_regeneration_matches_the_bundled_bag(tmp_path: Path):
         np.testing.assert_allclose(fa["confidence"], fb["confidence"], rtol=0, atol=0.02)  # [0, 1]; 1.7e-3 seen
 
 
-def test_regeneration_is_bit_for_bit_on_one_machine(tmp_path: Path):
-    _generate(tmp_path / "a" / "demo")
-    _generate(tmp_path / "b" / "demo")
+def test_regeneration_is_bit_for_bit_on_one_machine(regenerated: Path, tmp_path: Path):
+    _generate(tmp_path / "demo")
     for name in ("demo.mcap", "metadata.yaml"):
-        assert (tmp_path / "a" / "demo" / name).read_bytes() == (tmp_path / "b" / "demo" / name).read_bytes(), name
+        assert (tmp_path / "demo" / name).read_bytes() == (regenerated / name).read_bytes(), name

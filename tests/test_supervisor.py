@@ -77,6 +77,7 @@ def test_launcher_overrides_win_over_the_params_file():
     try:
         node = _node_class()(ctx, [], None)
         assert node.params["window"] == 200
+        node.executor_.shutdown()
         node.destroy_node()
     finally:
         ctx.try_shutdown()
