@@ -33,18 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
+from procstat import rss_kib
+
 ROOT = Path(__file__).resolve().parents[1]
 BAG = ROOT / "bags" / "demo"
 CONFIG = ROOT / "config" / "geocond.yaml"
-
-
-def _rss_kib(pid: int) -> tuple[int, int]:
-    """(VmRSS, VmHWM) of a process in KiB."""
-    vals = {}
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(("VmRSS:", "VmHWM:")):
-            vals[line.split(":")[0]] = int(line.split()[1])
-    return vals["VmRSS"], vals["VmHWM"]
 
 
 def _pct(x: list[float]) -> dict[str, float]:
@@ -178,7 +171,7 @@ def bench_predictor(args) -> dict:
         assert d.spin_until(lambda: all(b in answered for b in burst), 120), f"burst not answered: {d.diag}"
         t = sorted(answered[b] for b in burst)
         capacity = (len(t) - 1) / (t[-1] - t[0])
-        rss0, _ = _rss_kib(proc.pid)
+        rss0, _ = rss_kib(proc.pid)
         d.spin_for(1.5)
         drops0 = int(d.diag.get("dropped", 0))
         received0 = int(d.diag["received"])
@@ -203,7 +196,7 @@ def bench_predictor(args) -> dict:
         d.spin_until(lambda: all(b in answered for b in rec), 30)
         d.spin_for(1.5)
         drops_rec = int(d.diag["dropped"]) - drops0 - drops_over
-        rss1, hwm = _rss_kib(proc.pid)
+        rss1, hwm = rss_kib(proc.pid)
         return {
             "node": "predictor", "config": "config/geocond.yaml (refinement gated, queue_size 32)",
             "capacity_hz": round(capacity, 2), "overload_rate_hz": round(args.factor * capacity, 2),
@@ -303,7 +296,7 @@ def bench_pose_graph(args) -> dict:
         d.spin_for(1.5)
         coalesced0 = int(d.diag.get("coalesced", 0))
         received0 = int(d.diag["received"])
-        rss0, _ = _rss_kib(proc.pid)
+        rss0, _ = rss_kib(proc.pid)
         first = len(sent_at)
         n = d.paced(rate, args.seconds, send)
         last = first + n - 1
@@ -333,7 +326,7 @@ def bench_pose_graph(args) -> dict:
         d.spin_for(1.5)
         lat_rec, missing_rec = latencies(first_r, last_r)
         coalesced_rec = int(d.diag["coalesced"]) - coalesced0 - coalesced
-        rss1, hwm = _rss_kib(proc.pid)
+        rss1, hwm = rss_kib(proc.pid)
         graph = EdgeGraph(WINDOW)  # what the node should hold: every array sent, replayed here
         for raw in arrays[:len(sent_at)]:
             for e in deserialize_message(raw, EdgeReliabilityArray).edges:

@@ -29,6 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from procstat import rss_kib
+
 ROOT = Path(__file__).resolve().parents[1]
 BAG = ROOT / "bags" / "demo"
 NODES = ("predictor", "pose_graph", "recorder", "bag_player")
@@ -48,13 +50,6 @@ def _node_pids() -> dict[str, int]:
             if f"geocond_ros.nodes.{name}".encode() in argv:
                 out[name] = int(proc.name)
     return out
-
-
-def _rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return round(int(line.split()[1]) / 1024, 1)
-    return float("nan")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,8 +105,8 @@ def main(argv: list[str] | None = None) -> int:
                     pids0 = dict(pids)
                 for name, pid in pids.items():
                     try:
-                        samples[name].append((now, _rss_mib(pid)))
-                    except OSError:
+                        samples[name].append((now, round(rss_kib(pid)[0] / 1024, 1)))
+                    except (OSError, KeyError):  # exited between listing and reading (zombie: no VmRSS)
                         pass
             if sup.poll() is not None:
                 break

@@ -32,8 +32,7 @@ def _features(pred: Prediction, model) -> np.ndarray:
     """phi of all pairs; asserts finiteness of phi, psi and of every head output."""
     pairs, phi = conditioning_features(pred, stride=2)
     assert np.isfinite(phi).all(), phi
-    T = pred.extrinsics
-    psi = pose_encoding(T[pairs[:, 1]] @ np.linalg.inv(T[pairs[:, 0]]))
+    psi = pose_encoding(g.relative_poses(pred.extrinsics, pairs))
     assert np.isfinite(psi).all(), psi
     out = model.predict(phi, psi)
     for name in ("uncertainty", "gate"):
