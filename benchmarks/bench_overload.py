@@ -231,7 +231,8 @@ def _edge_array(k: int) -> bytes:
     """CDR of edge array ``k``: frames 3k .. 3k+4, all 10 pairs, 1 degree rotation noise."""
     from rclpy.serialization import serialize_message
 
-    from geocond_core.geometry import matrix_to_quat, so3_exp
+    from geocond_core.geometry import make_se3, so3_exp
+    from geocond_ros.conversions import matrix_to_transform
     from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
 
     rng = np.random.default_rng(k)
@@ -245,14 +246,10 @@ def _edge_array(k: int) -> bytes:
                 continue
             u = float(rng.uniform(0.1, 2.0))
             noise = so3_exp(rng.normal(size=(1, 3)) * np.radians(1.0))[0]
-            q = matrix_to_quat(noise @ R[b] @ R[a].T)
+            tf = matrix_to_transform(make_se3(noise @ R[b] @ R[a].T, np.array([1.0, 0.0, 0.0])))
             e = EdgeReliability(frame_i=a, frame_j=b, uncertainty=u, weight=float(np.exp(-u)), gate=0.2,
-                                failure_probability=0.05, decision=EdgeReliability.KEEP)
-            e.ff_j_from_i.rotation.x, e.ff_j_from_i.rotation.y, e.ff_j_from_i.rotation.z, \
-                e.ff_j_from_i.rotation.w = map(float, q)
-            e.ff_j_from_i.translation.x = 1.0
-            e.refined_j_from_i = e.ff_j_from_i
-            e.features = [1.0] * 7
+                                failure_probability=0.05, decision=EdgeReliability.KEEP, ff_j_from_i=tf,
+                                refined_j_from_i=tf, features=[1.0] * 7)
             msg.edges.append(e)
     return serialize_message(msg)
 

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 from rclpy.executors import SingleThreadedExecutor
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -85,3 +86,21 @@ class Probe:
     def close(self) -> None:
         self.executor.shutdown()
         self.node.destroy_node()
+
+
+def keep_edge(i: int, j: int, R_ij: np.ndarray, u: float, **fields: Any) -> Any:
+    """A KEEP ``msg_defs/EdgeReliability`` from frame ``i`` to ``j``: relative rotation ``R_ij``
+    (translation (1, 0, 0)) as feed-forward and refined transform, uncertainty ``u``, weight
+    ``exp(-u)``; ``fields`` then override any field (e.g. ``uncertainty=nan``, ``decision=9``)."""
+    from geocond_core.geometry import make_se3
+    from geocond_ros.conversions import matrix_to_transform
+    from msg_defs.msg import EdgeReliability
+
+    T = make_se3(R_ij, np.array([1.0, 0.0, 0.0]))
+    e = EdgeReliability(frame_i=i, frame_j=j, uncertainty=u, weight=float(np.exp(-u)), gate=0.1,
+                        failure_probability=0.05, decision=EdgeReliability.KEEP,
+                        ff_j_from_i=matrix_to_transform(T), refined_j_from_i=matrix_to_transform(T))
+    e.features = [1.0] * 7
+    for k, v in fields.items():
+        setattr(e, k, v)
+    return e

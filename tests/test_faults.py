@@ -9,7 +9,6 @@ SIGKILLed node (``tests/test_supervisor.py``).
 
 from __future__ import annotations
 
-import math
 import re
 import shutil
 import signal
@@ -22,7 +21,7 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from node_harness import Probe, start_node, stop  # noqa: E402
+from node_harness import Probe, keep_edge, start_node, stop  # noqa: E402
 
 from geocond_core.head import load_checkpoint, save_checkpoint  # noqa: E402
 from geocond_ros.nodes import predictor  # noqa: E402
@@ -103,22 +102,12 @@ def test_predictor_starts_with_the_shipped_checkpoint_parameter_validation(tmp_p
 # --------------------------------------------------------------------------- pose-graph journal
 def _edges_array(batch_id: int, pairs: list[tuple[int, int, float]]):
     """Edge array with exact relative rotations of fixed random camera rotations; ``u`` per edge."""
-    from geocond_core.geometry import matrix_to_quat, so3_exp
-    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
+    from geocond_core.geometry import so3_exp
+    from msg_defs.msg import EdgeReliabilityArray
 
     R = so3_exp(np.random.default_rng(11).normal(size=(12, 3)) * 0.7)
-    msg = EdgeReliabilityArray(batch_id=batch_id, model_id="test", failure_threshold_deg=30.0)
-    for i, j, u in pairs:
-        e = EdgeReliability(frame_i=i, frame_j=j, uncertainty=u, weight=float(math.exp(-u)), gate=0.1,
-                            failure_probability=0.1, decision=EdgeReliability.KEEP)
-        q = matrix_to_quat(R[j] @ R[i].T)
-        e.ff_j_from_i.rotation.x, e.ff_j_from_i.rotation.y, e.ff_j_from_i.rotation.z, e.ff_j_from_i.rotation.w = \
-            map(float, q)
-        e.ff_j_from_i.translation.x = 1.0
-        e.refined_j_from_i = e.ff_j_from_i
-        e.features = [1.0] * 7
-        msg.edges.append(e)
-    return msg
+    return EdgeReliabilityArray(batch_id=batch_id, model_id="test", failure_threshold_deg=30.0,
+                                edges=[keep_edge(i, j, R[j] @ R[i].T, u) for i, j, u in pairs])
 
 
 def _estimate_after(probe: Probe, pub, msg, est: list, proc):

@@ -33,9 +33,9 @@ from rclpy.duration import Duration
 from rclpy.serialization import deserialize_message, serialize_message
 
 sys.path.insert(0, str(Path(__file__).parent))
-from node_harness import Probe, start_node, stop  # noqa: E402
+from node_harness import Probe, keep_edge, start_node, stop  # noqa: E402
 
-from geocond_core.geometry import matrix_to_quat, quat_to_matrix, so3_exp  # noqa: E402
+from geocond_core.geometry import quat_to_matrix, so3_exp  # noqa: E402
 from geocond_ros.qos import output_qos  # noqa: E402
 from msg_defs.msg import (BackboneOutput, EdgeReliability, EdgeReliabilityArray, ImageBatch,  # noqa: E402
                           PoseGraphEstimate)
@@ -245,17 +245,7 @@ GT = np.concatenate([np.eye(3)[None], so3_exp(np.random.default_rng(5).normal(si
 
 def _edge(i: int, j: int, **fields) -> EdgeReliability:
     """A KEEP edge with the exact relative rotation R_ij = R_j R_i^T of the frames' GT rotations."""
-    e = EdgeReliability(frame_i=i, frame_j=j, uncertainty=0.2, gate=0.1, failure_probability=0.05,
-                        weight=float(np.exp(-0.2)), decision=EdgeReliability.KEEP)
-    q = matrix_to_quat(GT[j % 10] @ GT[i % 10].T)
-    e.ff_j_from_i.rotation.x, e.ff_j_from_i.rotation.y, e.ff_j_from_i.rotation.z, e.ff_j_from_i.rotation.w = \
-        map(float, q)
-    e.ff_j_from_i.translation.x = 1.0
-    e.refined_j_from_i = e.ff_j_from_i
-    e.features = [2.0, 0.8, 0.2, 10.0, 0.0, 0.0, -0.6]
-    for k, v in fields.items():
-        setattr(e, k, v)
-    return e
+    return keep_edge(i, j, GT[j % 10] @ GT[i % 10].T, 0.2, **fields)
 
 
 def _array(batch_id: int, edges: list[EdgeReliability]) -> EdgeReliabilityArray:
