@@ -129,7 +129,7 @@ class GeoCondModel:
         if not np.isfinite(x).all():
             bad = sorted({(self.feature_names + self.psi_names)[c] for c in np.nonzero(~np.isfinite(x))[1]})
             raise ValueError(f"non-finite head inputs in {bad}")
-        z = np.clip((x - self.mean) / self.std, -INPUT_CLIP, INPUT_CLIP)
+        z = np.minimum(np.maximum((x - self.mean) / self.std, -INPUT_CLIP), INPUT_CLIP)  # np.clip costs 3x
         return torch.from_numpy(z.astype(np.float32))
 
     @torch.no_grad()
@@ -147,13 +147,13 @@ class GeoCondModel:
             u, g_logit, r = self.head(self.inputs(phi, psi))
         finally:
             torch.set_num_threads(threads)
-        if not (torch.isfinite(u).all() and torch.isfinite(g_logit).all() and torch.isfinite(r).all()):
+        g = torch.sigmoid(g_logit).double().numpy()
+        u, g_logit, r = u.double().numpy(), g_logit.numpy(), r.double().numpy()
+        if not np.isfinite(u.sum() + g_logit.sum() + r.sum()):  # one cheap check: NaN / inf propagate
             raise ValueError("head: non-finite outputs for finite inputs (corrupt weights?)")
-        r = r.double().numpy()
         q = r[:, :4] / np.maximum(np.linalg.norm(r[:, :4], axis=1, keepdims=True), 1e-12)
         t = r[:, 4:] / np.maximum(np.linalg.norm(r[:, 4:], axis=1, keepdims=True), 1e-12)
-        return HeadOutput(u.double().numpy(), torch.sigmoid(g_logit).double().numpy(),
-                          np.concatenate([q, t], axis=1))
+        return HeadOutput(u, g, np.concatenate([q, t], axis=1))
 
     def failure_probability(self, u: np.ndarray) -> np.ndarray:
         """Calibrated ``P(e > tau)`` from ``u`` ``(P,)``; raises if the model has no calibration."""
