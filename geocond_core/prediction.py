@@ -22,7 +22,10 @@ field and, where relevant, the frame (index and id). Tolerances:
 * ``iterations[-1]`` vs ``extrinsics``: ``|diff|_inf <= 1e-6``.
 
 Arrays are copied to their canonical dtypes on construction and made read-only, so a
-``Prediction`` is immutable; use :meth:`Prediction.replace` to derive a modified copy.
+``Prediction`` is immutable; use :meth:`Prediction.replace` to derive a modified copy. An array
+that is already read-only, C-contiguous, of the canonical dtype and owns its memory (e.g. another
+``Prediction``'s field, or one a converter built and froze for this purpose) is adopted without a
+copy: it cannot change behind the record's back without someone re-enabling its write flag.
 """
 
 from __future__ import annotations
@@ -59,7 +62,16 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _adoptable(value: Any, dtype: Any) -> bool:
+    """A read-only, C-contiguous array of ``dtype`` that owns its memory: immutable already, no copy."""
+    return (isinstance(value, np.ndarray) and value.dtype == np.dtype(dtype) and value.flags.owndata
+            and value.flags.c_contiguous and not value.flags.writeable)
+
+
 def _as_array(name: str, value: Any, dtype: Any) -> np.ndarray:
+    """``value`` as an owned ``dtype`` array: a copy, or ``value`` itself when :func:`_adoptable`."""
+    if _adoptable(value, dtype):
+        return value
     try:
         arr = np.array(value, dtype=dtype, copy=True)
     except (TypeError, ValueError) as exc:
@@ -98,6 +110,33 @@ def _check_se3(name: str, T: np.ndarray, frame_ids: np.ndarray, prefix: str = ""
             )
         if det[k] <= 0.0:
             raise PredictionError(f"{where}: rotation has det {det[k]:.3g} <= 0 (reflection)")
+
+
+def _raise_first_pixel_error(D: np.ndarray, V: np.ndarray, C: np.ndarray, lost: np.ndarray,
+                             frame_ids: np.ndarray) -> None:
+    """Raise the :class:`PredictionError` of the first frame whose depth / confidence / valid is bad."""
+    for i in range(D.shape[0]):
+        where = _frame_label(i, frame_ids)
+        d, v = D[i], V[i]
+        if v.any():
+            dv = d[v]
+            if not np.isfinite(dv).all():
+                raise PredictionError(f"depth[{where}]: non-finite depth at valid pixels")
+            if (dv <= 0.0).any():
+                raise PredictionError(f"depth[{where}]: depth must be > 0 where valid (min {float(dv.min()):g})")
+        c = C[i]
+        if not np.isfinite(c).all():
+            raise PredictionError(f"confidence[{where}]: non-finite values")
+        if c.min() < 0.0 or c.max() > 1.0:
+            raise PredictionError(
+                f"confidence[{where}]: must be normalised to [0, 1], got range [{float(c.min()):g}, {float(c.max()):g}]"
+            )
+        if lost[i]:
+            if v.any():
+                raise PredictionError(f"valid[{where}]: lost frame must have no valid pixel")
+            if c.max() > 0.0:
+                raise PredictionError(f"confidence[{where}]: lost frame must have zero confidence")
+    raise AssertionError("a pixel check failed but no frame was found")  # pragma: no cover
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,30 +238,18 @@ class Prediction:
             raise PredictionError(f"lost: expected booleans, got dtype {L_raw.dtype}")
         lost = _as_array("lost", L_raw, np.bool_)
         _check_shape("lost", lost, (S,))
-        for i in range(S):
-            where = _frame_label(i, frame_ids)
-            d, v = D[i], V[i]
-            if v.any():
-                dv = d[v]
-                if not np.isfinite(dv).all():
-                    raise PredictionError(f"depth[{where}]: non-finite depth at valid pixels")
-                if (dv <= 0.0).any():
-                    raise PredictionError(
-                        f"depth[{where}]: depth must be > 0 where valid (min {float(dv.min()):g})"
-                    )
-            c = C[i]
-            if not np.isfinite(c).all():
-                raise PredictionError(f"confidence[{where}]: non-finite values")
-            if c.min() < 0.0 or c.max() > 1.0:
-                raise PredictionError(
-                    f"confidence[{where}]: must be normalised to [0, 1], got range "
-                    f"[{float(c.min()):g}, {float(c.max()):g}]"
-                )
-            if lost[i]:
-                if v.any():
-                    raise PredictionError(f"valid[{where}]: lost frame must have no valid pixel")
-                if c.max() > 0.0:
-                    raise PredictionError(f"confidence[{where}]: lost frame must have zero confidence")
+        # One vectorised pass over all frames each (the hot path of every live batch); the
+        # per-frame loop below only runs to name the first offending frame.
+        # (min / max propagate NaN, so they also catch non-finite values.)
+        with np.errstate(invalid="ignore"):
+            if V.all():  # dense depth (learned backbones): two reductions, no temporaries
+                depth_ok = bool(D.min() > 0.0 and D.max() < np.inf)
+            else:
+                depth_ok = bool(((D > 0.0) & (D < np.inf) | ~V).all())
+            conf_ok = bool(C.min() >= 0.0 and C.max() <= 1.0)
+        lost_ok = not lost.any() or not (V[lost].any() or C[lost].max() > 0.0)
+        if not (depth_ok and conf_ok and lost_ok):
+            _raise_first_pixel_error(D, V, C, lost, frame_ids)
         set_(self, "depth", _readonly(D))
         set_(self, "valid", _readonly(V))
         set_(self, "confidence", _readonly(C))

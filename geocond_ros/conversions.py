@@ -555,6 +555,42 @@ def prediction_to_backbone_output(pred: Prediction, batch_id: int, header: Any =
     return out
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.ndarray | None = None) -> np.ndarray:
+    """``S`` finite ``32FC1`` images ``{name}.{field}[i]`` -> one owned, aligned ``(S, H, W)`` float32 stack.
+
+    Each image's bytes are copied once, straight into the stack (message buffers need not be
+    4-byte aligned; big-endian data is swapped in place); finiteness is checked in one pass
+    over the stack, and only a failure looks for the first offending frame. All images must
+    have the size of ``imgs[0]`` (or of ``like``, named ``depth[0]``).
+    """
+    out: np.ndarray | None = None if like is None else np.empty_like(like)
+    for i, im in enumerate(imgs):
+        f = f"{name}.{field}[{i}]"
+        if str(im.encoding) != "32FC1":
+            raise MessageError(f"{f}.encoding: {im.encoding!r}, expected 32FC1")
+        _, H, W, step, _ = _check_image(im, f)
+        if out is None:
+            out = np.empty((S, H, W), np.float32)
+        elif (H, W) != out.shape[1:]:
+            raise MessageError(f"{f}: 32FC1 image {W}x{H} does not match depth[0] {out.shape[2]}x{out.shape[1]}")
+        out[i].view(np.uint8).reshape(H, 4 * W)[:] = _u8(im.data).reshape(H, step)[:, : 4 * W]
+        if int(im.is_bigendian):
+            out[i].byteswap(inplace=True)
+    assert out is not None
+    if not np.isfinite(out).all():
+        i = int(np.argmax(~np.isfinite(out).all(axis=(1, 2))))
+        bad = ~np.isfinite(out[i])
+        r, c = np.argwhere(bad)[0].tolist()
+        raise MessageError(f"{name}.{field}[{i}].data: {int(bad.sum())} non-finite 32FC1 values "
+                           f"(first at row {r}, col {c})")
+    return out
+
+
 def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> Prediction:
     """``msg_defs/BackboneOutput`` -> ``Prediction`` (``valid = depth > 0``).
 
@@ -591,34 +627,8 @@ def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> 
         its.append(poses_to_matrices(it.cam_from_world, name=f"{name}.iterations[{l}].cam_from_world"))
     K = _finite_f64(f"{name}.intrinsics", np.asarray(msg.intrinsics, dtype=np.float64), (9 * S,)).reshape(S, 3, 3)
 
-    def grid(field: str, imgs: Sequence[Any]) -> np.ndarray:
-        out = None
-        for i, im in enumerate(imgs):
-            f = f"{name}.{field}[{i}]"
-            if str(im.encoding) != "32FC1":
-                raise MessageError(f"{f}.encoding: {im.encoding!r}, expected 32FC1")
-            a = _image_view(im, f, allow_nonfinite=False)
-            if out is None:
-                out = np.empty((S,) + a.shape, np.float32)
-            elif a.shape != out.shape[1:]:
-                raise MessageError(f"{f}: 32FC1 image {a.shape[1]}x{a.shape[0]} does not match depth[0] "
-                                   f"{out.shape[2]}x{out.shape[1]}")
-            out[i] = a
-        assert out is not None
-        return out
-
-    depth = grid("depth", msg.depth)
-    conf_imgs = list(msg.confidence)
-    conf = np.empty_like(depth)
-    for i, im in enumerate(conf_imgs):
-        f = f"{name}.confidence[{i}]"
-        if str(im.encoding) != "32FC1":
-            raise MessageError(f"{f}.encoding: {im.encoding!r}, expected 32FC1")
-        a = _image_view(im, f, allow_nonfinite=False)
-        if a.shape != depth.shape[1:]:
-            raise MessageError(f"{f}: 32FC1 image {a.shape[1]}x{a.shape[0]} does not match depth[0] "
-                               f"{depth.shape[2]}x{depth.shape[1]}")
-        conf[i] = a
+    depth = _float_stack(name, "depth", msg.depth, S)
+    conf = _float_stack(name, "confidence", msg.confidence, S, like=depth)
     neg = depth < 0
     if neg.any():
         i = int(np.argmax(neg.any(axis=(1, 2))))
@@ -637,9 +647,10 @@ def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> 
     if str(msg.backbone_version):
         backbone = f"{backbone} {msg.backbone_version}"
     try:
-        return Prediction(frame_ids=fid, extrinsics=extr, intrinsics=K, depth=depth, confidence=conf,
-                          valid=depth > 0, iterations=np.stack(its), lost=lost, backbone=backbone,
-                          pair_stats=pair_stats)
+        # the fresh stacks are frozen and handed over without a copy (Prediction adopts them)
+        return Prediction(frame_ids=fid, extrinsics=extr, intrinsics=K, depth=_frozen(depth),
+                          confidence=_frozen(conf), valid=_frozen(depth > 0), iterations=np.stack(its), lost=lost,
+                          backbone=backbone, pair_stats=pair_stats)
     except PredictionError as exc:
         raise MessageError(f"{name}: {exc}") from exc
 

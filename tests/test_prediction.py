@@ -60,6 +60,24 @@ def test_immutable_and_copies_input():
         p.pair_stats["x"] = np.zeros((S, S))  # type: ignore[index]
 
 
+def test_adopts_frozen_owned_arrays_without_copy():
+    kw = _arrays()
+    frozen = {k: kw[k] for k in ("depth", "confidence", "valid", "extrinsics")}
+    for a in frozen.values():
+        a.setflags(write=False)
+    p = Prediction(**kw)
+    assert all(getattr(p, k) is a for k, a in frozen.items())  # already immutable: adopted
+    q = Prediction(**{**kw, "depth": p.depth, "confidence": p.confidence})  # shared between records
+    assert q.depth is p.depth
+    view = np.asarray(p.depth).view()  # read-only but not owning: its base could change -> copied
+    assert not view.flags.owndata and Prediction(**{**kw, "depth": view}).depth is not view
+    bad = kw["depth"].copy()
+    bad[1, 2, 3] = np.nan
+    bad.setflags(write=False)
+    with pytest.raises(PredictionError, match=r"depth\[frame 1 \(id 11\)\]: non-finite"):  # adopted, still checked
+        Prediction(**{**kw, "depth": bad})
+
+
 def test_replace_revalidates_and_keeps_iteration_invariant():
     p = _make()
     q = p.replace(backbone="other")
