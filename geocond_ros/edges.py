@@ -102,8 +102,9 @@ def _transforms(T: np.ndarray) -> list[Any]:
             for a, b in zip(t, q)]
 
 
-def edge_array_message(header: Any, result: BatchResult, model: GeoCondModel) -> Any:
-    """The ``msg_defs/EdgeReliabilityArray`` of a batch."""
+def edge_array_message(header: Any, result: BatchResult, model_id: str) -> Any:
+    """The ``msg_defs/EdgeReliabilityArray`` of a batch; ``model_id``: :attr:`GeoCondModel.model_id`
+    of the model that assessed it (a hash of the weights: compute it once per model, not per batch)."""
     from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
 
     a = result.assessment
@@ -113,7 +114,7 @@ def edge_array_message(header: Any, result: BatchResult, model: GeoCondModel) ->
     cov = covariance_from_uncertainty(a.u, n_t)
     ff, ref = _transforms(a.T_ff), _transforms(result.T_refined)
     phi = a.phi.astype(np.float32)
-    msg = EdgeReliabilityArray(header=header, batch_id=result.batch_id, model_id=model.model_id,
+    msg = EdgeReliabilityArray(header=header, batch_id=result.batch_id, model_id=model_id,
                                feature_names=list(FEATURE_NAMES),
                                failure_threshold_deg=float(result.policy.failure_threshold_deg))
     for k in range(len(a.u)):

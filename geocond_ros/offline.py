@@ -34,19 +34,18 @@ def is_bag(path: Path) -> bool:
 
 
 def read_bag_batches(bag: str | Path, topics: dict[str, str] = BAG_TOPICS) -> Iterator[dict[str, Any]]:
-    """Yield ``{"batch", "output", "gt"}`` rclpy messages per batch id, in bag order of the outputs."""
-    from rclpy.serialization import deserialize_message
-
+    """Yield ``{"batch", "output", "gt"}`` messages per batch id, in bag order of the outputs; decoded
+    as the predictor node decodes them (:func:`geocond_ros.typestore.decode_cdr`, rosbags messages)."""
     from geocond_ros.bag import BagReader
-    from msg_defs.msg import BackboneOutput, FramePoses, ImageBatch
+    from geocond_ros.typestore import decode_cdr
 
-    classes = {"batch": ImageBatch, "output": BackboneOutput, "gt": FramePoses}
+    types = {"batch": "msg_defs/msg/ImageBatch", "output": "msg_defs/msg/BackboneOutput", "gt": "msg_defs/msg/FramePoses"}
     by_topic = {t: k for k, t in topics.items()}
     pending: dict[int, dict[str, Any]] = {}
     reader = BagReader(bag)
     for m in reader.messages(list(topics.values())):
         kind = by_topic[m.topic]
-        msg = deserialize_message(bytes(m.data), classes[kind])
+        msg = decode_cdr(bytes(m.data), types[kind])
         entry = pending.setdefault(int(msg.batch_id), {})
         entry[kind] = msg
         if "batch" in entry and "output" in entry and "gt" in entry:
@@ -85,14 +84,15 @@ def evaluate_bag(bag: str | Path, model: GeoCondModel, policy: DecisionPolicy = 
     """Run the predictor's computation over every batch of ``bag`` and summarise it."""
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from geocond_ros.conversions import pose_to_matrix
+    from geocond_ros.conversions import make_header, pose_to_matrix
     from geocond_ros.edges import assess_batch, edge_array_message, edges_from_message
     from msg_defs.msg import EdgeReliabilityArray
 
-    parts, gt = [], {}
+    parts, gt, model_id = [], {}, model.model_id
     for entry in read_bag_batches(bag):
         result = assess_batch(entry["batch"], entry["output"], model, policy, refinement, stride=stride)
-        msg = edge_array_message(entry["output"].header, result, model)
+        header = entry["output"].header
+        msg = edge_array_message(make_header(header.stamp, header.frame_id), result, model_id)
         # through CDR, as a subscriber receives it (float32 fields rounded the same way)
         msg = deserialize_message(serialize_message(msg), EdgeReliabilityArray)
         parts.append(edges_from_message(msg))

@@ -123,3 +123,33 @@ def test_edge_decision_constants_match_rosbags():
     rb = project_typestore().types["msg_defs/msg/EdgeReliability"]
     for name in ("KEEP", "REFINE", "PRUNE", "REQUEST_VIEWS"):
         assert getattr(EdgeReliability, name) == getattr(rb, name)
+
+
+@pytest.mark.parametrize("fullname", project_type_names())
+def test_decode_cdr_reads_what_rclpy_writes_including_its_trailing_padding(fullname: str):
+    from geocond_ros.typestore import decode_cdr
+
+    cls = _rclpy_class(fullname)
+    filled = fill_message(cls(), np.random.default_rng(3))
+    _assert_same(filled, decode_cdr(rs.serialize_message(filled), fullname))
+    # rclpy serialises some default messages with 4-8 bytes after the last field (valid CDR that
+    # Typestore.deserialize_cdr refuses as a size mismatch); the node's decoder must accept them
+    raw = bytes(rs.serialize_message(cls()))
+    _assert_same(cls(), decode_cdr(raw, fullname))
+    _assert_same(cls(), decode_cdr(raw + bytes(16), fullname))
+
+
+def test_decode_cdr_refuses_what_is_not_cdr():
+    from msg_defs.msg import BackboneOutput
+
+    from geocond_ros.conversions import make_header
+    from geocond_ros.typestore import decode_cdr
+
+    raw = bytes(rs.serialize_message(BackboneOutput(header=make_header(5, "world"), frame_ids=[1, 2])))
+    with pytest.raises(ValueError, match="not CDR"):
+        decode_cdr(b"\x07\x07" + raw[2:], "msg_defs/msg/BackboneOutput")
+    with pytest.raises(ValueError, match="not CDR"):
+        decode_cdr(b"", "msg_defs/msg/BackboneOutput")
+    for cut in (10, 20, 30, 50):  # truncated inside a number, a string, the header, a sequence
+        with pytest.raises(ValueError, match=r"^msg_defs/msg/BackboneOutput: malformed CDR \((error|SerdeError)"):
+            decode_cdr(raw[:cut], "msg_defs/msg/BackboneOutput")

@@ -4,7 +4,10 @@ Usage::
 
     python -m geocond_ros.nodes.predictor [--model M.pt] [--refinement gated] [--ros-args ...]
 
-The two inputs are matched by ``batch_id`` in a bounded cache (``cache_size`` batches, oldest
+Both inputs arrive as raw CDR and are decoded with the project's rosbags typestore (primitive
+arrays become numpy views of the received bytes: one copy fewer of the 8 MB depth and
+confidence maps than rclpy's message classes; ``geocond eval BAG`` decodes the same way). They
+are matched by ``batch_id`` in a bounded cache (``cache_size`` batches, oldest
 evicted first); a half that waits longer than ``match_timeout`` seconds is dropped. Subscription
 callbacks only decode and match (so the DDS reader queues never overflow unseen); matched batches
 wait in a bounded work queue (``queue_size``; when it is full the oldest waiting batch is dropped
@@ -67,6 +70,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                                "(adaptive-capture rule; a conformal threshold from `geocond control capture`)."),
     "feature_stride": (8, "Pixel stride of the conditioning features."),
     "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
+    "retain_freed_memory": (True, "Keep freed heap memory for the next batch instead of returning it to the kernel "
+                                  "(glibc; saves the page faults of ~8 MB per batch; resident size stays at its peak)."),
 }
 _CLI = {"model": "model", "refinement": "refinement", "gamma": "gamma", "cache_size": "cache_size"}
 REFINEMENT_MODES = ("off", "gated", "always")
@@ -79,8 +84,10 @@ def _node_class() -> type:
 
     from geocond_core.head import load_checkpoint
     from geocond_core.reliability import DecisionPolicy
+    from geocond_ros.conversions import make_header
     from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
     from geocond_ros.qos import output_qos
+    from geocond_ros.typestore import decode_cdr, warm_up_decoder
     from msg_defs.msg import BackboneOutput, CaptureRequest, EdgeReliabilityArray, ImageBatch
 
     class Predictor(Node):
@@ -103,12 +110,18 @@ def _node_class() -> type:
                 min_trusted_edges=int(p["min_trusted_edges"]), capture_threshold=float(p["capture_threshold"]),
                 failure_threshold_deg=float((self.model.calibration or {}).get("tau_deg", 30.0)))
             self.health = NodeHealth(self.get_fully_qualified_name(), "cpu", stale_after_s=None)
-            self.health.set_value("model_id", self.model.model_id)
+            self.model_id = self.model.model_id  # a hash of the weights (0.2 ms): once, not per batch
+            self.health.set_value("model_id", self.model_id)
+            if p["retain_freed_memory"]:
+                from geocond_ros.memory import retain_freed_memory
+
+                self.health.set_value("allocator", retain_freed_memory())
             attach_diagnostics(self, self.health, float(p["diagnostics_period"]))
             qos = output_qos(int(p["qos_depth"]))
             self.pub_edges = self.create_publisher(EdgeReliabilityArray, p["edges_topic"], qos)
             self.pub_markers = self.create_publisher(MarkerArray, p["markers_topic"], qos)
             self.pub_capture = self.create_publisher(CaptureRequest, p["capture_topic"], qos)
+            warm_up_decoder(ImageBatch, BackboneOutput)  # before the first message, not during it
             self.create_subscription(ImageBatch, p["image_batch_topic"], self._on_batch, qos, raw=True)
             self.create_subscription(BackboneOutput, p["backbone_output_topic"], self._on_output, qos, raw=True)
             self.cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
@@ -120,24 +133,22 @@ def _node_class() -> type:
 
         # -- inputs --------------------------------------------------------------------------
         def _on_batch(self, data: bytes) -> None:
-            self._arrive("batch", ImageBatch, data)
+            self._arrive("batch", "ImageBatch", data)
 
         def _on_output(self, data: bytes) -> None:
-            self._arrive("output", BackboneOutput, data)
+            self._arrive("output", "BackboneOutput", data)
 
-        def _arrive(self, kind: str, cls: type, data: bytes) -> None:
-            from rclpy.serialization import deserialize_message
-
+        def _arrive(self, kind: str, type_name: str, data: bytes) -> None:
             t0 = time.perf_counter()
             self.health.received()
             try:
-                msg = deserialize_message(bytes(data), cls)
-            except Exception as exc:  # noqa: BLE001 - malformed CDR
-                self.health.rejected(f"{cls.__name__}: undecodable CDR ({exc})")
+                msg = decode_cdr(data, f"msg_defs/msg/{type_name}")
+            except Exception as exc:  # noqa: BLE001 - malformed CDR (ValueError), or anything else rosbags raises
+                self.health.rejected(f"{type_name}: undecodable CDR ({exc})")
                 return
             entry = self.cache.setdefault(int(msg.batch_id), {"since": time.monotonic()})
             if kind in entry:
-                self.health.rejected(f"{cls.__name__}.batch_id: duplicate batch id {msg.batch_id}")
+                self.health.rejected(f"{type_name}.batch_id: duplicate batch id {msg.batch_id}")
                 return
             entry[kind] = msg
             entry["t0"] = t0
@@ -170,11 +181,12 @@ def _node_class() -> type:
             except BatchInputError as exc:
                 self.health.rejected(str(exc))
                 return
-            self.pub_edges.publish(edge_array_message(output.header, result, self.model))
-            self.pub_markers.publish(markers_message(output.header, result))
+            header = make_header(output.header.stamp, output.header.frame_id)
+            self.pub_edges.publish(edge_array_message(header, result, self.model_id))
+            self.pub_markers.publish(markers_message(header, result))
             published = 2
             if result.assessment.request_views:
-                self.pub_capture.publish(capture_message(output.header, result))
+                self.pub_capture.publish(capture_message(header, result))
                 published += 1
             self.health.published(published)
             self.health.record_latency(time.perf_counter() - t0)
@@ -240,7 +252,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the predictor with parsed ``args`` until SIGINT / SIGTERM; a refused model exits 2."""
     return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(ValueError, FileNotFoundError),
-                    ready=lambda n: f"model {n.model.model_id}, refinement {n.params['refinement']}")
+                    ready=lambda n: f"model {n.model_id}, refinement {n.params['refinement']}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
