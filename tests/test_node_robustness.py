@@ -22,6 +22,7 @@ from __future__ import annotations
 import array
 import contextlib
 import math
+import platform
 import re
 import struct
 import sys
@@ -175,6 +176,8 @@ def test_predictor_rejects_bad_input_and_loses_no_valid_batch(rclpy_context, bag
             m.images[0].encoding = "yuv422"
 
         valid(0)
+        if platform.libc_ver()[0] == "glibc":  # retain_freed_memory (default true) applied, and said so
+            assert _health(probe, name).get("allocator", "").startswith("glibc: mmap_threshold="), _health(probe, name)
         bad([(IB, GARBAGE)], r"^ImageBatch: undecodable CDR")
         valid(1)
         bad([(BO, GARBAGE[:40])], r"^BackboneOutput: undecodable CDR")
