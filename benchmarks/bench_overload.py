@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from driver import Driver
 from procstat import rss_kib
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,59 +47,6 @@ def _pct(x: list[float]) -> dict[str, float]:
         return {"n": 0}
     return {"n": int(a.size), "p50_ms": round(float(np.median(a)), 1), "p99_ms": round(float(np.percentile(a, 99)), 1),
             "max_ms": round(float(a.max()), 1)}
-
-
-class Driver:
-    """A driver node on its own context: publishers, subscriptions, ``/diagnostics`` of one node."""
-
-    def __init__(self, node_name: str) -> None:
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-
-        self.ctx = Context()
-        rclpy.init(context=self.ctx)
-        self.node = rclpy.create_node("bench_overload", context=self.ctx)
-        self.ex = SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.node)
-        self.diag: dict[str, str] = {}
-
-        def on_diag(msg) -> None:
-            for st in msg.status:
-                if st.name.endswith(node_name):
-                    self.diag = {kv.key: kv.value for kv in st.values}
-
-        from geocond_ros.qos import output_qos
-
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, output_qos(50))
-
-    def spin_for(self, seconds: float) -> None:
-        end = time.perf_counter() + seconds
-        while time.perf_counter() < end:
-            self.ex.spin_once(timeout_sec=0.005)
-
-    def spin_until(self, cond, timeout: float) -> bool:
-        end = time.perf_counter() + timeout
-        while time.perf_counter() < end:
-            if cond():
-                return True
-            self.ex.spin_once(timeout_sec=0.005)
-        return cond()
-
-    def paced(self, rate: float, seconds: float, send) -> int:
-        """Call ``send(k)`` at ``rate`` Hz for ``seconds`` while spinning; returns the count."""
-        n, t0 = int(rate * seconds), time.perf_counter()
-        for k in range(n):
-            while time.perf_counter() < t0 + k / rate:
-                self.ex.spin_once(timeout_sec=0.0005)
-            send(k)
-        return n
-
-    def close(self) -> None:
-        self.ex.shutdown()
-        self.node.destroy_node()
-        self.ctx.try_shutdown()
 
 
 def _start(name: str, *extra: str) -> subprocess.Popen:
@@ -135,7 +83,7 @@ def bench_predictor(args) -> dict:
     offsets = [{t: _batch_id_offset(p[t], cls) for t, cls in kinds.items()} for p in pool]
 
     proc = _start("predictor")
-    d = Driver("predictor")
+    d = Driver("predictor", "bench_overload")
     try:
         qos = output_qos(10)
         pubs = {t: d.node.create_publisher(cls, t, qos) for t, cls in kinds.items()}
@@ -264,7 +212,7 @@ def bench_pose_graph(args) -> dict:
     warm = WINDOW // 3 + 20
     arrays = [_edge_array(k) for k in range(warm)]
     proc = _start("pose_graph", "-p", f"pose_graph:window:={WINDOW}")  # node-qualified: beats the file
-    d = Driver("pose_graph")
+    d = Driver("pose_graph", "bench_overload")
     try:
         qos = output_qos(10)
         pub = d.node.create_publisher(EdgeReliabilityArray, "/geocond/edges", qos)

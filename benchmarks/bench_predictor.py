@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from driver import Driver
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -48,12 +50,7 @@ def _batch(k: int, S: int = 5, H: int = 392, W: int = 518):
 
 
 def main() -> None:
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-    from diagnostic_msgs.msg import DiagnosticArray
 
     from msg_defs.msg import BackboneOutput, EdgeReliabilityArray, ImageBatch
 
@@ -61,32 +58,16 @@ def main() -> None:
     pred_proc = subprocess.Popen([sys.executable, "-m", "geocond_ros.nodes.predictor", "--refinement", "off",
                                   "--cache-size", "64", "--ros-args", "-p", "queue_size:=64", "-p", "qos_depth:=64"],
                                  cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    ctx = Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node("bench_driver", context=ctx)
+    d = Driver("predictor")
     qos = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE)
-    pub_b = node.create_publisher(ImageBatch, "/geocond/image_batch", qos)
-    pub_o = node.create_publisher(BackboneOutput, "/geocond/backbone_output", qos)
+    pub_b = d.node.create_publisher(ImageBatch, "/geocond/image_batch", qos)
+    pub_o = d.node.create_publisher(BackboneOutput, "/geocond/backbone_output", qos)
     got: dict[int, float] = {}
-    node.create_subscription(EdgeReliabilityArray, "/geocond/edges",
-                             lambda m: got.setdefault(int(m.batch_id), time.perf_counter()), qos)
-    diag: dict[str, str] = {}
-
-    def on_diag(msg) -> None:
-        for st in msg.status:
-            if st.name.endswith("predictor"):
-                diag.clear()
-                diag.update({kv.key: kv.value for kv in st.values})
-
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
+    d.node.create_subscription(EdgeReliabilityArray, "/geocond/edges",
+                               lambda m: got.setdefault(int(m.batch_id), time.perf_counter()), qos)
     msgs = [_batch(k) for k in range(8)]
     try:
-        deadline = time.monotonic() + 60
-        while (pub_o.get_subscription_count() == 0 or node.count_publishers("/geocond/edges") == 0) \
-                and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.1)
+        d.spin_until(lambda: pub_o.get_subscription_count() > 0 and d.node.count_publishers("/geocond/edges") > 0, 60)
         time.sleep(1.0)
         bid = 0
         lat = []
@@ -94,34 +75,29 @@ def main() -> None:
             ib, bo = msgs[k % len(msgs)]
             ib.batch_id = bo.batch_id = bid
             pub_b.publish(ib)
-            ex.spin_once(timeout_sec=0.0)
+            d.ex.spin_once(timeout_sec=0.0)
             t0 = time.perf_counter()
             pub_o.publish(bo)
-            while bid not in got and time.perf_counter() - t0 < 5.0:
-                ex.spin_once(timeout_sec=0.001)
+            d.spin_until(lambda: bid in got, 5.0)
             if bid in got and k >= 20:  # first 20: warm-up
                 lat.append(got[bid] - t0)
             bid += 1
         lat_ms = np.array(lat) * 1e3
-        t_end = time.perf_counter() + 2.5  # the next /diagnostics report covers every latency sample
-        while time.perf_counter() < t_end:
-            ex.spin_once(timeout_sec=0.05)
-        node_lat = {k: diag.get(k) for k in ("latency_median_ms", "latency_p99_ms", "latency_samples")}
+        d.spin_for(2.5)  # the next /diagnostics report covers every latency sample
+        node_lat = {k: d.diag.get(k) for k in ("latency_median_ms", "latency_p99_ms", "latency_samples")}
         best_rate, rates = 0.0, {}
         for rate in (10, 20, 30, 40, 60):
-            first, n = bid, int(rate * 3)
-            t_start = time.perf_counter()
-            for k in range(n):
+            first = bid
+
+            def send(k: int, first: int = first) -> None:
                 ib, bo = msgs[k % len(msgs)]
-                ib.batch_id = bo.batch_id = bid
+                ib.batch_id = bo.batch_id = first + k
                 pub_b.publish(ib)
                 pub_o.publish(bo)
-                bid += 1
-                while time.perf_counter() < t_start + (k + 1) / rate:
-                    ex.spin_once(timeout_sec=0.0005)
-            t_end = time.perf_counter() + 3.0
-            while time.perf_counter() < t_end and not all(b in got for b in range(first, bid)):
-                ex.spin_once(timeout_sec=0.01)
+
+            n = d.paced(rate, 3.0, send)
+            bid += n
+            d.spin_until(lambda: all(b in got for b in range(first, bid)), 3.0)
             answered = sum(b in got for b in range(first, bid))
             rates[str(rate)] = {"sent": n, "answered": answered}
             if answered == n:
@@ -140,9 +116,7 @@ def main() -> None:
     finally:
         pred_proc.terminate()
         pred_proc.wait(timeout=30)
-        ex.shutdown()
-        node.destroy_node()
-        ctx.try_shutdown()
+        d.close()
 
 
 if __name__ == "__main__":

@@ -114,7 +114,7 @@ LOST_PAIR_FEATURES: dict[str, float] = {
 
 DEFAULT_STRIDE: int = 8
 """Default pixel stride: 49 x 65 = 3185 samples per 392 x 518 frame. On the 2-core CPU a
-5-frame tuple (10 pairs) takes ~2 ms, and on the benchmark scene parallax / co-visibility stay
+5-frame tuple (10 pairs) takes 2-4 ms (it varies with the CPU), and on the benchmark scene parallax / co-visibility stay
 within 0.03 deg / 0.006 of the every-pixel values (``benchmarks/bench_features.py``)."""
 DEFAULT_DEPTH_RTOL: float = 0.05
 """Default relative depth tolerance of the co-visibility test."""
@@ -158,23 +158,34 @@ def _masked_median(values: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np
     return np.where(n > 0, med, 0.0), n
 
 
+def _affine_on_grid(A: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """``A[..., 0] u + A[..., 1] v + A[..., 2]`` at every grid pixel ``(u, v) = (cols[c], rows[r])``.
+
+    ``A (..., 3)``, ``rows (R,)``, ``cols (C,)`` -> ``(..., R * C)``, samples in row-major order.
+    Separable: a row term and a column term, then one full-size addition."""
+    row_term = A[..., 1:2] * rows + A[..., 2:3]  # (..., R)
+    col_term = A[..., 0:1] * cols  # (..., C)
+    return (row_term[..., :, None] + col_term[..., None, :]).reshape(*A.shape[:-1], rows.size * cols.size)
+
+
 def _parallax_covisibility(
     pred: Prediction,
     p: np.ndarray,
-    cc: np.ndarray,
-    rr: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
     depth_s: np.ndarray,
     valid_s: np.ndarray,
     n_valid: np.ndarray,
     Kinv: np.ndarray,
     depth_rtol: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Parallax (deg) and co-visibility of pairs ``p (P, 2)`` from the grid samples ``(S, N)``."""
+    """Parallax (deg) and co-visibility of pairs ``p (P, 2)`` from the grid samples ``(S, N)``,
+    ``N = R * C`` of the float ``rows (R,)`` x ``cols (C,)`` grid in row-major order."""
     H, W = pred.H, pred.W
     K, E = pred.intrinsics, pred.extrinsics
     P = p.shape[0]
-    # Homogeneous pixels (u, v, 1) are applied as u * A[:, 0] + v * A[:, 1] + A[:, 2]:
-    # element-wise, so no multi-threaded BLAS call on these skinny products (slower here).
+    # Homogeneous pixels (u, v, 1) are applied as u * A[:, 0] + v * A[:, 1] + A[:, 2] on the
+    # separable grid (_affine_on_grid), not by multi-threaded BLAS on skinny products (slower here).
     # ---- directed pairs a -> b: both orientations of every pair --------------------------
     src = np.concatenate([p[:, 0], p[:, 1]])
     dst = np.concatenate([p[:, 1], p[:, 0]])
@@ -182,7 +193,7 @@ def _parallax_covisibility(
     R_ab, t_ab = T_ab[:, :3, :3], T_ab[:, :3, 3]
     # pixel of b (homogeneous, times depth): z_b [u_b, v_b, 1] = d_a * M pix + K_b t_ab
     M = K[dst] @ R_ab @ Kinv[src]  # (2P, 3, 3)
-    q = M[:, :, 0:1] * cc + M[:, :, 1:2] * rr + M[:, :, 2:3]  # (2P, 3, N) = M [u, v, 1]^T
+    q = _affine_on_grid(M, rows, cols)  # (2P, 3, N) = M [u, v, 1]^T
     d_a = depth_s[src]  # (2P, N)
     off = np.einsum("dij,dj->di", K[dst], t_ab)  # (2P, 3)
     hz = d_a * q[:, 2] + off[:, 2:3]  # z in camera b
@@ -207,19 +218,19 @@ def _parallax_covisibility(
     # X = d * r (r = K_a^-1 pix), c = centre of b in camera a = -R_ab^T t_ab.
     c_in_a = -np.einsum("dji,dj->di", R_ab, t_ab)  # (2P, 3)
     us, inv = np.unique(src, return_inverse=True)
-    r = Kinv[us, :, 0:1] * cc + Kinv[us, :, 1:2] * rr + Kinv[us, :, 2:3]  # (U, 3, N) rays
+    r = _affine_on_grid(Kinv[us], rows, cols)  # (U, 3, N) rays
     rn2 = (r * r).sum(axis=1)  # (U, N) = |K_a^-1 pix|^2
     w = np.einsum("dji,dj->di", Kinv[src], c_in_a)  # (2P, 3): r . c = pix . (K^-T c)
-    rc = d_a * (w[:, 0:1] * cc + w[:, 1:2] * rr + w[:, 2:3])  # (2P, N) = X . c
+    rc = d_a * _affine_on_grid(w, rows, cols)  # (2P, N) = X . c
     x2 = d_a * d_a * rn2[inv]  # |X|^2
     c2 = np.einsum("di,di->d", c_in_a, c_in_a)[:, None]
     sin_part = np.sqrt(np.maximum(x2 * c2 - rc * rc, 0.0))  # |X x c| = |X x (X - c)|
     cos_part = x2 - rc  # X . (X - c)
-    ang = np.degrees(np.arctan2(sin_part, cos_part))
+    ang = np.arctan2(sin_part, cos_part)  # radians; the median is converted, not every sample
     med, _ = _masked_median(
         np.concatenate([ang[:P], ang[P:]], axis=1), np.concatenate([mutual[:P], mutual[P:]], axis=1)
     )
-    return med, covis
+    return np.degrees(med), covis
 
 
 def conditioning_features(
@@ -280,8 +291,6 @@ def _conditioning_features(
 
     # ---- per-frame samples on the fixed grid ---------------------------------------------
     rows, cols = pixel_grid(H, W, int(stride))
-    rr = np.repeat(rows, cols.size).astype(np.float64)
-    cc = np.tile(cols, rows.size).astype(np.float64)
     sub = (slice(None), rows[:, None], cols[None, :])
     valid_s = pred.valid[sub].reshape(S, -1)  # (S, N)
     depth_s = np.where(valid_s, pred.depth[sub].reshape(S, -1), 0.0).astype(np.float64)
@@ -297,7 +306,8 @@ def _conditioning_features(
     for k0 in range(0, P, chunk):
         sl = slice(k0, min(P, k0 + chunk))
         phi[sl, 0], phi[sl, 1] = _parallax_covisibility(
-            pred, p[sl], cc, rr, depth_s, valid_s, n_valid, Kinv, float(depth_rtol)
+            pred, p[sl], rows.astype(np.float64), cols.astype(np.float64), depth_s, valid_s, n_valid, Kinv,
+            float(depth_rtol)
         )
 
     # ---- baseline ------------------------------------------------------------------------

@@ -560,13 +560,15 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.ndarray | None = None) -> np.ndarray:
-    """``S`` finite ``32FC1`` images ``{name}.{field}[i]`` -> one owned, aligned ``(S, H, W)`` float32 stack.
+def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.ndarray | None = None,
+                 nonnegative: bool = False) -> np.ndarray:
+    """``S`` ``32FC1`` images ``{name}.{field}[i]`` -> one owned, aligned ``(S, H, W)`` float32 stack.
 
     Each image's bytes are copied once, straight into the stack (message buffers need not be
-    4-byte aligned; big-endian data is swapped in place); finiteness is checked in one pass
-    over the stack, and only a failure looks for the first offending frame. All images must
-    have the size of ``imgs[0]`` (or of ``like``, named ``depth[0]``).
+    4-byte aligned; big-endian data is swapped in place). With ``nonnegative``, the values must
+    be finite and ``>= 0`` (depth: 0 marks invalid): checked by the stack's min and max (NaN
+    propagates into both), and only a failure looks for the first offending frame. All images
+    must have the size of ``imgs[0]`` (or of ``like``, named ``depth[0]``).
     """
     out: np.ndarray | None = None if like is None else np.empty_like(like)
     for i, im in enumerate(imgs):
@@ -582,12 +584,18 @@ def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.nd
         if int(im.is_bigendian):
             out[i].byteswap(inplace=True)
     assert out is not None
-    if not np.isfinite(out).all():
+    if not nonnegative:
+        return out
+    lo, hi = out.min(), out.max()
+    if not (np.isfinite(lo) and np.isfinite(hi)):
         i = int(np.argmax(~np.isfinite(out).all(axis=(1, 2))))
         bad = ~np.isfinite(out[i])
         r, c = np.argwhere(bad)[0].tolist()
         raise MessageError(f"{name}.{field}[{i}].data: {int(bad.sum())} non-finite 32FC1 values "
                            f"(first at row {r}, col {c})")
+    if lo < 0:
+        i = int(np.argmax(out.min(axis=(1, 2)) < 0))
+        raise MessageError(f"{name}.{field}[{i}]: negative {field} {float(out[i].min()):g} (0 marks invalid)")
     return out
 
 
@@ -598,7 +606,8 @@ def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> 
     poses, float32 in ``inlier_ratio``, and ``backbone = backbone_name`` (or ``"name version"``
     when a version is set). Length checks name the field (``frame_ids`` S, ``cam_from_world``
     S, ``intrinsics`` 9S, ``depth`` / ``confidence`` / ``lost`` S, ``iterations`` L >= 1 of S
-    poses, ``inlier_ratio`` 0 or S*S); depth must be finite and >= 0, all 32FC1 images of one
+    poses, ``inlier_ratio`` 0 or S*S); depth must be finite and >= 0 (confidence finite and in
+    [0, 1]: the ``Prediction``'s check, named by frame), all 32FC1 images of one
     size. Remaining :class:`~geocond_core.prediction.PredictionError`s are re-raised as
     :class:`MessageError` prefixed with ``name``.
     """
@@ -627,12 +636,9 @@ def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> 
         its.append(poses_to_matrices(it.cam_from_world, name=f"{name}.iterations[{l}].cam_from_world"))
     K = _finite_f64(f"{name}.intrinsics", np.asarray(msg.intrinsics, dtype=np.float64), (9 * S,)).reshape(S, 3, 3)
 
-    depth = _float_stack(name, "depth", msg.depth, S)
+    depth = _float_stack(name, "depth", msg.depth, S, nonnegative=True)
+    # confidence: finite and in [0, 1] is the Prediction's own check (one min / max pass)
     conf = _float_stack(name, "confidence", msg.confidence, S, like=depth)
-    neg = depth < 0
-    if neg.any():
-        i = int(np.argmax(neg.any(axis=(1, 2))))
-        raise MessageError(f"{name}.depth[{i}]: negative depth {float(depth[i].min()):g} (0 marks invalid)")
     lost = np.array([bool(x) for x in msg.lost], dtype=bool)
     pair_stats = {}
     n_ir = len(msg.inlier_ratio)

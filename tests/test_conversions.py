@@ -325,6 +325,11 @@ def test_backbone_output_validation_names_the_field():
     def conf_range(m):
         m.confidence[0] = cv.array_to_image(np.full((12, 10), 2.0, np.float32), "32FC1")
 
+    def conf_inf(m):
+        c = np.full((12, 10), 0.5, np.float32)
+        c[2, 3] = np.inf
+        m.confidence[2] = cv.array_to_image(c, "32FC1", allow_nonfinite=True)
+
     cases = [
         (depth2, r"^BackboneOutput\.depth\[2\]: 32FC1 image 12x10 does not match depth\[0\] 10x12$"),
         (conf1, r"^BackboneOutput\.confidence\[1\]: 32FC1 image 3x3 does not match depth\[0\] 10x12$"),
@@ -341,6 +346,7 @@ def test_backbone_output_validation_names_the_field():
         (it_pose, r"^BackboneOutput\.iterations\[0\]\.cam_from_world\[2\]\.orientation: quaternion norm"),
         (set_("inlier_ratio", [0.5] * 5), r"^BackboneOutput\.inlier_ratio: length 5, expected 0 or S\*S = 16"),
         (conf_range, r"^BackboneOutput: confidence\[frame 0 \(id 5\)\]: must be normalised to \[0, 1\]"),
+        (conf_inf, r"^BackboneOutput: confidence\[frame 2 \(id \d+\)\]: non-finite values"),
     ]
     for fn, pattern in cases:
         with pytest.raises(MessageError, match=pattern):

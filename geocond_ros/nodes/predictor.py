@@ -183,13 +183,15 @@ def _node_class() -> type:
                 return
             header = make_header(output.header.stamp, output.header.frame_id)
             self.pub_edges.publish(edge_array_message(header, result, self.model_id))
+            # latency = what a subscriber to the edges waits for: arrival of the batch's last half
+            # -> edges published (markers and capture requests follow)
+            self.health.record_latency(time.perf_counter() - t0)
             self.pub_markers.publish(markers_message(header, result))
             published = 2
             if result.assessment.request_views:
                 self.pub_capture.publish(capture_message(header, result))
                 published += 1
             self.health.published(published)
-            self.health.record_latency(time.perf_counter() - t0)
             self.health.set_value("last_batch", str(output.batch_id))
             self.health.set_value("last_decisions", str(result.assessment.summary()))
 
