@@ -114,8 +114,9 @@ LOST_PAIR_FEATURES: dict[str, float] = {
 
 DEFAULT_STRIDE: int = 8
 """Default pixel stride: 49 x 65 = 3185 samples per 392 x 518 frame. On the 2-core CPU a
-5-frame tuple (10 pairs) takes 2-4 ms (it varies with the CPU), and on the benchmark scene parallax / co-visibility stay
-within 0.03 deg / 0.006 of the every-pixel values (``benchmarks/bench_features.py``)."""
+5-frame tuple (10 pairs) takes 2-4 ms (it varies with the CPU), and on the benchmark scene
+parallax / co-visibility stay within 0.03 deg / 0.006 of the every-pixel values
+(``benchmarks/bench_features.py``)."""
 DEFAULT_DEPTH_RTOL: float = 0.05
 """Default relative depth tolerance of the co-visibility test."""
 _CHUNK_ELEMENTS = 1 << 21
