@@ -238,8 +238,8 @@ class Prediction:
             raise PredictionError(f"lost: expected booleans, got dtype {L_raw.dtype}")
         lost = _as_array("lost", L_raw, np.bool_)
         _check_shape("lost", lost, (S,))
-        # One vectorised pass over all frames each (the hot path of every live batch); the
-        # per-frame loop below only runs to name the first offending frame.
+        # One vectorised pass over all frames each (the hot path of every live batch);
+        # _raise_first_pixel_error's per-frame loop only runs to name the first offending frame.
         # (min / max propagate NaN, so they also catch non-finite values.)
         with np.errstate(invalid="ignore"):
             if V.all():  # dense depth (learned backbones): two reductions, no temporaries
