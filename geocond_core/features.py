@@ -303,12 +303,12 @@ def _conditioning_features(
     E = pred.extrinsics
 
     # ---- parallax and co-visibility, in chunks of pairs bounding the working memory -------
+    rows_f, cols_f = rows.astype(np.float64), cols.astype(np.float64)
     chunk = max(1, _CHUNK_ELEMENTS // (2 * depth_s.shape[1]))
     for k0 in range(0, P, chunk):
         sl = slice(k0, min(P, k0 + chunk))
         phi[sl, 0], phi[sl, 1] = _parallax_covisibility(
-            pred, p[sl], rows.astype(np.float64), cols.astype(np.float64), depth_s, valid_s, n_valid, Kinv,
-            float(depth_rtol)
+            pred, p[sl], rows_f, cols_f, depth_s, valid_s, n_valid, Kinv, float(depth_rtol)
         )
 
     # ---- baseline ------------------------------------------------------------------------

@@ -54,6 +54,7 @@ def retain_freed_memory(mmap_threshold: int = MAX_MMAP_THRESHOLD, trim_threshold
     # mmap threshold first: setting either value turns off glibc's dynamic threshold adjustment
     if mallopt(M_MMAP_THRESHOLD, int(mmap_threshold)) != 1:
         return f"unchanged (mallopt refused M_MMAP_THRESHOLD={mmap_threshold})"
-    if mallopt(M_TRIM_THRESHOLD, int(min(trim_threshold, 2**31 - 1))) != 1:
-        return f"partly (mallopt refused M_TRIM_THRESHOLD={trim_threshold})"
-    return f"glibc: mmap_threshold={mmap_threshold}, trim_threshold={min(trim_threshold, 2**31 - 1)}"
+    trim = int(min(trim_threshold, 2**31 - 1))  # mallopt takes a C int
+    if mallopt(M_TRIM_THRESHOLD, trim) != 1:
+        return f"partly (mallopt refused M_TRIM_THRESHOLD={trim})"
+    return f"glibc: mmap_threshold={mmap_threshold}, trim_threshold={trim}"
