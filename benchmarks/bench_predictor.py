@@ -10,11 +10,13 @@ own process, and subscribes to its ``EdgeReliabilityArray`` output.
   (publish -> edges received, adding DDS transport of the 8 MB output both ways);
 * throughput: batches published back to back at increasing rates for a few seconds each; the
   highest rate with zero drops (every batch answered) — target >= 20 batches/s.
-Prints one JSON object.
+Prints one JSON object. ``--param NAME:=VALUE`` passes extra predictor parameters (A/B runs,
+e.g. ``--param retain_freed_memory:=false``).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -50,13 +52,18 @@ def _batch(k: int, S: int = 5, H: int = 392, W: int = 518):
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="extra predictor parameter, e.g. retain_freed_memory:=false (repeatable)")
+    args = ap.parse_args()
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     from msg_defs.msg import BackboneOutput, EdgeReliabilityArray, ImageBatch
 
     os.environ.setdefault("ROS_DOMAIN_ID", "91")
     pred_proc = subprocess.Popen([sys.executable, "-m", "geocond_ros.nodes.predictor", "--refinement", "off",
-                                  "--cache-size", "64", "--ros-args", "-p", "queue_size:=64", "-p", "qos_depth:=64"],
+                                  "--cache-size", "64", "--ros-args", "-p", "queue_size:=64", "-p", "qos_depth:=64",
+                                  *[x for p in args.param for x in ("-p", p)]],
                                  cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     d = Driver("predictor")
     qos = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE)
@@ -84,7 +91,7 @@ def main() -> None:
             bid += 1
         lat_ms = np.array(lat) * 1e3
         d.spin_for(2.5)  # the next /diagnostics report covers every latency sample
-        node_lat = {k: d.diag.get(k) for k in ("latency_median_ms", "latency_p99_ms", "latency_samples")}
+        node_lat = {k: d.diag.get(k) for k in ("latency_median_ms", "latency_p99_ms", "latency_samples", "allocator")}
         best_rate, rates = 0.0, {}
         for rate in (10, 20, 30, 40, 60):
             first = bid
@@ -110,7 +117,8 @@ def main() -> None:
                           "node_latency_samples": int(node_lat["latency_samples"] or 0),
                           "end_to_end_median_ms": round(float(np.median(lat_ms)), 2),
                           "end_to_end_p99_ms": round(float(np.percentile(lat_ms, 99)), 2),
-                          "end_to_end_samples": len(lat),
+                          "end_to_end_samples": len(lat), "extra_params": args.param,
+                          "allocator": node_lat["allocator"] or "default",
                           "target_median_ms": 15, "target_p99_ms": 30,
                           "max_rate_without_drops_hz": best_rate, "target_rate_hz": 20, "rates": rates}))
     finally:

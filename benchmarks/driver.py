@@ -16,7 +16,7 @@ class Driver:
         from rclpy.executors import SingleThreadedExecutor
 
         self.ctx = Context()
-        rclpy.init(context=self.ctx)
+        rclpy.init(args=[], context=self.ctx)  # not sys.argv: the benchmark's own flags are not ROS arguments
         self.node = rclpy.create_node(driver_name, context=self.ctx)
         self.ex = SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)

@@ -1,0 +1,84 @@
+"""Where the predictor's time goes: its per-batch stages timed in-process (no DDS, no threads).
+
+The same 5-frame 518 x 392 batch as ``bench_predictor.py`` (refinement off), through the calls
+the node makes, each timed separately (median over ``--runs`` after 10 warm-up runs):
+decoding the raw CDR (rosbags typestore, as the node does, and rclpy's message classes for
+comparison), ImageBatch -> arrays, BackboneOutput -> ``Prediction`` (conversion and
+validation), conditioning features, the whole assessment (features + head + decisions), the
+edge message, the markers message, and serialising both. Prints one JSON object.
+
+    python benchmarks/bench_predictor_stages.py [--runs 100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from bench_predictor import _batch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=100)
+    args = ap.parse_args()
+
+    import torch
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from geocond_core.features import conditioning_features
+    from geocond_core.head import load_checkpoint
+    from geocond_core.reliability import DecisionPolicy, assess
+    from geocond_ros.conversions import backbone_output_to_prediction, image_batch_to_arrays, make_header
+    from geocond_ros.edges import assess_batch, edge_array_message, markers_message
+    from geocond_ros.memory import retain_freed_memory
+    from geocond_ros.nodes.predictor import DEFAULT_MODEL
+    from geocond_ros.typestore import decode_cdr
+    from msg_defs.msg import BackboneOutput
+
+    allocator = retain_freed_memory()  # as the node does by default
+    torch.set_num_threads(1)
+    model, policy = load_checkpoint(DEFAULT_MODEL), DecisionPolicy()
+    model_id = model.model_id
+    ib, bo = _batch(0)
+    raw_ib, raw_bo = bytes(serialize_message(ib)), bytes(serialize_message(bo))
+    names = ["decode_rosbags", "decode_rclpy_backbone_output", "image_batch_arrays", "conversion", "features",
+             "assess", "edge_message", "markers_message", "serialize_outputs"]
+    rows = []
+    for k in range(args.runs + 10):
+        t = [time.perf_counter()]
+        mb, mo = decode_cdr(raw_ib, "msg_defs/msg/ImageBatch"), decode_cdr(raw_bo, "msg_defs/msg/BackboneOutput")
+        t.append(time.perf_counter())
+        deserialize_message(raw_bo, BackboneOutput)
+        t.append(time.perf_counter())
+        image_batch_to_arrays(mb)
+        t.append(time.perf_counter())
+        pred = backbone_output_to_prediction(mo)
+        t.append(time.perf_counter())
+        conditioning_features(pred, stride=8)
+        t.append(time.perf_counter())
+        assess(pred, model, policy, stride=8)
+        t.append(time.perf_counter())
+        result = assess_batch(mb, mo, model, policy, "off", stride=8)  # (untimed: the stages above)
+        header = make_header(mo.header.stamp, mo.header.frame_id)
+        t.append(time.perf_counter())
+        edges = edge_array_message(header, result, model_id)
+        t.append(time.perf_counter())
+        markers = markers_message(header, result)
+        t.append(time.perf_counter())
+        serialize_message(edges), serialize_message(markers)
+        t.append(time.perf_counter())
+        d = np.diff(t)
+        rows.append(np.delete(d, 6))  # drop the untimed assess_batch interval
+    med = np.median(np.array(rows[10:]), axis=0) * 1e3
+    out = {"benchmark": "predictor_stages", "batch": "5 frames, 518x392 depth+confidence, refinement off",
+           "runs": args.runs, "allocator": allocator, "median_ms": {n: round(float(v), 3) for n, v in zip(names, med)}}
+    out["median_ms"]["head_and_decisions"] = round(out["median_ms"]["assess"] - out["median_ms"]["features"], 3)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
