@@ -89,7 +89,7 @@ predictor:
     # CaptureRequest when the batch's mean calibrated failure probability exceeds this (adaptive capture).
     capture_threshold: 0.5
     feature_stride: 8  # Pixel stride of the conditioning features.
-    # Keep freed heap memory for the next batch (glibc; saves the page faults of ~8 MB per batch).
+    # Keep freed heap memory for the next batch instead of returning it to the kernel (glibc).
     retain_freed_memory: true
 
 pose_graph:

@@ -2,8 +2,9 @@
 
 A 5-frame 518 x 392 ``BackboneOutput`` is 8 MB; decoding and assessing it allocates and frees
 arrays of 1-4 MB each batch. glibc's ``malloc`` serves such blocks with fresh ``mmap`` pages (or
-returns a freed heap top to the kernel), so every batch pays page faults on first touch: about
-2-4 ms per batch on the 2-core CI machine (``benchmarks/bench_predictor.py`` with and without).
+returns a freed heap top to the kernel), so every batch can pay page faults on first touch
+(compare ``benchmarks/bench_predictor.py`` with ``--param retain_freed_memory:=false``; with the
+predictor's rosbags decoder the difference in the median is within the run-to-run noise).
 :func:`retain_freed_memory` is the standard real-time configuration of ROS 2 (cf. the
 ``pendulum_control`` demo's ``mallopt`` calls): serve blocks below ``mmap_threshold`` from the
 heap and keep freed memory for reuse instead of trimming it, so steady-state batches touch only

@@ -71,7 +71,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "feature_stride": (8, "Pixel stride of the conditioning features."),
     "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
     "retain_freed_memory": (True, "Keep freed heap memory for the next batch instead of returning it to the kernel "
-                                  "(glibc; saves the page faults of ~8 MB per batch; resident size stays at its peak)."),
+                                  "(glibc: no page faults on reused memory; the resident size stays at its peak)."),
 }
 _CLI = {"model": "model", "refinement": "refinement", "gamma": "gamma", "cache_size": "cache_size"}
 REFINEMENT_MODES = ("off", "gated", "always")
