@@ -12,10 +12,17 @@ feed-forward pose error ``err_ff`` (degrees):
 * final pose accuracy AUC@5/10/20/30 (integer-threshold variant) for four policies:
   ``ff`` (feed-forward always), ``ba`` (BA always), ``gate`` (BA where ``g >= 0.5``) and
   ``oracle`` (the better of the two per pair);
+* the gate's operating points: refined fraction and final AUC of "BA where ``g >= t``" for the
+  thresholds ``t`` of :data:`GATE_SWEEP` (the predictor's ``gate_threshold`` parameter; choose
+  it on a validation split, never on the test pairs);
+* 95 % intervals of every AUSE and AUC and of the comparisons the targets are stated in
+  (GeoCond minus the orbit teacher, GeoCond over native confidence, gate minus the better of
+  feed-forward and BA always), by a *scene* bootstrap: the pairs of one scene share its geometry,
+  so scenes, not pairs, are resampled (:func:`geocond_core.metrics.cluster_bootstrap_ci`);
 * optionally the per-feature ablation (retrain without each feature group, 5 seeds).
 
 ``metrics.json`` holds ``{"n_pairs", "ause": {score: value}, "spearman": {...},
-"auc": {policy: {"5", "10", "20", "30"}}, "strata": [...], "ablation": {...}}``.
+"auc": {policy: {"5", "10", "20", "30"}}, "strata": [...], "intervals": {...}, "ablation": {...}}``.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ import numpy as np
 from . import baselines
 from .features import FEATURE_NAMES
 from .head import GeoCondModel
-from .metrics import auc, ause, sparsification_curve, spearman
+from .metrics import auc, ause, cluster_bootstrap_ci, sparsification_curve, spearman
 from .pairtable import PairTable
 from .train import TrainConfig, train_head
 
@@ -41,17 +48,21 @@ __all__ = [
     "STRATA",
     "auc_policies",
     "conditioning_law",
+    "gate_operating_points",
     "evaluate",
     "learned_baseline_scores",
     "ranking_metrics",
     "stratified_metrics",
     "run_ablation",
+    "scene_intervals",
     "write_report",
 ]
 
 AUC_TAUS = (5, 10, 20, 30)
 CATASTROPHIC_DEG = 30.0
 GATE_THRESHOLD = 0.5
+#: gate thresholds of the operating-point table (0: BA always; 1: BA only where g == 1).
+GATE_SWEEP: tuple[float, ...] = tuple(round(0.1 * k, 1) for k in range(11))
 
 #: variable -> (column, bin edges, unit); bins are [lo, hi).
 STRATA: Mapping[str, tuple[str, tuple[float, ...], str]] = {
@@ -91,10 +102,91 @@ def ranking_metrics(errors: np.ndarray, scores: Mapping[str, np.ndarray]) -> dic
 
 def auc_policies(err_ff: np.ndarray, err_ba: np.ndarray, gate: np.ndarray | None) -> dict[str, dict[str, float]]:
     """AUC@5/10/20/30 of the final pose under each refinement policy."""
+    return {p: {str(t): float(auc(e, t)) for t in AUC_TAUS} for p, e in _policy_errors(err_ff, err_ba, gate).items()}
+
+
+def _policy_errors(err_ff: np.ndarray, err_ba: np.ndarray, gate: np.ndarray | None) -> dict[str, np.ndarray]:
     policies = {"ff": err_ff, "ba": err_ba, "oracle": np.minimum(err_ff, err_ba)}
     if gate is not None:
         policies["gate"] = np.where(gate >= GATE_THRESHOLD, err_ba, err_ff)
-    return {p: {str(t): float(auc(e, t)) for t in AUC_TAUS} for p, e in policies.items()}
+    return policies
+
+
+def gate_operating_points(err_ff: np.ndarray, err_ba: np.ndarray, gate: np.ndarray,
+                          thresholds: Sequence[float] = GATE_SWEEP) -> list[dict[str, Any]]:
+    """``[{"threshold", "refined", "auc": {tau: AUC}}]``: the policy "BA where ``gate >= t``" for each
+    threshold ``t``; ``refined`` is the fraction of pairs it sends to BA."""
+    rows = []
+    for t in thresholds:
+        refine = gate >= t
+        final = np.where(refine, err_ba, err_ff)
+        rows.append({"threshold": float(t), "refined": float(refine.mean()),
+                     "auc": {str(tau): float(auc(final, tau)) for tau in AUC_TAUS}})
+    return rows
+
+
+def scene_intervals(table: PairTable, scores: Mapping[str, np.ndarray], gate: np.ndarray | None, *,
+                    n_boot: int = 1000, confidence: float = 0.95, seed: int = 0) -> dict[str, Any]:
+    """Scene-bootstrap intervals of the AUSE of every score, the AUC of every policy and the
+    target comparisons (see the module docstring).
+
+    Returns ``{"n_boot", "confidence", "n_scenes", "ause": {score: [low, high]},
+    "auc": {policy: {tau: [low, high]}}, "comparisons": {name: {"estimate", "low", "high"}}}``;
+    the comparisons are ``ause_geocond_minus_orbit``, ``ause_geocond_over_native`` (when those
+    scores exist) and ``auc30_gate_minus_best`` (when there is a gate). With a single scene the
+    bounds are NaN (written as null).
+    """
+    e = table["err_ff"]
+    ok = {name: _finite(e, s) for name, s in scores.items()}
+
+    def ause_of(name: str) -> Callable[[np.ndarray], float]:
+        def f(rows: np.ndarray) -> float:
+            r = rows[ok[name][rows]]
+            return float(ause(e[r], scores[name][r])) if r.size >= 2 else float("nan")
+        return f
+
+    policies = _policy_errors(e, table["err_ba"], gate)
+    stats: dict[str, Callable[[np.ndarray], float]] = {f"ause/{name}": ause_of(name) for name in scores}
+    for p, err in policies.items():
+        for t in AUC_TAUS:
+            stats[f"auc/{p}/{t}"] = lambda rows, err=err, t=t: float(auc(err[rows], t))
+    if "orbit" in scores and "geocond" in scores:
+        both = ok["orbit"] & ok["geocond"]
+
+        def minus_orbit(rows: np.ndarray) -> float:
+            r = rows[both[rows]]
+            return float(ause(e[r], scores["geocond"][r]) - ause(e[r], scores["orbit"][r])) if r.size >= 2 else float("nan")
+        stats["comparisons/ause_geocond_minus_orbit"] = minus_orbit
+    if "native" in scores and "geocond" in scores:
+        both_n = ok["native"] & ok["geocond"]
+
+        def over_native(rows: np.ndarray) -> float:
+            r = rows[both_n[rows]]
+            if r.size < 2:
+                return float("nan")
+            a_native = ause(e[r], scores["native"][r])
+            return float(ause(e[r], scores["geocond"][r]) / a_native) if a_native > 0 else float("nan")
+        stats["comparisons/ause_geocond_over_native"] = over_native
+    if gate is not None:
+        stats["comparisons/auc30_gate_minus_best"] = lambda rows: float(
+            auc(policies["gate"][rows], 30) - max(auc(policies["ff"][rows], 30), auc(policies["ba"][rows], 30)))
+    ci = cluster_bootstrap_ci(stats, table["scene"], n_boot=n_boot, confidence=confidence, seed=seed)
+
+    def bounds(c) -> list[float | None]:
+        return [None if not np.isfinite(c.low) else c.low, None if not np.isfinite(c.high) else c.high]
+
+    out: dict[str, Any] = {"n_boot": int(n_boot), "confidence": float(confidence), "n_scenes": len(table.scenes),
+                           "ause": {}, "auc": {p: {} for p in policies}, "comparisons": {}}
+    for key, c in ci.items():
+        kind, *rest = key.split("/")
+        if kind == "ause":
+            out["ause"][rest[0]] = bounds(c)
+        elif kind == "auc":
+            out["auc"][rest[0]][rest[1]] = bounds(c)
+        else:
+            lo, hi = bounds(c)
+            out["comparisons"][rest[0]] = {"estimate": c.estimate, "low": lo, "high": hi}
+    return out
 
 
 def stratified_metrics(table: PairTable, scores: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
@@ -168,10 +260,14 @@ def run_ablation(train_table: PairTable, eval_tables: Mapping[str, PairTable], c
 
 def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | None = None,
              ablation: bool = False, ablation_seeds: Sequence[int] = (0, 1, 2, 3, 4),
-             max_epochs: int = 400, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """All metrics of the evaluator for ``table`` (every row is evaluated)."""
+             max_epochs: int = 400, n_boot: int = 1000,
+             progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """All metrics of the evaluator for ``table`` (every row is evaluated); ``n_boot`` scene-bootstrap
+    replicates for the intervals (0: none)."""
     if len(table) == 0:
         raise ValueError("evaluation table has no rows")
+    if int(n_boot) != n_boot or n_boot < 0:
+        raise ValueError(f"n_boot: expected a non-negative integer, got {n_boot!r}")
     e = table["err_ff"]
     out_head = model.predict(table["phi"], table["psi"])
     scores = {"geocond": out_head.uncertainty} | baselines.table_scores(table)
@@ -192,7 +288,11 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
         "catastrophic_rate": float(np.mean(e > CATASTROPHIC_DEG)),
         "gate_rate": float(np.mean(out_head.gate >= GATE_THRESHOLD)),
         "ba_helps_rate": float(np.mean(table["err_ba"] < e)),
+        "gate_threshold": GATE_THRESHOLD,
+        "gate_sweep": gate_operating_points(e, table["err_ba"], out_head.gate),
     }
+    if n_boot:
+        metrics["intervals"] = scene_intervals(table, scores, out_head.gate, n_boot=n_boot)
     if ablation:
         if train_table is None:
             raise ValueError("the ablation retrains heads: pass train_table")
@@ -228,6 +328,21 @@ def _fmt(x: Any, nd: int = 3) -> str:
     return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
 
 
+def _fmt_interval(bounds: Sequence[float | None] | None, nd: int = 3, signed: bool = False) -> str:
+    if bounds is None or any(b is None or not np.isfinite(b) for b in bounds):
+        return "-"
+    sign = "+" if signed else ""
+    return f"[{bounds[0]:{sign}.{nd}f}, {bounds[1]:{sign}.{nd}f}]"
+
+
+#: metrics.json comparison name -> (report label, decimals, signed: a difference, not a ratio).
+COMPARISON_LABELS: Mapping[str, tuple[str, int, bool]] = {
+    "ause_geocond_minus_orbit": ("AUSE GeoCond - orbit teacher", 3, True),
+    "ause_geocond_over_native": ("AUSE GeoCond / native confidence", 2, False),
+    "auc30_gate_minus_best": ("AUC@30 gate - max(ff, ba)", 2, True),
+}
+
+
 def write_report(out_dir: str | Path, metrics: Mapping[str, Any], table: PairTable, title: str,
                  command: str = "") -> dict[str, Path]:
     """Write ``report.md``, ``metrics.json`` and PNG plots into ``out_dir``; returns the paths."""
@@ -245,14 +360,34 @@ def write_report(out_dir: str | Path, metrics: Mapping[str, Any], table: PairTab
               f"model `{public['model_id']}`. Median feed-forward error {public['median_err_ff']:.2f} deg, "
               f"{100 * public['catastrophic_rate']:.1f}% catastrophic (> {CATASTROPHIC_DEG:g} deg); BA helps on "
               f"{100 * public['ba_helps_rate']:.1f}% of pairs, the gate refines {100 * public['gate_rate']:.1f}%.", ""]
-    lines += ["## Uncertainty ranking (AUSE lower is better)", "", "| score | AUSE | Spearman | n |", "|---|---|---|---|"]
+    iv = public.get("intervals")
+    ci_head = f" {100 * iv['confidence']:g}% CI |" if iv else ""
+    if iv:
+        lines += [f"Intervals: {100 * iv['confidence']:g}% percentile intervals of a scene bootstrap ({iv['n_boot']} "
+                  f"replicates over the {iv['n_scenes']} scenes; pairs of one scene are resampled together).", ""]
+    lines += ["## Uncertainty ranking (AUSE lower is better)", "", "| score | AUSE |" + ci_head + " Spearman | n |",
+              "|---|---|" + ("---|" if iv else "") + "---|---|"]
     for name in sorted(public["ause"], key=public["ause"].get):
-        lines.append(f"| {name} | {_fmt(public['ause'][name])} | {_fmt(public['spearman'][name])} | "
+        ci = f" {_fmt_interval(iv['ause'].get(name))} |" if iv else ""
+        lines.append(f"| {name} | {_fmt(public['ause'][name])} |{ci} {_fmt(public['spearman'][name])} | "
                      f"{public['n_scored'][name]} |")
     lines += ["", "## Final pose AUC (integer thresholds, higher is better)", "",
-              "| policy | " + " | ".join(f"AUC@{t}" for t in AUC_TAUS) + " |", "|---" * (len(AUC_TAUS) + 1) + "|"]
+              "| policy | " + " | ".join(f"AUC@{t}" for t in AUC_TAUS) + " |" + (" AUC@30" + ci_head if iv else ""),
+              "|---" * (len(AUC_TAUS) + 1 + bool(iv)) + "|"]
     for policy, row in public["auc"].items():
-        lines.append(f"| {policy} | " + " | ".join(_fmt(row[str(t)], 1) for t in AUC_TAUS) + " |")
+        ci = f" {_fmt_interval(iv['auc'][policy].get('30'), 1)} |" if iv else ""
+        lines.append(f"| {policy} | " + " | ".join(_fmt(row[str(t)], 1) for t in AUC_TAUS) + " |" + ci)
+    if iv and iv["comparisons"]:
+        lines += ["", "## Comparisons", "", "| quantity | estimate |" + ci_head, "|---|---|---|"]
+        for name, c in iv["comparisons"].items():
+            label, nd, signed = COMPARISON_LABELS.get(name, (name, 3, True))
+            est = f"{c['estimate']:{'+' if signed else ''}.{nd}f}"
+            lines.append(f"| {label} | {est} | {_fmt_interval([c['low'], c['high']], nd, signed=signed)} |")
+    if "gate_sweep" in public:
+        lines += ["", f"## Gate operating points (BA where g >= threshold; the policy above uses "
+                      f"{public['gate_threshold']:g})", "", "| threshold | refined | AUC@10 | AUC@30 |", "|---|---|---|---|"]
+        for r in public["gate_sweep"]:
+            lines.append(f"| {r['threshold']:.1f} | {100 * r['refined']:.1f}% | {r['auc']['10']:.1f} | {r['auc']['30']:.1f} |")
     lines += ["", "## Stratified by ground-truth conditioning", "",
               "| variable | bin | n | median err (deg) | catastrophic | AUSE native | AUSE GeoCond |",
               "|---|---|---|---|---|---|---|"]

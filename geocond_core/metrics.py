@@ -19,7 +19,7 @@ All inputs are 1-D arrays of equal length ``n`` (items = image pairs).
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 from scipy.stats import rankdata
@@ -34,6 +34,7 @@ __all__ = [
     "brier",
     "BootstrapCI",
     "bootstrap_ci",
+    "cluster_bootstrap_ci",
 ]
 
 
@@ -294,3 +295,61 @@ def bootstrap_ci(
         return BootstrapCI(est, float("nan"), float("nan"))
     lo, hi = np.quantile(reps, [(1 - confidence) / 2, (1 + confidence) / 2])
     return BootstrapCI(est, float(lo), float(hi))
+
+
+def cluster_bootstrap_ci(
+    statistics: Mapping[str, Callable[[np.ndarray], float]],
+    clusters: Sequence[object],
+    n_boot: int = 1000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict[str, BootstrapCI]:
+    """Percentile intervals of several statistics under one cluster (block) bootstrap.
+
+    Items are not independent when they come in groups (the pairs of one scene share its
+    geometry), so the *clusters* are resampled with replacement and every item of a drawn
+    cluster enters the replicate (Davison & Hinkley, *Bootstrap Methods*, 1997, Sec. 3.8;
+    Field & Welsh, JASA 2007). All statistics see the same replicates, so the interval of a
+    difference of two statistics can be read off a statistic that computes the difference.
+
+    Args:
+        statistics: name -> ``f(rows) -> float`` with ``rows`` an ``(m,)`` int64 index array into
+            the items (repeated rows are repeated items); ``f(arange(n))`` is the estimate.
+        clusters: ``(n,)`` cluster label of each item (any hashable values).
+        n_boot: bootstrap replicates, from ``numpy.random.default_rng(seed)`` (deterministic).
+        confidence: two-sided coverage of the interval, in (0, 1).
+
+    Returns:
+        name -> :class:`BootstrapCI` (estimate on all items, then the quantiles). Replicates
+        where a statistic is NaN are dropped for it. With a single cluster every replicate is
+        the data itself, so ``low`` and ``high`` are NaN (no between-cluster variation to
+        resample).
+    """
+    labels = np.asarray(clusters)
+    if labels.ndim != 1 or labels.size == 0:
+        raise ValueError(f"clusters: expected a non-empty (n,) array, got shape {labels.shape}")
+    if int(n_boot) != n_boot or n_boot < 1:
+        raise ValueError(f"n_boot: expected a positive integer, got {n_boot!r}")
+    if not (0.0 < confidence < 1.0):
+        raise ValueError(f"confidence: expected a value in (0, 1), got {confidence!r}")
+    _, inverse = np.unique(labels, return_inverse=True)
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(inverse))])
+    members = [order[bounds[c]:bounds[c + 1]] for c in range(bounds.size - 1)]
+    everything = np.arange(labels.size)
+    estimates = {name: float(f(everything)) for name, f in statistics.items()}
+    if len(members) < 2:
+        return {name: BootstrapCI(est, float("nan"), float("nan")) for name, est in estimates.items()}
+    rng = np.random.default_rng(seed)
+    reps = {name: np.empty(int(n_boot)) for name in statistics}
+    for b in range(int(n_boot)):
+        rows = np.concatenate([members[c] for c in rng.integers(0, len(members), size=len(members))])
+        for name, f in statistics.items():
+            reps[name][b] = float(f(rows))
+    out = {}
+    q = [(1 - confidence) / 2, (1 + confidence) / 2]
+    for name, r in reps.items():
+        r = r[~np.isnan(r)]
+        lo, hi = np.quantile(r, q) if r.size else (float("nan"), float("nan"))
+        out[name] = BootstrapCI(estimates[name], float(lo), float(hi))
+    return out

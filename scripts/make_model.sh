@@ -5,6 +5,8 @@
 #      evaluated on held-out indoor scenes and zero-shot on object and outdoor,
 #   3. geocond_general.pt: orbit teacher, trained on the train split of all three families.
 # Reports go to reports/<name>/ (report.md, metrics.json, PNG plots).
+# TRAIN=0 skips step 2-3's training and re-evaluates the shipped checkpoints (e.g. after a change
+# of the evaluator); the table is still built, or reused when it exists.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 SCENES=${SCENES:-80}
@@ -15,9 +17,14 @@ mkdir -p "$MODELS" reports
 geocond dataset build --family indoor --family object --family outdoor --scenes "$SCENES" \
     --seed 0 --workers 2 --out "$TABLE"
 
-geocond train "$TABLE" --family indoor --teacher orbit --seed 0 --out "$MODELS/geocond_indoor.pt"
-geocond train "$TABLE" --teacher orbit --seed 0 --out "$MODELS/geocond_general.pt"
+if [[ "${TRAIN:-1}" != 0 ]]; then
+  geocond train "$TABLE" --family indoor --teacher orbit --seed 0 --out "$MODELS/geocond_indoor.pt"
+  geocond train "$TABLE" --teacher orbit --seed 0 --out "$MODELS/geocond_general.pt"
+fi
 
+# the indoor validation scenes: where the gate threshold is chosen (its operating-point table)
+geocond eval "$TABLE" --model "$MODELS/geocond_indoor.pt" --split val --family indoor \
+    --report reports/indoor_validation --title "Indoor head, indoor validation scenes (model selection)"
 # learned baselines and ablation heads are trained on the indoor train/val scenes, like the head
 geocond eval "$TABLE" --model "$MODELS/geocond_indoor.pt" --split test --family indoor \
     --train-table "$TABLE" --train-family indoor --ablation \

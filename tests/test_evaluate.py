@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geocond_core.evaluate import (STRATA, auc_policies, evaluate, ranking_metrics, stratified_metrics,
-                                   write_report)
+from geocond_core.evaluate import (STRATA, auc_policies, evaluate, ranking_metrics, scene_intervals,
+                                   stratified_metrics, write_report)
 from geocond_core.metrics import auc
 from geocond_core.train import TrainConfig, train_head
 
@@ -54,6 +54,18 @@ def test_auc_policies():
     assert set(out["ff"]) == {"5", "10", "20", "30"}
 
 
+def test_gate_operating_points():
+    from geocond_core.evaluate import gate_operating_points
+
+    ff = np.array([1.0, 40.0, 3.0, 50.0])
+    ba = np.array([2.0, 5.0, 30.0, 60.0])
+    gate = np.array([0.1, 0.9, 0.2, 0.6])
+    rows = gate_operating_points(ff, ba, gate, thresholds=(0.0, 0.5, 0.95))
+    assert [r["refined"] for r in rows] == [1.0, 0.5, 0.0]
+    assert rows[0]["auc"]["30"] == pytest.approx(auc(ba, 30)) and rows[2]["auc"]["30"] == pytest.approx(auc(ff, 30))
+    assert rows[1]["auc"]["30"] == pytest.approx(auc_policies(ff, ba, gate)["gate"]["30"])
+
+
 def test_strata_partition_the_pairs(table):
     rows = stratified_metrics(table, {"native": table["native"], "geocond": table["err_ff"]})
     for var in STRATA:
@@ -75,8 +87,49 @@ def test_evaluate_and_report(tmp_path: Path, table, model):
     assert saved["auc"]["gate"]["30"] >= max(saved["auc"]["ff"]["30"], saved["auc"]["ba"]["30"]) - 0.5
     report = paths["report"].read_text()
     assert "| geocond |" in report and "AUC@30" in report and "geocond eval x" in report
+    iv = saved["intervals"]
+    assert iv["n_scenes"] == len(test.scenes) and iv["n_boot"] == 1000
+    for name, value in saved["ause"].items():
+        lo, hi = iv["ause"][name]
+        assert lo <= value <= hi, name
+    for policy, row in saved["auc"].items():
+        lo, hi = iv["auc"][policy]["30"]
+        assert lo <= row["30"] <= hi, policy
+    cmp_ = iv["comparisons"]
+    assert set(cmp_) == {"ause_geocond_minus_orbit", "ause_geocond_over_native", "auc30_gate_minus_best"}
+    assert cmp_["ause_geocond_minus_orbit"]["estimate"] == pytest.approx(saved["ause"]["geocond"] - saved["ause"]["orbit"])
+    assert cmp_["ause_geocond_over_native"]["estimate"] == pytest.approx(saved["ause"]["geocond"] / saved["ause"]["native"])
+    assert cmp_["auc30_gate_minus_best"]["estimate"] == pytest.approx(
+        saved["auc"]["gate"]["30"] - max(saved["auc"]["ff"]["30"], saved["auc"]["ba"]["30"]))
+    sweep = {r["threshold"]: r for r in saved["gate_sweep"]}
+    assert sweep[0.0]["refined"] == 1.0 and sweep[0.0]["auc"]["30"] == pytest.approx(saved["auc"]["ba"]["30"])
+    assert sweep[saved["gate_threshold"]]["auc"]["30"] == pytest.approx(saved["auc"]["gate"]["30"])
+    assert "## Gate operating points" in report
+    assert "## Comparisons" in report and "AUSE GeoCond - orbit teacher" in report and "95% CI" in report
     for key in ("sparsification", "error_vs_parallax"):
         assert paths[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_scene_intervals_resample_scenes(table):
+    e = table["err_ff"]
+    noisy = e + np.random.default_rng(0).normal(0.0, 2.0, len(e))
+    scores = {"exact": e, "noisy": noisy}
+    iv = scene_intervals(table, scores, gate=None, n_boot=200)
+    assert iv["ause"]["exact"] == [pytest.approx(0.0, abs=1e-12), pytest.approx(0.0, abs=1e-12)]
+    lo, hi = iv["ause"]["noisy"]
+    assert 0.0 < lo < ranking_metrics(e, scores)["noisy"]["ause"] < hi
+    assert "gate" not in iv["auc"] and iv["comparisons"] == {}
+    # one scene: nothing to resample, the bounds are unknown rather than a zero-width interval
+    first = table["scene"] == table.scenes[0]
+    one = table.select(first)
+    iv1 = scene_intervals(one, {k: v[first] for k, v in scores.items()}, gate=np.ones(len(one)), n_boot=20)
+    assert iv1["ause"]["noisy"] == [None, None] and iv1["comparisons"]["auc30_gate_minus_best"]["low"] is None
+
+
+def test_evaluate_without_intervals(table, model):
+    assert "intervals" not in evaluate(table.split("test"), model, n_boot=0)
+    with pytest.raises(ValueError, match="n_boot"):
+        evaluate(table.split("test"), model, n_boot=-1)
 
 
 def test_ablation_reports_every_group(table, model):

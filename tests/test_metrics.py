@@ -177,6 +177,44 @@ def test_bootstrap_ci():
     assert ci2.low <= ci2.estimate <= ci2.high
 
 
+def test_cluster_bootstrap_resamples_whole_clusters():
+    rng = np.random.default_rng(3)
+    # 40 clusters of 25 items; each cluster has its own offset, so items are strongly correlated
+    offsets = rng.normal(0.0, 1.0, 40)
+    labels = np.repeat(np.arange(40), 25)
+    x = offsets[labels] + rng.normal(0.0, 0.1, labels.size)
+    stats = {"mean": lambda r: float(x[r].mean()), "twice": lambda r: float(2 * x[r].mean())}
+    ci = m.cluster_bootstrap_ci(stats, labels, n_boot=2000, seed=1)
+    assert ci["mean"].estimate == pytest.approx(x.mean())
+    # the interval reflects 40 independent clusters, not 1000 independent items
+    cluster_half = 1.96 * offsets.std() / np.sqrt(40)
+    assert (ci["mean"].high - ci["mean"].low) / 2 == pytest.approx(cluster_half, rel=0.2)
+    naive = m.bootstrap_ci(np.mean, x, n_boot=500, seed=1)
+    assert (naive.high - naive.low) < 0.3 * (ci["mean"].high - ci["mean"].low)
+    # all statistics see the same replicates
+    assert ci["twice"].low == pytest.approx(2 * ci["mean"].low) and ci["twice"].high == pytest.approx(2 * ci["mean"].high)
+    assert m.cluster_bootstrap_ci(stats, labels, n_boot=50, seed=4) == m.cluster_bootstrap_ci(stats, labels, n_boot=50, seed=4)
+    # cluster labels of any type, in any order
+    shuffled = rng.permutation(labels.size)
+    names = np.array([f"scene{k:03d}" for k in labels])[shuffled]
+    xs = x[shuffled]
+    ci_s = m.cluster_bootstrap_ci({"mean": lambda r: float(xs[r].mean())}, names, n_boot=2000, seed=1)
+    assert (ci_s["mean"].high - ci_s["mean"].low) == pytest.approx(ci["mean"].high - ci["mean"].low, rel=0.15)
+
+
+def test_cluster_bootstrap_single_cluster_and_errors():
+    one = m.cluster_bootstrap_ci({"mean": lambda r: float(np.mean(np.arange(5.0)[r]))}, ["a"] * 5, n_boot=10)
+    assert one["mean"].estimate == 2.0 and np.isnan(one["mean"].low) and np.isnan(one["mean"].high)
+    nan_stat = m.cluster_bootstrap_ci({"nan": lambda r: float("nan")}, [0, 1, 2], n_boot=10)
+    assert np.isnan(nan_stat["nan"].low)
+    with pytest.raises(ValueError, match="clusters"):
+        m.cluster_bootstrap_ci({}, [])
+    with pytest.raises(ValueError, match="n_boot"):
+        m.cluster_bootstrap_ci({}, [0, 1], n_boot=0)
+    with pytest.raises(ValueError, match="confidence"):
+        m.cluster_bootstrap_ci({}, [0, 1], confidence=1.0)
+
+
 def test_validation_errors():
     with pytest.raises(ValueError, match="scores: expected length 3"):
         m.ause([1, 2, 3], [1, 2])

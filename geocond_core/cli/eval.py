@@ -47,6 +47,8 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
                         "use the checkpoint's training families for a fair comparison")
     p.add_argument("--ablation", action="store_true", help="per-feature ablation (needs --train-table)")
     p.add_argument("--seeds", type=int, default=5, help="seeds of the ablation (default 5)")
+    p.add_argument("--boot", type=int, default=1000,
+                   help="scene-bootstrap replicates of the 95%% intervals (default 1000; 0: no intervals)")
     p.add_argument("--posegraph", action="store_true",
                    help="also run the pose-graph experiment (view sets rendered from --posegraph-family; "
                         "the same as `geocond control posegraph`), report in REPORT/posegraph")
@@ -92,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     if train is not None and args.train_family:
         train = train.select(np.isin(train["family"], args.train_family))
     metrics = evaluate(table, model, train_table=train, ablation=args.ablation,
-                       ablation_seeds=tuple(range(args.seeds)), max_epochs=args.max_epochs,
+                       ablation_seeds=tuple(range(args.seeds)), max_epochs=args.max_epochs, n_boot=args.boot,
                        progress=lambda msg: print(msg, file=sys.stderr))
     argv = sys.argv[sys.argv.index("eval") + 1:] if "eval" in sys.argv else []
     command = "geocond eval " + " ".join(shlex.quote(a) for a in argv) if argv else ""
