@@ -19,10 +19,11 @@ feed-forward pose error ``err_ff`` (degrees):
   (GeoCond minus the orbit teacher, GeoCond over native confidence, gate minus the better of
   feed-forward and BA always), by a *scene* bootstrap: the pairs of one scene share its geometry,
   so scenes, not pairs, are resampled (:func:`geocond_core.metrics.cluster_bootstrap_ci`);
-* optionally the per-feature ablation (retrain without each feature group, 5 seeds).
+* optionally the per-feature ablation (retrain without each feature group, 5 seeds) and a
+  learning curve (retrain on N randomly drawn training scenes, the validation scenes kept).
 
 ``metrics.json`` holds ``{"n_pairs", "ause": {score: value}, "spearman": {...},
-"auc": {policy: {"5", "10", "20", "30"}}, "strata": [...], "intervals": {...}, "ablation": {...}}``.
+"auc": {policy: {"5", "10", "20", "30"}}, "strata": [...], "intervals": {...}, "ablation": {...}, "learning_curve": [...]}``.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ __all__ = [
     "learned_baseline_scores",
     "ranking_metrics",
     "stratified_metrics",
+    "learning_curve",
     "run_ablation",
     "scene_intervals",
     "write_report",
@@ -258,12 +260,45 @@ def run_ablation(train_table: PairTable, eval_tables: Mapping[str, PairTable], c
     return out
 
 
+def learning_curve(train_table: PairTable, eval_table: PairTable, config: TrainConfig, n_scenes: Sequence[int],
+                   seeds: Sequence[int] = (0, 1, 2), *, max_epochs: int | None = None,
+                   progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+    """GeoCond AUSE on ``eval_table`` of heads trained on ``n`` of ``train_table``'s training scenes.
+
+    For each ``n`` in ``n_scenes`` and each seed, ``n`` training scenes are drawn without
+    replacement (``numpy.random.default_rng(seed)``), the validation scenes are kept for early
+    stopping, and a head with ``config`` (and that seed) is trained. Returns
+    ``[{"n_train_scenes", "mean", "std", "values"}]`` in the order of ``n_scenes``; a flat curve
+    says that more scenes *of the training distribution* will not lower the evaluation AUSE.
+    """
+    say = progress or (lambda _msg: None)
+    scenes = np.asarray(train_table.split("train").scenes)
+    bad = [n for n in n_scenes if not 1 <= int(n) <= scenes.size]
+    if bad:
+        raise ValueError(f"learning curve: scene counts {bad} outside 1..{scenes.size} (training scenes available)")
+    e = eval_table["err_ff"]
+    rows = []
+    for n in n_scenes:
+        values = []
+        for seed in seeds:
+            say(f"learning curve: {n} training scenes, seed {seed}")
+            keep = np.random.default_rng(seed).choice(scenes, int(n), replace=False)
+            sub = train_table.select((train_table["split"] != "train") | np.isin(train_table["scene"], keep))
+            cfg = replace(config, seed=seed, max_epochs=max_epochs if max_epochs is not None else config.max_epochs)
+            u = train_head(sub, cfg).model.predict(eval_table["phi"], eval_table["psi"]).uncertainty
+            values.append(float(ause(e, u)))
+        v = np.array(values)
+        rows.append({"n_train_scenes": int(n), "mean": float(v.mean()), "std": float(v.std()), "values": values})
+    return rows
+
+
 def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | None = None,
              ablation: bool = False, ablation_seeds: Sequence[int] = (0, 1, 2, 3, 4),
-             max_epochs: int = 400, n_boot: int = 1000,
+             max_epochs: int = 400, n_boot: int = 1000, curve_scenes: Sequence[int] = (),
              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """All metrics of the evaluator for ``table`` (every row is evaluated); ``n_boot`` scene-bootstrap
-    replicates for the intervals (0: none)."""
+    replicates for the intervals (0: none); ``curve_scenes``: training-scene counts of the learning
+    curve (needs ``train_table``; seeds ``ablation_seeds[:3]``)."""
     if len(table) == 0:
         raise ValueError("evaluation table has no rows")
     if int(n_boot) != n_boot or n_boot < 0:
@@ -299,6 +334,12 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
         cfg = TrainConfig(teacher=model.teacher, residual=model.residual)
         metrics["ablation"] = run_ablation(train_table, {"eval": table}, cfg, ablation_seeds,
                                            max_epochs=max_epochs, progress=progress)
+    if curve_scenes:
+        if train_table is None:
+            raise ValueError("the learning curve retrains heads: pass train_table")
+        cfg = TrainConfig(teacher=model.teacher, residual=model.residual)
+        metrics["learning_curve"] = learning_curve(train_table, table, cfg, curve_scenes, tuple(ablation_seeds)[:3],
+                                                   max_epochs=max_epochs, progress=progress)
     metrics["_scores"] = scores  # for plots; dropped before JSON
     metrics["_gate"] = out_head.gate
     return metrics
@@ -400,6 +441,11 @@ def write_report(out_dir: str | Path, metrics: Mapping[str, Any], table: PairTab
         for group, per_split in public["ablation"].items():
             r = per_split["eval"]
             lines.append(f"| {group} | {r['mean']:.3f} +- {r['std']:.3f} | {r['delta']:+.3f} |")
+    if "learning_curve" in public:
+        lines += ["", "## Learning curve (GeoCond AUSE of heads trained on N training scenes, mean +- std over "
+                      "seeds; validation scenes kept)", "", "| training scenes | AUSE |", "|---|---|"]
+        for r in public["learning_curve"]:
+            lines.append(f"| {r['n_train_scenes']} | {r['mean']:.3f} +- {r['std']:.3f} |")
     lines += ["", "## Plots", ""] + [f"![{k}]({p.name})" for k, p in paths.items() if p.suffix == ".png"]
     paths["report"].write_text("\n".join(lines) + "\n")
     return paths

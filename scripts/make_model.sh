@@ -27,11 +27,11 @@ geocond eval "$TABLE" --model "$MODELS/geocond_indoor.pt" --split val --family i
     --report reports/indoor_validation --title "Indoor head, indoor validation scenes (model selection)"
 # learned baselines and ablation heads are trained on the indoor train/val scenes, like the head
 geocond eval "$TABLE" --model "$MODELS/geocond_indoor.pt" --split test --family indoor \
-    --train-table "$TABLE" --train-family indoor --ablation \
+    --train-table "$TABLE" --train-family indoor --ablation --learning-curve 14,28,56 \
     --report reports/indoor_in_domain --title "Indoor head, held-out indoor scenes"
 for fam in object outdoor; do
   geocond eval "$TABLE" --model "$MODELS/geocond_indoor.pt" --split all --family "$fam" \
-      --train-table "$TABLE" --train-family indoor --ablation \
+      --train-table "$TABLE" --train-family indoor --ablation --learning-curve 14,28,56 \
       --report "reports/indoor_zero_shot_$fam" --title "Indoor head, zero-shot on $fam"
 done
 for fam in indoor object outdoor; do

@@ -132,6 +132,27 @@ def test_evaluate_without_intervals(table, model):
         evaluate(table.split("test"), model, n_boot=-1)
 
 
+def test_learning_curve(tmp_path: Path, table, model):
+    from geocond_core.evaluate import learning_curve
+
+    n_train = len(table.split("train").scenes)
+    cfg = TrainConfig(teacher="gt", max_epochs=15, patience=5)
+    rows = learning_curve(table, table.split("test"), cfg, (2, n_train), seeds=(0, 1))
+    assert [r["n_train_scenes"] for r in rows] == [2, n_train] and all(len(r["values"]) == 2 for r in rows)
+    assert all(0.0 < r["mean"] < 1.0 for r in rows)
+    # the error model is the same everywhere in this table: more scenes do not hurt
+    assert rows[1]["mean"] <= rows[0]["mean"] + 0.02
+    with pytest.raises(ValueError, match="outside 1.."):
+        learning_curve(table, table.split("test"), cfg, (n_train + 1,))
+    metrics = evaluate(table.split("test"), model, train_table=table, max_epochs=15, n_boot=0,
+                       ablation_seeds=(0,), curve_scenes=(2,))
+    assert len(metrics["learning_curve"][0]["values"]) == 1
+    report = write_report(tmp_path / "lc", metrics, table.split("test"), "lc")["report"].read_text()
+    assert "## Learning curve" in report and "| 2 |" in report
+    with pytest.raises(ValueError, match="learning curve retrains"):
+        evaluate(table.split("test"), model, n_boot=0, curve_scenes=(2,))
+
+
 def test_ablation_reports_every_group(table, model):
     from geocond_core.evaluate import ABLATION_GROUPS, run_ablation
 

@@ -47,6 +47,8 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
                         "use the checkpoint's training families for a fair comparison")
     p.add_argument("--ablation", action="store_true", help="per-feature ablation (needs --train-table)")
     p.add_argument("--seeds", type=int, default=5, help="seeds of the ablation (default 5)")
+    p.add_argument("--learning-curve", type=_counts, default=(), metavar="N,N,...",
+                   help="learning curve: retrain on N training scenes of --train-table (seeds 0-2, fewer with --seeds)")
     p.add_argument("--boot", type=int, default=1000,
                    help="scene-bootstrap replicates of the 95%% intervals (default 1000; 0: no intervals)")
     p.add_argument("--posegraph", action="store_true",
@@ -62,6 +64,16 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
                    help="bags: bundle adjustment policy, as the predictor's parameter (default gated)")
     p.add_argument("--title", default=None)
     p.set_defaults(func=run)
+
+
+def _counts(text: str) -> tuple[int, ...]:
+    try:
+        counts = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated scene counts, got {text!r}") from None
+    if any(c < 1 for c in counts):
+        raise argparse.ArgumentTypeError(f"scene counts must be positive, got {text!r}")
+    return counts
 
 
 def _load_data(args: argparse.Namespace) -> PairTable:
@@ -95,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
         train = train.select(np.isin(train["family"], args.train_family))
     metrics = evaluate(table, model, train_table=train, ablation=args.ablation,
                        ablation_seeds=tuple(range(args.seeds)), max_epochs=args.max_epochs, n_boot=args.boot,
+                       curve_scenes=args.learning_curve,
                        progress=lambda msg: print(msg, file=sys.stderr))
     argv = sys.argv[sys.argv.index("eval") + 1:] if "eval" in sys.argv else []
     command = "geocond eval " + " ".join(shlex.quote(a) for a in argv) if argv else ""
