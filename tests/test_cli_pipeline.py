@@ -43,6 +43,24 @@ def test_eval_on_a_table_writes_the_report(workdir: Path):
     assert {"geocond", "native", "parallax", "inlier", "orbit"} <= set(metrics["ause"])
     assert set(metrics["auc"]) == {"ff", "ba", "gate", "oracle"}
     assert (rep / "sparsification.png").is_file() and "| geocond |" in (rep / "report.md").read_text()
+    iv = metrics["intervals"]
+    assert iv["n_scenes"] == 8 and set(iv["comparisons"]) == {"ause_geocond_minus_orbit", "ause_geocond_over_native",
+                                                             "auc30_gate_minus_best"}
+    assert [r["threshold"] for r in metrics["gate_sweep"]][:2] == [0.0, 0.1]
+
+
+def test_eval_learning_curve_and_no_intervals(workdir: Path):
+    rep = workdir / "rep_curve"
+    table = str(workdir / "table")
+    assert main(["eval", table, "--model", str(workdir / "head.pt"), "--split", "test", "--train-table", table,
+                 "--learning-curve", "1,2", "--seeds", "2", "--max-epochs", "20", "--boot", "0",
+                 "--report", str(rep)]) == 0
+    metrics = json.loads((rep / "metrics.json").read_text())
+    assert "intervals" not in metrics
+    assert [(r["n_train_scenes"], len(r["values"])) for r in metrics["learning_curve"]] == [(1, 2), (2, 2)]
+    for bad in ("0", "2,x"):
+        with pytest.raises(SystemExit):
+            main(["eval", table, "--learning-curve", bad, "--report", str(rep)])
 
 
 def test_eval_on_a_rendered_scene_folder(workdir: Path):
@@ -55,6 +73,8 @@ def test_eval_on_a_rendered_scene_folder(workdir: Path):
     metrics = json.loads((rep / "metrics.json").read_text())
     assert metrics["n_pairs"] == 2 * 6  # two sliding windows of 4 frames
     assert metrics["families"] == ["object"]
+    # one scene: no between-scene variation to resample, so no interval
+    assert metrics["intervals"]["n_scenes"] == 1 and metrics["intervals"]["ause"]["geocond"] == [None, None]
 
 
 def test_eval_refuses_unknown_data(tmp_path: Path, workdir: Path):
