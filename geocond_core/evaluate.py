@@ -19,6 +19,9 @@ feed-forward pose error ``err_ff`` (degrees):
   (GeoCond minus the orbit teacher, GeoCond over native confidence, gate minus the better of
   feed-forward and BA always), by a *scene* bootstrap: the pairs of one scene share its geometry,
   so scenes, not pairs, are resampled (:func:`geocond_core.metrics.cluster_bootstrap_ci`);
+* with a training table: the input coverage, the fraction of pairs whose every head input lies
+  inside the range of the training pairs (a low coverage means extrapolation; a high one with a
+  large error gap means the relation of error to the inputs changed);
 * optionally the per-feature ablation (retrain without each feature group, 5 seeds) and a
   learning curve (retrain on N randomly drawn training scenes, the validation scenes kept).
 
@@ -36,7 +39,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from . import baselines
-from .features import FEATURE_NAMES
+from .features import FEATURE_NAMES, PSI_NAMES
 from .head import GeoCondModel
 from .metrics import auc, ause, cluster_bootstrap_ci, sparsification_curve, spearman
 from .pairtable import PairTable
@@ -50,6 +53,7 @@ __all__ = [
     "auc_policies",
     "conditioning_law",
     "gate_operating_points",
+    "input_coverage",
     "evaluate",
     "learned_baseline_scores",
     "ranking_metrics",
@@ -260,6 +264,25 @@ def run_ablation(train_table: PairTable, eval_tables: Mapping[str, PairTable], c
     return out
 
 
+def input_coverage(train_table: PairTable, eval_table: PairTable) -> dict[str, Any]:
+    """How much of ``eval_table`` lies inside the training inputs' range.
+
+    The range is ``[min, max]`` per head input (``phi`` then ``psi``) over the rows of
+    ``train_table.split("train")``. Returns ``{"inside": fraction of eval pairs with every input
+    inside, "outside": {input name: fraction of eval pairs outside, for inputs where it is > 0}}``.
+    """
+    train = train_table.split("train")
+    if len(train) == 0:
+        raise ValueError("input coverage: the training table has no train rows")
+    x_tr = np.concatenate([train["phi"], train["psi"]], axis=1)
+    x = np.concatenate([eval_table["phi"], eval_table["psi"]], axis=1)
+    out = (x < x_tr.min(axis=0)) | (x > x_tr.max(axis=0))
+    names = FEATURE_NAMES + PSI_NAMES
+    frac = out.mean(axis=0)
+    return {"inside": float(1.0 - out.any(axis=1).mean()),
+            "outside": {names[k]: float(frac[k]) for k in np.nonzero(frac > 0)[0]}}
+
+
 def learning_curve(train_table: PairTable, eval_table: PairTable, config: TrainConfig, n_scenes: Sequence[int],
                    seeds: Sequence[int] = (0, 1, 2), *, max_epochs: int | None = None,
                    progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
@@ -307,6 +330,7 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
     out_head = model.predict(table["phi"], table["psi"])
     scores = {"geocond": out_head.uncertainty} | baselines.table_scores(table)
     if train_table is not None:
+        coverage = input_coverage(train_table, table)
         scores |= learned_baseline_scores(train_table, table, max_epochs=max_epochs, progress=progress)
     ranking = ranking_metrics(e, scores)
     metrics: dict[str, Any] = {
@@ -324,6 +348,7 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
         "gate_rate": float(np.mean(out_head.gate >= GATE_THRESHOLD)),
         "ba_helps_rate": float(np.mean(table["err_ba"] < e)),
         "gate_threshold": GATE_THRESHOLD,
+        **({"input_coverage": coverage} if train_table is not None else {}),
         "gate_sweep": gate_operating_points(e, table["err_ba"], out_head.gate),
     }
     if n_boot:
@@ -400,7 +425,9 @@ def write_report(out_dir: str | Path, metrics: Mapping[str, Any], table: PairTab
     lines += [f"{public['n_pairs']} pairs from {public['n_scenes']} scenes ({', '.join(public['families'])}); "
               f"model `{public['model_id']}`. Median feed-forward error {public['median_err_ff']:.2f} deg, "
               f"{100 * public['catastrophic_rate']:.1f}% catastrophic (> {CATASTROPHIC_DEG:g} deg); BA helps on "
-              f"{100 * public['ba_helps_rate']:.1f}% of pairs, the gate refines {100 * public['gate_rate']:.1f}%.", ""]
+              f"{100 * public['ba_helps_rate']:.1f}% of pairs, the gate refines {100 * public['gate_rate']:.1f}%."
+              + (f" {100 * public['input_coverage']['inside']:.1f}% of the pairs have every head input inside the "
+                 f"range of the training pairs." if "input_coverage" in public else ""), ""]
     iv = public.get("intervals")
     ci_head = f" {100 * iv['confidence']:g}% CI |" if iv else ""
     if iv:

@@ -12,6 +12,7 @@ import pytest
 from geocond_core.evaluate import (STRATA, auc_policies, evaluate, ranking_metrics, scene_intervals,
                                    stratified_metrics, write_report)
 from geocond_core.metrics import auc
+from geocond_core.pairtable import PairTable
 from geocond_core.train import TrainConfig, train_head
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -105,6 +106,7 @@ def test_evaluate_and_report(tmp_path: Path, table, model):
     assert sweep[0.0]["refined"] == 1.0 and sweep[0.0]["auc"]["30"] == pytest.approx(saved["auc"]["ba"]["30"])
     assert sweep[saved["gate_threshold"]]["auc"]["30"] == pytest.approx(saved["auc"]["gate"]["30"])
     assert "## Gate operating points" in report
+    assert 0.0 < saved["input_coverage"]["inside"] <= 1.0 and "inside the range of the training pairs" in report
     assert "## Comparisons" in report and "AUSE GeoCond - orbit teacher" in report and "95% CI" in report
     for key in ("sparsification", "error_vs_parallax"):
         assert paths[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -130,6 +132,19 @@ def test_evaluate_without_intervals(table, model):
     assert "intervals" not in evaluate(table.split("test"), model, n_boot=0)
     with pytest.raises(ValueError, match="n_boot"):
         evaluate(table.split("test"), model, n_boot=-1)
+
+
+def test_input_coverage(table):
+    from geocond_core.evaluate import input_coverage
+
+    train = table.split("train")
+    assert input_coverage(table, train) == {"inside": 1.0, "outside": {}}
+    phi = train["phi"].copy()
+    phi[: len(train) // 4, 2] = phi[:, 2].max() + 1.0  # baseline beyond the training range
+    shifted = PairTable({**train.columns, "phi": phi}, train.meta)
+    cov = input_coverage(table, shifted)
+    assert cov["inside"] == pytest.approx(1.0 - (len(train) // 4) / len(train))
+    assert set(cov["outside"]) == {"baseline"}
 
 
 def test_learning_curve(tmp_path: Path, table, model):
