@@ -12,7 +12,8 @@ Scores are "higher = less reliable", one per pair, shape ``(P,)``:
 * ``ensemble``: 5 NLL heads (seeds 0..4), ``mean_m sigma_m^2 + var_m sigma_m`` (aleatoric plus
   the members' disagreement; Lakshminarayanan et al. 2017);
 * ``mcdropout``: the same over 20 dropout samples of one NLL head (Gal & Ghahramani 2016);
-* ``gt_head``: the error-supervised GeoCond head (teacher ``gt``).
+* ``gt_head`` / ``orbit_head``: the error-supervised / orbit-distilled GeoCond heads (teachers ``gt`` /
+  ``orbit``; :func:`geocond_core.evaluate.learned_baseline_scores` skips the evaluated model's own).
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ feed-forward pose error ``err_ff`` (degrees):
 * uncertainty ranking: AUSE (lower is better) and Spearman (vs error) of every score
   (paper Tables 3 and 4): ``geocond`` (the head's ``u``), the baselines of
   :mod:`geocond_core.baselines` (native, parallax, inlier, orbit, cycle, and when a training
-  table is given: nll, ensemble, mcdropout, gt_head);
+  table is given: nll, ensemble, mcdropout, and the gt_head / orbit_head GeoCond heads of the
+  teachers other than the evaluated model's);
 * stratified tables by ground-truth overlap, parallax and rotation bins: n, median error,
   catastrophic (> 30 deg) rate, AUSE native vs GeoCond (paper Table "strat");
 * final pose accuracy AUC@5/10/20/30 (integer-threshold variant) for four policies:
@@ -219,22 +220,33 @@ def _bin_label(lo: float, hi: float, unit: str) -> str:
     return f"[{lo:g}, {hi_s}){' ' + unit if unit else ''}"
 
 
+#: learned-baseline name -> teacher of a GeoCond head trained like the evaluated one.
+TEACHER_HEADS: Mapping[str, str] = {"gt_head": "gt", "orbit_head": "orbit"}
+
+
 def learned_baseline_scores(train_table: PairTable, eval_table: PairTable, *, max_epochs: int = 400,
+                            skip_teacher: str | None = None,
                             progress: Callable[[str], None] | None = None) -> dict[str, np.ndarray]:
-    """Train the learned baselines on ``train_table`` (its train/val splits) and score ``eval_table``."""
+    """Train the learned baselines on ``train_table`` (its train/val splits) and score ``eval_table``.
+
+    The heads of :data:`TEACHER_HEADS` (error-supervised and orbit-distilled GeoCond heads, seed 0)
+    are trained except the one whose teacher is ``skip_teacher`` (the evaluated model's own)."""
     phi, psi = eval_table["phi"], eval_table["psi"]
     say = progress or (lambda _msg: None)
     nll_cfg = TrainConfig(teacher="gt", objective="nll", max_epochs=max_epochs)
     say("training 5 heteroscedastic NLL heads (ensemble; member 0 is the nll and mcdropout baseline)")
     members = [train_head(train_table, replace(nll_cfg, seed=k)).model for k in range(baselines.ENSEMBLE_SIZE)]
-    say("training the error-supervised head")
-    gt_head = train_head(train_table, TrainConfig(teacher="gt", max_epochs=max_epochs)).model
-    return {
+    out = {
         "nll": baselines.nll_log_variance(members[0], phi, psi),
         "ensemble": baselines.predictive_variance(members, phi, psi),
         "mcdropout": baselines.mc_dropout_variance(members[0], phi, psi),
-        "gt_head": gt_head.predict(phi, psi).uncertainty,
     }
+    for name, teacher in TEACHER_HEADS.items():
+        if teacher != skip_teacher:
+            say(f"training the {teacher}-teacher head")
+            out[name] = train_head(train_table, TrainConfig(teacher=teacher, max_epochs=max_epochs)).model.predict(
+                phi, psi).uncertainty
+    return out
 
 
 def run_ablation(train_table: PairTable, eval_tables: Mapping[str, PairTable], config: TrainConfig,
@@ -331,7 +343,8 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
     scores = {"geocond": out_head.uncertainty} | baselines.table_scores(table)
     if train_table is not None:
         coverage = input_coverage(train_table, table)
-        scores |= learned_baseline_scores(train_table, table, max_epochs=max_epochs, progress=progress)
+        scores |= learned_baseline_scores(train_table, table, max_epochs=max_epochs, skip_teacher=model.teacher,
+                                          progress=progress)
     ranking = ranking_metrics(e, scores)
     metrics: dict[str, Any] = {
         "n_pairs": int(len(table)),

@@ -17,11 +17,15 @@ radians) is modelled as zero-mean Gaussian with a predicted log-variance ``s`` (
 
 Early stopping on the validation split's total loss (patience in epochs); Adam with weight decay;
 deterministic for a seed on the CPU (``torch.manual_seed`` and a seeded batch order).
+
+:func:`select_teacher` answers the paper's practical question, which supervision to use for a
+backbone and training set: it trains one head per teacher and keeps the one whose uncertainty
+ranks the *validation* pairs' pose error best (lowest AUSE); test pairs play no part.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -30,9 +34,10 @@ import torch.nn.functional as F
 
 from .features import FEATURE_NAMES, PSI_NAMES
 from .head import GeoCondHead, GeoCondModel
+from .metrics import ause
 from .pairtable import PairTable
 
-__all__ = ["TEACHERS", "TrainConfig", "TrainResult", "teacher_target", "train_head"]
+__all__ = ["TEACHERS", "TrainConfig", "TrainResult", "select_teacher", "teacher_target", "train_head"]
 
 TEACHERS = ("orbit", "gt", "gt-fail", "cycle")
 LAMBDA_R = 2.0
@@ -203,3 +208,34 @@ def train_head(table: PairTable, config: TrainConfig = TrainConfig(), *,
                  "first_val_loss": float(history[0]["val_L"])},
     )
     return TrainResult(model=model, history=history, best_epoch=best[1])
+
+
+def select_teacher(table: PairTable, config: TrainConfig = TrainConfig(), teachers: Sequence[str] = TEACHERS, *,
+                   progress: Callable[[str, int, dict[str, float]], None] | None = None
+                   ) -> tuple[TrainResult, dict[str, float]]:
+    """Train one head per teacher (``config`` otherwise) and keep the best on the validation split.
+
+    A teacher without any target on the training rows (e.g. ``cycle`` on a table without
+    triangles) is skipped. "Best" is the lowest AUSE of ``u`` against the validation pairs'
+    feed-forward error ``err_ff``; ties go to the earlier teacher. Returns the chosen head's
+    :class:`TrainResult` and ``{teacher: validation AUSE}`` for every teacher trained.
+    ``progress(teacher, epoch, metrics)`` is forwarded from :func:`train_head`.
+    """
+    unknown = [t for t in teachers if t not in TEACHERS]
+    if unknown or not teachers:
+        raise ValueError(f"teachers: expected a non-empty subset of {TEACHERS}, got {list(teachers)}")
+    train, val = table.split("train"), table.split("val")
+    scores: dict[str, float] = {}
+    best: tuple[float, TrainResult] | None = None
+    for teacher in teachers:
+        if not teacher_target(train, teacher, config.tau_deg)[1].any():
+            continue
+        cb = (lambda epoch, rec, t=teacher: progress(t, epoch, rec)) if progress is not None else None
+        result = train_head(table, replace(config, teacher=teacher), progress=cb)
+        score = float(ause(val["err_ff"], result.model.predict(val["phi"], val["psi"]).uncertainty))
+        scores[teacher] = score
+        if best is None or score < best[0]:
+            best = (score, result)
+    if best is None:
+        raise ValueError(f"no teacher of {list(teachers)} has a target on the training rows")
+    return best[1], scores

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Reproduce the shipped GeoCond checkpoints and their evaluation reports (`make model`).
 #   1. one scene-disjoint table over the three rendered families (build/tables/mix, resumable),
-#   2. geocond_indoor.pt: orbit teacher, trained on the indoor family only,
+#   2. geocond_indoor.pt: trained on the indoor family only, its teacher chosen on the indoor
+#      validation scenes (`--teacher auto`: one head per teacher, lowest validation AUSE kept),
 #      evaluated on held-out indoor scenes and zero-shot on object and outdoor,
-#   3. geocond_general.pt: orbit teacher, trained on the train split of all three families.
+#   3. geocond_general.pt: the same on the train / validation splits of all three families.
 # Reports go to reports/<name>/ (report.md, metrics.json, PNG plots).
 # TRAIN=0 skips step 2-3's training and re-evaluates the shipped checkpoints (e.g. after a change
 # of the evaluator); the table is still built, or reused when it exists.
@@ -18,8 +19,8 @@ geocond dataset build --family indoor --family object --family outdoor --scenes 
     --seed 0 --workers 2 --out "$TABLE"
 
 if [[ "${TRAIN:-1}" != 0 ]]; then
-  geocond train "$TABLE" --family indoor --teacher orbit --seed 0 --out "$MODELS/geocond_indoor.pt"
-  geocond train "$TABLE" --teacher orbit --seed 0 --out "$MODELS/geocond_general.pt"
+  geocond train "$TABLE" --family indoor --teacher auto --seed 0 --out "$MODELS/geocond_indoor.pt"
+  geocond train "$TABLE" --teacher auto --seed 0 --out "$MODELS/geocond_general.pt"
 fi
 
 # the indoor validation scenes: where the gate threshold is chosen (its operating-point table)

@@ -34,6 +34,17 @@ def test_trained_head_beats_native_confidence_on_validation(workdir: Path):
     assert model.data["n_train_scenes"] >= 1 and model.teacher == "gt"
 
 
+def test_train_auto_selects_a_teacher_on_validation(workdir: Path, capsys):
+    out = workdir / "auto.pt"
+    assert main(["train", str(workdir / "table"), "--teacher", "auto", "--max-epochs", "30", "--quiet",
+                 "--out", str(out)]) == 0
+    model = load_checkpoint(out)
+    sel = model.metrics["teacher_selection"]
+    assert {"orbit", "gt", "gt-fail"} <= set(sel) and model.teacher == min(sel, key=sel.get)
+    assert model.metrics["val_ause"] == pytest.approx(sel[model.teacher])
+    assert f"-> {model.teacher}" in capsys.readouterr().out
+
+
 def test_eval_on_a_table_writes_the_report(workdir: Path):
     rep = workdir / "rep"
     assert main(["eval", str(workdir / "table"), "--model", str(workdir / "head.pt"), "--split", "all",

@@ -78,8 +78,9 @@ def test_strata_partition_the_pairs(table):
 def test_evaluate_and_report(tmp_path: Path, table, model):
     test = table.split("test")
     metrics = evaluate(test, model, train_table=table, max_epochs=20)
-    for name in ("geocond", "native", "parallax", "inlier", "orbit", "nll", "ensemble", "mcdropout", "gt_head"):
+    for name in ("geocond", "native", "parallax", "inlier", "orbit", "nll", "ensemble", "mcdropout", "orbit_head"):
         assert name in metrics["ause"]
+    assert "gt_head" not in metrics["ause"]  # the evaluated model is the gt-teacher head itself
     assert metrics["ause"]["geocond"] < metrics["ause"]["native"]
     assert metrics["n_pairs"] == len(test)
     paths = write_report(tmp_path / "rep", metrics, test, "synthetic", command="geocond eval x")

@@ -100,3 +100,23 @@ def test_residual_branch_learns_its_target(table):
     result = train_head(table, TrainConfig(teacher="gt", residual=True, max_epochs=40, patience=10))
     assert "val_L_r" in result.history[0]
     assert result.history[result.best_epoch]["val_L_r"] < result.history[0]["val_L_r"]
+
+
+def test_select_teacher_keeps_the_best_on_validation(table):
+    from geocond_core.pairtable import PairTable
+    from geocond_core.train import select_teacher
+
+    rng = np.random.default_rng(5)
+    # the orbit column carries no information here, and no pair has a cycle residual
+    cols = dict(table.columns, orbit=rng.uniform(0.0, 50.0, len(table)), cycle=np.full(len(table), np.nan))
+    noisy = PairTable(cols, table.meta)
+    result, scores = select_teacher(noisy, FAST, teachers=("orbit", "gt", "cycle"))
+    assert set(scores) == {"orbit", "gt"}  # cycle skipped: no target
+    assert result.model.teacher == "gt" and scores["gt"] < scores["orbit"]
+    val = noisy.split("val")
+    u = result.model.predict(val["phi"], val["psi"]).uncertainty
+    assert ause(val["err_ff"], u) == pytest.approx(scores["gt"])
+    with pytest.raises(ValueError, match="teachers"):
+        select_teacher(noisy, FAST, teachers=("magic",))
+    with pytest.raises(ValueError, match="no teacher"):
+        select_teacher(noisy, FAST, teachers=("cycle",))

@@ -41,7 +41,7 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
                    help="rows of a table to evaluate (default test)")
     p.add_argument("--family", action="append", help="evaluate these families only (repeatable)")
     p.add_argument("--train-table", type=Path,
-                   help="table whose train/val splits train the learned baselines (nll, ensemble, mcdropout, gt_head)")
+                   help="table whose train/val splits train the learned baselines (nll, ensemble, mcdropout, gt_head, orbit_head)")
     p.add_argument("--train-family", action="append",
                    help="train the learned baselines and ablation heads on these families only (repeatable); "
                         "use the checkpoint's training families for a fair comparison")

@@ -1,4 +1,8 @@
-"""``geocond train TABLE --teacher T [--residual] --seed K --out MODEL``: fit a GeoCond head."""
+"""``geocond train TABLE --teacher T [--residual] --seed K --out MODEL``: fit a GeoCond head.
+
+``--teacher auto`` trains one head per teacher and keeps the one with the lowest validation AUSE
+(:func:`geocond_core.train.select_teacher`); the checkpoint records every teacher's score.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +16,7 @@ from geocond_core.calibration import PlattScaler
 from geocond_core.head import save_checkpoint
 from geocond_core.metrics import ause
 from geocond_core.pairtable import load_table
-from geocond_core.train import TEACHERS, TrainConfig, train_head
+from geocond_core.train import TEACHERS, TrainConfig, select_teacher, train_head
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,8 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Train the GeoCond head (paper losses, early stopping on the val split), "
                                    "Platt-calibrate P(e > tau) on the val split, and write one checkpoint file.")
     p.add_argument("table", type=Path, help="pair table folder (from `geocond dataset build`)")
-    p.add_argument("--teacher", choices=TEACHERS, default="orbit",
-                   help="uncertainty target: orbit variance, GT pose error, GT failure labels, or cycle residual")
+    p.add_argument("--teacher", choices=TEACHERS + ("auto",), default="orbit",
+                   help="uncertainty target: orbit variance, GT pose error, GT failure labels, or cycle residual; "
+                        "auto: train each and keep the lowest validation AUSE")
     p.add_argument("--residual", action="store_true", help="also train the SE(3) residual branch (lambda_r = 2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="checkpoint file to write (.pt)")
@@ -37,23 +42,33 @@ def run(args: argparse.Namespace) -> int:
     if args.family:
         table = table.select(np.isin(table["family"], args.family))
         table = type(table)(table.columns, dict(table.meta, families=sorted(args.family)))
-    cfg = TrainConfig(teacher=args.teacher, residual=args.residual, seed=args.seed,
+    auto = args.teacher == "auto"
+    cfg = TrainConfig(teacher="orbit" if auto else args.teacher, residual=args.residual, seed=args.seed,
                       max_epochs=args.max_epochs, tau_deg=args.tau)
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
+    bars: dict[str, object] = {}
 
-        bar = tqdm(total=cfg.max_epochs, desc=f"train ({args.teacher})", unit="epoch", file=sys.stderr)
+    def progress(teacher: str, epoch: int, rec: dict) -> None:
+        if args.quiet:
+            return
+        if teacher not in bars:
+            from tqdm import tqdm
 
-    def progress(epoch: int, rec: dict) -> None:
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(val_loss=f"{rec['val_L']:.4f}")
+            for other in bars.values():
+                other.close()
+            bars[teacher] = tqdm(total=cfg.max_epochs, desc=f"train ({teacher})", unit="epoch", file=sys.stderr)
+        bars[teacher].update(1)
+        bars[teacher].set_postfix(val_loss=f"{rec['val_L']:.4f}")
 
-    result = train_head(table, cfg, progress=progress)
-    if bar is not None:
+    if auto:
+        result, selection = select_teacher(table, cfg, progress=progress)
+    else:
+        result, selection = train_head(table, cfg, progress=lambda e, r: progress(cfg.teacher, e, r)), None
+    for bar in bars.values():
         bar.close()
     model = result.model
+    if selection is not None:
+        print("teacher selection, validation AUSE: " + ", ".join(f"{t} {a:.4f}" for t, a in selection.items())
+              + f" -> {model.teacher}")
     val = table.split("val")
     u_val = model.predict(val["phi"], val["psi"]).uncertainty
     fail = (val["err_ff"] > args.tau).astype(int)
@@ -65,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: val split has {'no' if fail.sum() == 0 else 'only'} failures > {args.tau} deg; "
               "checkpoint left uncalibrated", file=sys.stderr)
     model.metrics = dict(model.metrics, val_ause=float(ause(val["err_ff"], u_val)),
-                         val_ause_native=float(ause(val["err_ff"], val["native"])))
+                         val_ause_native=float(ause(val["err_ff"], val["native"])),
+                         **({"teacher_selection": selection} if selection is not None else {}))
     save_checkpoint(model, args.out)
     print(f"wrote {args.out}: {model.model_id}, best epoch {result.best_epoch}, "
           f"val AUSE {model.metrics['val_ause']:.3f} (native {model.metrics['val_ause_native']:.3f})")
