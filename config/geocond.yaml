@@ -78,7 +78,7 @@ predictor:
     queue_size: 32  # Matched batches waiting for processing (oldest dropped first when full).
     match_timeout: 10.0  # Seconds a half-matched batch waits before it is dropped.
     refinement: "gated"  # Bundle adjustment: off, gated (when an edge is REFINE) or always.
-    gate_threshold: 0.5  # REFINE when the gate g >= this.
+    gate_threshold: -1.0  # REFINE when the gate g >= this; negative: the checkpoint's threshold (chosen on its validation split).
     prune_probability: 0.5  # PRUNE when the calibrated failure probability >= this.
     prune_uncertainty: .inf  # PRUNE when u >= this (used only without calibration).
     min_parallax_deg: 1.0  # A pruned edge below this parallax becomes REQUEST_VIEWS.

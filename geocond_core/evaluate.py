@@ -11,7 +11,8 @@ feed-forward pose error ``err_ff`` (degrees):
 * stratified tables by ground-truth overlap, parallax and rotation bins: n, median error,
   catastrophic (> 30 deg) rate, AUSE native vs GeoCond (paper Table "strat");
 * final pose accuracy AUC@5/10/20/30 (integer-threshold variant) for four policies:
-  ``ff`` (feed-forward always), ``ba`` (BA always), ``gate`` (BA where ``g >= 0.5``) and
+  ``ff`` (feed-forward always), ``ba`` (BA always), ``gate`` (BA where ``g`` reaches the model's
+  threshold, :attr:`~geocond_core.head.GeoCondModel.gate_threshold`) and
   ``oracle`` (the better of the two per pair);
 * the gate's operating points: refined fraction and final AUC of "BA where ``g >= t``" for the
   thresholds ``t`` of :data:`GATE_SWEEP` (the predictor's ``gate_threshold`` parameter; choose
@@ -53,6 +54,7 @@ __all__ = [
     "STRATA",
     "auc_policies",
     "conditioning_law",
+    "best_gate_threshold",
     "gate_operating_points",
     "input_coverage",
     "evaluate",
@@ -107,15 +109,19 @@ def ranking_metrics(errors: np.ndarray, scores: Mapping[str, np.ndarray]) -> dic
     return out
 
 
-def auc_policies(err_ff: np.ndarray, err_ba: np.ndarray, gate: np.ndarray | None) -> dict[str, dict[str, float]]:
-    """AUC@5/10/20/30 of the final pose under each refinement policy."""
-    return {p: {str(t): float(auc(e, t)) for t in AUC_TAUS} for p, e in _policy_errors(err_ff, err_ba, gate).items()}
+def auc_policies(err_ff: np.ndarray, err_ba: np.ndarray, gate: np.ndarray | None,
+                 threshold: float = GATE_THRESHOLD) -> dict[str, dict[str, float]]:
+    """AUC@5/10/20/30 of the final pose under each refinement policy (``gate``: BA where
+    ``gate >= threshold``)."""
+    return {p: {str(t): float(auc(e, t)) for t in AUC_TAUS}
+            for p, e in _policy_errors(err_ff, err_ba, gate, threshold).items()}
 
 
-def _policy_errors(err_ff: np.ndarray, err_ba: np.ndarray, gate: np.ndarray | None) -> dict[str, np.ndarray]:
+def _policy_errors(err_ff: np.ndarray, err_ba: np.ndarray, gate: np.ndarray | None,
+                   threshold: float = GATE_THRESHOLD) -> dict[str, np.ndarray]:
     policies = {"ff": err_ff, "ba": err_ba, "oracle": np.minimum(err_ff, err_ba)}
     if gate is not None:
-        policies["gate"] = np.where(gate >= GATE_THRESHOLD, err_ba, err_ff)
+        policies["gate"] = np.where(gate >= threshold, err_ba, err_ff)
     return policies
 
 
@@ -132,8 +138,18 @@ def gate_operating_points(err_ff: np.ndarray, err_ba: np.ndarray, gate: np.ndarr
     return rows
 
 
+def best_gate_threshold(err_ff: np.ndarray, err_ba: np.ndarray, gate: np.ndarray, tau: int = 30,
+                        thresholds: Sequence[float] = GATE_SWEEP) -> float:
+    """The threshold of ``thresholds`` whose gate policy has the highest AUC@``tau`` on these pairs
+    (meant for a validation split); among equal AUCs the highest threshold, which runs BA least."""
+    rows = gate_operating_points(err_ff, err_ba, gate, thresholds)
+    best = max(r["auc"][str(tau)] for r in rows)
+    return max(r["threshold"] for r in rows if r["auc"][str(tau)] >= best - 1e-9)
+
+
 def scene_intervals(table: PairTable, scores: Mapping[str, np.ndarray], gate: np.ndarray | None, *,
-                    n_boot: int = 1000, confidence: float = 0.95, seed: int = 0) -> dict[str, Any]:
+                    threshold: float = GATE_THRESHOLD, n_boot: int = 1000, confidence: float = 0.95,
+                    seed: int = 0) -> dict[str, Any]:
     """Scene-bootstrap intervals of the AUSE of every score, the AUC of every policy and the
     target comparisons (see the module docstring).
 
@@ -152,7 +168,7 @@ def scene_intervals(table: PairTable, scores: Mapping[str, np.ndarray], gate: np
             return float(ause(e[r], scores[name][r])) if r.size >= 2 else float("nan")
         return f
 
-    policies = _policy_errors(e, table["err_ba"], gate)
+    policies = _policy_errors(e, table["err_ba"], gate, threshold)
     stats: dict[str, Callable[[np.ndarray], float]] = {f"ause/{name}": ause_of(name) for name in scores}
     for p, err in policies.items():
         for t in AUC_TAUS:
@@ -354,18 +370,19 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
         "ause": {k: v["ause"] for k, v in ranking.items()},
         "spearman": {k: v["spearman"] for k, v in ranking.items()},
         "n_scored": {k: v["n"] for k, v in ranking.items()},
-        "auc": auc_policies(e, table["err_ba"], out_head.gate),
+        "auc": auc_policies(e, table["err_ba"], out_head.gate, model.gate_threshold),
         "strata": stratified_metrics(table, scores),
         "median_err_ff": float(np.median(e)),
         "catastrophic_rate": float(np.mean(e > CATASTROPHIC_DEG)),
-        "gate_rate": float(np.mean(out_head.gate >= GATE_THRESHOLD)),
+        "gate_rate": float(np.mean(out_head.gate >= model.gate_threshold)),
         "ba_helps_rate": float(np.mean(table["err_ba"] < e)),
-        "gate_threshold": GATE_THRESHOLD,
+        "gate_threshold": float(model.gate_threshold),
         **({"input_coverage": coverage} if train_table is not None else {}),
         "gate_sweep": gate_operating_points(e, table["err_ba"], out_head.gate),
     }
     if n_boot:
-        metrics["intervals"] = scene_intervals(table, scores, out_head.gate, n_boot=n_boot)
+        metrics["intervals"] = scene_intervals(table, scores, out_head.gate, threshold=model.gate_threshold,
+                                               n_boot=n_boot)
     if ablation:
         if train_table is None:
             raise ValueError("the ablation retrains heads: pass train_table")

@@ -14,7 +14,8 @@ With the default width 128 the head has 20,105 parameters. A checkpoint is one f
 (``torch.save`` of plain tensors and Python scalars, loaded with ``weights_only=True``) holding
 the weights, the feature names and order, the standardisation statistics, the backbone it was
 trained for, the teacher, a training-data description, the seed, metrics, an optional
-calibration, and a format version. :func:`load_checkpoint` refuses a file of another format or
+calibration, the gate threshold (chosen on the validation split by ``geocond train``; 0.5 in
+files written before it existed), and a format version. :func:`load_checkpoint` refuses a file of another format or
 version, a feature order that differs from the one asked for, or a corrupt file, with a
 :class:`CheckpointError` naming the problem.
 """
@@ -112,6 +113,8 @@ class GeoCondModel:
     seed: int = 0
     data: Mapping[str, Any] = field(default_factory=dict)
     metrics: Mapping[str, Any] = field(default_factory=dict)
+    #: REFINE when ``g >= gate_threshold``: the decision threshold of this head's gate, in [0, 1].
+    gate_threshold: float = 0.5
     calibration: Mapping[str, float] | None = None
 
     def inputs(self, phi: np.ndarray, psi: np.ndarray) -> torch.Tensor:
@@ -192,6 +195,7 @@ def _payload(model: GeoCondModel) -> dict[str, Any]:
         "data": dict(model.data),
         "metrics": dict(model.metrics),
         "calibration": dict(model.calibration) if model.calibration else None,
+        "gate_threshold": float(model.gate_threshold),
     }
 
 
@@ -243,8 +247,11 @@ def load_checkpoint(path: str | Path, feature_names: Sequence[str] | None = FEAT
     mean, std = ckpt["mean"].numpy(), ckpt["std"].numpy()
     if mean.shape != (head.in_dim,) or std.shape != (head.in_dim,) or not (std > 0).all():
         raise CheckpointError(f"{path}: standardisation statistics have the wrong shape or non-positive std")
+    gate_threshold = float(ckpt.get("gate_threshold", 0.5))
+    if not 0.0 <= gate_threshold <= 1.0:
+        raise CheckpointError(f"{path}: gate threshold {gate_threshold} outside [0, 1]")
     head.eval()
     return GeoCondModel(head=head, mean=mean, std=std, feature_names=names, psi_names=tuple(ckpt["psi_names"]),
                         backbone=ckpt["backbone"], teacher=ckpt["teacher"], residual=bool(ckpt["residual"]),
                         seed=int(ckpt["seed"]), data=ckpt["data"], metrics=ckpt["metrics"],
-                        calibration=ckpt["calibration"])
+                        calibration=ckpt["calibration"], gate_threshold=gate_threshold)

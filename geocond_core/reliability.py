@@ -13,7 +13,8 @@ of S frames and every pair (i < j):
      ``REQUEST_VIEWS`` when the pair is also poorly conditioned (predicted parallax below
      ``min_parallax_deg`` or co-visibility below ``min_covisibility``): more views, not more
      optimisation, would help;
-  2. ``REFINE`` when ``g >= gate_threshold`` (bundle adjustment predicted to help);
+  2. ``REFINE`` when ``g >= gate_threshold`` (bundle adjustment predicted to help; by default the
+     checkpoint's threshold, chosen on its validation split);
   3. ``KEEP`` otherwise;
 
 * a fusion weight ``w = exp(-gamma u)``, 0 for pruned edges;
@@ -27,7 +28,7 @@ Decision codes equal the ``msg_defs/EdgeReliability`` constants.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -47,7 +48,8 @@ DECISION_NAMES = ("KEEP", "REFINE", "PRUNE", "REQUEST_VIEWS")
 class DecisionPolicy:
     """Thresholds of the decisions (ROS parameters of the predictor; see the module docstring)."""
 
-    gate_threshold: float = 0.5
+    #: None: the model's own (:attr:`GeoCondModel.gate_threshold`), see :meth:`for_model`.
+    gate_threshold: float | None = None
     prune_probability: float = 0.5
     prune_uncertainty: float = float("inf")
     min_parallax_deg: float = 1.0
@@ -60,10 +62,16 @@ class DecisionPolicy:
     def __post_init__(self) -> None:
         for name in ("gate_threshold", "prune_probability"):
             v = getattr(self, name)
+            if v is None and name == "gate_threshold":
+                continue
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name}: must lie in [0, 1], got {v}")
         if self.gamma < 0 or self.min_trusted_edges < 0:
             raise ValueError("gamma and min_trusted_edges must be >= 0")
+
+    def for_model(self, model: GeoCondModel) -> "DecisionPolicy":
+        """This policy with ``gate_threshold`` resolved: the model's own when it is None."""
+        return self if self.gate_threshold is not None else replace(self, gate_threshold=float(model.gate_threshold))
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,6 +109,8 @@ class EdgeAssessment:
 def decide(phi: np.ndarray, u: np.ndarray, g: np.ndarray, p_fail: np.ndarray, lost_pair: np.ndarray,
            policy: DecisionPolicy) -> np.ndarray:
     """Decision codes ``(P,)`` uint8 from features ``(P,7)``, outputs ``(P,)`` and lost flags."""
+    if policy.gate_threshold is None:
+        raise ValueError("policy.gate_threshold is None: resolve it with DecisionPolicy.for_model(model)")
     calibrated = np.isfinite(p_fail)
     too_uncertain = np.where(calibrated, np.nan_to_num(p_fail) >= policy.prune_probability,
                              u >= policy.prune_uncertainty) | lost_pair
@@ -115,7 +125,9 @@ def decide(phi: np.ndarray, u: np.ndarray, g: np.ndarray, p_fail: np.ndarray, lo
 
 def assess(pred: Prediction, model: GeoCondModel, policy: DecisionPolicy = DecisionPolicy(),
            stride: int | None = None) -> EdgeAssessment:
-    """Assess every pair of ``pred`` with ``model`` under ``policy`` (deterministic)."""
+    """Assess every pair of ``pred`` with ``model`` under ``policy`` (deterministic; a policy without
+    a gate threshold uses the model's)."""
+    policy = policy.for_model(model)
     kw = {} if stride is None else {"stride": stride}
     pairs, phi = conditioning_features(pred, **kw)
     T_ff = relative_poses(pred.extrinsics, pairs)

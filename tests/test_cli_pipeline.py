@@ -43,6 +43,11 @@ def test_train_auto_selects_a_teacher_on_validation(workdir: Path, capsys):
     assert {"orbit", "gt", "gt-fail"} <= set(sel) and model.teacher == min(sel, key=sel.get)
     assert model.metrics["val_ause"] == pytest.approx(sel[model.teacher])
     assert f"-> {model.teacher}" in capsys.readouterr().out
+    from geocond_core.evaluate import best_gate_threshold
+
+    val = load_table(workdir / "table").split("val")
+    assert model.gate_threshold == best_gate_threshold(val["err_ff"], val["err_ba"],
+                                                       model.predict(val["phi"], val["psi"]).gate)
 
 
 def test_eval_on_a_table_writes_the_report(workdir: Path):

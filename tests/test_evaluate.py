@@ -67,6 +67,18 @@ def test_gate_operating_points():
     assert rows[1]["auc"]["30"] == pytest.approx(auc_policies(ff, ba, gate)["gate"]["30"])
 
 
+def test_best_gate_threshold():
+    from geocond_core.evaluate import best_gate_threshold
+
+    ff = np.array([1.0, 40.0, 3.0, 50.0])
+    ba = np.array([2.0, 5.0, 30.0, 60.0])
+    # refining only pair 1 is best; thresholds 0.6..0.9 all do exactly that: the highest wins
+    gate = np.array([0.1, 0.95, 0.2, 0.55])
+    assert best_gate_threshold(ff, ba, gate) == 0.9
+    # a constant gate: 0.0 refines every pair (worse here), every other threshold none; the highest wins
+    assert best_gate_threshold(ff, ba, np.zeros(4)) == 1.0
+
+
 def test_strata_partition_the_pairs(table):
     rows = stratified_metrics(table, {"native": table["native"], "geocond": table["err_ff"]})
     for var in STRATA:

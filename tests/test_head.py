@@ -85,6 +85,21 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path: Path):
     np.testing.assert_array_equal(back.predict(phi, psi).uncertainty, m.predict(phi, psi).uncertainty)
 
 
+def test_gate_threshold_round_trip_default_and_range(tmp_path: Path):
+    m = _model()
+    m.gate_threshold = 0.4
+    path = save_checkpoint(m, tmp_path / "head.pt")
+    assert load_checkpoint(path).gate_threshold == 0.4
+    payload = torch.load(path, weights_only=True)
+    del payload["gate_threshold"]  # a file written before the threshold was stored
+    torch.save(payload, tmp_path / "old.pt")
+    assert load_checkpoint(tmp_path / "old.pt").gate_threshold == 0.5
+    payload["gate_threshold"] = 1.5
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="gate threshold 1.5 outside"):
+        load_checkpoint(tmp_path / "bad.pt")
+
+
 def test_mismatched_feature_order_is_refused(tmp_path: Path):
     m = _model()
     m.feature_names = tuple(reversed(FEATURE_NAMES))

@@ -20,7 +20,7 @@ def _phi(parallax, covis):
 
 
 def test_decision_precedence():
-    pol = DecisionPolicy()
+    pol = DecisionPolicy(gate_threshold=0.5)
     phi = _phi([5.0, 5.0, 5.0, 0.2, 5.0, 5.0], [0.9, 0.9, 0.9, 0.9, 0.05, 0.9])
     u = np.zeros(6)
     g = np.array([0.2, 0.8, 0.9, 0.9, 0.1, 0.1])
@@ -32,12 +32,14 @@ def test_decision_precedence():
 
 
 def test_uncalibrated_models_prune_by_uncertainty():
-    pol = DecisionPolicy(prune_uncertainty=2.0)
+    pol = DecisionPolicy(gate_threshold=0.5, prune_uncertainty=2.0)
     phi = _phi([5.0, 5.0], [0.9, 0.9])
     d = decide(phi, np.array([1.0, 3.0]), np.array([0.1, 0.1]), np.full(2, np.nan), np.zeros(2, bool), pol)
     assert d.tolist() == [KEEP, PRUNE]
     with pytest.raises(ValueError, match="gate_threshold"):
         DecisionPolicy(gate_threshold=1.5)
+    with pytest.raises(ValueError, match="for_model"):
+        decide(phi, np.array([1.0, 3.0]), np.array([0.1, 0.1]), np.full(2, np.nan), np.zeros(2, bool), DecisionPolicy())
 
 
 def _prediction(S: int = 4) -> Prediction:
@@ -74,3 +76,15 @@ def test_assess_weights_and_capture_verdict():
     assert mid.trusted.all() and mid.request_views
     unc = assess(pred, _model(5.0))  # no calibration: p_fail NaN, nothing pruned by default
     assert np.isnan(unc.p_fail).all() and unc.trusted.all() and not unc.request_views
+
+
+def test_the_gate_threshold_is_the_models_unless_the_policy_sets_one():
+    pred = _prediction()
+    model = _model(0.5)  # zero weights: g = sigmoid(0) = 0.5 on every pair
+    model.gate_threshold = 0.4
+    assert (assess(pred, model).decision == REFINE).all()
+    model.gate_threshold = 0.6
+    assert (assess(pred, model).decision == KEEP).all()
+    assert (assess(pred, model, DecisionPolicy(gate_threshold=0.5)).decision == REFINE).all()
+    assert DecisionPolicy().for_model(model).gate_threshold == 0.6
+    assert DecisionPolicy(gate_threshold=0.3).for_model(model).gate_threshold == 0.3

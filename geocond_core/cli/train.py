@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from geocond_core.calibration import PlattScaler
+from geocond_core.evaluate import best_gate_threshold
 from geocond_core.head import save_checkpoint
 from geocond_core.metrics import ause
 from geocond_core.pairtable import load_table
@@ -22,7 +23,8 @@ from geocond_core.train import TEACHERS, TrainConfig, select_teacher, train_head
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train a GeoCond head on a pair table",
                        description="Train the GeoCond head (paper losses, early stopping on the val split), "
-                                   "Platt-calibrate P(e > tau) on the val split, and write one checkpoint file.")
+                                   "Platt-calibrate P(e > tau) and choose the gate threshold (best AUC@30) on the val split, "
+                                   "and write one checkpoint file.")
     p.add_argument("table", type=Path, help="pair table folder (from `geocond dataset build`)")
     p.add_argument("--teacher", choices=TEACHERS + ("auto",), default="orbit",
                    help="uncertainty target: orbit variance, GT pose error, GT failure labels, or cycle residual; "
@@ -79,10 +81,13 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"warning: val split has {'no' if fail.sum() == 0 else 'only'} failures > {args.tau} deg; "
               "checkpoint left uncalibrated", file=sys.stderr)
+    model.gate_threshold = best_gate_threshold(val["err_ff"], val["err_ba"],
+                                               model.predict(val["phi"], val["psi"]).gate)
     model.metrics = dict(model.metrics, val_ause=float(ause(val["err_ff"], u_val)),
                          val_ause_native=float(ause(val["err_ff"], val["native"])),
                          **({"teacher_selection": selection} if selection is not None else {}))
     save_checkpoint(model, args.out)
     print(f"wrote {args.out}: {model.model_id}, best epoch {result.best_epoch}, "
-          f"val AUSE {model.metrics['val_ause']:.3f} (native {model.metrics['val_ause_native']:.3f})")
+          f"val AUSE {model.metrics['val_ause']:.3f} (native {model.metrics['val_ause_native']:.3f}), "
+          f"gate threshold {model.gate_threshold:g} (best validation AUC@30)")
     return 0

@@ -59,7 +59,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "queue_size": (32, "Matched batches waiting for processing (oldest dropped first when full)."),
     "match_timeout": (10.0, "Seconds a half-matched batch waits before it is dropped."),
     "refinement": ("gated", "Bundle adjustment: off, gated (when an edge is REFINE) or always."),
-    "gate_threshold": (0.5, "REFINE when the gate g >= this."),
+    "gate_threshold": (-1.0, "REFINE when the gate g >= this; negative: the checkpoint's threshold (chosen on its "
+                             "validation split)."),
     "prune_probability": (0.5, "PRUNE when the calibrated failure probability >= this."),
     "prune_uncertainty": (float("inf"), "PRUNE when u >= this (used only without calibration)."),
     "min_parallax_deg": (1.0, "A pruned edge below this parallax becomes REQUEST_VIEWS."),
@@ -104,11 +105,12 @@ def _node_class() -> type:
 
             torch.set_num_threads(1)  # a 20k-parameter MLP on 10 pairs: threads only add jitter
             self.policy = DecisionPolicy(
-                gate_threshold=float(p["gate_threshold"]), prune_probability=float(p["prune_probability"]),
+                gate_threshold=float(p["gate_threshold"]) if p["gate_threshold"] >= 0 else None,
+                prune_probability=float(p["prune_probability"]),
                 prune_uncertainty=float(p["prune_uncertainty"]), min_parallax_deg=float(p["min_parallax_deg"]),
                 min_covisibility=float(p["min_covisibility"]), gamma=float(p["gamma"]),
                 min_trusted_edges=int(p["min_trusted_edges"]), capture_threshold=float(p["capture_threshold"]),
-                failure_threshold_deg=float((self.model.calibration or {}).get("tau_deg", 30.0)))
+                failure_threshold_deg=float((self.model.calibration or {}).get("tau_deg", 30.0))).for_model(self.model)
             self.health = NodeHealth(self.get_fully_qualified_name(), "cpu", stale_after_s=None)
             self.model_id = self.model.model_id  # a hash of the weights (0.2 ms): once, not per batch
             self.health.set_value("model_id", self.model_id)
