@@ -294,6 +294,14 @@ def test_pose_graph_rejects_bad_edges_and_keeps_every_valid_one(rclpy_context):
                 assert probe.spin_until(lambda: len(est) > n_before, WAIT, proc), _health(probe, name)
                 assert est[-1].edges_used == len(valid_edges), (est[-1].edges_used, valid_edges)
 
+        # The node publishes only in reply to input, on a volatile topic: until its writer has matched
+        # our reader (discovery runs each way on its own), a reply is lost. Resend the first array
+        # (edges are keyed by pair, so a repeat changes nothing) until one reply arrives.
+        for _ in range(12):
+            n_first = len(est)
+            tx.send(topic, _array(0, [_edge(0, 1), _edge(1, 2)]))
+            if probe.spin_until(lambda: len(est) > n_first, 5.0, proc):
+                break
         send(0, [_edge(0, 1), _edge(1, 2)])
         tx.send(topic, GARBAGE)
         rejected += 1
