@@ -143,7 +143,8 @@ class GeoCondModel:
         setting (a multi-threaded matmul may sum in another order); for ~20k parameters threads
         only add overhead anyway.
         """
-        self.head.eval()
+        if self.head.training:  # eval() walks every module (25 us of a 0.2 ms budget): only when needed
+            self.head.eval()
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:

@@ -47,6 +47,10 @@ def test_prediction_is_deterministic_and_per_pair():
     # a pair's output does not depend on the other pairs of the batch
     single = m.predict(phi[3:4], psi[3:4])
     np.testing.assert_allclose(single.uncertainty, a.uncertainty[3:4], rtol=1e-6)
+    # a head left in training mode (dropout on) is switched to eval mode for prediction
+    m.head.train()
+    np.testing.assert_array_equal(m.predict(phi, psi).uncertainty, a.uncertainty)
+    assert not m.head.training
 
 
 def test_input_validation_names_the_problem():
