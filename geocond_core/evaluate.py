@@ -28,7 +28,8 @@ feed-forward pose error ``err_ff`` (degrees):
   learning curve (retrain on N randomly drawn training scenes, the validation scenes kept).
 
 ``metrics.json`` holds ``{"n_pairs", "ause": {score: value}, "spearman": {...},
-"auc": {policy: {"5", "10", "20", "30"}}, "strata": [...], "intervals": {...}, "ablation": {...}, "learning_curve": [...]}``.
+"auc": {policy: {"5", "10", "20", "30"}}, "strata": [...], "gate_threshold", "gate_sweep": [...],
+"intervals": {...}, "input_coverage": {...}, "ablation": {...}, "learning_curve": [...]}``.
 """
 
 from __future__ import annotations

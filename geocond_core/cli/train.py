@@ -23,8 +23,8 @@ from geocond_core.train import TEACHERS, TrainConfig, select_teacher, train_head
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train a GeoCond head on a pair table",
                        description="Train the GeoCond head (paper losses, early stopping on the val split), "
-                                   "Platt-calibrate P(e > tau) and choose the gate threshold (best AUC@30) on the val split, "
-                                   "and write one checkpoint file.")
+                                   "Platt-calibrate P(e > tau) and choose the gate threshold (best AUC@30) on the "
+                                   "val split, and write one checkpoint file.")
     p.add_argument("table", type=Path, help="pair table folder (from `geocond dataset build`)")
     p.add_argument("--teacher", choices=TEACHERS + ("auto",), default="orbit",
                    help="uncertainty target: orbit variance, GT pose error, GT failure labels, or cycle residual; "
