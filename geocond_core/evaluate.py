@@ -384,17 +384,16 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
     if n_boot:
         metrics["intervals"] = scene_intervals(table, scores, out_head.gate, threshold=model.gate_threshold,
                                                n_boot=n_boot)
+    retrain = TrainConfig(teacher=model.teacher, residual=model.residual)  # the ablation's and curve's heads
     if ablation:
         if train_table is None:
             raise ValueError("the ablation retrains heads: pass train_table")
-        cfg = TrainConfig(teacher=model.teacher, residual=model.residual)
-        metrics["ablation"] = run_ablation(train_table, {"eval": table}, cfg, ablation_seeds,
+        metrics["ablation"] = run_ablation(train_table, {"eval": table}, retrain, ablation_seeds,
                                            max_epochs=max_epochs, progress=progress)
     if curve_scenes:
         if train_table is None:
             raise ValueError("the learning curve retrains heads: pass train_table")
-        cfg = TrainConfig(teacher=model.teacher, residual=model.residual)
-        metrics["learning_curve"] = learning_curve(train_table, table, cfg, curve_scenes, tuple(ablation_seeds)[:3],
+        metrics["learning_curve"] = learning_curve(train_table, table, retrain, curve_scenes, tuple(ablation_seeds)[:3],
                                                    max_epochs=max_epochs, progress=progress)
     metrics["_scores"] = scores  # for plots; dropped before JSON
     metrics["_gate"] = out_head.gate

@@ -15,9 +15,9 @@ With the default width 128 the head has 20,105 parameters. A checkpoint is one f
 the weights, the feature names and order, the standardisation statistics, the backbone it was
 trained for, the teacher, a training-data description, the seed, metrics, an optional
 calibration, the gate threshold (chosen on the validation split by ``geocond train``; 0.5 in
-files written before it existed), and a format version. :func:`load_checkpoint` refuses a file of another format or
-version, a feature order that differs from the one asked for, or a corrupt file, with a
-:class:`CheckpointError` naming the problem.
+files written before it existed), and a format version. :func:`load_checkpoint` refuses a file
+of another format or version, a feature order that differs from the one asked for, or a corrupt
+file, with a :class:`CheckpointError` naming the problem.
 """
 
 from __future__ import annotations

@@ -72,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
         print("teacher selection, validation AUSE: " + ", ".join(f"{t} {a:.4f}" for t, a in selection.items())
               + f" -> {model.teacher}")
     val = table.split("val")
-    u_val = model.predict(val["phi"], val["psi"]).uncertainty
+    out_val = model.predict(val["phi"], val["psi"])
+    u_val = out_val.uncertainty
     fail = (val["err_ff"] > args.tau).astype(int)
     if 0 < fail.sum() < len(fail):
         scaler = PlattScaler().fit(u_val, fail)
@@ -81,8 +82,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"warning: val split has {'no' if fail.sum() == 0 else 'only'} failures > {args.tau} deg; "
               "checkpoint left uncalibrated", file=sys.stderr)
-    model.gate_threshold = best_gate_threshold(val["err_ff"], val["err_ba"],
-                                               model.predict(val["phi"], val["psi"]).gate)
+    model.gate_threshold = best_gate_threshold(val["err_ff"], val["err_ba"], out_val.gate)
     model.metrics = dict(model.metrics, val_ause=float(ause(val["err_ff"], u_val)),
                          val_ause_native=float(ause(val["err_ff"], val["native"])),
                          **({"teacher_selection": selection} if selection is not None else {}))
