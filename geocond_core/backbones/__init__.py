@@ -2,6 +2,9 @@
 
 * ``classical`` -- :class:`~geocond_core.backbones.classical.ClassicalBackbone`, the CPU
   SIFT + two-view + PnP front-end that runs everywhere (the default).
+* ``classical-silent`` -- :class:`~geocond_core.backbones.classical_silent.SilentClassicalBackbone`,
+  the same front-end behaving as feed-forward backbones do: no frame is ever flagged lost, every
+  pose is finite (best two-view hypothesis with minimal gates, documented fallback pose).
 * ``vggt``, ``pi3`` -- adapters *and* optional runners that load a local checkpoint when the
   model's package is installed (:class:`~geocond_core.backbones.vggt.VGGTRunner`,
   :class:`~geocond_core.backbones.pi3.Pi3Runner`); nothing is ever downloaded.
@@ -22,6 +25,7 @@ from typing import Any, Callable, Mapping
 
 from ._common import BackboneUnavailableError, focal_from_pointmap, intrinsics_from_pointmap
 from .classical import ClassicalBackbone
+from .classical_silent import SilentClassicalBackbone
 from .cut3r import prediction_from_cut3r
 from .dust3r import (
     dust3r_outputs_from_scene,
@@ -39,6 +43,7 @@ __all__ = [
     "BackboneUnavailableError",
     "ClassicalBackbone",
     "Pi3Runner",
+    "SilentClassicalBackbone",
     "VGGTRunner",
     "backbone_names",
     "dust3r_outputs_from_scene",
@@ -82,6 +87,8 @@ class BackboneSpec:
 
 BACKBONES: Mapping[str, BackboneSpec] = {
     "classical": BackboneSpec("classical", ClassicalBackbone, None, False, False, "orbit", "geocond_core"),
+    "classical-silent": BackboneSpec("classical-silent", SilentClassicalBackbone, None, False, False, "orbit",
+                                     "geocond_core"),
     "vggt": BackboneSpec("vggt", VGGTRunner, prediction_from_vggt, True, False, "orbit", "facebookresearch/vggt"),
     "pi3": BackboneSpec("pi3", Pi3Runner, prediction_from_pi3, True, True, "cycle", "yyfz233/Pi3"),
     "dust3r": BackboneSpec("dust3r", None, prediction_from_dust3r, True, False, "orbit", "naver/dust3r"),
@@ -101,7 +108,8 @@ def backbone_names() -> tuple[str, ...]:
 def make_backbone(name: str = "classical", weights: str | None = None, **kw: Any) -> Callable[..., Any]:
     """Build the backbone callable ``(images, intrinsics, frame_ids) -> Prediction`` for ``name``.
 
-    * ``"classical"`` (default): ``ClassicalBackbone(**kw)``; ``weights`` must be None.
+    * ``"classical"`` (default): ``ClassicalBackbone(**kw)``; ``"classical-silent"``:
+      ``SilentClassicalBackbone(**kw)``; ``weights`` must be None.
     * models with a runner (``"vggt"``, ``"pi3"``): ``Runner(weights, **kw)`` (e.g. ``device``,
       ``num_permutations``); raises :class:`BackboneUnavailableError` naming the missing
       package and/or weights file.

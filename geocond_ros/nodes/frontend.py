@@ -123,7 +123,7 @@ def build_backbone(name: str, weights: Path | None, device: str = "cpu",
     except ImportError:
         make_backbone = None
     if make_backbone is not None:
-        if name != CLASSICAL:
+        if needs_weights(name):  # learned models take a torch device; classical / classical-silent do not
             opts.setdefault("device", device)
         return make_backbone(name, weights=None if weights is None else str(weights), **opts)
     if name == CLASSICAL:
@@ -162,7 +162,7 @@ def _node_class() -> type:
             name = str(p["backbone"])
             weights = validated_weights_path(p["weights"], name)
             self.backbone = build_backbone(name, weights, str(p["device"]), parse_options(p["backbone_options"]))
-            self.needs_K = name == CLASSICAL if p["needs_intrinsics"] == "auto" else p["needs_intrinsics"] == "true"
+            self.needs_K = not needs_weights(name) if p["needs_intrinsics"] == "auto" else p["needs_intrinsics"] == "true"
             self.health = NodeHealth(self.get_fully_qualified_name(), "cpu" if p["device"] == "cpu" else p["device"])
             self.health.set_value("backbone", name)
             self.backbone_errors = 0
