@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .errors import GeoCondError, limits as current_limits
 from .features import FEATURE_NAMES, PSI_NAMES
 
 __all__ = [
@@ -58,7 +59,7 @@ anything seen in training" and the outputs stay finite. Values inside the range 
 (bit for bit)."""
 
 
-class CheckpointError(ValueError):
+class CheckpointError(GeoCondError, ValueError):
     """A checkpoint that cannot be used: corrupt, of another format/version, or mismatched."""
 
 
@@ -212,6 +213,45 @@ def save_checkpoint(model: GeoCondModel, path: str | Path) -> Path:
     return path
 
 
+#: Bounds on a checkpoint's architecture fields, checked before the head is built (a forged
+#: ``hidden = 2e8`` would otherwise allocate gigabytes under ``weights_only`` loading).
+MAX_HIDDEN = 4096
+#: Largest checkpoint file read (the shipped heads are ~100 KB); ``GEOCOND_MAX_FILE_BYTES`` lowers
+#: or raises the general file limit, this one never exceeds it.
+MAX_CHECKPOINT_BYTES = 64 * 2**20
+
+
+def _field(ckpt: Mapping[str, Any], path: Path, key: str, kind: type | tuple[type, ...], what: str) -> Any:
+    if key not in ckpt:
+        raise CheckpointError(f"{path}: not a GeoCond checkpoint: field {key!r} is missing")
+    value = ckpt[key]
+    if not isinstance(value, kind) or isinstance(value, bool):
+        raise CheckpointError(f"{path}: field {key!r} must be {what}, got {type(value).__name__}")
+    return value
+
+
+def _finite_array(value: Any, path: Path, name: str, shape: tuple[int, ...] | None) -> np.ndarray:
+    """A stored tensor as float64 numpy, finite and of ``shape``; else :class:`CheckpointError`."""
+    if not isinstance(value, torch.Tensor):
+        raise CheckpointError(f"{path}: {name} must be a tensor, got {type(value).__name__}")
+    if not (value.dtype.is_floating_point or value.dtype in (torch.int64, torch.int32)):
+        raise CheckpointError(f"{path}: {name} has dtype {value.dtype}, expected a real floating-point tensor")
+    if shape is not None and tuple(value.shape) != shape:
+        raise CheckpointError(f"{path}: {name} has shape {tuple(value.shape)}, expected {shape}")
+    a = value.detach().to(torch.float64).numpy()
+    bad = int(a.size - np.isfinite(a).sum())
+    if bad:
+        raise CheckpointError(f"{path}: {name} holds {bad} non-finite value{'s' if bad > 1 else ''} (NaN / inf): "
+                              "the checkpoint is corrupt")
+    return a
+
+
+def _finite_number(value: Any, path: Path, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(float(value)):
+        raise CheckpointError(f"{path}: {name} must be a finite number, got {value!r}")
+    return float(value)
+
+
 def load_checkpoint(path: str | Path, feature_names: Sequence[str] | None = FEATURE_NAMES,
                     backbone: str | None = None) -> GeoCondModel:
     """Load a checkpoint; ``feature_names`` (default: this library's order) must match exactly.
@@ -219,40 +259,97 @@ def load_checkpoint(path: str | Path, feature_names: Sequence[str] | None = FEAT
     Pass ``feature_names=None`` to accept any order (inspection only). ``backbone``, when given,
     must equal the checkpoint's backbone. Raises :class:`CheckpointError` on any mismatch and
     :class:`FileNotFoundError` for a missing file.
+
+    Before anything is built, the file size is bounded (:data:`MAX_CHECKPOINT_BYTES`), it must be
+    a torch zip archive, and every field is checked: types, the architecture (``in_dim`` equal to
+    the feature + pose-encoding count, ``1 <= hidden <=`` :data:`MAX_HIDDEN`, ``0 <= dropout < 1``),
+    every stored array finite with the shape the architecture implies (weights, standardisation
+    ``mean`` / ``std`` with ``std > 0``), and the calibration and gate threshold finite and in range.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    size = path.stat().st_size
+    cap = min(MAX_CHECKPOINT_BYTES, current_limits().max_file_bytes)
+    if size > cap:
+        raise CheckpointError(f"{path}: {size} bytes is larger than any GeoCond checkpoint (limit {cap} bytes)")
+    import zipfile
+
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(f"{path}: not a readable GeoCond checkpoint (not a torch zip archive: truncated, or "
+                              "another kind of file)")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch raises many types for corrupt files
-        raise CheckpointError(f"{path}: not a readable GeoCond checkpoint ({type(exc).__name__}: {exc})") from exc
+        first = " ".join(str(exc).split())[:200]
+        raise CheckpointError(f"{path}: not a readable GeoCond checkpoint ({type(exc).__name__}: {first})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a GeoCond head checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
     if ckpt.get("format_version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format version {ckpt.get('format_version')} is not supported "
                               f"(this library reads version {CHECKPOINT_VERSION})")
-    names = tuple(ckpt["feature_names"])
+    names = tuple(_field(ckpt, path, "feature_names", (list, tuple), "a list of names"))
+    psi_names = tuple(_field(ckpt, path, "psi_names", (list, tuple), "a list of names"))
+    if not all(isinstance(n, str) for n in names + psi_names):
+        raise CheckpointError(f"{path}: feature_names / psi_names must hold strings")
     if feature_names is not None and names != tuple(feature_names):
         raise CheckpointError(f"{path}: feature order {list(names)} does not match the expected {list(feature_names)}")
-    if tuple(ckpt["psi_names"]) != PSI_NAMES:
-        raise CheckpointError(f"{path}: pose encoding {ckpt['psi_names']} does not match {list(PSI_NAMES)}")
-    if backbone is not None and ckpt["backbone"] != backbone:
-        raise CheckpointError(f"{path}: trained for backbone {ckpt['backbone']!r}, not {backbone!r}")
+    if psi_names != PSI_NAMES:
+        raise CheckpointError(f"{path}: pose encoding {list(psi_names)} does not match {list(PSI_NAMES)}")
+    ckpt_backbone = _field(ckpt, path, "backbone", str, "a string")
+    if backbone is not None and ckpt_backbone != backbone:
+        raise CheckpointError(f"{path}: trained for backbone {ckpt_backbone!r}, not {backbone!r}")
+    teacher = _field(ckpt, path, "teacher", str, "a string")
+    cfg = _field(ckpt, path, "config", dict, "a dict")
+    in_dim, hidden, dropout = cfg.get("in_dim"), cfg.get("hidden"), cfg.get("dropout")
+    if isinstance(in_dim, bool) or not isinstance(in_dim, int) or in_dim != len(names) + len(psi_names):
+        raise CheckpointError(f"{path}: config.in_dim must be {len(names) + len(psi_names)} (features + pose "
+                              f"encoding), got {in_dim!r}")
+    if isinstance(hidden, bool) or not isinstance(hidden, int) or not 1 <= hidden <= MAX_HIDDEN:
+        raise CheckpointError(f"{path}: config.hidden must be an integer in [1, {MAX_HIDDEN}], got {hidden!r}")
+    if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0.0 <= float(dropout) < 1.0:
+        raise CheckpointError(f"{path}: config.dropout must be a number in [0, 1), got {dropout!r}")
+    state = _field(ckpt, path, "state_dict", dict, "a dict of tensors")
+    head = GeoCondHead(in_dim, hidden, float(dropout))
+    expected = head.state_dict()
+    if set(state) != set(expected):
+        missing, extra = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
+        raise CheckpointError(f"{path}: weights do not fit the head architecture (missing {missing}, "
+                              f"unexpected {extra})")
+    for key, ref in expected.items():
+        if isinstance(state[key], torch.Tensor) and tuple(state[key].shape) != tuple(ref.shape):
+            raise CheckpointError(f"{path}: weights do not fit the head architecture ({key} has shape "
+                                  f"{tuple(state[key].shape)}, config implies {tuple(ref.shape)})")
+        _finite_array(state[key], path, f"weights {key}", tuple(ref.shape))
     try:
-        cfg = ckpt["config"]
-        head = GeoCondHead(int(cfg["in_dim"]), int(cfg["hidden"]), float(cfg["dropout"]))
-        head.load_state_dict(ckpt["state_dict"])
+        head.load_state_dict(state)
     except Exception as exc:  # noqa: BLE001
         raise CheckpointError(f"{path}: weights do not fit the head architecture ({exc})") from exc
-    mean, std = ckpt["mean"].numpy(), ckpt["std"].numpy()
-    if mean.shape != (head.in_dim,) or std.shape != (head.in_dim,) or not (std > 0).all():
-        raise CheckpointError(f"{path}: standardisation statistics have the wrong shape or non-positive std")
-    gate_threshold = float(ckpt.get("gate_threshold", 0.5))
+    mean = _finite_array(ckpt.get("mean"), path, "standardisation mean", (head.in_dim,))
+    std = _finite_array(ckpt.get("std"), path, "standardisation std", (head.in_dim,))
+    if not (std > 0).all():
+        raise CheckpointError(f"{path}: standardisation std must be > 0 (got {int((std <= 0).sum())} values <= 0)")
+    gate_threshold = _finite_number(ckpt.get("gate_threshold", 0.5), path, "gate_threshold")
     if not 0.0 <= gate_threshold <= 1.0:
         raise CheckpointError(f"{path}: gate threshold {gate_threshold} outside [0, 1]")
+    calibration = ckpt.get("calibration")
+    if calibration is not None:
+        if not isinstance(calibration, dict):
+            raise CheckpointError(f"{path}: calibration must be a dict or None, got {type(calibration).__name__}")
+        for key in ("a", "b"):
+            _finite_number(calibration.get(key), path, f"calibration.{key}")
+        if "tau_deg" in calibration and not 0 < _finite_number(calibration["tau_deg"], path,
+                                                               "calibration.tau_deg") <= 180:
+            raise CheckpointError(f"{path}: calibration.tau_deg must be in (0, 180], got {calibration['tau_deg']}")
+    data = ckpt.get("data", {})
+    metrics = ckpt.get("metrics", {})
+    if not isinstance(data, dict) or not isinstance(metrics, dict):
+        raise CheckpointError(f"{path}: data and metrics must be dicts")
+    seed = ckpt.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise CheckpointError(f"{path}: seed must be an integer, got {seed!r}")
     head.eval()
-    return GeoCondModel(head=head, mean=mean, std=std, feature_names=names, psi_names=tuple(ckpt["psi_names"]),
-                        backbone=ckpt["backbone"], teacher=ckpt["teacher"], residual=bool(ckpt["residual"]),
-                        seed=int(ckpt["seed"]), data=ckpt["data"], metrics=ckpt["metrics"],
-                        calibration=ckpt["calibration"], gate_threshold=gate_threshold)
+    return GeoCondModel(head=head, mean=mean, std=std, feature_names=names, psi_names=psi_names,
+                        backbone=ckpt_backbone, teacher=teacher, residual=bool(ckpt.get("residual", False)),
+                        seed=int(seed), data=data, metrics=metrics, calibration=calibration,
+                        gate_threshold=gate_threshold)

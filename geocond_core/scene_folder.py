@@ -25,9 +25,16 @@ Layout::
     }                                   # seed, size)
 
 Images are read and written with OpenCV (stored BGR on disk, RGB in memory). Loading
-validates everything that can be checked without reading pixels (files exist, shapes,
-finite values, proper rotations, unique ids, tuples naming known ids) and raises
+validates everything that can be checked without decoding pixels (files exist, image sizes from
+their headers, shapes, finite values, proper rotations, plausible intrinsics for the image size,
+unique ids, tuples naming known ids and one image size per tuple) and raises
 :class:`SceneFolderError` naming the file, the frame and the field.
+
+Paths must stay inside the folder: an absolute path, a ``..`` or a symbolic link that leads out
+of it is refused unless ``allow_outside=True``. A missing file and one that is not an image give
+the same message ("missing or not a readable image"), so a scene file cannot probe which paths
+exist elsewhere. Size guards (:class:`geocond_core.errors.Limits`): image pixels, frames, the
+size of ``scene.json`` and of depth files.
 """
 
 from __future__ import annotations
@@ -41,12 +48,23 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
+from geocond_core.errors import GeoCondError, Limits, SizeLimitError, limits as current_limits
+from geocond_core.prediction import ROTATION_TOL as _PREDICTION_ROTATION_TOL
+
 SCENE_FILE = "scene.json"
-#: Tolerance on ``R R^T = I`` for ground-truth rotations read from JSON.
-ROTATION_TOL = 1e-4
+#: Tolerance on ``||R^T R - I||_F`` for ground-truth rotations read from JSON: the same norm and
+#: tolerance as :data:`geocond_core.prediction.ROTATION_TOL`, so what loads here passes there.
+ROTATION_TOL = _PREDICTION_ROTATION_TOL
+#: Smallest image side accepted (pixels): features and matching need some extent.
+MIN_IMAGE_SIDE = 4
+#: Plausible focal lengths: ``FOCAL_RANGE[0] * max(W, H) <= f <= FOCAL_RANGE[1] * max(W, H)``
+#: (about a 168 deg to a 0.06 deg field of view).
+FOCAL_RANGE = (0.05, 1000.0)
+#: The principal point may lie at most this many image sizes outside the image.
+PRINCIPAL_POINT_MARGIN = 1.0
 
 
-class SceneFolderError(ValueError):
+class SceneFolderError(GeoCondError, ValueError):
     """A scene folder is malformed; the message names the file, frame and field."""
 
 
@@ -56,13 +74,15 @@ FrameId = int | str
 @dataclass(frozen=True, eq=False)
 class FrameRecord:
     """One frame of a scene folder: ``id``; ``image`` absolute path; ``K`` (3, 3) float64;
-    ``cam_from_world`` (4, 4) float64 or ``None``; ``depth`` absolute path or ``None``."""
+    ``cam_from_world`` (4, 4) float64 or ``None``; ``depth`` absolute path or ``None``;
+    ``size`` the image's ``(W, H)`` from its header (``None`` when files were not checked)."""
 
     id: FrameId
     image: Path
     K: np.ndarray
     cam_from_world: np.ndarray | None = None
     depth: Path | None = None
+    size: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -102,11 +122,16 @@ class SceneFolder:
         return self.frames[self.index(frame_id)]
 
     def image(self, frame_id: FrameId) -> np.ndarray:
-        """The frame's image as (H, W, 3) uint8 RGB."""
-        path = self.frame(frame_id).image
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        """The frame's image as (H, W, 3) uint8 RGB (its size checked before decoding)."""
+        rec = self.frame(frame_id)
+        where = f"{self.root / SCENE_FILE}: frame {frame_id!r}"
+        size = rec.size or image_size(rec.image, where)
+        img = cv2.imread(str(rec.image), cv2.IMREAD_COLOR) if rec.image.is_file() else None
         if img is None:
-            raise SceneFolderError(f"{path}: frame {frame_id!r}: image: cannot be decoded")
+            raise SceneFolderError(_unreadable(where, "image", rec.image, self.root))
+        if (img.shape[1], img.shape[0]) != size:
+            raise SceneFolderError(f"{where}: image: {rec.image} decodes to {img.shape[1]}x{img.shape[0]}, "
+                                   f"its header says {size[0]}x{size[1]}")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
     def depth(self, frame_id: FrameId) -> np.ndarray:
@@ -115,15 +140,29 @@ class SceneFolder:
         if rec.depth is None:
             raise SceneFolderError(f"{self.root / SCENE_FILE}: frame {frame_id!r}: depth: "
                                    "this frame has no depth map")
+        where = f"{self.root / SCENE_FILE}: frame {frame_id!r}"
+        lim = current_limits()
         try:
-            d = np.load(rec.depth, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise SceneFolderError(f"{rec.depth}: frame {frame_id!r}: depth: cannot be read "
-                                   f"({e})") from None
-        if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
-            raise SceneFolderError(f"{rec.depth}: frame {frame_id!r}: depth: expected a 2-D "
-                                   f"numeric array, got {d.dtype} {d.shape}")
-        return d.astype(np.float32)
+            if rec.depth.stat().st_size > lim.max_file_bytes:
+                raise SizeLimitError(f"{where}: depth: {rec.depth} is {rec.depth.stat().st_size} bytes, above "
+                                     f"the limit of {lim.max_file_bytes} (GEOCOND_MAX_FILE_BYTES)")
+            m = np.load(rec.depth, allow_pickle=False, mmap_mode="r")
+        except (OSError, ValueError):
+            raise SceneFolderError(_unreadable(where, "depth", rec.depth, self.root, "depth map (.npy)")) from None
+        if m.ndim != 2 or not (np.issubdtype(m.dtype, np.floating) or np.issubdtype(m.dtype, np.integer)):
+            raise SceneFolderError(f"{where}: depth: {rec.depth}: expected a 2-D real-valued array, got "
+                                   f"{m.dtype} {m.shape}")
+        if m.shape[0] * m.shape[1] > lim.max_image_pixels:
+            raise SizeLimitError(f"{where}: depth: {rec.depth} is {m.shape[1]}x{m.shape[0]}, above the limit of "
+                                 f"{lim.max_image_pixels} pixels (GEOCOND_MAX_IMAGE_PIXELS)")
+        if rec.size is not None and (m.shape[1], m.shape[0]) != rec.size:
+            raise SceneFolderError(f"{where}: depth: shape {m.shape} of {rec.depth.name} differs from the image's "
+                                   f"{(rec.size[1], rec.size[0])}")
+        d = np.array(m, dtype=np.float32)
+        if not (np.isfinite(d) & (d > 0)).any():
+            raise SceneFolderError(f"{where}: depth: {rec.depth}: no valid value (every pixel is non-finite "
+                                   "or <= 0); leave the depth out instead")
+        return d
 
     def poses(self, frame_ids: Sequence[FrameId] | None = None) -> np.ndarray:
         """Ground-truth camera-from-world (N, 4, 4) of ``frame_ids`` (default: all)."""
@@ -181,38 +220,103 @@ def _matrix(value: Any, shape: tuple[int, int], where: str, name: str) -> np.nda
     return a
 
 
-def _check_K(K: np.ndarray, where: str) -> None:
+def _check_K(K: np.ndarray, where: str, size: tuple[int, int] | None = None) -> None:
+    """Pinhole form, positive focal lengths and, with the image ``size`` (W, H), a plausible field
+    of view (:data:`FOCAL_RANGE`) and principal point (:data:`PRINCIPAL_POINT_MARGIN`)."""
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise SceneFolderError(f"{where}: K: focal lengths must be > 0, got "
                                f"fx={K[0, 0]}, fy={K[1, 1]}")
     if np.any(K[[1, 2, 2], [0, 0, 1]] != 0) or K[2, 2] != 1:
         raise SceneFolderError(f"{where}: K: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    if size is None:
+        return
+    W, H = size
+    side = max(W, H)
+    lo, hi = FOCAL_RANGE[0] * side, FOCAL_RANGE[1] * side
+    for name, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+        if not lo <= f <= hi:
+            raise SceneFolderError(f"{where}: K: {name} = {f:g} px is implausible for a {W}x{H} image "
+                                   f"(expected {lo:g} to {hi:g} px)")
+    m = PRINCIPAL_POINT_MARGIN
+    if not (-m * W <= K[0, 2] <= (1 + m) * W and -m * H <= K[1, 2] <= (1 + m) * H):
+        raise SceneFolderError(f"{where}: K: principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies far outside the "
+                               f"{W}x{H} image")
+    if abs(K[0, 1]) > hi:
+        raise SceneFolderError(f"{where}: K: skew {K[0, 1]:g} is implausible for a {W}x{H} image")
 
 
 def _check_pose(T: np.ndarray, where: str) -> None:
     if np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-9:
         raise SceneFolderError(f"{where}: cam_from_world: last row must be [0, 0, 0, 1]")
     R = T[:3, :3]
-    if np.abs(R @ R.T - np.eye(3)).max() > ROTATION_TOL or np.linalg.det(R) <= 0:
+    if np.linalg.norm(R.T @ R - np.eye(3)) > ROTATION_TOL or np.linalg.det(R) <= 0:
         raise SceneFolderError(f"{where}: cam_from_world: rotation block is not a proper "
-                               f"rotation (tolerance {ROTATION_TOL})")
+                               f"rotation (||R^T R - I||_F > {ROTATION_TOL:g})")
 
 
-def _resolve(root: Path, value: Any, where: str, name: str, check: bool) -> Path:
+def _unreadable(where: str, name: str, path: Path, root: Path, kind: str = "image") -> str:
+    """One message for a file that is missing and one that does not decode (no existence probe)."""
+    try:
+        shown = path.relative_to(root)
+    except ValueError:
+        shown = path
+    return f"{where}: {name}: {shown}: missing or not a readable {kind}"
+
+
+def image_size(path: Path, where: str, root: Path | None = None, limits: Limits | None = None) -> tuple[int, int]:
+    """``(W, H)`` of an image from its header (nothing decoded), checked against the size guards:
+    at least :data:`MIN_IMAGE_SIDE` per side, at most ``limits.max_image_pixels``."""
+    from PIL import Image, UnidentifiedImageError
+
+    lim = limits or current_limits()
+    try:
+        Image.MAX_IMAGE_PIXELS = None  # the size is checked below, with our limit and message
+        with Image.open(path) as im:
+            W, H = (int(v) for v in im.size)
+    except (OSError, UnidentifiedImageError, ValueError):
+        raise SceneFolderError(_unreadable(where, "image", path, root or path.parent)) from None
+    name = path.name
+    if W * H > lim.max_image_pixels:
+        raise SizeLimitError(f"{where}: image: {name} is {W}x{H}, above the limit of {lim.max_image_pixels} pixels "
+                             "(GEOCOND_MAX_IMAGE_PIXELS)")
+    if min(W, H) < MIN_IMAGE_SIDE:
+        raise SceneFolderError(f"{where}: image: {name} is {W}x{H}; at least {MIN_IMAGE_SIDE} x {MIN_IMAGE_SIDE} "
+                               "pixels are needed")
+    return W, H
+
+
+def _resolve(root: Path, value: Any, where: str, name: str, check: bool, allow_outside: bool = False) -> Path:
+    """``root / value``, refused when it leaves ``root`` (absolute, ``..`` or a link out) unless
+    ``allow_outside``; with ``check`` it must be a file (else the one "missing" message)."""
     if not isinstance(value, str) or not value:
         raise SceneFolderError(f"{where}: {name}: expected a non-empty path string")
     p = Path(value)
-    p = p if p.is_absolute() else root / p
-    if check and not p.is_file():
-        raise SceneFolderError(f"{where}: {name}: file not found: {p}")
-    return p
+    if not allow_outside:
+        if p.is_absolute() or ".." in p.parts:
+            raise SceneFolderError(f"{where}: {name}: {value!r} leaves the scene folder (paths are relative to it; "
+                                   "allow_outside=True accepts it)")
+        full = root / p
+        try:
+            inside = full.resolve().is_relative_to(root.resolve())
+        except (OSError, RuntimeError):
+            inside = False
+        if not inside:
+            raise SceneFolderError(f"{where}: {name}: {value!r} leads out of the scene folder through a symbolic "
+                                   "link (allow_outside=True accepts it)")
+    full = p if p.is_absolute() else root / p
+    if check and not full.is_file():
+        raise SceneFolderError(_unreadable(where, name, full, root, "image" if name == "image" else "depth map (.npy)"))
+    return full
 
 
-def load_scene_folder(path: str | os.PathLike[str], *, check_files: bool = True) -> SceneFolder:
+def load_scene_folder(path: str | os.PathLike[str], *, check_files: bool = True,
+                      allow_outside: bool = False) -> SceneFolder:
     """Load and validate a scene folder (the folder, or its ``scene.json``).
 
-    ``check_files``: require every referenced image / depth file to exist. Pixels are not
-    read; :meth:`SceneFolder.verify` does that.
+    ``check_files``: require every referenced image / depth file to exist and read each image's
+    size from its header (size guards, plausible ``K``, one size per tuple). Pixels are not
+    decoded; :meth:`SceneFolder.verify` does that. ``allow_outside``: accept image / depth paths
+    that leave the folder (absolute, ``..``, symbolic links out of it).
     """
     p = Path(path)
     if p.is_dir():
@@ -221,15 +325,24 @@ def load_scene_folder(path: str | os.PathLike[str], *, check_files: bool = True)
         root, js = p.parent, p
     if not js.is_file():
         raise SceneFolderError(f"{js}: file not found")
+    lim = current_limits()
+    if js.stat().st_size > lim.max_json_bytes:
+        raise SizeLimitError(f"{js}: {js.stat().st_size} bytes, above the limit of {lim.max_json_bytes} "
+                             "(GEOCOND_MAX_JSON_BYTES)")
     try:
         doc = json.loads(js.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise SceneFolderError(f"{js}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise SceneFolderError(f"{js}: not valid scene JSON (nested too deeply)") from None
     if not isinstance(doc, dict):
         raise SceneFolderError(f"{js}: top level must be an object")
     frames_doc = doc.get("frames")
     if not isinstance(frames_doc, list) or not frames_doc:
         raise SceneFolderError(f"{js}: frames: expected a non-empty list")
+    if len(frames_doc) > lim.max_frames:
+        raise SizeLimitError(f"{js}: frames: {len(frames_doc)} frames, above the limit of {lim.max_frames} "
+                             "(GEOCOND_MAX_FRAMES)")
     frames: list[FrameRecord] = []
     seen: dict[FrameId, int] = {}
     for k, fd in enumerate(frames_doc):
@@ -248,22 +361,25 @@ def load_scene_folder(path: str | os.PathLike[str], *, check_files: bool = True)
         for req in ("image", "K"):
             if req not in fd:
                 raise SceneFolderError(f"{where}: {req}: missing")
-        image = _resolve(root, fd["image"], where, "image", check_files)
+        image = _resolve(root, fd["image"], where, "image", check_files, allow_outside)
+        size = image_size(image, where, root, lim) if check_files else None
         K = _matrix(fd["K"], (3, 3), where, "K")
-        _check_K(K, where)
+        _check_K(K, where, size)
         T = None
         if fd.get("cam_from_world") is not None:
             T = _matrix(fd["cam_from_world"], (4, 4), where, "cam_from_world")
             _check_pose(T, where)
         depth = None
         if fd.get("depth") is not None:
-            depth = _resolve(root, fd["depth"], where, "depth", check_files)
-        frames.append(FrameRecord(fid, image, K, T, depth))
+            depth = _resolve(root, fd["depth"], where, "depth", check_files, allow_outside)
+        frames.append(FrameRecord(fid, image, K, T, depth, size))
     tuples = None
     if doc.get("tuples") is not None:
         td = doc["tuples"]
         if not isinstance(td, list):
             raise SceneFolderError(f"{js}: tuples: expected a list of lists of frame ids")
+        if not td:
+            raise SceneFolderError(f"{js}: tuples: empty list (leave the key out for sliding windows)")
         tuples = []
         for k, tup in enumerate(td):
             where = f"{js}: tuples[{k}]"
@@ -276,6 +392,16 @@ def load_scene_folder(path: str | os.PathLike[str], *, check_files: bool = True)
                 raise SceneFolderError(f"{where}: repeats a frame id")
             tuples.append(tuple(tup))
         tuples = tuple(tuples)
+    groups = [list(t) for t in tuples] if tuples is not None else [list(seen)]
+    for k, group in enumerate(groups):
+        sizes = [frames[seen[fid]].size for fid in group]
+        if sizes and sizes[0] is not None and any(sz != sizes[0] for sz in sizes):
+            j = next(i for i, sz in enumerate(sizes) if sz != sizes[0])
+            a, b = frames[seen[group[0]]], frames[seen[group[j]]]
+            what = f"tuples[{k}]" if tuples is not None else "frames (no tuples given: all frames form windows)"
+            raise SceneFolderError(f"{js}: {what}: mixed image sizes: {a.image.name} is "
+                                   f"{sizes[0][0]}x{sizes[0][1]}, {b.image.name} is {sizes[j][0]}x{sizes[j][1]} "
+                                   "(one backbone pass needs one size)")
     meta = doc.get("meta", {})
     if not isinstance(meta, dict):
         raise SceneFolderError(f"{js}: meta: expected an object")

@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
+from geocond_core.errors import GeoCondError
+
 __all__ = [
     "BagError",
     "BagIssue",
@@ -60,7 +62,7 @@ _MSG_HDR = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish tim
 _CHUNK_HDR = struct.Struct("<QQQI")  # start, end, uncompressed size, crc
 
 
-class BagError(RuntimeError):
+class BagError(GeoCondError, RuntimeError):
     """A bag cannot be opened, or (``strict`` reading) is damaged; the message says where."""
 
 

@@ -17,6 +17,13 @@ since the previous report, so a transient problem clears after one clean period)
   set, once the node has run that long), or a warning is set (:meth:`NodeHealth.set_warning`);
 * **OK** otherwise.
 
+Independently of the report period, a sliding window of the last ``ratio_window_s`` seconds
+(default 30) judges the share of inputs that were rejected or dropped, once at least
+``ratio_min_inputs`` (default 10) arrived in it: **ERROR** when ``>= error_ratio`` (default 0.5:
+a node that rejects or drops most of what it receives -- e.g. a predictor whose every batch
+fails, two messages each), **WARN** when ``>= warn_ratio`` (default 0.25). So a burst of bad
+input keeps the node WARN / ERROR for the window's length, not just for one report period.
+
 Latency statistics are the median and the 99th percentile (numpy's linear interpolation) of
 the last ``window`` samples, in milliseconds.
 """
@@ -62,11 +69,16 @@ class NodeHealth:
         stale_after_s: no input for this long -> WARN (``None`` = no rule; for nodes that
             must receive a stream, e.g. the predictor).
         clock: monotonic time source in seconds (injectable for tests).
+        ratio_window_s: length of the sliding window of the rejected-or-dropped share (seconds).
+        ratio_min_inputs: inputs the window needs before the share is judged.
+        warn_ratio / error_ratio: share of rejected + dropped inputs -> WARN / ERROR.
     """
 
     def __init__(self, name: str, hardware_id: str = "", *, window: int = 1000,
                  warn_latency_ms: float | None = None, error_latency_ms: float | None = None,
-                 stale_after_s: float | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+                 stale_after_s: float | None = None, clock: Callable[[], float] = time.monotonic,
+                 ratio_window_s: float = 30.0, ratio_min_inputs: int = 10, warn_ratio: float = 0.25,
+                 error_ratio: float = 0.5) -> None:
         if not name:
             raise ValueError("name: a diagnostic status needs a non-empty name")
         if window < 1:
@@ -75,6 +87,13 @@ class NodeHealth:
                          ("stale_after_s", stale_after_s)):
             if v is not None and not v > 0:
                 raise ValueError(f"{field}: must be > 0 or None, got {v}")
+        if not ratio_window_s > 0 or ratio_min_inputs < 1 or not 0 < warn_ratio <= error_ratio <= 1:
+            raise ValueError("ratio_window_s > 0, ratio_min_inputs >= 1 and 0 < warn_ratio <= error_ratio <= 1 "
+                             f"required, got {ratio_window_s}, {ratio_min_inputs}, {warn_ratio}, {error_ratio}")
+        self.ratio_window_s, self.ratio_min_inputs = float(ratio_window_s), int(ratio_min_inputs)
+        self.warn_ratio, self.error_ratio = float(warn_ratio), float(error_ratio)
+        #: per-second buckets [second, received, rejected + dropped] of the sliding window
+        self._buckets: deque[list[float]] = deque()
         self.name = name
         self.hardware_id = hardware_id
         self.warn_latency_ms = warn_latency_ms
@@ -94,11 +113,31 @@ class NodeHealth:
         self._values: dict[str, str] = {}
 
     # ------------------------------------------------------------------ counting
+    def _bucket(self, now: float, received: int, failed: int) -> None:
+        """Add to the sliding window (lock held)."""
+        sec = float(int(now))
+        if self._buckets and self._buckets[-1][0] == sec:
+            self._buckets[-1][1] += received
+            self._buckets[-1][2] += failed
+        else:
+            self._buckets.append([sec, float(received), float(failed)])
+        while self._buckets and self._buckets[0][0] < now - self.ratio_window_s:
+            self._buckets.popleft()
+
+    def window_counts(self) -> tuple[int, int]:
+        """``(received, rejected + dropped)`` in the sliding window (the last ``ratio_window_s`` s)."""
+        now = self._clock()
+        with self._lock:
+            rx = sum(b[1] for b in self._buckets if b[0] >= now - self.ratio_window_s)
+            bad = sum(b[2] for b in self._buckets if b[0] >= now - self.ratio_window_s)
+        return int(rx), int(bad)
+
     def received(self, n: int = 1) -> None:
         """Count ``n`` inputs taken from a topic."""
         with self._lock:
             self._counts["received"] += int(n)
             self._last_received = self._clock()
+            self._bucket(self._last_received, int(n), 0)
 
     def published(self, n: int = 1) -> None:
         """Count ``n`` outputs published."""
@@ -110,11 +149,13 @@ class NodeHealth:
         with self._lock:
             self._counts["rejected"] += int(n)
             self.last_rejection = str(reason)
+            self._bucket(self._clock(), 0, int(n))
 
     def dropped(self, n: int = 1, reason: str = "") -> None:
         """Count ``n`` valid inputs that were not processed (queue full, timeout, unmatched)."""
         with self._lock:
             self._counts["dropped"] += int(n)
+            self._bucket(self._clock(), 0, int(n))
             if reason:
                 self.last_drop = str(reason)
 
@@ -177,6 +218,7 @@ class NodeHealth:
         pass ``False`` to peek.
         """
         med, p99, n_lat = self.latency_stats()
+        win_rx, win_bad = self.window_counts()
         now = self._clock()
         with self._lock:
             counts = dict(self._counts)
@@ -197,6 +239,15 @@ class NodeHealth:
             warns.append(f"{delta['rejected']} rejected: {last_rej}")
         if delta["dropped"]:
             warns.append(f"{delta['dropped']} dropped" + (f": {last_drop}" if last_drop else ""))
+        if win_rx >= self.ratio_min_inputs:
+            share = min(win_bad, win_rx) / win_rx
+            why = last_rej if last_rej else last_drop
+            text = (f"{win_bad} of {win_rx} inputs rejected or dropped in the last {self.ratio_window_s:g} s"
+                    + (f" (last: {why})" if why else ""))
+            if share >= self.error_ratio:
+                errors.append(text)
+            elif share >= self.warn_ratio:
+                warns.append(text)
         if n_lat and self.error_latency_ms is not None and p99 > self.error_latency_ms:
             errors.append(f"p99 latency {p99:.1f} ms > {self.error_latency_ms:g} ms")
         elif n_lat and self.warn_latency_ms is not None and med > self.warn_latency_ms:
@@ -220,6 +271,8 @@ class NodeHealth:
             "latency_samples": str(n_lat),
             "last_rejection": last_rej,
             "last_drop": last_drop,
+            "window_received": str(win_rx),
+            "window_rejected_or_dropped": str(win_bad),
         })
         values.update(extra)
         return DiagnosticStatus(level=level, name=self.name, message=message, hardware_id=self.hardware_id,

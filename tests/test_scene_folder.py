@@ -130,9 +130,9 @@ def test_write_refuses_existing_and_bad_inputs(tmp_path):
     (lambda d: d["frames"][2].__setitem__("id", True), r"frames\[2\]: id: expected an int"),
     (lambda d: d["frames"][1].pop("image"), r"frames\[1\] \(id 1\): image: missing"),
     (lambda d: d["frames"][1].__setitem__("image", "images/nope.png"),
-     r"frames\[1\] \(id 1\): image: file not found"),
+     r"frames\[1\] \(id 1\): image: images/nope.png: missing or not a readable image"),
     (lambda d: d["frames"][0].__setitem__("depth", "depth/nope.npy"),
-     r"frames\[0\] \(id 0\): depth: file not found"),
+     r"frames\[0\] \(id 0\): depth: depth/nope.npy: missing or not a readable depth map"),
     (lambda d: d.__setitem__("tuples", [[0, 1], [2, 9]]), r"tuples\[1\]: unknown frame id 9"),
     (lambda d: d.__setitem__("tuples", [[0, 0]]), r"tuples\[0\]: repeats a frame id"),
     (lambda d: d.__setitem__("tuples", [[0]]), r"tuples\[0\]: expected a list of at least 2"),
@@ -163,7 +163,7 @@ def test_optional_fields_and_unchecked_files(tmp_path):
         {"id": "x", "image": "a.png", "K": [[10, 0, 4], [0, 10, 3], [0, 0, 1]]},
         {"id": "y", "image": "b.png", "K": [[10, 0, 4], [0, 10, 3], [0, 0, 1]],
          "cam_from_world": None, "depth": None}]}))
-    with pytest.raises(SceneFolderError, match="image: file not found"):
+    with pytest.raises(SceneFolderError, match="image: a.png: missing or not a readable image"):
         load_scene_folder(tmp_path)
     sf = load_scene_folder(tmp_path, check_files=False)
     assert sf.ids == ["x", "y"] and not sf.has_ground_truth and sf.tuples(2) == [("x", "y")]
@@ -175,8 +175,8 @@ def test_verify_reads_pixels(tmp_path):
     with pytest.raises(SceneFolderError, match=r"frame 1.*depth: shape"):
         sf.verify()
     sf.frame(2).image.write_bytes(b"not a png")
-    with pytest.raises(SceneFolderError, match=r"frame 2.*image: cannot be decoded"):
+    with pytest.raises(SceneFolderError, match=r"frame 2.*image: .*: missing or not a readable image"):
         sf.image(2)
     sf.frame(0).depth.write_bytes(b"junk")
-    with pytest.raises(SceneFolderError, match=r"frame 0.*depth: cannot be read"):
+    with pytest.raises(SceneFolderError, match=r"frame 0.*depth: .*: missing or not a readable depth map"):
         sf.depth(0)

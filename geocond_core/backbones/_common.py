@@ -28,6 +28,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..geometry import invert_se3, make_se3, project_to_so3, quat_to_matrix
+from ..errors import GeoCondError
 from ..prediction import Prediction, PredictionError
 
 __all__ = [
@@ -53,7 +54,7 @@ ORTHONORMAL_INPUT_TOL: float = 0.05
 a scaled matrix does not."""
 
 
-class BackboneUnavailableError(RuntimeError):
+class BackboneUnavailableError(GeoCondError, RuntimeError):
     """A backbone cannot be built here: optional package or local weights missing, or the model
     is adapter-only (its outputs must be converted with its ``prediction_from_*`` function)."""
 

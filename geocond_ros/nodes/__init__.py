@@ -14,12 +14,118 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import signal
 import sys
 import threading
 from typing import Any, Iterable, Mapping, Sequence
 
-__all__ = ["StopFlag", "init_context", "declare", "overrides_from_args", "msg_class", "add_ros_args", "run_node"]
+__all__ = ["StopFlag", "init_context", "declare", "declare_parameters", "Limit", "ParameterError",
+           "overrides_from_args", "msg_class", "add_ros_args", "run_node"]
+
+from dataclasses import dataclass
+
+from geocond_core.errors import InputError
+
+
+class ParameterError(InputError):
+    """A node parameter of the wrong type or out of range; the message starts with its name."""
+
+
+@dataclass(frozen=True)
+class Limit:
+    """The valid values of one parameter: ``lo <= v <= hi`` (``lo_open`` / ``hi_open``: strict),
+    ``finite`` (NaN is always refused; ``finite=False`` allows +-inf), or one of ``choices``."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    finite: bool = True
+    choices: tuple[str, ...] | None = None
+
+    def describe(self) -> str:
+        if self.choices is not None:
+            return "one of " + ", ".join(self.choices)
+        parts = []
+        if self.lo is not None:
+            parts.append(f"{'>' if self.lo_open else '>='} {self.lo:g}")
+        if self.hi is not None:
+            parts.append(f"{'<' if self.hi_open else '<='} {self.hi:g}")
+        return " and ".join(parts) if parts else ("finite" if self.finite else "a number")
+
+    def check(self, name: str, value: Any) -> None:
+        """Raise :class:`ParameterError` unless ``value`` is valid."""
+        if self.choices is not None:
+            if value not in self.choices:
+                raise ParameterError(f"{name}: must be {self.describe()}, got {value!r}")
+            return
+        v = float(value)
+        ok = v == v and (not self.finite or math.isfinite(v))
+        if ok and self.lo is not None:
+            ok = v > self.lo if self.lo_open else v >= self.lo
+        if ok and self.hi is not None:
+            ok = v < self.hi if self.hi_open else v <= self.hi
+        if not ok:
+            kind = "an integer" if isinstance(value, int) else "a number"
+            raise ParameterError(f"{name}: must be {kind} {self.describe()}, got {value!r}")
+
+
+#: Boolean spellings a YAML reader (ROS's ``-p name:=value`` and params files) turns into booleans.
+_YAML_TRUE = ("true", "on", "yes")
+_YAML_FALSE = ("false", "off", "no")
+
+
+def coerce_parameter(name: str, value: Any, default: Any, limit: Limit | None = None) -> Any:
+    """``value`` as the type of ``default``, accepting what a user naturally types.
+
+    * a float parameter takes an integer (``gate_threshold:=1``);
+    * an integer parameter takes an integral float (``queue_size:=4.0``);
+    * a boolean parameter takes 0 / 1 and the strings true / false / on / off / yes / no;
+    * a string parameter with ``choices`` takes the boolean YAML makes of an unquoted
+      ``off`` / ``on`` / ``yes`` / ``no`` / ``true`` / ``false`` when one of the choices is spelt
+      so (``refinement:=off``); any string parameter takes a number (its decimal text);
+    * a string-list parameter takes a list of numbers.
+    Anything else raises :class:`ParameterError` naming the parameter and the expected type.
+    """
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, int) and value in (0, 1):
+            return bool(value)
+        if isinstance(value, str) and value.lower() in _YAML_TRUE + _YAML_FALSE:
+            return value.lower() in _YAML_TRUE
+        raise ParameterError(f"{name}: must be a boolean (true / false), got {value!r}")
+    if isinstance(default, int):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and math.isfinite(value) and value == int(value):
+            return int(value)
+        raise ParameterError(f"{name}: must be an integer, got {value!r}")
+    if isinstance(default, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ParameterError(f"{name}: must be a number, got {value!r}")
+    if isinstance(default, str):
+        if isinstance(value, bool):
+            spellings = _YAML_TRUE if value else _YAML_FALSE
+            if limit is not None and limit.choices is not None:
+                for word in spellings:
+                    if word in limit.choices:
+                        return word
+            raise ParameterError(f"{name}: got the boolean {str(value).lower()} (YAML reads unquoted "
+                                 f"{' / '.join(spellings)} as a boolean); quote the text: {name}:=\"'text'\"")
+        if isinstance(value, (int, float)):
+            return str(value)
+        if isinstance(value, str):
+            return value
+        raise ParameterError(f"{name}: must be a string, got {value!r}")
+    if isinstance(default, list):
+        if isinstance(value, (list, tuple)) and all(isinstance(v, (str, int, float)) and not isinstance(v, bool)
+                                                    for v in value):
+            return [str(v) for v in value]
+        raise ParameterError(f"{name}: must be a list of strings, got {value!r}")
+    return value
 
 
 def _preload_signal_thieves() -> None:
@@ -98,21 +204,63 @@ def init_context(name: str, ros_args: Sequence[str] | None = None) -> Any:
     return ctx
 
 
-def declare(node: Any, name: str, default: Any, description: str, *, read_only: bool = False) -> Any:
-    """Declare a described parameter and return its value; ``[]`` defaults are string arrays."""
+def declare(node: Any, name: str, default: Any, description: str, *, read_only: bool = False,
+            limit: Limit | None = None) -> Any:
+    """Declare a described parameter and return its value; ``[]`` defaults are string arrays.
+
+    A value of another type than the default's (``refinement:=off`` read as a boolean,
+    ``gate_threshold:=1`` as an integer) is coerced (:func:`coerce_parameter`) and the parameter
+    re-declared with the coerced value, so it keeps its static type; ``limit`` is then checked.
+    Raises :class:`ParameterError` for a value that cannot be coerced or is out of range."""
     from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.exceptions import ParameterUninitializedException
+    from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
     from rclpy.parameter import Parameter
 
     desc = ParameterDescriptor(description=description, read_only=read_only)
-    if isinstance(default, list) and not default:
-        node.declare_parameter(name, Parameter.Type.STRING_ARRAY, desc)
-        try:
-            return list(node.get_parameter(name).value)
-        except ParameterUninitializedException:
-            return []
-    value = node.declare_parameter(name, default, desc).value
-    return list(value) if isinstance(value, (list, tuple)) else value
+    try:
+        if isinstance(default, list) and not default:
+            node.declare_parameter(name, Parameter.Type.STRING_ARRAY, desc)
+            try:
+                value: Any = list(node.get_parameter(name).value)
+            except ParameterUninitializedException:
+                value = []
+        else:
+            value = node.declare_parameter(name, default, desc).value
+            value = list(value) if isinstance(value, (list, tuple)) else value
+    except InvalidParameterTypeException:
+        loose = ParameterDescriptor(description=description, dynamic_typing=True)
+        raw = node.declare_parameter(name, default if default != [] else None, loose).value
+        raw = list(raw) if isinstance(raw, (list, tuple)) else raw
+        value = coerce_parameter(name, raw, default, limit)
+        node.undeclare_parameter(name)
+        static = ParameterDescriptor(description=description, read_only=read_only)
+        if isinstance(value, list) and not value:
+            node.declare_parameter(name, Parameter.Type.STRING_ARRAY, static)
+        else:
+            node.declare_parameter(name, value, static, ignore_override=True)
+    if limit is not None:
+        limit.check(name, value)
+    return value
+
+
+def declare_parameters(node: Any, table: Mapping[str, tuple[Any, str]],
+                       limits: Mapping[str, Limit] | None = None) -> dict[str, Any]:
+    """Declare every parameter of ``table`` (``name -> (default, description)``), coerce what the
+    user typed to the declared type (:func:`coerce_parameter`) and check ``limits``; returns
+    ``name -> value``. Raises :class:`ParameterError` (``name: must be ..., got ...``) for the
+    first bad value, before the node does anything else. A limit's range is added to the
+    parameter's description (``ros2 param describe``)."""
+    limits = limits or {}
+    unknown = set(limits) - set(table)
+    if unknown:
+        raise KeyError(f"limits for undeclared parameters {sorted(unknown)}")
+    values = {}
+    for name, (default, description) in table.items():
+        limit = limits.get(name)
+        if limit is not None:
+            description = f"{description} Valid: {limit.describe()}."
+        values[name] = declare(node, name, default, description, limit=limit)
+    return values
 
 
 def overrides_from_args(args: argparse.Namespace, names: Mapping[str, str]) -> list[Any]:
@@ -170,7 +318,7 @@ def run_node(name: str, node_class: type, args: argparse.Namespace, cli_params: 
         ctx = init_context(name, args.ros_args)
         try:
             node = node_class(ctx, overrides_from_args(args, cli_params), stop)
-        except start_errors as exc:
+        except (ParameterError, *start_errors) as exc:
             print(f"{name}: error: {exc}", file=sys.stderr, flush=True)
             return 2
         if ready is not None:

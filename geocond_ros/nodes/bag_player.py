@@ -39,7 +39,7 @@ import sys
 import time
 from typing import Any, Sequence
 
-from geocond_ros.nodes import add_ros_args, declare, msg_class, run_node, StopFlag
+from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, msg_class, run_node, StopFlag
 
 NODE_NAME = "bag_player"
 
@@ -64,6 +64,18 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 
 #: argparse dest -> parameter (flags given on the command line override the parameter)
 _CLI_TO_PARAM = {k: k for k in PARAMETERS if k != "diagnostics_period"}
+#: Valid values of every numeric parameter, checked at start-up (exit 2 naming the first bad one).
+LIMITS: dict[str, Limit] = {
+    "rate": Limit(0.0, 1e6),
+    "loop_count": Limit(0, 1_000_000_000),
+    "start_offset": Limit(0.0, 1e9),
+    "wait_for_subscribers": Limit(0, 10_000),
+    "wait_timeout": Limit(0, 86_400),
+    "settle_time": Limit(0, 86_400),
+    "ack_timeout": Limit(0, 86_400, lo_open=True),
+    "qos_depth": Limit(1, 100_000),
+    "diagnostics_period": Limit(0, 3600, lo_open=True),
+}
 
 
 def parse_remaps(items: Sequence[str]) -> dict[str, str]:
@@ -93,7 +105,7 @@ def _node_class() -> type:
 
         def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
             super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            self.params = {k: declare(self, k, d, desc) for k, (d, desc) in PARAMETERS.items()}
+            self.params = declare_parameters(self, PARAMETERS, LIMITS)
             self.stop = stop if stop is not None else StopFlag()
             self.health = NodeHealth(self.get_fully_qualified_name(), "bag")
             attach_diagnostics(self, self.health, float(self.params["diagnostics_period"]))

@@ -65,7 +65,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import add_ros_args, declare, run_node, StopFlag
+from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, run_node, StopFlag
 
 NODE_NAME = "batcher"
 KEYFRAME_POLICIES = ("all", "every_k", "motion")
@@ -109,6 +109,24 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 _CLI = {k: k for k in ("image_topic", "camera_info_topic", "batch_topic", "batch_size", "stride",
                        "keyframe_policy", "keyframe_every", "min_motion", "first_frame_id", "first_batch_id",
                        "eviction_policy")}
+#: Valid values of every numeric and enumerated parameter, checked at start-up (exit 2 naming the first bad one).
+LIMITS: dict[str, Limit] = {
+    "batch_size": Limit(2, 1000),
+    "stride": Limit(1, 1000),
+    "keyframe_policy": Limit(choices=KEYFRAME_POLICIES),
+    "keyframe_every": Limit(1, 1_000_000),
+    "min_motion": Limit(0.0, 255.0),
+    "motion_thumbnail": Limit(4, 4096),
+    "camera_info_match": Limit(choices=CAMERA_INFO_MATCHES),
+    "camera_info_timeout": Limit(0, 86_400),
+    "first_frame_id": Limit(0, 2**63 - 1),
+    "first_batch_id": Limit(0, 2**63 - 1),
+    "input_depth": Limit(1, 100_000),
+    "qos_depth": Limit(1, 100_000),
+    "size_reset_count": Limit(0, 1_000_000),
+    "stale_after": Limit(0, 86_400),
+    "diagnostics_period": Limit(0, 3600, lo_open=True),
+}
 
 
 # --------------------------------------------------------------------------- ROS-free logic
@@ -281,7 +299,7 @@ def _node_class() -> type:
 
         def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
             super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            p = self.params = {k: declare(self, k, d, desc) for k, (d, desc) in PARAMETERS.items()}
+            p = self.params = declare_parameters(self, PARAMETERS, LIMITS)
             self.stop = stop if stop is not None else StopFlag()
             if p["camera_info_match"] not in CAMERA_INFO_MATCHES:
                 raise ValueError(f"camera_info_match: must be one of {CAMERA_INFO_MATCHES}, "

@@ -41,7 +41,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from geocond_ros.nodes import add_ros_args, declare, run_node, StopFlag
+from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, run_node, StopFlag
 
 NODE_NAME = "frontend"
 CLASSICAL = "classical"
@@ -64,6 +64,13 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 
 _CLI = {k: k for k in ("backbone", "weights", "device", "backbone_options", "input_topic", "output_topic",
                        "queue_size")}
+#: Valid values of every numeric and enumerated parameter, checked at start-up (exit 2 naming the first bad one).
+LIMITS: dict[str, Limit] = {
+    "needs_intrinsics": Limit(choices=("auto", "true", "false")),
+    "qos_depth": Limit(1, 100_000),
+    "queue_size": Limit(1, 100_000),
+    "diagnostics_period": Limit(0, 3600, lo_open=True),
+}
 
 
 def needs_weights(backbone: str) -> bool:
@@ -153,7 +160,7 @@ def _node_class() -> type:
 
         def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
             super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            p = self.params = {k: declare(self, k, d, desc) for k, (d, desc) in PARAMETERS.items()}
+            p = self.params = declare_parameters(self, PARAMETERS, LIMITS)
             self.stop = stop if stop is not None else StopFlag()
             if int(p["queue_size"]) < 1:
                 raise ValueError(f"queue_size: must be >= 1, got {p['queue_size']}")

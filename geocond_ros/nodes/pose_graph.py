@@ -40,7 +40,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import add_ros_args, declare, run_node, StopFlag
+from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, run_node, StopFlag
 
 NODE_NAME = "pose_graph"
 _INT64_MAX = 2**63 - 1
@@ -61,6 +61,13 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
 }
 _CLI = {"solver": "solver", "window": "window", "journal": "journal"}
+#: Valid values of every numeric parameter, checked at start-up (exit 2 naming the first bad one).
+LIMITS: dict[str, Limit] = {
+    "window": Limit(0, 10_000_000),
+    "qos_depth": Limit(1, 100_000),
+    "input_depth": Limit(1, 100_000),
+    "diagnostics_period": Limit(0, 3600, lo_open=True),
+}
 
 
 class EdgeGraph:
@@ -131,7 +138,7 @@ def _node_class() -> type:
     class PoseGraphNode(Node):
         def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
             super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            p = self.params = {k: declare(self, k, d, desc) for k, (d, desc) in PARAMETERS.items()}
+            p = self.params = declare_parameters(self, PARAMETERS, LIMITS)
             if p["solver"] not in SOLVERS:
                 raise ValueError(f"solver: must be one of {SOLVERS}, got {p['solver']!r}")
             if int(p["window"]) < 0:

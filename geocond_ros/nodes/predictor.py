@@ -42,7 +42,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import add_ros_args, declare, run_node, StopFlag
+from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, run_node, StopFlag
 
 NODE_NAME = "predictor"
 DEFAULT_MODEL = str(Path(__file__).resolve().parents[2] / "geocond_core" / "models" / "geocond_indoor.pt")
@@ -76,6 +76,24 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 }
 _CLI = {"model": "model", "refinement": "refinement", "gamma": "gamma", "cache_size": "cache_size"}
 REFINEMENT_MODES = ("off", "gated", "always")
+#: Valid values of every numeric and enumerated parameter, checked at start-up (exit 2 naming the first bad one).
+LIMITS: dict[str, Limit] = {
+    "qos_depth": Limit(1, 100_000),
+    "cache_size": Limit(1, 100_000),
+    "queue_size": Limit(1, 100_000),
+    "match_timeout": Limit(0, 86_400, lo_open=True),
+    "refinement": Limit(choices=REFINEMENT_MODES),
+    "gate_threshold": Limit(None, 1.0),
+    "prune_probability": Limit(0.0, 1.0),
+    "prune_uncertainty": Limit(0.0, None, lo_open=True, finite=False),
+    "min_parallax_deg": Limit(0.0, 180.0),
+    "min_covisibility": Limit(0.0, 1.0),
+    "gamma": Limit(0.0, 1e6),
+    "min_trusted_edges": Limit(0, 1_000_000),
+    "capture_threshold": Limit(0.0, 1.0),
+    "feature_stride": Limit(1, 1024),
+    "diagnostics_period": Limit(0, 3600, lo_open=True),
+}
 
 
 def _node_class() -> type:
@@ -96,7 +114,7 @@ def _node_class() -> type:
 
         def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
             super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            p = self.params = {k: declare(self, k, d, desc) for k, (d, desc) in PARAMETERS.items()}
+            p = self.params = declare_parameters(self, PARAMETERS, LIMITS)
             self.stop = stop if stop is not None else StopFlag()
             if p["refinement"] not in REFINEMENT_MODES:
                 raise ValueError(f"refinement: must be one of {REFINEMENT_MODES}, got {p['refinement']!r}")

@@ -30,7 +30,7 @@ import sys
 import time
 from typing import Any, Sequence
 
-from geocond_ros.nodes import add_ros_args, declare, msg_class, run_node, StopFlag
+from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, msg_class, run_node, StopFlag
 
 NODE_NAME = "recorder"
 
@@ -49,6 +49,14 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 
 #: argparse dest -> parameter (flags given on the command line override the parameter)
 _CLI_TO_PARAM = {k: k for k in ("output", "topics", "all_topics", "qos_depth", "flush_period", "compress")}
+#: Valid values of every numeric parameter, checked at start-up (exit 2 naming the first bad one).
+LIMITS: dict[str, Limit] = {
+    "qos_depth": Limit(1, 100_000),
+    "discovery_period": Limit(0, 3600, lo_open=True),
+    "flush_period": Limit(0, 3600),
+    "drain_timeout": Limit(0, 86_400),
+    "diagnostics_period": Limit(0, 3600, lo_open=True),
+}
 
 
 def parse_topic_spec(spec: str) -> tuple[str, str | None]:
@@ -74,7 +82,7 @@ def _node_class() -> type:
 
         def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
             super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            self.params = {k: declare(self, k, d, desc) for k, (d, desc) in PARAMETERS.items()}
+            self.params = declare_parameters(self, PARAMETERS, LIMITS)
             self.stop = stop if stop is not None else StopFlag()
             self.health = NodeHealth(self.get_fully_qualified_name(), "bag")
             attach_diagnostics(self, self.health, float(self.params["diagnostics_period"]))
