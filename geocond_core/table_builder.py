@@ -20,13 +20,13 @@ from __future__ import annotations
 import json
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
+from .executors import Executor, LocalExecutor, backbone_resources
 from .features import all_pairs, conditioning_features, pose_encoding
 from .geometry import pose_error_deg, relative_poses
 from .pairtable import PairTable, load_table, shard_path, write_shard
@@ -167,28 +167,36 @@ def scene_rows(plan: ScenePlan, config: BuildConfig, backbone: Any | None = None
 
 
 def scene_folder_table(folder: Any, tuple_size: int = 5, backbone: Any | None = None,
-                       orbit_permutations: int = 6, seed: int = 0, family: str | None = None) -> PairTable:
+                       orbit_permutations: int = 6, seed: int = 0, family: str | None = None,
+                       executor: Executor | None = None) -> PairTable:
     """A :class:`PairTable` (split ``test``) for a user scene folder with ground-truth poses.
 
     Frame ids of the table are the frames' positions in ``scene.json`` (ids may be strings there).
-    Ground-truth depth is optional; without it the ``gt_*`` columns are NaN.
+    Ground-truth depth is optional; without it the ``gt_*`` columns are NaN. One job per tuple runs
+    on ``executor`` (default: this process); the images travel with the job (no shared disk), a
+    ``backbone`` on a CUDA device asks for a GPU per job, ``None`` is the classical backbone.
     """
-    from .backbones.classical import ClassicalBackbone
-
     if not folder.has_ground_truth:
         raise ValueError(f"{folder.root}: evaluation needs ground-truth cam_from_world for every frame")
-    backbone = backbone or ClassicalBackbone()
     family = family or str(folder.meta.get("family", "user"))
     scene = folder.root.name
-    parts = []
+    jobs = []
     for t_idx, ids in enumerate(folder.tuples(tuple_size)):
         pos = np.array([folder.index(i) for i in ids], dtype=np.int64)
         images = np.stack([folder.image(i) for i in ids])
         has_depth = all(folder.frame(i).depth is not None for i in ids)
         depth = np.stack([folder.depth(i) for i in ids]) if has_depth else None
         valid = (np.isfinite(depth) & (depth > 0)) if depth is not None else None
-        rows = rows_for_tuple(images, folder.intrinsics(ids), folder.poses(ids), depth, valid, pos, backbone,
-                              orbit_permutations, seed + t_idx)
+        jobs.append((images, folder.intrinsics(ids), folder.poses(ids), depth, valid, pos, backbone,
+                     orbit_permutations, seed + t_idx))
+    ex = executor if executor is not None else LocalExecutor(1)
+    try:
+        results = ex.map(_tuple_job, jobs, backbone_resources(backbone))
+    finally:
+        if executor is None:
+            ex.close()
+    parts = []
+    for t_idx, rows in enumerate(results):
         n = len(rows["err_ff"])
         rows |= {"scene": np.array([scene] * n), "family": np.array([family] * n),
                  "split": np.array(["test"] * n), "tuple_index": np.full(n, t_idx, np.int64)}
@@ -197,20 +205,31 @@ def scene_folder_table(folder: Any, tuple_size: int = 5, backbone: Any | None = 
     return PairTable(columns, {"name": scene, "backbone": "classical-sift", "families": [family]})
 
 
-def _build_one(args: tuple[str, ScenePlan, BuildConfig]) -> tuple[str, int, float]:
-    out, plan, config = args
-    import cv2
+def _tuple_job(args: tuple) -> dict[str, np.ndarray]:
+    """One executor job of :func:`scene_folder_table`: :func:`rows_for_tuple` of one tuple."""
+    from .backbones.classical import ClassicalBackbone
 
-    cv2.setNumThreads(1)
+    images, K, gt_T, depth, valid, frame_ids, backbone, orbit_permutations, seed = args
+    return rows_for_tuple(images, K, gt_T, depth, valid, frame_ids, backbone or ClassicalBackbone(),
+                          orbit_permutations, seed)
+
+
+def _scene_job(args: tuple[ScenePlan, BuildConfig]) -> tuple[str, dict[str, np.ndarray], float]:
+    """One executor job: a scene's rows (the driver writes the shard, so no shared disk is needed)."""
+    plan, config = args
     t0 = time.perf_counter()
     rows = scene_rows(plan, config)
-    write_shard(out, plan.scene, rows)
-    return plan.scene, len(rows["scene"]), time.perf_counter() - t0
+    return plan.scene, rows, time.perf_counter() - t0
 
 
-def build_table(out: str | Path, config: BuildConfig, *, workers: int = 1, progress: bool = True) -> PairTable:
+def build_table(out: str | Path, config: BuildConfig, *, workers: int = 1, progress: bool = True,
+                executor: Executor | None = None) -> PairTable:
     """Build (or resume building) the table at ``out``; returns the loaded table.
 
+    One job per missing scene runs on ``executor`` (default: :class:`~geocond_core.executors.LocalExecutor`
+    of ``workers`` processes; a :class:`~geocond_core.executors.RayExecutor` gives one Ray task per
+    scene). Each finished scene's shard is written here as soon as it arrives, so an interrupted build
+    resumes with the scenes still missing, and the table is the same whichever executor built it.
     A ``meta.json`` of a different configuration at ``out`` is an error (no silent mixing).
     """
     out = Path(out)
@@ -231,20 +250,17 @@ def build_table(out: str | Path, config: BuildConfig, *, workers: int = 1, progr
 
         total = config.scenes * len(config.families)
         bar = tqdm(total=total, initial=total - len(todo), desc=f"dataset {out.name}", unit="scene", file=sys.stderr)
-    jobs = [(str(out), p, config) for p in todo]
-    for scene, n, dt in _run(jobs, workers):
+    jobs = [(p, config) for p in todo]
+    ex = executor if executor is not None else LocalExecutor(workers)
+    try:
+        for _, (scene, rows, dt) in ex.map_unordered(_scene_job, jobs, backbone_resources(None)):
+            write_shard(out, scene, rows)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(scene=scene, rows=len(rows["scene"]), s=f"{dt:.1f}")
+    finally:
+        if executor is None:
+            ex.close()
         if bar is not None:
-            bar.update(1)
-            bar.set_postfix(scene=scene, rows=n, s=f"{dt:.1f}")
-    if bar is not None:
-        bar.close()
+            bar.close()
     return load_table(out)
-
-
-def _run(jobs: Sequence[tuple[str, ScenePlan, BuildConfig]], workers: int) -> Iterator[tuple[str, int, float]]:
-    if workers <= 1 or len(jobs) <= 1:
-        for job in jobs:
-            yield _build_one(job)
-        return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        yield from pool.map(_build_one, jobs)

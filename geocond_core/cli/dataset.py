@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from geocond_core.executors import add_executor_arguments, executor_from_args
 from geocond_core.table_builder import BuildConfig, build_table
 
 
@@ -28,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--height", type=int, default=240)
     b.add_argument("--permutations", type=int, default=6, help="K of the orbit teacher")
     b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    add_executor_arguments(b, workers=2, what="scene")
     b.add_argument("--out", type=Path, required=True, help="table folder (resumes if it exists)")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=run_build)
@@ -40,7 +41,12 @@ def run_build(args: argparse.Namespace) -> int:
                          trajectory=args.trajectory, width=args.width, height=args.height, seed=args.seed,
                          orbit_permutations=args.permutations, name=args.out.name)
     t0 = time.perf_counter()
-    table = build_table(args.out, config, workers=args.workers, progress=not args.quiet)
+    try:
+        executor = executor_from_args(args)
+    except ValueError as exc:
+        raise SystemExit(f"geocond dataset build: {exc}") from None
+    with executor:
+        table = build_table(args.out, config, progress=not args.quiet, executor=executor)
     dt = time.perf_counter() - t0
     splits = {s: int((table["split"] == s).sum()) for s in ("train", "val", "test")}
     print(f"{args.out}: {len(table)} pairs from {len(table.scenes)} scenes {splits}; "

@@ -17,6 +17,7 @@ import numpy as np
 from importlib.metadata import entry_points
 
 from geocond_core.evaluate import evaluate, write_report
+from geocond_core.executors import add_executor_arguments, executor_from_args
 from geocond_core.head import load_checkpoint
 from geocond_core.pairtable import PairTable, load_table
 
@@ -60,6 +61,7 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
                    help="failure threshold (deg) of the weights' calibration (default: the checkpoint's)")
     p.add_argument("--max-epochs", type=int, default=400)
     p.add_argument("--tuple-size", type=int, default=5, help="S for scene folders without tuples")
+    add_executor_arguments(p, workers=1, what="tuple")  # scene folders: the backbone, BA and teachers per tuple
     p.add_argument("--refinement", default="gated", choices=["off", "gated", "always"],
                    help="bags: bundle adjustment policy, as the predictor's parameter (default gated)")
     p.add_argument("--title", default=None)
@@ -85,7 +87,13 @@ def _load_data(args: argparse.Namespace) -> PairTable:
         from geocond_core.scene_folder import load_scene_folder
         from geocond_core.table_builder import scene_folder_table
 
-        table = scene_folder_table(load_scene_folder(args.data), tuple_size=args.tuple_size)
+        folder = load_scene_folder(args.data)
+        try:
+            executor = executor_from_args(args)
+        except ValueError as exc:
+            raise SystemExit(f"geocond eval: {exc}") from None
+        with executor:
+            table = scene_folder_table(folder, tuple_size=args.tuple_size, executor=executor)
     else:
         raise SystemExit(f"geocond eval: {args.data} is neither a pair table (meta.json) nor a scene folder (scene.json)")
     if args.family:
