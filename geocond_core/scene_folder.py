@@ -420,6 +420,115 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+def _encode_png(img: np.ndarray, where: str) -> bytes:
+    img = np.asarray(img)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"{where}: expected (H, W, 3) uint8 RGB, got {img.dtype} {img.shape}")
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise OSError(f"{where}: cannot encode the image as PNG")
+    return buf.tobytes()
+
+
+def _encode_npy(d: np.ndarray) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(d, np.float32), allow_pickle=False)
+    return buf.getvalue()
+
+
+class SceneFolderWriter:
+    """Writes a scene folder one frame at a time (nothing but the current frame in memory).
+
+    ``with SceneFolderWriter(path, overwrite=...) as w: w.add(image, K, T, depth)`` then
+    ``w.close(tuples=..., meta=...)`` (or leaving the block) writes ``scene.json`` last. The
+    folder is checked first (:func:`geocond_core.safe_io.prepare_output_dir`: no symbolic link
+    inside, writable), and every file is written through a temporary file and a rename, so a
+    link planted at an output path is replaced, never followed. Frame ``i`` is
+    ``images/NNNNNN.png`` (and ``depth/NNNNNN.npy``); ids default to ``0..N-1``.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> None:
+        from geocond_core.safe_io import prepare_output_dir
+
+        self.root = Path(path)
+        if (self.root / SCENE_FILE).exists() and not overwrite:
+            raise FileExistsError(f"{self.root / SCENE_FILE}: exists (pass overwrite=True)")
+        prepare_output_dir(self.root)
+        self.frames: list[dict[str, Any]] = []
+        self._dirs: set[str] = set()
+        self.closed = False
+
+    def _dir(self, name: str) -> None:
+        if name not in self._dirs:
+            from geocond_core.safe_io import prepare_output_dir
+
+            prepare_output_dir(self.root / name)
+            self._dirs.add(name)
+
+    def add(self, image: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray | None = None,
+            depth: np.ndarray | None = None, frame_id: FrameId | None = None) -> None:
+        """Write one frame: ``image`` (H, W, 3) uint8 RGB, ``K`` (3, 3), optional (4, 4) pose and
+        (H, W) depth."""
+        from geocond_core.safe_io import write_bytes
+
+        i = len(self.frames)
+        K = np.asarray(K, np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"K: expected (3, 3), got {K.shape}")
+        self._dir("images")
+        rel = f"images/{i:06d}.png"
+        data = _encode_png(image, f"images[{i}]")
+        fd: dict[str, Any] = {"id": i if frame_id is None else frame_id, "image": rel, "K": K}
+        if cam_from_world is not None:
+            T = np.asarray(cam_from_world, np.float64)
+            if T.shape != (4, 4):
+                raise ValueError(f"cam_from_world[{i}]: expected (4, 4), got {T.shape}")
+            fd["cam_from_world"] = T
+        depth_data = None
+        if depth is not None:
+            d = np.asarray(depth, np.float32)
+            if d.shape != np.asarray(image).shape[:2]:
+                raise ValueError(f"depth[{i}]: shape {d.shape} differs from the image's {np.asarray(image).shape[:2]}")
+            depth_data = _encode_npy(d)
+        write_bytes(self.root / rel, data)
+        if depth_data is not None:
+            self._dir("depth")
+            drel = f"depth/{i:06d}.npy"
+            write_bytes(self.root / drel, depth_data)
+            fd["depth"] = drel
+        self.frames.append(fd)
+
+    def close(self, tuples: Sequence[Sequence[FrameId]] | None = None,
+              meta: dict[str, Any] | None = None) -> SceneFolder:
+        """Write ``scene.json`` (one frame per line) and return the folder loaded back."""
+        from geocond_core.safe_io import write_text
+
+        if not self.frames:
+            raise ValueError("images: need at least one image")
+        doc: dict[str, Any] = {"frames": self.frames}
+        if tuples is not None:
+            doc["tuples"] = [list(t) for t in tuples]
+        if meta:
+            doc["meta"] = meta
+        doc = _jsonable(doc)
+        n = len(doc["frames"])
+        # one frame per line: readable, diff-friendly, exact (floats are written by repr)
+        lines = ["{", ' "frames": [']
+        lines += ["  " + json.dumps(fd) + ("," if i + 1 < n else "")
+                  for i, fd in enumerate(doc["frames"])]
+        lines.append(" ]")
+        for key in ("tuples", "meta"):
+            if key in doc:
+                lines[-1] += ","
+                lines.append(f' "{key}": ' + json.dumps(doc[key]))
+        lines.append("}")
+        write_text(self.root / SCENE_FILE, "\n".join(lines) + "\n")
+        self.closed = True
+        return load_scene_folder(self.root)
+
+
 def write_scene_folder(path: str | os.PathLike[str], images: Sequence[np.ndarray] | np.ndarray,
                        K: np.ndarray, cam_from_world: np.ndarray | None = None,
                        depth: Sequence[np.ndarray] | np.ndarray | None = None, *,
@@ -433,14 +542,12 @@ def write_scene_folder(path: str | os.PathLike[str], images: Sequence[np.ndarray
     (3, 3) shared or (N, 3, 3); ``cam_from_world`` (N, 4, 4) or ``None``; ``depth``
     N x (H, W) float (``depth/NNNNNN.npy``, float32) or ``None``; ``ids`` default 0..N-1;
     ``tuples`` optional list of frame-id lists; ``meta`` free-form JSON-able dict. Refuses a
-    folder that already has a ``scene.json`` unless ``overwrite``.
+    folder that already has a ``scene.json`` unless ``overwrite``, and one holding a symbolic
+    link (:class:`SceneFolderWriter`).
     """
-    root = Path(path)
     n = len(images)
     if n < 1:
         raise ValueError("images: need at least one image")
-    if (root / SCENE_FILE).exists() and not overwrite:
-        raise FileExistsError(f"{root / SCENE_FILE}: exists (pass overwrite=True)")
     Ks = np.asarray(K, np.float64)
     Ks = np.repeat(Ks[None], n, 0) if Ks.shape == (3, 3) else Ks
     if Ks.shape != (n, 3, 3):
@@ -455,47 +562,8 @@ def write_scene_folder(path: str | os.PathLike[str], images: Sequence[np.ndarray
     ids = list(range(n)) if ids is None else list(ids)
     if len(ids) != n:
         raise ValueError(f"ids: expected {n} ids, got {len(ids)}")
-    (root / "images").mkdir(parents=True, exist_ok=True)
-    if depth is not None:
-        (root / "depth").mkdir(parents=True, exist_ok=True)
-    frames = []
+    writer = SceneFolderWriter(path, overwrite=overwrite)
     for i in range(n):
-        img = np.asarray(images[i])
-        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-            raise ValueError(f"images[{i}]: expected (H, W, 3) uint8 RGB, got {img.dtype} "
-                             f"{img.shape}")
-        rel = f"images/{i:06d}.png"
-        if not cv2.imwrite(str(root / rel), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
-            raise OSError(f"{root / rel}: cannot write image")
-        fd: dict[str, Any] = {"id": ids[i], "image": rel, "K": Ks[i]}
-        if cam_from_world is not None:
-            fd["cam_from_world"] = cam_from_world[i]
-        if depth is not None:
-            d = np.asarray(depth[i], np.float32)
-            if d.shape != img.shape[:2]:
-                raise ValueError(f"depth[{i}]: shape {d.shape} differs from the image's "
-                                 f"{img.shape[:2]}")
-            drel = f"depth/{i:06d}.npy"
-            np.save(root / drel, d, allow_pickle=False)
-            fd["depth"] = drel
-        frames.append(fd)
-    doc: dict[str, Any] = {"frames": frames}
-    if tuples is not None:
-        doc["tuples"] = [list(t) for t in tuples]
-    if meta:
-        doc["meta"] = meta
-    doc = _jsonable(doc)
-    # one frame per line: readable, diff-friendly, exact (floats are written by repr)
-    lines = ["{", ' "frames": [']
-    lines += ["  " + json.dumps(fd) + ("," if i + 1 < n else "")
-              for i, fd in enumerate(doc["frames"])]
-    lines.append(" ]")
-    for key in ("tuples", "meta"):
-        if key in doc:
-            lines[-1] += ","
-            lines.append(f' "{key}": ' + json.dumps(doc[key]))
-    lines.append("}")
-    tmp = root / (SCENE_FILE + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    os.replace(tmp, root / SCENE_FILE)
-    return load_scene_folder(root)
+        writer.add(images[i], Ks[i], None if cam_from_world is None else cam_from_world[i],
+                   None if depth is None else depth[i], ids[i])
+    return writer.close(tuples=tuples, meta=meta)

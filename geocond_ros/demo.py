@@ -5,8 +5,11 @@
    (the predictor runs bundle adjustment on every batch, so BA-always can be compared);
 2. reads the recorded ``EdgeReliabilityArray`` messages and the bag's ground truth;
 3. prints one line per batch (decisions of its edges, mean u, worst edge) and the quality
-   summary (AUSE native vs GeoCond, AUC@30 FF / BA / gate, rotation averaging uniform vs
-   weighted), and writes ``OUT/report`` (report.md, metrics.json, edges.csv).
+   summary (AUSE of GeoCond, native confidence and the backbone's own lost flag, GeoCond on the
+   edges the backbone did not flag, AUC@30 FF / BA / gate, and rotation averaging of every method
+   of :func:`geocond_core.run_summary.pose_graph_comparison` on the same frames, unlocalised
+   frames at 180 deg, with coverage within 5 / 10 deg), and writes ``OUT/report`` (report.md,
+   metrics.json, edges.csv).
 
 The same numbers come out of ``geocond eval BAG --refinement always`` without a ROS graph.
 """
@@ -62,15 +65,63 @@ def batch_table(run) -> list[str]:
     return lines
 
 
+#: Marks a folder ``geocond demo`` created; only such a folder's own outputs are ever replaced.
+MARKER = ".geocond-demo"
+#: What a demo run writes inside OUT (removed before a new run of a marked folder).
+_OWN = ("outputs", "logs", "report")
+
+
+def check_inputs(args: argparse.Namespace) -> None:
+    """Refuse a bad ``--bag`` / ``--config`` / ``--rate`` before any output is touched
+    (:class:`geocond_core.errors.InputError` / :class:`geocond_ros.bag.BagError`)."""
+    import math
+
+    from geocond_core.errors import InputError
+    from geocond_ros.bag import BagReader
+
+    if not (isinstance(args.rate, (int, float)) and math.isfinite(args.rate) and args.rate >= 0):
+        raise InputError(f"--rate: must be >= 0 (0 = as fast as the graph takes it), got {args.rate}")
+    if not Path(args.config).is_file():
+        raise InputError(f"--config: {args.config}: no such file")
+    if not Path(args.bag).exists():
+        raise InputError(f"--bag: {args.bag}: no such bag (a rosbag2 folder or an .mcap file)")
+    BagReader(args.bag)  # opens the summary: a damaged or foreign file is refused here, not after OUT is emptied
+
+
+def prepare_out(out: Path) -> None:
+    """Make OUT ready: a new folder is created and marked; a folder this tool created (it holds
+    :data:`MARKER`) has only its own outputs replaced; an empty folder is adopted; any other
+    existing path is refused -- nothing the tool did not create is ever deleted. A symbolic link
+    at OUT or inside it is refused (:func:`geocond_core.safe_io.prepare_output_dir`)."""
+    from geocond_core.errors import InputError
+    from geocond_core.safe_io import prepare_output_dir
+
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise InputError(f"--out: {out} is not a folder (or is a symbolic link); choose another --out")
+    if out.is_dir() and not (out / MARKER).is_file() and any(out.iterdir()):
+        raise InputError(f"--out: {out} exists, is not empty and was not created by geocond demo; "
+                         "nothing was changed (choose another --out or empty it)")
+    if (out / MARKER).is_file():
+        for name in _OWN:
+            p = out / name
+            if p.is_symlink() or p.is_file():
+                p.unlink()
+            elif p.is_dir():
+                shutil.rmtree(p)
+    prepare_output_dir(out, "--out")
+    (out / MARKER).write_text("created by geocond demo; its outputs/, logs/ and report/ are replaced by the next "
+                              "run\n")
+
+
 def run(args: argparse.Namespace) -> int:
     from geocond_ros.edges import edges_from_message
-    from geocond_ros.offline import BagRun, concat_edges, format_summary, ground_truth_from_bag, write_run_report
+    from geocond_ros.offline import (BagRun, concat_edges, format_summary, ground_truth_from_bag, lost_flags_from_bag,
+                                     write_run_report)
     from geocond_core.run_summary import summarize_run
 
     out = Path(args.out)
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
+    check_inputs(args)
+    prepare_out(out)
     rec = out / "outputs"
     cmd = [sys.executable, "-m", "geocond_ros.supervisor", "--bag", str(args.bag), "--config", str(args.config),
            "--record", str(rec), "--exit-when-done", "--rate", str(args.rate), "--log-dir", str(out / "logs"),
@@ -87,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     gt = ground_truth_from_bag(args.bag)
     edges = concat_edges([edges_from_message(m) for m in arrays])
-    result = BagRun(edges, gt, summarize_run(edges, gt))
+    result = BagRun(edges, gt, summarize_run(edges, gt, lost_flags_from_bag(args.bag)))
     print()
     print("\n".join(batch_table(result)))
     print()
@@ -101,8 +152,10 @@ def run(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="replay the bundled bag through the live node graph and report",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("--bag", type=Path, default=DEFAULT_BAG)
-    p.add_argument("--out", type=Path, default=ROOT / "out" / "demo", help="output folder (replaced)")
-    p.add_argument("--config", type=Path, default=DEMO_CONFIG)
+    p.add_argument("--bag", type=Path, default=DEFAULT_BAG, help="bag to replay (rosbag2 folder or .mcap)")
+    p.add_argument("--out", type=Path, default=ROOT / "out" / "demo",
+                   help="output folder: created and marked; a later run replaces only its own outputs, an unmarked "
+                        "non-empty folder is refused")
+    p.add_argument("--config", type=Path, default=DEMO_CONFIG, help="node parameters (ROS 2 params file)")
     p.add_argument("--rate", type=float, default=0.0, help="replay rate (0 = as fast as the graph takes it)")
     p.set_defaults(func=run)

@@ -233,3 +233,57 @@ def render_scene(family: str, n_frames: int, trajectory: str, seed: int, width: 
                           regime=traj.regime)
     seq.meta.update({"trajectory": trajectory, "seed": int(seed), "n_frames": int(n_frames)})
     return seq
+
+
+def render_scene_to_folder(path, family: str, n_frames: int, trajectory: str, seed: int, width: int = 320,
+                           height: int = 240, *, meta: dict | None = None, overwrite: bool = False,
+                           progress: bool = False, limits=None):
+    """:func:`render_scene` streamed into a scene folder: each frame is written as soon as it is
+    rendered (memory holds one frame, whatever ``n_frames``), ``scene.json`` last.
+
+    Output is identical to ``write_scene_folder(path, *render_scene(...))`` with ``meta`` =
+    the sequence's meta (family, scene_seed, width, height, trajectory, seed, n_frames) updated
+    with ``meta`` and the per-frame ``regime``. Sizes are checked first against ``limits``
+    (:class:`geocond_core.errors.Limits`; default: the limits in force): ``width * height`` and
+    ``n_frames``, raising :class:`~geocond_core.errors.SizeLimitError`; the folder is checked
+    (no symbolic link inside, writable) before anything is rendered. ``progress``: a tqdm bar on
+    stderr (silent without a terminal). Returns the loaded :class:`SceneFolder`.
+    """
+    import sys
+
+    from geocond_core.errors import SizeLimitError, limits as current_limits
+    from geocond_core.scene_folder import SceneFolderWriter
+
+    lim = limits or current_limits()
+    if family not in FAMILIES:
+        raise ValueError(f"family: unknown scene family {family!r}; expected one of {FAMILIES}")
+    if trajectory not in TRAJECTORIES:
+        raise ValueError(f"trajectory: unknown {trajectory!r}; expected one of {TRAJECTORIES}")
+    if int(width) * int(height) > lim.max_image_pixels:
+        raise SizeLimitError(f"--width x --height: {width}x{height} = {int(width) * int(height)} pixels is above the "
+                             f"limit of {lim.max_image_pixels} (GEOCOND_MAX_IMAGE_PIXELS)")
+    if int(n_frames) > lim.max_frames:
+        raise SizeLimitError(f"--frames: {n_frames} is above the limit of {lim.max_frames} (GEOCOND_MAX_FRAMES)")
+    writer = SceneFolderWriter(path, overwrite=overwrite)
+    scene = make_scene(family, seed)
+    traj = make_trajectory(scene, trajectory, n_frames, seed)
+    T = np.asarray(traj.cam_from_world, np.float64)
+    K = default_intrinsics(width, height, scene.hfov_deg)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=T.shape[0], desc="render", unit="frame", file=sys.stderr, disable=None)
+    for i in range(T.shape[0]):
+        noise = int(np.random.SeedSequence([int(seed), i]).generate_state(1)[0])
+        f = render_frame(scene, K, T[i], width, height, noise_seed=noise)
+        writer.add(f.image, K, T[i], f.depth)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    doc_meta = {"family": scene.family, "scene_seed": scene.seed, "width": int(width), "height": int(height),
+                "trajectory": trajectory, "seed": int(seed), "n_frames": int(n_frames)}
+    doc_meta.update(meta or {})
+    doc_meta["regime"] = [str(r) for r in np.asarray(traj.regime)]
+    return writer.close(meta=doc_meta)

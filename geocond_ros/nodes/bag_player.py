@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 import sys
 import time
 from typing import Any, Sequence
@@ -148,6 +149,12 @@ def _node_class() -> type:
                 bag_topics = reader.topics
             except (ValueError, BagError, OSError) as exc:
                 self._err(str(exc))
+                return 2
+            if not bag_topics:
+                bag_path = Path(p["bag"])
+                empty = bag_path.is_file() and bag_path.stat().st_size == 0
+                self._err(f"bag {bag_path}: " + ("empty file (0 bytes), not an MCAP bag" if empty else
+                                                 "holds no topic (not a recorded MCAP bag, or an empty one)"))
                 return 2
             wanted = list(p["topics"]) or sorted(bag_topics)
             unknown = [t for t in wanted if t not in bag_topics]
