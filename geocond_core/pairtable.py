@@ -35,6 +35,14 @@ gt_parallax            (P,)      ground-truth parallax
 gt_rotation            (P,)      ground-truth relative rotation
 lost                   (P,)      either frame lost by the backbone (bool)
 =====================  ========  ===========================================================
+
+Optional columns (:data:`OPTIONAL_COLUMNS`; tables built before they existed load without them, and
+a column is loaded only when every shard holds it):
+
+=====================  ========  ===========================================================
+psi_gt                 (P, 7)    pose encoding of the ground-truth ``T_ij`` (the covariance
+                                 model's target, :mod:`geocond_core.covariance`)
+=====================  ========  ===========================================================
 """
 
 from __future__ import annotations
@@ -47,7 +55,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["COLUMNS", "PairTable", "TableError", "load_table", "write_shard", "shard_path", "SPLITS"]
+__all__ = ["COLUMNS", "OPTIONAL_COLUMNS", "PairTable", "TableError", "load_table", "write_shard", "shard_path", "SPLITS"]
 
 SPLITS = ("train", "val", "test")
 
@@ -76,6 +84,11 @@ COLUMNS: Mapping[str, tuple[tuple[int, ...], str]] = {
     "lost": ((), "?"),
 }
 
+#: optional columns, same layout as :data:`COLUMNS`: validated when present, never required
+OPTIONAL_COLUMNS: Mapping[str, tuple[tuple[int, ...], str]] = {
+    "psi_gt": ((7,), "f8"),
+}
+
 
 class TableError(ValueError):
     """A table folder or shard that is missing, corrupt or has the wrong columns."""
@@ -95,8 +108,8 @@ class PairTable:
         n = {k: len(v) for k, v in self.columns.items()}
         if len(set(n.values())) > 1:
             raise TableError(f"columns have different lengths: {n}")
-        for name, (shape, _) in COLUMNS.items():
-            if self.columns[name].shape[1:] != shape:
+        for name, (shape, _) in (COLUMNS | OPTIONAL_COLUMNS).items():
+            if name in self.columns and self.columns[name].shape[1:] != shape:
                 raise TableError(f"column {name}: expected trailing shape {shape}, got {self.columns[name].shape[1:]}")
 
     def __len__(self) -> int:
@@ -128,13 +141,16 @@ def shard_path(table_dir: str | Path, scene: str) -> Path:
 
 
 def write_shard(table_dir: str | Path, scene: str, rows: Mapping[str, np.ndarray]) -> Path:
-    """Write one scene's rows atomically; every column of :data:`COLUMNS` must be present."""
+    """Write one scene's rows atomically; every column of :data:`COLUMNS` must be present.
+
+    Columns of :data:`OPTIONAL_COLUMNS` in ``rows`` are written too; other extra keys are not.
+    """
     PairTable({k: np.asarray(v) for k, v in rows.items()}, {})  # validates columns and lengths
     path = shard_path(table_dir, scene)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
-        np.savez(f, **{k: np.asarray(rows[k]) for k in COLUMNS})
+        np.savez(f, **{k: np.asarray(rows[k]) for k in (*COLUMNS, *OPTIONAL_COLUMNS) if k in rows})
     tmp.replace(path)
     return path
 
@@ -152,12 +168,16 @@ def load_table(table_dir: str | Path) -> PairTable:
     shards = sorted((table_dir / "shards").glob("*.npz"))
     if not shards:
         raise TableError(f"{table_dir}: table has no rows (no shards/*.npz)")
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in COLUMNS}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in (*COLUMNS, *OPTIONAL_COLUMNS)}
     for shard in shards:
         try:
             with np.load(shard, allow_pickle=False) as z:
                 for k in COLUMNS:
                     parts[k].append(z[k])
+                for k in OPTIONAL_COLUMNS:
+                    if k in z.files:
+                        parts[k].append(z[k])
         except Exception as exc:  # noqa: BLE001 - zipfile/np raise many types on corrupt files
             raise TableError(f"{shard}: corrupt or incomplete shard ({type(exc).__name__}: {exc})") from exc
-    return PairTable({k: np.concatenate(v) for k, v in parts.items()}, meta)
+    # an optional column is kept only when every shard has it (no partially filled columns)
+    return PairTable({k: np.concatenate(v) for k, v in parts.items() if k in COLUMNS or len(v) == len(shards)}, meta)

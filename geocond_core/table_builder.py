@@ -138,7 +138,8 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     inlier = ratio[pairs[:, 0], pairs[:, 1]] if ratio is not None else np.full(len(pairs), np.nan)
     return {
         "frame_i": frame_ids[pairs[:, 0]].astype(np.int64), "frame_j": frame_ids[pairs[:, 1]].astype(np.int64),
-        "phi": phi, "psi": pose_encoding(T_ff), "psi_ba": pose_encoding(T_ba), "native": phi[:, 6].copy(),
+        "phi": phi, "psi": pose_encoding(T_ff), "psi_ba": pose_encoding(T_ba), "psi_gt": pose_encoding(T_gt),
+        "native": phi[:, 6].copy(),
         "inlier_ratio": inlier.astype(np.float64), "err_ff": err_ff, "err_ba": err_ba,
         "rot_err_ff": rot_ff, "trans_err_ff": trans_ff, "orbit": orbit.u[pairs[:, 0], pairs[:, 1]],
         "cycle": np.asarray(cycle, np.float64), "gt_overlap": gt_phi[:, 1], "gt_parallax": gt_phi[:, 0],
