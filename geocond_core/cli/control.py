@@ -37,16 +37,16 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--table-family", action="append",
                    help="use these families of --table (repeatable; default: the head's training families)")
     p.add_argument("--tau", type=float, default=None, help="failure threshold in degrees (default: the checkpoint's, else 30)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the experiment's random draws")
     p.add_argument("--report", type=Path, required=True, help="output folder")
-    p.add_argument("--title", default=None)
+    p.add_argument("--title", default=None, help="report title (default: one naming the experiment)")
 
 
 def _render(p: argparse.ArgumentParser, default_family: str = "outdoor") -> None:
     p.add_argument("--family", default=default_family, help=f"rendered scene family (default {default_family})")
     p.add_argument("--trajectory", default="mixed", help="trajectory regime of the rendered scenes (default mixed)")
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--width", type=int, default=320, help="rendered image width in pixels")
+    p.add_argument("--height", type=int, default=240, help="rendered image height in pixels")
     p.add_argument("--workers", type=int, default=1, help="parallel processes for rendering and backbone passes")
 
 
@@ -100,9 +100,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     cp.add_argument("--sequences", type=int, default=80, help="capture sequences (default 80)")
     cp.add_argument("--frames", type=int, default=8, help="frames per sequence (default 8)")
     cp.add_argument("--alpha", type=float, default=0.1, help="allowed non-match rate of the stop rule (default 0.1)")
-    cp.add_argument("--delta", type=float, default=0.05)
-    cp.add_argument("--aggregate", choices=("mean", "max"), default="mean")
-    cp.add_argument("--trials", type=int, default=20)
+    cp.add_argument("--delta", type=float, default=0.05, help="risk-guarantee failure probability")
+    cp.add_argument("--aggregate", choices=("mean", "max"), default="mean",
+                    help="how a set's failure probabilities combine into its stopping score")
+    cp.add_argument("--trials", type=int, default=20, help="random scene splits")
     cp.set_defaults(func=run_capture)
 
     st = csub.add_parser("streaming", help="bounded frame buffer: eviction policies at 50/70/90%% discard")

@@ -59,12 +59,12 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--posegraph-sets", type=int, default=80, help="view sets of N = 6 frames (default 80)")
     p.add_argument("--posegraph-tau", type=float, default=None,
                    help="failure threshold (deg) of the weights' calibration (default: the checkpoint's)")
-    p.add_argument("--max-epochs", type=int, default=400)
+    p.add_argument("--max-epochs", type=int, default=400, help="epochs at most of the retrained baseline heads")
     p.add_argument("--tuple-size", type=int, default=5, help="S for scene folders without tuples")
     add_executor_arguments(p, workers=1, what="tuple")  # scene folders: the backbone, BA and teachers per tuple
     p.add_argument("--refinement", default="gated", choices=["off", "gated", "always"],
                    help="bags: bundle adjustment policy, as the predictor's parameter (default gated)")
-    p.add_argument("--title", default=None)
+    p.add_argument("--title", default=None, help="report title (default: one naming DATA and the split)")
     p.set_defaults(func=run)
 
 
@@ -166,8 +166,8 @@ def register_law(sub: argparse._SubParsersAction) -> None:
                        description="Median pose error at low vs high ground-truth parallax and AUSE of GeoCond vs "
                                    "native confidence, per scene family, as a Markdown table.")
     p.add_argument("table", type=Path, help="pair table folder")
-    p.add_argument("--model", type=Path, default=DEFAULT_MODEL)
-    p.add_argument("--split", default="all", choices=["train", "val", "test", "all"])
+    p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="head checkpoint")
+    p.add_argument("--split", default="all", choices=["train", "val", "test", "all"], help="rows of the table")
     p.set_defaults(func=run_law)
 
 

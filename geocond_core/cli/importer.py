@@ -51,9 +51,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("images", type=Path, help="folder of images")
     s.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model (default SIMPLE_RADIAL)")
     s.add_argument("--per-image-camera", action="store_true", help="one camera per image (default: one shared)")
-    s.add_argument("--min-registered", type=float, default=0.8)
+    s.add_argument("--min-registered", type=float, default=0.8,
+                   help="smallest fraction of the images that must register")
     s.add_argument("--max-reproj", type=float, default=1.5, help="max mean reprojection error (px)")
-    s.add_argument("--threads", type=int, default=-1)
+    s.add_argument("--threads", type=int, default=-1, help="pycolmap threads (-1: all cores)")
     common(s)
     t = isub.add_parser("strecha", help="the Strecha et al. 2008 benchmark (openMVG/SfM_quality_evaluation layout)",
                         description="DIR: one scene (images/, gt_dense_cameras/) or a folder of scenes (each written "

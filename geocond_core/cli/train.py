@@ -30,12 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="uncertainty target: orbit variance, GT pose error, GT failure labels, or cycle residual; "
                         "auto: train each and keep the lowest validation AUSE")
     p.add_argument("--residual", action="store_true", help="also train the SE(3) residual branch (lambda_r = 2)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the initialisation and the batches")
     p.add_argument("--out", type=Path, required=True, help="checkpoint file to write (.pt)")
     p.add_argument("--family", action="append", help="train on these families only (repeatable)")
-    p.add_argument("--max-epochs", type=int, default=TrainConfig.max_epochs)
+    p.add_argument("--max-epochs", type=int, default=TrainConfig.max_epochs,
+                   help="epochs at most (early stopping on the val split ends sooner)")
     p.add_argument("--tau", type=float, default=30.0, help="failure threshold of the calibration, degrees")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (there is none without a terminal either)")
     p.set_defaults(func=run)
 
 
@@ -57,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
 
             for other in bars.values():
                 other.close()
-            bars[teacher] = tqdm(total=cfg.max_epochs, desc=f"train ({teacher})", unit="epoch", file=sys.stderr)
+            bars[teacher] = tqdm(total=cfg.max_epochs, desc=f"train ({teacher})", unit="epoch", file=sys.stderr,
+                                 disable=None)  # None: silent without a terminal
         bars[teacher].update(1)
         bars[teacher].set_postfix(val_loss=f"{rec['val_L']:.4f}")
 
