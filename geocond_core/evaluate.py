@@ -4,7 +4,10 @@ Everything is computed on the pairs of one evaluation table (``P`` rows) against
 feed-forward pose error ``err_ff`` (degrees):
 
 * uncertainty ranking: AUSE (lower is better) and Spearman (vs error) of every score
-  (paper Tables 3 and 4): ``geocond`` (the head's ``u``), the baselines of
+  (paper Tables 3 and 4): ``geocond`` (the head's ``u``), ``backbone_flag`` (the backbone's own
+  lost flag, then native confidence: :func:`geocond_core.run_summary.backbone_flag_score`), and
+  the same ranking of :data:`UNFLAGGED_SCORES` on the pairs the backbone did not flag
+  (``unflagged``); the baselines of
   :mod:`geocond_core.baselines` (native, parallax, inlier, orbit, cycle, and when a training
   table is given: nll, ensemble, mcdropout, and the gt_head / orbit_head GeoCond heads of the
   teachers other than the evaluated model's);
@@ -28,7 +31,7 @@ feed-forward pose error ``err_ff`` (degrees):
   learning curve (retrain on N randomly drawn training scenes, the validation scenes kept).
 
 ``metrics.json`` holds ``{"n_pairs", "ause": {score: value}, "spearman": {...},
-"auc": {policy: {"5", "10", "20", "30"}}, "strata": [...], "gate_threshold", "gate_sweep": [...],
+"auc": {policy: {"5", "10", "20", "30"}}, "n_flagged", "unflagged": {"n_pairs", "ause"}, "strata": [...], "gate_threshold", "gate_sweep": [...],
 "intervals": {...}, "input_coverage": {...}, "ablation": {...}, "learning_curve": [...]}``.
 """
 
@@ -46,6 +49,7 @@ from .features import FEATURE_NAMES, PSI_NAMES
 from .head import GeoCondModel
 from .metrics import auc, ause, cluster_bootstrap_ci, sparsification_curve, spearman
 from .pairtable import PairTable
+from .run_summary import backbone_flag_score
 from .train import TrainConfig, train_head
 
 __all__ = [
@@ -69,6 +73,8 @@ __all__ = [
 ]
 
 AUC_TAUS = (5, 10, 20, 30)
+#: scores also ranked on the pairs the backbone did not flag (no frame lost): GeoCond and the baselines
+UNFLAGGED_SCORES = ("geocond", "native", "parallax", "inlier")
 CATASTROPHIC_DEG = 30.0
 GATE_THRESHOLD = 0.5
 #: gate thresholds of the operating-point table (0: BA always; 1: BA only where g == 1).
@@ -358,6 +364,9 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
     e = table["err_ff"]
     out_head = model.predict(table["phi"], table["psi"])
     scores = {"geocond": out_head.uncertainty} | baselines.table_scores(table)
+    # the backbone's own flag as a baseline: pairs with a lost frame first, then native confidence
+    lost = np.asarray(table["lost"], bool)
+    scores["backbone_flag"] = backbone_flag_score(lost, scores["native"])
     if train_table is not None:
         coverage = input_coverage(train_table, table)
         scores |= learned_baseline_scores(train_table, table, max_epochs=max_epochs, skip_teacher=model.teacher,
@@ -371,6 +380,10 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
         "ause": {k: v["ause"] for k, v in ranking.items()},
         "spearman": {k: v["spearman"] for k, v in ranking.items()},
         "n_scored": {k: v["n"] for k, v in ranking.items()},
+        "n_flagged": int(lost.sum()),
+        "unflagged": {"n_pairs": int((~lost).sum()),
+                      "ause": {k: v["ause"] for k, v in ranking_metrics(
+                          e[~lost], {k: scores[k][~lost] for k in UNFLAGGED_SCORES if k in scores}).items()}},
         "auc": auc_policies(e, table["err_ba"], out_head.gate, model.gate_threshold),
         "strata": stratified_metrics(table, scores),
         "median_err_ff": float(np.median(e)),
@@ -469,6 +482,12 @@ def write_report(out_dir: str | Path, metrics: Mapping[str, Any], table: PairTab
         ci = f" {_fmt_interval(iv['ause'].get(name))} |" if iv else ""
         lines.append(f"| {name} | {_fmt(public['ause'][name])} |{ci} {_fmt(public['spearman'][name])} | "
                      f"{public['n_scored'][name]} |")
+    if "unflagged" in public:
+        un = public["unflagged"]
+        lines += ["", f"`backbone_flag` is the backbone's own ranking (pairs with a frame it flagged lost first, "
+                      f"then native confidence); {public['n_flagged']} of {public['n_pairs']} pairs are flagged. On the "
+                      f"{un['n_pairs']} unflagged pairs: " + ", ".join(f"{k} {_fmt(v)}" for k, v in sorted(
+                          un["ause"].items(), key=lambda kv: kv[1])) + " (AUSE)."]
     lines += ["", "## Final pose AUC (integer thresholds, higher is better)", "",
               "| policy | " + " | ".join(f"AUC@{t}" for t in AUC_TAUS) + " |" + (" AUC@30" + ci_head if iv else ""),
               "|---" * (len(AUC_TAUS) + 1 + bool(iv)) + "|"]

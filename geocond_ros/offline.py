@@ -23,8 +23,8 @@ from geocond_core.head import GeoCondModel
 from geocond_core.reliability import DECISION_NAMES, DecisionPolicy
 from geocond_core.run_summary import edge_errors, summarize_run
 
-__all__ = ["BAG_TOPICS", "BagRun", "read_bag_batches", "evaluate_bag", "ground_truth_from_bag", "concat_edges",
-           "write_run_report", "EVAL_SOURCE"]
+__all__ = ["BAG_TOPICS", "BagRun", "read_bag_batches", "evaluate_bag", "ground_truth_from_bag", "lost_flags_from_bag",
+           "concat_edges", "write_run_report", "EVAL_SOURCE"]
 
 BAG_TOPICS = {"batch": "/geocond/image_batch", "output": "/geocond/backbone_output", "gt": "/geocond/ground_truth"}
 
@@ -65,6 +65,13 @@ def ground_truth_from_bag(bag: str | Path) -> dict[int, np.ndarray]:
     return gt
 
 
+def lost_flags_from_bag(bag: str | Path) -> dict[int, dict[int, bool]]:
+    """Batch id -> frame id -> the backbone's own ``lost`` flag, from the bag's ``BackboneOutput``."""
+    return {int(entry["output"].batch_id): {int(f): bool(x) for f, x in zip(entry["output"].frame_ids,
+                                                                             entry["output"].lost)}
+            for entry in read_bag_batches(bag)}
+
+
 def concat_edges(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
@@ -80,19 +87,22 @@ class BagRun:
 
 
 def evaluate_bag(bag: str | Path, model: GeoCondModel, policy: DecisionPolicy = DecisionPolicy(),
-                 refinement: str = "gated", stride: int | None = None) -> BagRun:
-    """Run the predictor's computation over every batch of ``bag`` and summarise it."""
+                 refinement: str = "gated", stride: int | None = None, covariance_model: Any = None) -> BagRun:
+    """Run the predictor's computation over every batch of ``bag`` and summarise it (``covariance_model``:
+    as the predictor's, :func:`geocond_ros.edges.resolve_covariance_model`)."""
     from rclpy.serialization import deserialize_message, serialize_message
 
     from geocond_ros.conversions import make_header, pose_to_matrix
     from geocond_ros.edges import assess_batch, edge_array_message, edges_from_message
     from msg_defs.msg import EdgeReliabilityArray
 
-    parts, gt, model_id = [], {}, model.model_id
+    parts, gt, lost, model_id = [], {}, {}, model.model_id
     for entry in read_bag_batches(bag):
+        lost[int(entry["output"].batch_id)] = {int(f): bool(x) for f, x in zip(entry["output"].frame_ids,
+                                                                               entry["output"].lost)}
         result = assess_batch(entry["batch"], entry["output"], model, policy, refinement, stride=stride)
         header = entry["output"].header
-        msg = edge_array_message(make_header(header.stamp, header.frame_id), result, model_id)
+        msg = edge_array_message(make_header(header.stamp, header.frame_id), result, model_id, covariance_model)
         # through CDR, as a subscriber receives it (float32 fields rounded the same way)
         msg = deserialize_message(serialize_message(msg), EdgeReliabilityArray)
         parts.append(edges_from_message(msg))
@@ -101,7 +111,7 @@ def evaluate_bag(bag: str | Path, model: GeoCondModel, policy: DecisionPolicy = 
     if not parts:
         raise ValueError(f"{bag}: no complete batch (needs {', '.join(BAG_TOPICS.values())})")
     edges = concat_edges(parts)
-    return BagRun(edges, gt, summarize_run(edges, gt))
+    return BagRun(edges, gt, summarize_run(edges, gt, lost))
 
 
 def edge_table_rows(run: BagRun) -> list[dict[str, Any]]:
@@ -115,14 +125,27 @@ def edge_table_rows(run: BagRun) -> list[dict[str, Any]]:
 
 
 def format_summary(summary: dict[str, Any]) -> list[str]:
-    """The compact summary as text lines."""
-    a, auc30, ra = summary["ause"], summary["auc30"], summary["rotation_averaging_median_deg"]
+    """The compact summary as text lines (the rotation-averaging table: every method on the same frames)."""
+    from geocond_core.run_summary import POSE_GRAPH_LABELS
+
+    a, auc30 = summary["ause"], summary["auc30"]
     lines = [f"{summary['n_batches']} batches, {summary['n_edges']} edges: " +
              ", ".join(f"{k} {v}" for k, v in summary["decisions"].items()),
-             f"AUSE (lower is better): GeoCond {a['geocond']:.3f} | native confidence {a['native']:.3f}",
-             "AUC@30: " + " | ".join(f"{k} {v:.1f}" for k, v in auc30.items()),
-             f"rotation averaging, median global error: uniform {ra['uniform']:.2f} deg | "
-             f"GeoCond-weighted {ra['geocond']:.2f} deg"]
+             f"AUSE (lower is better): GeoCond {a['geocond']:.3f} | native confidence {a['native']:.3f}"
+             + (f" | backbone flag {a['backbone_flag']:.3f}" if "backbone_flag" in a else "")]
+    if "ause_unflagged" in summary:
+        un = summary["ause_unflagged"]
+        lines.append(f"  on the {un['n']} edges the backbone did not flag ({summary['n_flagged_edges']} flagged): "
+                     + (f"GeoCond {un['geocond']:.3f} | native confidence {un['native']:.3f}" if "geocond" in un
+                        else "too few to rank"))
+    lines.append("AUC@30: " + " | ".join(f"{k} {v:.1f}" for k, v in auc30.items()))
+    ra = summary.get("rotation_averaging")
+    if ra:
+        n = next(iter(ra.values()))["n"]
+        lines += [f"rotation averaging, median global error over the same {n} frames (unlocalised = 180 deg), "
+                  "coverage within 5 / 10 deg:"]
+        lines += [f"  {POSE_GRAPH_LABELS[m]:<30} {r['median']:7.2f} deg   {100 * r['within_5']:5.1f}% / "
+                  f"{100 * r['within_10']:5.1f}%" for m, r in ra.items()]
     return lines
 
 
@@ -158,8 +181,11 @@ class _BagEvalSource:
     def run(args: argparse.Namespace) -> int:
         from geocond_core.head import load_checkpoint
 
+        from geocond_ros.edges import resolve_covariance_model
+
         model = load_checkpoint(args.model)
-        run = evaluate_bag(args.data, model, refinement=getattr(args, "refinement", "gated"))
+        cov_model = resolve_covariance_model(args.model, "", model.model_id)  # as the predictor's default
+        run = evaluate_bag(args.data, model, refinement=getattr(args, "refinement", "gated"), covariance_model=cov_model)
         report = write_run_report(args.report, run, args.title or f"GeoCond on bag {Path(args.data).name}",
                                   command=f"geocond eval {args.data} --report {args.report}")
         print("\n".join(format_summary(run.summary)))

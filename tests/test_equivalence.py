@@ -131,7 +131,7 @@ def test_live_equals_offline(live_run):
     from geocond_core.run_summary import summarize_run
     from geocond_ros.edges import edges_from_message
     from geocond_ros.nodes.predictor import DEFAULT_MODEL
-    from geocond_ros.offline import concat_edges, evaluate_bag
+    from geocond_ros.offline import concat_edges, evaluate_bag, lost_flags_from_bag
 
     edges, _, _ = live_run
     live = concat_edges([edges_from_message(m) for m in sorted(edges, key=lambda m: m.batch_id)])
@@ -140,4 +140,4 @@ def test_live_equals_offline(live_run):
         np.testing.assert_array_equal(live[key], offline.edges[key], err_msg=key)
     for key in ("u", "g", "p_fail", "weight", "features", "T_ff", "T_refined"):
         np.testing.assert_array_equal(live[key], offline.edges[key], err_msg=key)
-    assert summarize_run(live, offline.gt) == offline.summary
+    assert summarize_run(live, offline.gt, lost_flags_from_bag(BAG)) == offline.summary

@@ -289,3 +289,35 @@ def test_input_validation_names_the_field():
         pg.average_rotations(e, R, solver="gnc_tls", gnc_threshold_deg=0.0)
     with pytest.raises(ValueError, match="u: expected shape"):
         pg.uncertainty_spanning_tree(e, [0.1])
+
+
+def test_fair_rotation_errors_same_nodes_unlocalised_180_and_robust_gauge():
+    from geocond_core.geometry import axis_angle_to_matrix
+    from geocond_core.posegraph import coverage_summary, fair_rotation_errors
+
+    rng = np.random.default_rng(5)
+    N = 6
+    R_cw = axis_angle_to_matrix(rng.normal(size=(N, 3)), rng.uniform(10, 80, N))
+    edges = np.array([(i, j) for i in range(N) for j in range(i + 1, N)])
+    R_rel = np.stack([R_cw[j] @ R_cw[i].T for i, j in edges])
+    gt_w = np.swapaxes(R_cw, -1, -2)
+    nodes = np.arange(N)
+    touching5 = (edges == 5).any(1)
+    bad = R_rel.copy()
+    bad[touching5] = axis_angle_to_matrix(np.tile([1.0, 0, 0], (int(touching5.sum()), 1)),
+                                          np.full(int(touching5.sum()), 90.0)) @ bad[touching5]
+    # node 5's edges pruned: it is charged 180, the others are exact
+    e = fair_rotation_errors(edges, bad, np.where(touching5, 0.0, 1.0), gt_w, nodes)
+    np.testing.assert_allclose(e[:5], 0.0, atol=1e-6)
+    assert e[5] == 180.0
+    s = coverage_summary(e)
+    assert s["n"] == N and s["localised"] == 5 / 6 and s["within_5"] == 5 / 6
+    # node 5 kept but placed 90 deg off by a tree of its bad edges: the robust gauge does not let it
+    # tilt the well-placed nodes' errors
+    w = np.where(touching5, 0.0, 1.0)
+    w[np.flatnonzero(touching5)[0]] = 1.0
+    e2 = fair_rotation_errors(edges, bad, w, gt_w, nodes)
+    np.testing.assert_allclose(e2[:5], 0.0, atol=1e-6)
+    assert abs(e2[5] - 90.0) < 1e-4
+    # nothing used: every node unlocalised
+    assert (fair_rotation_errors(edges, R_rel, np.zeros(len(edges)), gt_w, nodes) == 180.0).all()

@@ -58,3 +58,40 @@ def test_gate_uses_the_refined_pose_only_where_refine():
     s = summarize_run(_edges(pairs, noisy, np.zeros(len(pairs)), decision, refined_T=T), gt)
     assert s["auc30"]["ff"] == 0.0 and s["auc30"]["ba"] == 100.0
     assert abs(s["auc30"]["gate"] - 100.0 * (decision == REFINE).mean()) < 1e-9
+
+
+def test_fair_accounting_same_frames_unlocalised_at_180_and_coverage():
+    gt, pairs, T = _stream(3)
+    u = np.zeros(len(pairs))
+    decision = np.full(len(pairs), KEEP, np.uint8)
+    touching7 = (pairs == 7).any(1)
+    decision[touching7] = PRUNE  # GeoCond prunes every edge of frame 7: it is left unlocalised
+    s = summarize_run(_edges(pairs, T, u, decision), gt)
+    ra = s["rotation_averaging"]
+    assert s["n_frames"] == 8 and all(r["n"] == 8 for r in ra.values())
+    assert "uniform_unflagged" not in ra  # no lost flags given
+    assert ra["uniform"]["within_5"] == 1.0 and ra["uniform"]["localised"] == 1.0
+    assert ra["geocond"]["localised"] == 7 / 8 and ra["geocond"]["within_5"] == 7 / 8
+    assert ra["geocond"]["mean"] > 180.0 / 8 - 1e-6  # the unlocalised frame is charged 180 deg
+    assert ra["oracle"]["median"] < 1e-4
+
+
+def test_backbone_flag_baseline_and_unflagged_scores():
+    from geocond_core.run_summary import backbone_flag_score
+
+    gt, pairs, T = _stream(4)
+    bad = T.copy()
+    worst = np.flatnonzero((pairs == 5).any(1))  # frame 5 placed wrongly in batch 0, flagged lost there
+    bad[worst, :3, :3] = axis_angle_to_matrix(np.tile([0, 1.0, 0], (len(worst), 1)), np.full(len(worst), 70.0)) \
+        @ bad[worst, :3, :3]
+    edges = _edges(pairs, bad, np.zeros(len(pairs)), np.full(len(pairs), KEEP, np.uint8))
+    edges["features"][:, 6] = np.linspace(-1.0, -0.5, len(pairs))
+    s = summarize_run(edges, gt, lost={0: {5: True}})
+    assert s["n_flagged_edges"] == len(worst)
+    assert s["ause"]["backbone_flag"] < 1e-9  # the flag ranks exactly the broken edges first
+    assert s["ause_unflagged"]["n"] == len(pairs) - len(worst)
+    ra = s["rotation_averaging"]
+    assert ra["uniform_unflagged"]["localised"] == 7 / 8  # frame 5 has no unflagged edge
+    assert ra["uniform"]["localised"] == 1.0 and ra["uniform"]["median"] > ra["uniform_unflagged"]["median"]
+    score = backbone_flag_score(np.array([False, True, False]), np.array([0.9, -1.0, 0.1]))
+    assert np.argsort(-score).tolist() == [1, 0, 2]

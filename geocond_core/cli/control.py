@@ -8,6 +8,10 @@ runs one experiment of the paper's Sec. 4.5 / appendix and writes ``report.md``,
 
 * ``posegraph``: rotation averaging of independent pairwise edges over rendered view sets
   (:mod:`geocond_core.viewsets`);
+* ``posegraph-streams``: rotation averaging of the edges the predictor publishes for streams of
+  overlapping 5-frame tuples (stride 2), fused as the ``pose_graph`` node fuses them, per
+  ``--backbone`` (:mod:`geocond_core.tuple_streams`; no table: the predictor's own policy and the
+  checkpoint's calibration);
 * ``calibration``: ECE / Brier / AUROC of P(e > tau), native vs GeoCond, in domain (the
   table's test split) and OOD (``--ood-table`` rows of ``--ood-family``);
 * ``curation``: split-conformal pseudo-label curation on the OOD rows (or the in-domain test
@@ -27,7 +31,7 @@ import numpy as np
 
 from geocond_core.cli.eval import DEFAULT_MODEL
 
-SUBCOMMANDS = ("posegraph", "calibration", "curation", "capture", "streaming")
+SUBCOMMANDS = ("posegraph", "posegraph-streams", "calibration", "curation", "capture", "streaming")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -78,6 +82,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     pg.add_argument("--min-inliers", type=int, default=None,
                     help="two-view acceptance threshold of the classical backbone (default: its own, 15)")
     pg.set_defaults(func=run_posegraph)
+
+    ps = csub.add_parser("posegraph-streams", help="rotation averaging of overlapping-tuple streams as the nodes run it")
+    ps.add_argument("--model", type=Path, default=DEFAULT_MODEL, help=f"head checkpoint (default {DEFAULT_MODEL.name})")
+    ps.add_argument("--backbone", action="append",
+                    help="registry backbone(s) (repeatable; default: classical-silent and classical)")
+    ps.add_argument("--family", default="outdoor", help="rendered scene family")
+    ps.add_argument("--trajectory", default="mixed", help="trajectory regime of the rendered streams")
+    ps.add_argument("--streams", type=int, default=12, help="camera streams (default 12)")
+    ps.add_argument("--frames", type=int, default=15, help="frames per stream (default 15: 6 tuples)")
+    ps.add_argument("--width", type=int, default=320, help="rendered image width (pixels)")
+    ps.add_argument("--height", type=int, default=240, help="rendered image height (pixels)")
+    ps.add_argument("--gnc-threshold", type=float, default=20.0, help="GNC-TLS inlier threshold, degrees")
+    ps.add_argument("--boot", type=int, default=1000, help="bootstrap resamples over streams (default 1000)")
+    ps.add_argument("--workers", type=int, default=1, help="parallel processes, one stream each")
+    ps.add_argument("--seed", type=int, default=0, help="seed of the streams' scenes and of the bootstrap")
+    ps.add_argument("--report", type=Path, required=True, help="output folder")
+    ps.add_argument("--title", default=None, help="report title")
+    ps.set_defaults(func=run_posegraph_streams)
 
     ca = csub.add_parser("calibration", help="ECE / Brier / AUROC of P(e > tau), native vs GeoCond, in domain and OOD")
     _common(ca)
@@ -177,6 +199,27 @@ def run_posegraph(args: argparse.Namespace) -> int:
           f"{m['native']['median']:.2f}, geocond {m['geocond']['median']:.2f}, tree {m['geocond_tree']['median']:.2f}, "
           f"gnc {m['gnc']['median']:.2f}, gnc+geocond {m['gnc_geocond']['median']:.2f}, oracle "
           f"{m['oracle']['median']:.2f} deg; report {paths['report']}")
+    return 0
+
+
+def run_posegraph_streams(args: argparse.Namespace) -> int:
+    from geocond_core.head import load_checkpoint
+    from geocond_core.tuple_streams import StreamConfig, tuple_stream_experiment, write_tuple_stream_report
+
+    model = load_checkpoint(args.model)
+    results = {}
+    for bb in args.backbone or ["classical-silent", "classical"]:
+        cfg = StreamConfig(family=args.family, n_streams=args.streams, frames=args.frames, trajectory=args.trajectory,
+                           width=args.width, height=args.height, seed=args.seed, backbone=bb,
+                           gnc_threshold_deg=args.gnc_threshold, n_boot=args.boot)
+        res = results[bb] = tuple_stream_experiment(model, cfg, workers=args.workers, progress=_say)
+        m, q = res["methods"], res["geocond_over_best_baseline"]
+        print(f"{bb}: {res['n_frames']} frames, median rotation error (coverage within 5 deg) "
+              + ", ".join(f"{k} {v['median']:.2f} ({100 * v['within_5']:.0f}%)" for k, v in m.items())
+              + f"; GeoCond / best baseline {q['ratio']:.3f} [{q['low']:.3f}, {q['high']:.3f}]")
+    paths = write_tuple_stream_report(args.report, results, args.title or
+                                      f"Pose-graph fusion of overlapping-tuple streams ({args.family})", _command())
+    print(f"report {paths['report']}")
     return 0
 
 
