@@ -350,13 +350,22 @@ def learning_curve(train_table: PairTable, eval_table: PairTable, config: TrainC
     return rows
 
 
+#: training-free baselines ``geocond eval --baselines`` chooses among; the orbit teacher costs K + 1
+#: backbone passes per tuple on a scene folder, the cycle teacher one 2-frame pass per pair for
+#: backbones other than the classical one (whose two-view estimates give it for free).
+SELECTABLE_BASELINES: tuple[str, ...] = ("native", "parallax", "inlier", "orbit", "cycle")
+
+
 def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | None = None,
              ablation: bool = False, ablation_seeds: Sequence[int] = (0, 1, 2, 3, 4),
              max_epochs: int = 400, n_boot: int = 1000, curve_scenes: Sequence[int] = (),
-             progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+             progress: Callable[[str], None] | None = None,
+             baselines_kept: Sequence[str] | None = None) -> dict[str, Any]:
     """All metrics of the evaluator for ``table`` (every row is evaluated); ``n_boot`` scene-bootstrap
     replicates for the intervals (0: none); ``curve_scenes``: training-scene counts of the learning
-    curve (needs ``train_table``; seeds ``ablation_seeds[:3]``)."""
+    curve (needs ``train_table``; seeds ``ablation_seeds[:3]``). ``baselines_kept``: the training-free
+    baselines to report (names of :func:`geocond_core.baselines.table_scores`; default all; a
+    scene folder evaluated without the orbit teacher has no ``orbit`` column values to rank)."""
     if len(table) == 0:
         raise ValueError("evaluation table has no rows")
     if int(n_boot) != n_boot or n_boot < 0:
@@ -367,6 +376,11 @@ def evaluate(table: PairTable, model: GeoCondModel, *, train_table: PairTable | 
     # the backbone's own flag as a baseline: pairs with a lost frame first, then native confidence
     lost = np.asarray(table["lost"], bool)
     scores["backbone_flag"] = backbone_flag_score(lost, scores["native"])
+    if baselines_kept is not None:
+        unknown = sorted(set(baselines_kept) - set(SELECTABLE_BASELINES))
+        if unknown:
+            raise ValueError(f"baselines: unknown {unknown}; expected some of {list(SELECTABLE_BASELINES)}")
+        scores = {k: v for k, v in scores.items() if k not in SELECTABLE_BASELINES or k in baselines_kept}
     if train_table is not None:
         coverage = input_coverage(train_table, table)
         scores |= learned_baseline_scores(train_table, table, max_epochs=max_epochs, skip_teacher=model.teacher,
@@ -550,8 +564,13 @@ def _plots(out_dir: Path, table: PairTable, scores: Mapping[str, np.ndarray]) ->
     fig.savefig(paths["sparsification"], dpi=110)
     plt.close(fig)
 
+    # gt_parallax is NaN where the scene folder has no depth files: plot the pairs that have it, none if none
+    has_par = np.isfinite(table["gt_parallax"]) & np.isfinite(e)
+    if not has_par.any():
+        return paths
     fig, ax = plt.subplots(figsize=(6, 4))
-    par = np.maximum(table["gt_parallax"], 1e-2)
+    par = np.maximum(table["gt_parallax"][has_par], 1e-2)
+    e = e[has_par]
     ax.scatter(par, np.maximum(e, 1e-2), s=5, alpha=0.4, label="pairs")
     edges = np.logspace(-2, 2, 13)
     idx = np.digitize(par, edges)

@@ -108,3 +108,22 @@ def test_eval_with_the_posegraph_experiment(workdir: Path):
     metrics = json.loads((rep / "metrics.json").read_text())
     assert {"uniform", "geocond", "oracle", "gnc", "gnc_geocond"} <= set(metrics["posegraph"])
     assert (rep / "posegraph" / "report.md").is_file() and "## Pose-graph fusion" in (rep / "report.md").read_text()
+
+
+def test_eval_on_a_scene_folder_without_depth(tmp_path: Path):
+    """Depth-less folders (imported photos) evaluate end to end: gt_* NaN, no parallax plot, the
+    single-pass baselines by default (no orbit column)."""
+    from geocond_core.scene_folder import write_scene_folder
+    from geocond_core.synth import render_scene
+
+    seq = render_scene("object", 5, "orbit", 3, 160, 120)
+    folder = tmp_path / "nodepth"
+    write_scene_folder(folder, seq.images, seq.K, seq.cam_from_world)
+    assert main(["eval", str(folder), "--report", str(tmp_path / "rep"), "--boot", "0", "--tuple-size", "3"]) == 0
+    m = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+    assert {"geocond", "native", "parallax", "inlier", "cycle"} <= set(m["ause"]) and "orbit" not in m["ause"]
+    assert not (tmp_path / "rep" / "error_vs_parallax.png").exists()
+    assert main(["eval", str(folder), "--report", str(tmp_path / "rep2"), "--boot", "0", "--tuple-size", "3",
+                 "--baselines", "native,orbit", "--permutations", "3", "--backbone", "classical"]) == 0
+    m = json.loads((tmp_path / "rep2" / "metrics.json").read_text())
+    assert {"geocond", "native", "orbit"} <= set(m["ause"]) and not {"parallax", "inlier", "cycle"} & set(m["ause"])

@@ -88,3 +88,57 @@ def test_corrupt_shard_is_named(tmp_path: Path, tiny_table: Path):
         load_table(copy)
     with pytest.raises(TableError, match="no meta.json"):
         load_table(tmp_path)
+
+
+# --------------------------------------------------------------------------- tables from scene folders
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory) -> Path:
+    """Three scene folders: s0 and s1 share place 'a' (only s0 has depth files), s2 is place 'b'."""
+    from geocond_core.scene_folder import write_scene_folder
+    from geocond_core.synth import render_scene
+
+    root = tmp_path_factory.mktemp("folders")
+    for k, place in enumerate(["a", "a", "b"]):
+        seq = render_scene("object", 5, "orbit", 20 + k, 160, 120)
+        write_scene_folder(root / f"s{k}", seq.images, seq.K, seq.cam_from_world, seq.depth if k == 0 else None,
+                           meta={"place": place, "family": "object"})
+    return root
+
+
+def test_folder_table_uses_what_the_folders_hold(folders: Path, tmp_path: Path):
+    from geocond_core.table_builder import FolderBuildConfig, build_table_from_folders, plan_folders
+
+    cfg = FolderBuildConfig(folders=(str(folders),), tuple_size=3, tuples_per_scene=1, wide_tuples=1,
+                            orbit_permutations=0, seed=1)
+    plans = {p.scene: p for p in plan_folders(cfg)}
+    assert plans["s0"].split == plans["s1"].split != plans["s2"].split  # disjoint by place
+    table = build_table_from_folders(tmp_path / "t", cfg, progress=False)
+    assert sorted(table.scenes) == ["s0", "s1", "s2"] and len(table) == 3 * 2 * 3  # 2 tuples of 3 pairs
+    s0, s1 = table["scene"] == "s0", table["scene"] == "s1"
+    assert np.isfinite(table["gt_parallax"][s0]).all() and np.isnan(table["gt_parallax"][s1]).all()
+    assert np.isnan(table["orbit"]).all()  # no orbit teacher asked for: one pass per tuple
+    assert np.isfinite(table["err_ff"]).all() and np.isfinite(table["cycle"]).any()
+    assert load_table(tmp_path / "t").meta["scenes"]["s1"]["place"] == "a"
+    again = build_table_from_folders(tmp_path / "t", cfg, progress=False)  # resumes: nothing to do
+    assert np.array_equal(again["err_ff"], table["err_ff"])
+
+
+def test_folder_splits_refuse_a_place_in_two_splits(folders: Path):
+    from geocond_core.table_builder import FolderBuildConfig, plan_folders
+
+    cfg = FolderBuildConfig(folders=(f"train={folders / 's0'}", f"test={folders / 's1'}", str(folders / "s2")))
+    with pytest.raises(ValueError, match="place 'a' is in both train and test"):
+        plan_folders(cfg)
+    ok = plan_folders(FolderBuildConfig(folders=(f"val={folders / 's0'}", str(folders / "s1"), str(folders / "s2"))))
+    assert [p.split for p in ok][:2] == ["val", "val"]  # s1 follows its place
+
+
+def test_folder_tuples_windows_and_wide_draws(folders: Path):
+    from geocond_core.scene_folder import load_scene_folder
+    from geocond_core.table_builder import folder_tuples
+
+    f = load_scene_folder(folders / "s2")
+    t = folder_tuples(f, 3, 2, 4, seed=0)
+    assert t[:2] == [(0, 1, 2), (2, 3, 4)] and len(t) == 6 and len(set(t)) == 6
+    assert all(list(x) == sorted(x) for x in t) and t == folder_tuples(f, 3, 2, 4, seed=0)
+    assert len(folder_tuples(f, 3, 0, 100, seed=0)) == 10  # C(5, 3): every subset at most once

@@ -9,17 +9,29 @@ from pathlib import Path
 import numpy as np
 
 from geocond_core.executors import add_executor_arguments, executor_from_args
-from geocond_core.table_builder import BuildConfig, build_table
+from geocond_core.table_builder import BuildConfig, FolderBuildConfig, build_table, build_table_from_folders
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("dataset", help="build pair tables for training and evaluation")
     dsub = p.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
-    b = dsub.add_parser("build", help="render scenes and write one row per image pair",
-                        description="Render scenes, run the classical backbone (and its K frame permutations), "
-                                    "bundle adjustment and the teachers; write a resumable, scene-disjoint table.")
-    b.add_argument("--family", action="append", required=True,
-                   help="scene family: indoor, object or outdoor (repeatable)")
+    b = dsub.add_parser("build", help="render scenes (or read scene folders) and write one row per image pair",
+                        description="Render scenes (--family) or read scene folders (--from: rendered or imported), "
+                                    "run a backbone (and its K frame permutations), bundle adjustment and the "
+                                    "teachers; write a resumable, scene-disjoint table.")
+    b.add_argument("--family", action="append",
+                   help="scene family to render: indoor, object or outdoor (repeatable)")
+    b.add_argument("--from", dest="from_", action="append", metavar="[SPLIT=]FOLDER",
+                   help="scene folder, or folder of scene folders, to build from instead of rendering (repeatable); "
+                        "SPLIT=FOLDER (train/val/test) fixes its split, otherwise scenes are split by place "
+                        "(scene.json meta.place, else the scene) with --seed")
+    b.add_argument("--backbone", default="classical", help="registered backbone (geocond_core.backbones)")
+    b.add_argument("--weights", default=None, help="the backbone's checkpoint, for backbones that need one")
+    b.add_argument("--wide-tuples", type=int, default=0,
+                   help="--from: random frame subsets per scene drawn across the whole scene, besides the "
+                        "--tuples-per-scene windows of consecutive frames")
+    b.add_argument("--no-cycle", action="store_true",
+                   help="skip the cycle teacher of a non-classical backbone (one 2-frame pass per pair)")
     b.add_argument("--scenes", type=int, default=20, help="scenes per family (default 20)")
     b.add_argument("--tuple-size", type=int, default=5, help="frames per backbone pass S (default 5)")
     b.add_argument("--tuples-per-scene", type=int, default=4)
@@ -27,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--trajectory", default="mixed")
     b.add_argument("--width", type=int, default=320)
     b.add_argument("--height", type=int, default=240)
-    b.add_argument("--permutations", type=int, default=6, help="K of the orbit teacher")
+    b.add_argument("--permutations", type=int, default=6, help="K of the orbit teacher (0: no orbit teacher, one pass)")
     b.add_argument("--seed", type=int, default=0)
     add_executor_arguments(b, workers=2, what="scene")
     b.add_argument("--out", type=Path, required=True, help="table folder (resumes if it exists)")
@@ -36,10 +48,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_build(args: argparse.Namespace) -> int:
+    if bool(args.family) == bool(args.from_):
+        raise SystemExit("geocond dataset build: give either --family (render scenes) or --from (scene folders)")
+    if args.from_:
+        return _run_build_from(args)
     config = BuildConfig(families=tuple(args.family), scenes=args.scenes, frames_per_scene=args.frames,
                          tuple_size=args.tuple_size, tuples_per_scene=args.tuples_per_scene,
                          trajectory=args.trajectory, width=args.width, height=args.height, seed=args.seed,
-                         orbit_permutations=args.permutations, name=args.out.name)
+                         orbit_permutations=args.permutations, name=args.out.name, backbone=args.backbone,
+                         weights=args.weights)
     t0 = time.perf_counter()
     try:
         executor = executor_from_args(args)
@@ -47,6 +64,26 @@ def run_build(args: argparse.Namespace) -> int:
         raise SystemExit(f"geocond dataset build: {exc}") from None
     with executor:
         table = build_table(args.out, config, progress=not args.quiet, executor=executor)
+    dt = time.perf_counter() - t0
+    splits = {s: int((table["split"] == s).sum()) for s in ("train", "val", "test")}
+    print(f"{args.out}: {len(table)} pairs from {len(table.scenes)} scenes {splits}; "
+          f"median FF error {np.median(table['err_ff']):.2f} deg; {dt:.0f} s")
+    return 0
+
+
+def _run_build_from(args: argparse.Namespace) -> int:
+    """``--from``: a table from scene folders (rendered or imported)."""
+    config = FolderBuildConfig(folders=tuple(args.from_), tuple_size=args.tuple_size,
+                               tuples_per_scene=args.tuples_per_scene, wide_tuples=args.wide_tuples,
+                               orbit_permutations=args.permutations, cycle=not args.no_cycle,
+                               backbone=args.backbone, weights=args.weights, seed=args.seed, name=args.out.name)
+    t0 = time.perf_counter()
+    try:
+        executor = executor_from_args(args)
+    except ValueError as exc:
+        raise SystemExit(f"geocond dataset build: {exc}") from None
+    with executor:
+        table = build_table_from_folders(args.out, config, progress=not args.quiet, executor=executor)
     dt = time.perf_counter() - t0
     splits = {s: int((table["split"] == s).sum()) for s in ("train", "val", "test")}
     print(f"{args.out}: {len(table)} pairs from {len(table.scenes)} scenes {splits}; "

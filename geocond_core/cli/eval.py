@@ -36,7 +36,15 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
                                    "report.md, metrics.json and PNG plots into --report.")
     p.add_argument("data", type=Path, help="pair table folder, scene folder (scene.json) or MCAP bag")
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help=f"checkpoint (default: the shipped {DEFAULT_MODEL.name})")
-    p.add_argument("--backbone", default="sift", choices=["sift"], help="backbone for scene folders")
+    p.add_argument("--backbone", default="classical", choices=_backbone_choices(),
+                   help="backbone run on scene folders ('sift' is the classical one)")
+    p.add_argument("--weights", default=None, help="the backbone's checkpoint, for backbones that need one")
+    p.add_argument("--baselines", type=_baseline_list, default=None, metavar="NAME,...",
+                   help="training-free baselines to report, of native, parallax, inlier, orbit, cycle. Default: "
+                        "all for a pair table; the single-pass ones for a scene folder (native, parallax, inlier, "
+                        "and cycle for the classical backbone); orbit costs K + 1 backbone passes per tuple, "
+                        "cycle one pass per pair for other backbones")
+    p.add_argument("--permutations", type=int, default=6, help="K of the orbit baseline on scene folders")
     p.add_argument("--report", type=Path, required=True, help="output folder")
     p.add_argument("--split", default="test", choices=["train", "val", "test", "all"],
                    help="rows of a table to evaluate (default test)")
@@ -68,6 +76,31 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _backbone_choices() -> list[str]:
+    from geocond_core.backbones import backbone_names
+
+    return [*backbone_names(), "sift"]
+
+
+def _baseline_list(text: str) -> tuple[str, ...]:
+    from geocond_core.evaluate import SELECTABLE_BASELINES
+
+    names = tuple(x.strip() for x in text.split(",") if x.strip())
+    bad = [n for n in names if n not in SELECTABLE_BASELINES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"expected comma-separated names of {', '.join(SELECTABLE_BASELINES)}, "
+                                         f"got {text!r}")
+    return names
+
+
+def folder_baselines(args: argparse.Namespace) -> tuple[str, ...]:
+    """The baselines computed on a scene folder: ``--baselines``, else the single-pass ones."""
+    if args.baselines is not None:
+        return tuple(args.baselines)
+    classical = args.backbone in ("classical", "sift")
+    return ("native", "parallax", "inlier") + (("cycle",) if classical else ())
+
+
 def _counts(text: str) -> tuple[int, ...]:
     try:
         counts = tuple(int(x) for x in text.split(","))
@@ -87,13 +120,19 @@ def _load_data(args: argparse.Namespace) -> PairTable:
         from geocond_core.scene_folder import load_scene_folder
         from geocond_core.table_builder import scene_folder_table
 
+        from geocond_core.backbones import make_backbone
+
         folder = load_scene_folder(args.data)
+        chosen = folder_baselines(args)
+        backbone = make_backbone("classical" if args.backbone == "sift" else args.backbone, args.weights)
         try:
             executor = executor_from_args(args)
         except ValueError as exc:
             raise SystemExit(f"geocond eval: {exc}") from None
         with executor:
-            table = scene_folder_table(folder, tuple_size=args.tuple_size, executor=executor)
+            table = scene_folder_table(folder, tuple_size=args.tuple_size, executor=executor, backbone=backbone,
+                                       orbit_permutations=args.permutations if "orbit" in chosen else 0,
+                                       cycle="cycle" in chosen)
     else:
         raise SystemExit(f"geocond eval: {args.data} is neither a pair table (meta.json) nor a scene folder (scene.json)")
     if args.family:
@@ -116,7 +155,8 @@ def run(args: argparse.Namespace) -> int:
     train = load_table(args.train_table) if args.train_table else None
     if train is not None and args.train_family:
         train = train.select(np.isin(train["family"], args.train_family))
-    metrics = evaluate(table, model, train_table=train, ablation=args.ablation,
+    kept = args.baselines if (args.data / "meta.json").is_file() else folder_baselines(args)
+    metrics = evaluate(table, model, train_table=train, ablation=args.ablation, baselines_kept=kept,
                        ablation_seeds=tuple(range(args.seeds)), max_epochs=args.max_epochs, n_boot=args.boot,
                        curve_scenes=args.learning_curve,
                        progress=lambda msg: print(msg, file=sys.stderr))
@@ -133,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
             cal_table = cal_table.select(np.isin(cal_table["family"], fams))
         _run_posegraph(args, model, cal_table, paths)
     a = metrics["ause"]
-    print(f"{metrics['n_pairs']} pairs: AUSE geocond {a['geocond']:.3f}, native {a['native']:.3f}, "
+    print(f"{metrics['n_pairs']} pairs: AUSE geocond {a['geocond']:.3f}, native {a.get('native', float('nan')):.3f}, "
           f"orbit {a.get('orbit', float('nan')):.3f}; AUC@30 ff {metrics['auc']['ff']['30']:.1f} "
           f"ba {metrics['auc']['ba']['30']:.1f} gate {metrics['auc']['gate']['30']:.1f}; report {paths['report']}")
     return 0

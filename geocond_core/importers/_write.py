@@ -27,6 +27,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
+from ..errors import InputError
 from ..scene_folder import SCENE_FILE, SceneFolder, load_scene_folder
 
 __all__ = ["ImportFormatError", "ImportedFrame", "write_imported_scene", "scale_intrinsics",
@@ -37,7 +38,7 @@ __all__ = ["ImportFormatError", "ImportedFrame", "write_imported_scene", "scale_
 COLMAP_PIXEL_SHIFT = 0.5
 
 
-class ImportFormatError(ValueError):
+class ImportFormatError(InputError):
     """A source file is malformed or unsupported; the message is one line naming the file
     (and the line where there is one)."""
 
