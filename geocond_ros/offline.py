@@ -33,9 +33,21 @@ def is_bag(path: Path) -> bool:
     return path.suffix == ".mcap" or (path.is_dir() and (any(path.glob("*.mcap")) or (path / "metadata.yaml").is_file()))
 
 
+class RepeatedBatchWarning(UserWarning):
+    """A bag (folder) holds the same batch message more than once; the copies were skipped."""
+
+
 def read_bag_batches(bag: str | Path, topics: dict[str, str] = BAG_TOPICS) -> Iterator[dict[str, Any]]:
     """Yield ``{"batch", "output", "gt"}`` messages per batch id, in bag order of the outputs; decoded
-    as the predictor node decodes them (:func:`geocond_ros.typestore.decode_cdr`, rosbags messages)."""
+    as the predictor node decodes them (:func:`geocond_ros.typestore.decode_cdr`, rosbags messages).
+
+    A topic recorded with another message type than expected is refused naming both types. A
+    message repeated byte for byte (two copies of one bag in a folder, a looped replay) is counted
+    once, with a :class:`RepeatedBatchWarning`; a batch id whose messages differ is refused
+    (``ValueError``): two runs cannot be told apart by batch id."""
+    import hashlib
+    import warnings
+
     from geocond_ros.bag import BagReader
     from geocond_ros.typestore import decode_cdr
 
@@ -43,13 +55,31 @@ def read_bag_batches(bag: str | Path, topics: dict[str, str] = BAG_TOPICS) -> It
     by_topic = {t: k for k, t in topics.items()}
     pending: dict[int, dict[str, Any]] = {}
     reader = BagReader(bag)
+    for topic, kind in by_topic.items():
+        info = reader.topics.get(topic)
+        if info is not None and info.msgtype != types[kind]:
+            raise ValueError(f"{bag}: topic {topic} holds {info.msgtype} messages, expected {types[kind]}")
+    seen: dict[tuple[str, int], bytes] = {}
+    repeated = 0
     for m in reader.messages(list(topics.values())):
         kind = by_topic[m.topic]
-        msg = decode_cdr(bytes(m.data), types[kind])
+        data = bytes(m.data)
+        msg = decode_cdr(data, types[kind])
+        key, digest = (kind, int(msg.batch_id)), hashlib.sha1(data).digest()
+        if key in seen:
+            if seen[key] != digest:
+                raise ValueError(f"{bag}: batch {msg.batch_id} has two different {types[kind]} messages on "
+                                 f"{m.topic} (two runs in one folder?); evaluate each bag on its own")
+            repeated += 1
+            continue
+        seen[key] = digest
         entry = pending.setdefault(int(msg.batch_id), {})
         entry[kind] = msg
         if "batch" in entry and "output" in entry and "gt" in entry:
             yield pending.pop(int(msg.batch_id))
+    if repeated:
+        warnings.warn(f"{bag}: {repeated} repeated message(s) skipped (the same batch twice: two copies of one bag "
+                      "in the folder?); each batch is counted once", RepeatedBatchWarning, stacklevel=2)
     if reader.issues:
         raise ValueError(f"{bag}: damaged bag: " + "; ".join(str(i) for i in reader.issues))
 

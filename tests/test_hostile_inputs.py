@@ -507,3 +507,41 @@ def test_play_of_an_empty_file_names_it(ros_domain, tmp_path, capsys):
     empty.write_bytes(b"")
     assert main(["play", str(empty)]) == 2
     assert f"bag {empty}: empty file (0 bytes), not an MCAP bag" in capsys.readouterr().err
+
+
+def test_eval_refuses_a_single_pair_before_running_or_writing_anything(tmp_path, capsys):
+    """Defect 11: a single 2-frame tuple wrote a report, then failed with KeyError: 'geocond'."""
+    root = _tiny_folder(tmp_path / "s", n=2)
+    _edit(root, lambda d: d.__setitem__("tuples", [[0, 1]]))
+    rep = tmp_path / "rep"
+    t0 = time.perf_counter()
+    assert main(["eval", str(root), "--report", str(rep)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "gives 1 pair(s); ranking metrics (AUSE, Spearman) need at least 2" in err, err
+    assert time.perf_counter() - t0 < 20 and not any(rep.iterdir())
+
+
+def test_eval_of_a_bag_names_a_foreign_message_type_and_counts_copied_bags_once(tmp_path, capsys):
+    """Defects 10 and 11: an unknown message type said "malformed CDR"; two copies of one bag in a
+    folder were evaluated as 240 edges."""
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    from geocond_ros.bag import BagWriter
+    from geocond_ros.offline import RepeatedBatchWarning, read_bag_batches
+
+    with BagWriter(tmp_path / "foreign") as w:
+        w.add_topic("/geocond/image_batch", "std_msgs/msg/String")
+        w.write("/geocond/image_batch", 1, serialize_message(String(data="hello")))
+    assert main(["eval", str(tmp_path / "foreign"), "--report", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "topic /geocond/image_batch holds std_msgs/msg/String messages, expected msg_defs/msg/ImageBatch" in err
+    twice = tmp_path / "twice"
+    twice.mkdir()
+    src = next((ROOT / "bags" / "demo").glob("*.mcap"))
+    for name in ("a.mcap", "b.mcap"):
+        os.link(src, twice / name) if src.stat().st_dev == twice.stat().st_dev else twice.joinpath(name).write_bytes(
+            src.read_bytes())
+    with pytest.warns(RepeatedBatchWarning, match="repeated message"):
+        ids = [int(e["output"].batch_id) for e in read_bag_batches(twice)]
+    assert sorted(ids) == list(range(12))

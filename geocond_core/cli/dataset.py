@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -34,17 +35,22 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="skip the cycle teacher of a non-classical backbone (one 2-frame pass per pair)")
     b.add_argument("--scenes", type=int, default=20, help="scenes per family (default 20)")
     b.add_argument("--tuple-size", type=int, default=5, help="frames per backbone pass S (default 5)")
-    b.add_argument("--tuples-per-scene", type=int, default=4)
+    b.add_argument("--tuples-per-scene", type=int, default=4, help="backbone passes (tuples) per scene")
     b.add_argument("--frames", type=int, default=14, help="frames rendered per scene")
-    b.add_argument("--trajectory", default="mixed")
-    b.add_argument("--width", type=int, default=320)
-    b.add_argument("--height", type=int, default=240)
+    b.add_argument("--trajectory", default="mixed", help="trajectory regime of the rendered scenes")
+    b.add_argument("--width", type=int, default=320, help="rendered image width in pixels")
+    b.add_argument("--height", type=int, default=240, help="rendered image height in pixels")
     b.add_argument("--permutations", type=int, default=6, help="K of the orbit teacher (0: no orbit teacher, one pass)")
-    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--seed", type=int, default=0, help="seed of the scenes, trajectories and splits")
     add_executor_arguments(b, workers=2, what="scene")
     b.add_argument("--out", type=Path, required=True, help="table folder (resumes if it exists)")
-    b.add_argument("--quiet", action="store_true")
+    b.add_argument("--quiet", action="store_true", help="no progress bar (there is none without a terminal either)")
     b.set_defaults(func=run_build)
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    """A progress bar unless ``--quiet`` or stderr is not a terminal (logs, pipes, CI)."""
+    return not args.quiet and sys.stderr.isatty()
 
 
 def run_build(args: argparse.Namespace) -> int:
@@ -63,7 +69,7 @@ def run_build(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise SystemExit(f"geocond dataset build: {exc}") from None
     with executor:
-        table = build_table(args.out, config, progress=not args.quiet, executor=executor)
+        table = build_table(args.out, config, progress=_progress(args), executor=executor)
     dt = time.perf_counter() - t0
     splits = {s: int((table["split"] == s).sum()) for s in ("train", "val", "test")}
     print(f"{args.out}: {len(table)} pairs from {len(table.scenes)} scenes {splits}; "
@@ -83,7 +89,7 @@ def _run_build_from(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise SystemExit(f"geocond dataset build: {exc}") from None
     with executor:
-        table = build_table_from_folders(args.out, config, progress=not args.quiet, executor=executor)
+        table = build_table_from_folders(args.out, config, progress=_progress(args), executor=executor)
     dt = time.perf_counter() - t0
     splits = {s: int((table["split"] == s).sum()) for s in ("train", "val", "test")}
     print(f"{args.out}: {len(table)} pairs from {len(table.scenes)} scenes {splits}; "

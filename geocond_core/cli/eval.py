@@ -21,6 +21,8 @@ from geocond_core.executors import add_executor_arguments, executor_from_args
 from geocond_core.head import load_checkpoint
 from geocond_core.pairtable import PairTable, load_table
 
+#: Fewest pairs an evaluation ranks (AUSE and Spearman are undefined below).
+MIN_PAIRS = 2
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "geocond_indoor.pt"
 
 
@@ -123,6 +125,10 @@ def _load_data(args: argparse.Namespace) -> PairTable:
         from geocond_core.backbones import make_backbone
 
         folder = load_scene_folder(args.data)
+        n_pairs = sum(len(t) * (len(t) - 1) // 2 for t in folder.tuples(args.tuple_size))
+        if n_pairs < MIN_PAIRS:  # before the backbone runs and before any report is written
+            raise SystemExit(f"geocond eval: {args.data} gives {n_pairs} pair(s); ranking metrics (AUSE, Spearman) "
+                             f"need at least {MIN_PAIRS} pairs (more frames per tuple, or more tuples)")
         chosen = folder_baselines(args)
         backbone = make_backbone("classical" if args.backbone == "sift" else args.backbone, args.weights)
         try:
@@ -137,8 +143,9 @@ def _load_data(args: argparse.Namespace) -> PairTable:
         raise SystemExit(f"geocond eval: {args.data} is neither a pair table (meta.json) nor a scene folder (scene.json)")
     if args.family:
         table = table.select(np.isin(table["family"], args.family))
-    if len(table) == 0:
-        raise SystemExit(f"geocond eval: no rows to evaluate in {args.data} (split {args.split}, family {args.family})")
+    if len(table) < MIN_PAIRS:
+        raise SystemExit(f"geocond eval: {len(table)} pair(s) to evaluate in {args.data} (split {args.split}, family "
+                         f"{args.family}); ranking metrics need at least {MIN_PAIRS}")
     return table
 
 
@@ -173,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
             cal_table = cal_table.select(np.isin(cal_table["family"], fams))
         _run_posegraph(args, model, cal_table, paths)
     a = metrics["ause"]
-    print(f"{metrics['n_pairs']} pairs: AUSE geocond {a['geocond']:.3f}, native {a.get('native', float('nan')):.3f}, "
+    print(f"{metrics['n_pairs']} pairs: AUSE geocond {a.get('geocond', float('nan')):.3f}, native {a.get('native', float('nan')):.3f}, "
           f"orbit {a.get('orbit', float('nan')):.3f}; AUC@30 ff {metrics['auc']['ff']['30']:.1f} "
           f"ba {metrics['auc']['ba']['30']:.1f} gate {metrics['auc']['gate']['30']:.1f}; report {paths['report']}")
     return 0
