@@ -4,8 +4,8 @@
 #   geocond launch --config config/geocond.yaml      ros2 launch geocond_ros geocond.launch.py
 # One section per node name (its ros__parameters); `/**` applies to every node. Values equal the
 # declared defaults unless a comment says why not; descriptions: `ros2 param describe` or the
-# PARAMETERS table of geocond_ros/nodes/<node>.py. Floats keep a decimal point (a YAML integer for
-# a double parameter is a type error); empty lists are left out (rcl's parser reads `[]` as unset).
+# PARAMETERS table of geocond_ros/nodes/<node>.py. Floats keep a decimal point (the nodes also take an
+# integer for a double, README "Parameter values"); empty lists are left out (rcl's parser reads `[]` as unset).
 # Set by the launcher, not here: bag_player.bag / rate / wait_*, recorder.output / topics,
 # pose_graph.journal (geocond_ros/supervisor.py, build_graph).
 
