@@ -121,9 +121,23 @@ def _job(args: tuple[StreamConfig, int, Any]) -> dict[str, Any]:
 
 
 def tuple_stream_experiment(model: GeoCondModel, config: StreamConfig = StreamConfig(), *, workers: int = 1,
-                            progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run the experiment (module docstring); returns its metrics (``_``-keys: per-frame arrays)."""
+                            progress: Callable[[str], None] | None = None,
+                            cache: str | Path | None = None) -> dict[str, Any]:
+    """Run the experiment (module docstring); returns its metrics (``_``-keys: per-frame arrays).
+
+    ``cache``: a pickle file of the streams' edges (:func:`stream_edges` of every stream), read when
+    it exists and was written for the same config and model, else written after the passes (so the
+    methods can be re-solved without re-running the backbone)."""
+    import pickle
+
     say = progress or (lambda _m: None)
+    key = (json.dumps(asdict(config), sort_keys=True), model.model_id)
+    if cache is not None and Path(cache).is_file():
+        with open(cache, "rb") as f:
+            stored = pickle.load(f)
+        if stored.get("key") == key:
+            say(f"streams read from {cache}")
+            return _solve(model, config, stored["streams"])
     jobs = [(config, k, model) for k in range(config.n_streams)]
     streams = []
     if workers > 1 and len(jobs) > 1:
@@ -135,6 +149,15 @@ def tuple_stream_experiment(model: GeoCondModel, config: StreamConfig = StreamCo
         for k, job in enumerate(jobs):
             streams.append(_job(job))
             say(f"stream {k + 1}/{len(jobs)}")
+    if cache is not None:
+        Path(cache).parent.mkdir(parents=True, exist_ok=True)
+        with open(cache, "wb") as f:
+            pickle.dump({"key": key, "streams": streams}, f)
+    return _solve(model, config, streams)
+
+
+def _solve(model: GeoCondModel, config: StreamConfig, streams: list[dict[str, Any]]) -> dict[str, Any]:
+    """The metrics of :func:`tuple_stream_experiment` from the streams' edges."""
     per: dict[str, list[np.ndarray]] = {}
     has_flags = any(s["lost"].any() for s in streams)
     for s in streams:

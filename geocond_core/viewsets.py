@@ -45,9 +45,12 @@ most such pairs as failed instead.
 View sets: for set ``k`` a scene of ``family`` and a ``trajectory`` of ``frames_per_scene``
 poses are generated with a seed derived from ``(seed, family, k)`` (distinct from the table
 builder's scene seeds) and ``N`` of the poses, drawn at random and kept in trajectory order, are
-rendered. Edges whose two-view estimate failed are left out of every method (weight 0); nodes
-that are then alone in their component have no rotation error (NaN, excluded for every method
-alike, and counted in ``n_nodes_unconstrained``).
+rendered. Edges whose two-view estimate failed are left out of every method (weight 0); with a
+backbone that never flags a pair (``backbone="classical-silent"``) the 2-frame pass's pose is the
+edge whenever the two-view estimate failed, so every pair has one. Fair accounting: every method
+is scored on every node of every set; a node outside the largest component of the edges a method
+used counts 180 deg (:func:`geocond_core.posegraph.fair_rotation_errors`); the coverage within 5
+and 10 deg is reported beside the median.
 """
 
 from __future__ import annotations
@@ -65,8 +68,8 @@ from .geometry import make_se3, pose_error_deg, relative_poses, rotation_error_d
 from .head import GeoCondModel
 from .metrics import auroc, bootstrap_ci, spearman
 from .posegraph import (
-    average_rotations,
-    global_rotation_error_deg,
+    COVERAGE_DEG,
+    fair_rotation_errors,
     random_spanning_tree,
     uncertainty_spanning_tree,
     weights_from_uncertainty,
@@ -183,6 +186,10 @@ def pairwise_passes(backbone: Any, images: Sequence[np.ndarray], K: np.ndarray, 
         e = pairwise_edges_from_result(res, np.array([[0, 1]]))
         R[k], t[k], ok[k], n_in[k], ratio[k] = e.rotations[0], e.translations[0], e.valid[0], e.num_inliers[0], \
             e.inlier_ratio[0]
+        if not ok[k] and not res.prediction.lost.any():  # a silent backbone's pose is its edge
+            T1 = res.prediction.extrinsics[1]
+            nt = float(np.linalg.norm(T1[:3, 3]))
+            R[k], t[k], ok[k] = T1[:3, :3], T1[:3, 3] / nt if nt > 0 else np.zeros(3), True
     return PairPasses(P, phi, psi, R, t, ok, n_in, ratio)
 
 
@@ -220,6 +227,7 @@ class ViewSetConfig:
     gnc_threshold_deg: float = 20.0
     n_boot: int = 1000
     min_inliers: int | None = None  # two-view acceptance of the classical backbone (None: its default, 15)
+    backbone: str = "classical"  # registry name: classical or classical-silent
 
     def __post_init__(self) -> None:
         if self.n_sets < 1:
@@ -278,10 +286,11 @@ def render_view_set(config: ViewSetConfig, index: int):
 
 def view_set_passes(config: ViewSetConfig, index: int, backbone: Any | None = None) -> ViewSet:
     """Render view set ``index`` and estimate its edges (``u`` not yet scored)."""
-    from .backbones.classical import ClassicalBackbone
+    from .backbones import make_backbone
 
     if backbone is None:
-        backbone = ClassicalBackbone() if config.min_inliers is None else ClassicalBackbone(min_inliers=config.min_inliers)
+        kw = {} if config.min_inliers is None else {"min_inliers": config.min_inliers}
+        backbone = make_backbone(config.backbone, **kw)
     seq, frames, seed = render_view_set(config, index)
     images = list(seq.images)
     feats = backbone.extract(images)
@@ -345,15 +354,17 @@ def method_weights(vs: ViewSet, gamma_u: float, slope_native: float, seed: int =
 
 def solve_view_set(vs: ViewSet, weights: Mapping[str, np.ndarray], gnc_threshold_deg: float = 20.0,
                    ) -> dict[str, np.ndarray]:
-    """Per-node global rotation error ``(N,)`` degrees of every method (NaN: unconstrained node)."""
+    """Per-node global rotation error ``(N,)`` degrees of every method, fair accounting
+    (:func:`geocond_core.posegraph.fair_rotation_errors` with the set as one group: a node outside
+    the largest component of the method's used edges counts 180 deg)."""
     N = vs.n_nodes
     R_gt_w = np.swapaxes(vs.gt_cam_from_world[:, :3, :3], -1, -2)
     out = {}
     for name, w in weights.items():
         solver = "gnc_tls" if name.startswith("gnc") else "chordal_lm"
-        res = average_rotations(vs.passes.pairs, vs.passes.rotations, w, solver=solver, node_ids=np.arange(N),
-                                gnc_threshold_deg=gnc_threshold_deg)
-        out[name] = global_rotation_error_deg(res.rotations, R_gt_w, labels=res.labels)
+        out[name] = fair_rotation_errors(vs.passes.pairs, vs.passes.rotations, w, R_gt_w, np.arange(N),
+                                         groups=np.zeros(N, np.int64), solver=solver,
+                                         gnc_threshold_deg=gnc_threshold_deg)
     return out
 
 
@@ -410,7 +421,9 @@ def posegraph_experiment(model: GeoCondModel, calibration: Any, config: ViewSetC
     for m in METHODS:
         ci = bootstrap_ci(med(m), sets, n_boot=config.n_boot, seed=config.seed)
         methods[m] = {"median": ci.estimate, "low": ci.low, "high": ci.high, "mean": float(np.nanmean(E[m])),
-                      "n": int(np.isfinite(E[m]).sum())}
+                      "n": int(np.isfinite(E[m]).sum()),
+                      **{f"within_{t:g}": float(np.mean(E[m] <= t)) for t in COVERAGE_DEG},
+                      "localised": float(np.mean(E[m] < 180.0))}
     ratios = {}
     for m in ("native", "geocond", "geocond_tree", "gnc", "gnc_geocond", "oracle", "random_tree"):
         ci = bootstrap_ci(lambda idx, m=m: float(np.nanmedian(E[m][idx]) / max(np.nanmedian(E["uniform"][idx]), 1e-12)),
@@ -432,7 +445,7 @@ def posegraph_experiment(model: GeoCondModel, calibration: Any, config: ViewSetC
              "auroc_native_rot30": auroc(fail[valid], nat[valid]) if valid.any() else float("nan")}
     n_nodes = sum(vs.n_nodes for vs in scored)
     return {"config": asdict(config), "model_id": model.model_id, "n_sets": len(scored), "n_nodes": n_nodes,
-            "n_nodes_unconstrained": int(n_nodes - methods["uniform"]["n"]), "gamma_u": gamma_u,
+            "n_nodes_unconstrained": int(np.sum(E["uniform"] >= 180.0)), "gamma_u": gamma_u,
             "slope_native": slope_n, "methods": methods, "ratios": ratios, "edges": edges,
             "_node_errors": {m: E[m] for m in METHODS}, "_view_sets": scored}
 
@@ -465,16 +478,21 @@ def write_posegraph_report(out_dir: str | Path, result: Mapping[str, Any], title
               f"{ed['auroc_u_rot30']:.3f}, native {ed['auroc_native_rot30']:.3f}.", "",
               f"Weights: GeoCond w = exp(-{result['gamma_u']:.3f} u), native w = exp(-{result['slope_native']:.3f} s) "
               "(Platt slopes unless gamma was set). Median over all nodes, 95% CI from "
-              f"{c['n_boot']} bootstrap resamples of the view sets; {result['n_nodes_unconstrained']} of "
-              f"{result['n_nodes']} nodes had no estimated edge and are excluded.", "",
-              "| method | median rot. error (deg) [95% CI] | mean | ratio to uniform [95% CI] | sets better / worse |",
-              "|---|---|---|---|---|"]
+              f"{c['n_boot']} bootstrap resamples of the view sets; backbone `{c.get('backbone', 'classical')}`. Every "
+              f"method is scored on all {result['n_nodes']} nodes: a node outside the largest component of the "
+              f"edges a method used counts 180 deg ({result['n_nodes_unconstrained']} nodes are unlocalised even "
+              "for uniform).", "",
+              "| method | median rot. error (deg) [95% CI] | mean | within 5 / 10 deg | ratio to uniform [95% CI] | "
+              "sets better / worse |",
+              "|---|---|---|---|---|---|"]
     for m in METHODS:
         r = result["methods"][m]
         q = result["ratios"].get(f"{m}/uniform")
         qs = f"{q['ratio']:.3f} [{q['low']:.3f}, {q['high']:.3f}] | {100 * q['sets_better']:.0f}% / {100 * q['sets_worse']:.0f}%" \
             if q else "1 | -"
-        lines.append(f"| {LABELS[m]} | {r['median']:.2f} [{r['low']:.2f}, {r['high']:.2f}] | {r['mean']:.2f} | {qs} |")
+        cov = f"{100 * r.get('within_5', float('nan')):.1f}% / {100 * r.get('within_10', float('nan')):.1f}%"
+        lines.append(f"| {LABELS[m]} | {r['median']:.2f} [{r['low']:.2f}, {r['high']:.2f}] | {r['mean']:.2f} | {cov} | "
+                     f"{qs} |")
     lines += ["", f"![posegraph]({paths['posegraph'].name})"]
     paths["report"].write_text("\n".join(lines) + "\n")
 

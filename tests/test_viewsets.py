@@ -113,7 +113,10 @@ def test_posegraph_experiment_end_to_end(tmp_path):
     assert res["gamma_u"] == pytest.approx(cal.geocond.a) and res["slope_native"] == pytest.approx(cal.native.a)
     for m in METHODS:
         r = res["methods"][m]
-        assert r["low"] <= r["median"] <= r["high"] and r["n"] == 18 - res["n_nodes_unconstrained"]
+        # fair accounting: every method scored on all 18 nodes (unlocalised ones at 180 deg)
+        assert r["low"] <= r["median"] <= r["high"] and r["n"] == 18
+        assert 0.0 <= r["within_5"] <= r["within_10"] <= r["localised"] <= 1.0
+    assert res["n_nodes_unconstrained"] == int(np.sum(res["_node_errors"]["uniform"] >= 180.0))
     assert res["methods"]["oracle"]["mean"] < res["methods"]["uniform"]["mean"]
     assert res["methods"]["gnc"]["median"] <= res["methods"]["uniform"]["median"] + 1e-9 or \
         res["methods"]["gnc"]["mean"] <= res["methods"]["uniform"]["mean"] + 1e-9

@@ -81,6 +81,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     pg.add_argument("--boot", type=int, default=1000, help="bootstrap resamples (default 1000)")
     pg.add_argument("--min-inliers", type=int, default=None,
                     help="two-view acceptance threshold of the classical backbone (default: its own, 15)")
+    pg.add_argument("--backbone", default="classical", choices=("classical", "classical-silent"),
+                    help="registry backbone of the two-view passes")
     pg.set_defaults(func=run_posegraph)
 
     ps = csub.add_parser("posegraph-streams", help="rotation averaging of overlapping-tuple streams as the nodes run it")
@@ -99,6 +101,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ps.add_argument("--seed", type=int, default=0, help="seed of the streams' scenes and of the bootstrap")
     ps.add_argument("--report", type=Path, required=True, help="output folder")
     ps.add_argument("--title", default=None, help="report title")
+    ps.add_argument("--cache", type=Path, default=None,
+                    help="folder for the streams' edges (one pickle per backbone; reused when config and model match)")
     ps.set_defaults(func=run_posegraph_streams)
 
     ca = csub.add_parser("calibration", help="ECE / Brier / AUROC of P(e > tau), native vs GeoCond, in domain and OOD")
@@ -191,7 +195,7 @@ def run_posegraph(args: argparse.Namespace) -> int:
     cfg = ViewSetConfig(family=args.family, n_sets=args.sets, n_views=args.views, frames_per_scene=args.frames,
                         trajectory=args.trajectory, width=args.width, height=args.height, seed=args.seed,
                         features=args.features, gamma=args.gamma, gnc_threshold_deg=args.gnc_threshold,
-                        n_boot=args.boot, min_inliers=args.min_inliers)
+                        n_boot=args.boot, min_inliers=args.min_inliers, backbone=args.backbone)
     res = posegraph_experiment(model, cal, cfg, workers=args.workers, progress=_say)
     paths = write_posegraph_report(args.report, res, args.title or f"Pose-graph fusion ({args.family})", _command())
     m = res["methods"]
@@ -212,7 +216,8 @@ def run_posegraph_streams(args: argparse.Namespace) -> int:
         cfg = StreamConfig(family=args.family, n_streams=args.streams, frames=args.frames, trajectory=args.trajectory,
                            width=args.width, height=args.height, seed=args.seed, backbone=bb,
                            gnc_threshold_deg=args.gnc_threshold, n_boot=args.boot)
-        res = results[bb] = tuple_stream_experiment(model, cfg, workers=args.workers, progress=_say)
+        res = results[bb] = tuple_stream_experiment(model, cfg, workers=args.workers, progress=_say,
+                                                    cache=args.cache / f"{bb}.pkl" if args.cache else None)
         m, q = res["methods"], res["geocond_over_best_baseline"]
         print(f"{bb}: {res['n_frames']} frames, median rotation error (coverage within 5 deg) "
               + ", ".join(f"{k} {v['median']:.2f} ({100 * v['within_5']:.0f}%)" for k, v in m.items())
