@@ -5,7 +5,13 @@ memory <= 200 MB. The scene is a ray-cast room (inside of a box) seen by 5 camer
 4-iteration camera head (as VGGT), 5 % invalid pixels; depth maps are exactly consistent, so
 co-visibility and parallax do real work.
 
-Usage: ``python benchmarks/bench_features.py [--runs 50] [--stride 8]``
+Usage: ``python benchmarks/bench_features.py [--runs 50] [--stride 8] [--baseline DIR]``
+
+``--baseline DIR`` (a checkout of the code before a change, e.g. ``git worktree add DIR <commit>``
+outside the repo) also loads ``DIR/geocond_core/features.py`` and times its
+``conditioning_features`` call by call in alternation with the current one (a slow moment of a
+shared host hits both alike): both medians, their ratio, the largest feature difference between
+the two and the load average are added to the JSON.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core import geometry as g  # noqa: E402
-from geocond_core.features import DEFAULT_STRIDE, conditioning_features  # noqa: E402
+from geocond_core.features import DEFAULT_STRIDE, FEATURE_NAMES, conditioning_features  # noqa: E402
 from geocond_core.prediction import Prediction  # noqa: E402
 
 
@@ -58,6 +64,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50, help="timed runs (median reported, >= 20)")
     ap.add_argument("--stride", type=int, default=DEFAULT_STRIDE, help="pixel stride")
+    ap.add_argument("--baseline", type=Path, default=None, help="checkout of the code before, timed alternately")
     args = ap.parse_args()
     runs = max(20, args.runs)
 
@@ -68,13 +75,22 @@ def main() -> None:
     pred.replace(backbone="revalidate")
     validate_ms = (time.perf_counter() - t0) * 1e3
 
+    old = _baseline_features(args.baseline) if args.baseline else None
     for _ in range(5):  # warm-up
         conditioning_features(pred, stride=args.stride)
-    times = []
+        if old is not None:
+            old(pred, stride=args.stride)
+    times, old_times = [], []
+    load0 = os.getloadavg()[0]
     for _ in range(runs):
+        if old is not None:
+            t0 = time.perf_counter()
+            _, old_phi = old(pred, stride=args.stride)
+            old_times.append((time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
         pairs, phi = conditioning_features(pred, stride=args.stride)
         times.append((time.perf_counter() - t0) * 1e3)
+    load1 = os.getloadavg()[0]
 
     tracemalloc.start()
     conditioning_features(pred, stride=args.stride)
@@ -118,11 +134,36 @@ def main() -> None:
             "covisibility": round(float(err[:, 1].max()), 4),
             "baseline": round(float(err[:, 2].max()), 5),
         },
+        "loadavg_1min": [round(load0, 2), round(load1, 2)],
         "python": platform.python_version(),
         "numpy": np.__version__,
         "cpu_count": os.cpu_count(),
     }
+    if old is not None:
+        out["baseline"] = {
+            "path": str(args.baseline),
+            "median_ms": round(statistics.median(old_times), 3),
+            "p90_ms": round(float(np.percentile(old_times, 90)), 3),
+            "min_ms": round(min(old_times), 3),
+            "ratio_median": round(statistics.median(times) / statistics.median(old_times), 3),
+            "max_abs_feature_diff": {n: float(np.abs(old_phi[:, k] - phi[:, k]).max())
+                                     for k, n in enumerate(FEATURE_NAMES)},
+        }
     print(json.dumps(out))
+
+
+def _baseline_features(root: Path):
+    """``conditioning_features`` of ``root/geocond_core/features.py``, loaded as a sibling module of
+    this tree's ``geocond_core`` (its relative imports resolve here: only the features code differs)."""
+    import importlib.util
+
+    path = root / "geocond_core" / "features.py"
+    if not path.is_file():
+        raise SystemExit(f"--baseline: {path} does not exist")
+    spec = importlib.util.spec_from_file_location("geocond_core._baseline_features", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.conditioning_features
 
 
 if __name__ == "__main__":

@@ -52,6 +52,10 @@ Degenerate geometry (each case finite, with this meaning; ``tests/test_numerical
 * a zero translation: ``pose_encoding`` gives a zero direction, ``head_corr_trans`` counts an
   undefined direction as 0.
 
+Precision: the projection of the co-visibility test (nearest pixel, 5 % depth agreement) runs in
+float32 (3e-5 px at 500 px; it decides only which pixel a point lands on), everything else in
+float64; a projection that could leave the float32 range runs in float64 as well.
+
 Range: the computation squares translations, depths and pixel rays ``K^-1 x`` in float64, so
 inputs beyond about 1e150 in magnitude (or focal lengths below about 1e-150) overflow. Then
 :func:`conditioning_features` raises ``ValueError`` naming the affected features instead of
@@ -159,6 +163,16 @@ def _masked_median(values: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np
     return np.where(n > 0, med, 0.0), n
 
 
+def _median_inplace(v: np.ndarray) -> float:
+    """Median of a non-empty 1-D float array (reordered in place): the mean of the two middle order
+    statistics, ``0.5 * (v_lo + v_hi)``, exactly as from a sorted copy; one selection, not a sort."""
+    n = v.size
+    hi = n // 2
+    v.partition(hi)
+    top = v[hi]
+    return float(0.5 * (v[:hi].max() + top)) if n % 2 == 0 else float(top)
+
+
 def _affine_on_grid(A: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """``A[..., 0] u + A[..., 1] v + A[..., 2]`` at every grid pixel ``(u, v) = (cols[c], rows[r])``.
 
@@ -179,58 +193,108 @@ def _parallax_covisibility(
     n_valid: np.ndarray,
     Kinv: np.ndarray,
     depth_rtol: float,
+    E_inv: np.ndarray,
+    rays2_s: np.ndarray,
+    depth32: np.ndarray,
+    rows32: np.ndarray,
+    cols32: np.ndarray,
+    dense: bool,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Parallax (deg) and co-visibility of pairs ``p (P, 2)`` from the grid samples ``(S, N)``,
-    ``N = R * C`` of the float ``rows (R,)`` x ``cols (C,)`` grid in row-major order."""
+    ``N = R * C`` of the float ``rows (R,)`` x ``cols (C,)`` grid in row-major order.
+
+    ``E_inv (S, 4, 4)`` are the frames' world-from-camera transforms and ``rays2_s (S, N)`` the
+    squared lengths ``d^2 |K^-1 pix|^2`` of the sampled points (both per frame, computed once by
+    the caller). Every element-wise step is the same operation in the same order as the direct
+    formulas below, so the features do not depend on chunking or on these shortcuts; the work is
+    done in place on few full-size ``(2P, N)`` buffers, and the triangulation angles only at the
+    mutually valid samples (the median needs nothing else)."""
     H, W = pred.H, pred.W
     K, E = pred.intrinsics, pred.extrinsics
     P = p.shape[0]
     # Homogeneous pixels (u, v, 1) are applied as u * A[:, 0] + v * A[:, 1] + A[:, 2] on the
     # separable grid (_affine_on_grid), not by multi-threaded BLAS on skinny products (slower here).
     # ---- directed pairs a -> b: both orientations of every pair --------------------------
-    src = np.concatenate([p[:, 0], p[:, 1]])
-    dst = np.concatenate([p[:, 1], p[:, 0]])
-    T_ab = E[dst] @ invert_se3(E[src])  # (2P, 4, 4) camera a -> camera b
+    # interleaved: row 2k is i -> j of pair k, row 2k + 1 is j -> i (a pair's rows are adjacent)
+    src = p.reshape(-1)
+    dst = p[:, ::-1].reshape(-1)
+    T_ab = E[dst] @ E_inv[src]  # (2P, 4, 4) camera a -> camera b
     R_ab, t_ab = T_ab[:, :3, :3], T_ab[:, :3, 3]
     # pixel of b (homogeneous, times depth): z_b [u_b, v_b, 1] = d_a * M pix + K_b t_ab
     M = K[dst] @ R_ab @ Kinv[src]  # (2P, 3, 3)
-    q = _affine_on_grid(M, rows, cols)  # (2P, 3, N) = M [u, v, 1]^T
-    d_a = depth_s[src]  # (2P, N)
     off = np.einsum("dij,dj->di", K[dst], t_ab)  # (2P, 3)
-    hz = d_a * q[:, 2] + off[:, 2:3]  # z in camera b
+    # The projection runs in float32: it only decides the nearest pixel (float32 resolves 3e-5 px
+    # at 500 px) and the 5 % depth test; the parallax below stays float64 (it cancels). Inputs whose
+    # projection could leave the float32 range (|M| * pixel * depth + |K t| > 1e30) use float64.
+    bound = (float(np.abs(M).max()) * (max(H, W) + 1.0) * 3.0 * float(depth_s.max(initial=0.0))
+             + float(np.abs(off).max()))
+    f32 = bool(bound < 1e30)
+    ft = np.float32 if f32 else np.float64
+    q = _affine_on_grid(M.astype(ft), rows32 if f32 else rows, cols32 if f32 else cols)  # (2P, 3, N) = M [u, v, 1]^T
+    q *= (depth32 if f32 else depth_s)[src][:, None, :]  # then in place:
+    q += off.astype(ft)[:, :, None]
+    hz, u, v = q[:, 2], q[:, 0], q[:, 1]  # hz: z in camera b; u, v: times z, divided next
     front = hz > 0.0
-    zs = np.where(front, hz, 1.0)
-    u = (d_a * q[:, 0] + off[:, 0:1]) / zs
-    v = (d_a * q[:, 1] + off[:, 1:2]) / zs
-    inside = front & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5) & valid_s[src]
-    col = np.clip(np.rint(u), 0, W - 1).astype(np.intp)
-    row = np.clip(np.rint(v), 0, H - 1).astype(np.intp)
-    lin = (dst[:, None] * H + row) * W + col
-    mutual = inside & pred.valid.reshape(-1)[lin]
-    D_b = pred.depth.reshape(-1)[lin].astype(np.float64)
-    with np.errstate(invalid="ignore"):
-        agree = mutual & (np.abs(hz - D_b) <= depth_rtol * D_b)
+    inv_z = np.reciprocal(hz)  # behind camera b (or at z = 0) the products are unused: never inside
+    u *= inv_z
+    v *= inv_z
+    inside = front & (u >= -0.5)
+    inside &= u < W - 0.5
+    inside &= v >= -0.5
+    inside &= v < H - 0.5
+    inside &= valid_s[src]
+    # nearest pixel of b as a flat index into the (S, H, W) maps; inside, rint(u) lies in
+    # [0, W - 1] and rint(v) in [0, H - 1]; outside the index is clipped (its lookups are unused)
+    np.rint(u, out=u)
+    np.rint(v, out=v)
+    if pred.S * H * W <= (2**24 if f32 else 2**53):  # integers are exact in the float type
+        v *= W
+        v += u
+        v += (dst * (H * W)).astype(ft)[:, None]
+        lin = v.astype(np.intp)
+    else:
+        lin = (dst[:, None] * H + v.astype(np.intp)) * W + u.astype(np.intp)
+    mutual = inside
+    if not dense:  # (every pixel valid: the lookup would be all True)
+        mutual &= pred.valid.reshape(-1).take(lin, mode="clip")
+    D_b = pred.depth.reshape(-1).take(lin, mode="clip")
+    np.subtract(hz, D_b, out=hz)
+    np.abs(hz, out=hz)
+    D_b = D_b.astype(ft, copy=False)
+    D_b *= ft(depth_rtol)
+    agree = hz <= D_b
+    agree &= mutual
 
     # ---- co-visibility --------------------------------------------------------------------
     frac = agree.sum(axis=1) / np.maximum(n_valid[src], 1)
-    covis = 0.5 * (frac[:P] + frac[P:])
+    covis = 0.5 * (frac[0::2] + frac[1::2])
 
     # ---- parallax: angle between X - c_a and X - c_b in camera a, pooled over directions ---
-    # X = d * r (r = K_a^-1 pix), c = centre of b in camera a = -R_ab^T t_ab.
+    # X = d * r (r = K_a^-1 pix), c = centre of b in camera a = -R_ab^T t_ab; only at the
+    # mutually valid samples (their median is the feature).
     c_in_a = -np.einsum("dji,dj->di", R_ab, t_ab)  # (2P, 3)
-    us, inv = np.unique(src, return_inverse=True)
-    r = _affine_on_grid(Kinv[us], rows, cols)  # (U, 3, N) rays
-    rn2 = (r * r).sum(axis=1)  # (U, N) = |K_a^-1 pix|^2
     w = np.einsum("dji,dj->di", Kinv[src], c_in_a)  # (2P, 3): r . c = pix . (K^-T c)
-    rc = d_a * _affine_on_grid(w, rows, cols)  # (2P, N) = X . c
-    x2 = d_a * d_a * rn2[inv]  # |X|^2
-    c2 = np.einsum("di,di->d", c_in_a, c_in_a)[:, None]
-    sin_part = np.sqrt(np.maximum(x2 * c2 - rc * rc, 0.0))  # |X x c| = |X x (X - c)|
-    cos_part = x2 - rc  # X . (X - c)
-    ang = np.arctan2(sin_part, cos_part)  # radians; the median is converted, not every sample
-    med, _ = _masked_median(
-        np.concatenate([ang[:P], ang[P:]], axis=1), np.concatenate([mutual[:P], mutual[P:]], axis=1)
-    )
+    c2 = np.einsum("di,di->d", c_in_a, c_in_a)  # (2P,)
+    # the mutually valid samples, pair by pair (rows 2k, 2k + 1 pooled), by sequential masking
+    rc = depth_s[src][mutual]
+    rc *= _affine_on_grid(w, rows, cols)[mutual]  # X . c
+    x2 = rays2_s[src][mutual]  # |X|^2
+    counts = mutual.sum(axis=1)
+    sin_part = x2 * np.repeat(c2, counts)
+    sin_part -= rc * rc
+    np.maximum(sin_part, 0.0, out=sin_part)
+    np.sqrt(sin_part, out=sin_part)  # |X x c| = |X x (X - c)|
+    np.subtract(x2, rc, out=x2)  # X . (X - c)
+    ang = np.arctan2(sin_part, x2)  # radians; the median is converted, not every sample
+    ends = np.cumsum(counts.reshape(P, 2).sum(axis=1))
+    med = np.zeros(P)
+    start = 0
+    for k in range(P):  # the median of pair k's pooled angles (the same order statistics as a sort)
+        end = int(ends[k])
+        n = end - start
+        if n:
+            med[k] = _median_inplace(ang[start:end])
+        start = end
     return np.degrees(med), covis
 
 
@@ -292,9 +356,11 @@ def _conditioning_features(
 
     # ---- per-frame samples on the fixed grid ---------------------------------------------
     rows, cols = pixel_grid(H, W, int(stride))
-    sub = (slice(None), rows[:, None], cols[None, :])
+    # the grid is regular (pixel_grid: start, stride): strided views, not index arrays
+    sub = (slice(None), slice(int(rows[0]), None, int(stride)), slice(int(cols[0]), None, int(stride)))
     valid_s = pred.valid[sub].reshape(S, -1)  # (S, N)
-    depth_s = np.where(valid_s, pred.depth[sub].reshape(S, -1), 0.0).astype(np.float64)
+    depth32 = np.where(valid_s, pred.depth[sub].reshape(S, -1), np.float32(0.0))  # (S, N) float32
+    depth_s = depth32.astype(np.float64)
     conf_s = pred.confidence[sub].reshape(S, -1).astype(np.float64)
     n_valid = valid_s.sum(axis=1)  # (S,)
 
@@ -304,11 +370,17 @@ def _conditioning_features(
 
     # ---- parallax and co-visibility, in chunks of pairs bounding the working memory -------
     rows_f, cols_f = rows.astype(np.float64), cols.astype(np.float64)
+    rows32, cols32 = rows.astype(np.float32), cols.astype(np.float32)
+    E_inv = invert_se3(E)  # (S, 4, 4) world-from-camera
+    dense = bool(pred.valid.all())
+    rays = _affine_on_grid(Kinv, rows_f, cols_f)  # (S, 3, N) K^-1 pix
+    rays2_s = (depth_s * depth_s) * (rays * rays).sum(axis=1)  # (S, N) |X|^2 of the samples
     chunk = max(1, _CHUNK_ELEMENTS // (2 * depth_s.shape[1]))
     for k0 in range(0, P, chunk):
         sl = slice(k0, min(P, k0 + chunk))
         phi[sl, 0], phi[sl, 1] = _parallax_covisibility(
-            pred, p[sl], rows_f, cols_f, depth_s, valid_s, n_valid, Kinv, float(depth_rtol)
+            pred, p[sl], rows_f, cols_f, depth_s, valid_s, n_valid, Kinv, float(depth_rtol), E_inv, rays2_s,
+            depth32, rows32, cols32, dense,
         )
 
     # ---- baseline ------------------------------------------------------------------------
@@ -317,7 +389,7 @@ def _conditioning_features(
     dist = np.linalg.norm(centres[p[:, 0]] - centres[p[:, 1]], axis=1)
     dv = depth_s[valid_s]
     if dv.size:
-        scale = float(np.median(dv))
+        scale = _median_inplace(dv)  # = np.median(dv) (dv is a fresh copy)
     else:
         ok = np.flatnonzero(~lost)
         allp = all_pairs(ok.size)

@@ -26,18 +26,21 @@ Arrays are copied to their canonical dtypes on construction and made read-only, 
 that is already read-only, C-contiguous, of the canonical dtype and owns its memory (e.g. another
 ``Prediction``'s field, or one a converter built and froze for this purpose) is adopted without a
 copy: it cannot change behind the record's back without someone re-enabling its write flag.
+A converter that has checked the depth while building such arrays (``geocond_ros.conversions``)
+records it with :func:`certify_depth`, and the depth check is not repeated for exactly those arrays.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import weakref
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["Prediction", "PredictionError", "ROTATION_TOL", "HOMOGENEOUS_TOL", "ITERATION_TOL"]
+__all__ = ["Prediction", "PredictionError", "ROTATION_TOL", "HOMOGENEOUS_TOL", "ITERATION_TOL", "certify_depth"]
 
 ROTATION_TOL: float = 1e-4
 """Maximum ``||R^T R - I||_F`` accepted for a rotation block."""
@@ -68,6 +71,30 @@ def _adoptable(value: Any, dtype: Any) -> bool:
             and value.flags.c_contiguous and not value.flags.writeable)
 
 
+_CHECKED_DEPTH: "weakref.WeakValueDictionary[int, np.ndarray]" = weakref.WeakValueDictionary()
+_CHECKED_VALID: "weakref.WeakValueDictionary[int, np.ndarray]" = weakref.WeakValueDictionary()
+
+
+def certify_depth(depth: np.ndarray, valid: np.ndarray) -> None:
+    """Record that ``depth`` is finite and ``> 0`` wherever ``valid`` is set, for a converter that
+    checked it while building the arrays (one pass over the pixels instead of two).
+
+    Both must be adoptable (read-only, C-contiguous, owning their memory; ``float32`` / ``bool``,
+    see the module docstring): a :class:`Prediction` that adopts exactly these two arrays skips its
+    own depth check; any other array (a copy, a different mask) is checked as usual. The record
+    lives as long as the arrays (weak references)."""
+    if not (_adoptable(depth, np.float32) and _adoptable(valid, np.bool_)):
+        raise PredictionError("certify_depth: depth / valid must be read-only, C-contiguous, owned float32 / bool arrays")
+    if depth.shape != valid.shape:
+        raise PredictionError(f"certify_depth: depth {depth.shape} and valid {valid.shape} differ in shape")
+    _CHECKED_DEPTH[id(depth)] = depth
+    _CHECKED_VALID[id(depth)] = valid
+
+
+def _certified(D: np.ndarray, V: np.ndarray) -> bool:
+    return _CHECKED_DEPTH.get(id(D)) is D and _CHECKED_VALID.get(id(D)) is V
+
+
 def _as_array(name: str, value: Any, dtype: Any) -> np.ndarray:
     """``value`` as an owned ``dtype`` array: a copy, or ``value`` itself when :func:`_adoptable`."""
     if _adoptable(value, dtype):
@@ -96,6 +123,8 @@ def _check_se3(name: str, T: np.ndarray, frame_ids: np.ndarray, prefix: str = ""
     with np.errstate(invalid="ignore", over="ignore"):
         orth = np.linalg.norm(np.swapaxes(R, -1, -2) @ R - np.eye(3), axis=(-2, -1))
         det = np.linalg.det(np.where(np.isfinite(R), R, 0.0))
+    if finite.all() and (bottom <= HOMOGENEOUS_TOL).all() and (orth <= ROTATION_TOL).all() and (det > 0.0).all():
+        return  # all good: the per-matrix loop below only names the first bad one
     for k in range(flat.shape[0]):
         lead = k // S
         idx = k % S
@@ -206,7 +235,10 @@ class Prediction:
         # intrinsics
         K = _as_array("intrinsics", self.intrinsics, np.float64)
         _check_shape("intrinsics", K, (S, 3, 3))
-        for i in range(S):
+        with np.errstate(invalid="ignore"):
+            k_ok = bool(np.isfinite(K).all() and (np.abs(K[:, 2] - np.array([0.0, 0.0, 1.0])) <= HOMOGENEOUS_TOL).all()
+                        and (K[:, 0, 0] > 0.0).all() and (K[:, 1, 1] > 0.0).all())
+        for i in range(0 if k_ok else S):  # names the first bad frame
             where = f"intrinsics[{_frame_label(i, frame_ids)}]"
             if not np.isfinite(K[i]).all():
                 raise PredictionError(f"{where}: non-finite values")
@@ -242,7 +274,9 @@ class Prediction:
         # _raise_first_pixel_error's per-frame loop only runs to name the first offending frame.
         # (min / max propagate NaN, so they also catch non-finite values.)
         with np.errstate(invalid="ignore"):
-            if V.all():  # dense depth (learned backbones): two reductions, no temporaries
+            if _certified(D, V):  # checked by the converter that built them (certify_depth)
+                depth_ok = True
+            elif V.all():  # dense depth (learned backbones): two reductions, no temporaries
                 depth_ok = bool(D.min() > 0.0 and D.max() < np.inf)
             else:
                 depth_ok = bool(((D > 0.0) & (D < np.inf) | ~V).all())

@@ -36,7 +36,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from geocond_core.geometry import matrix_to_quat, quat_to_matrix
-from geocond_core.prediction import Prediction, PredictionError
+from geocond_core.prediction import Prediction, PredictionError, certify_depth
 
 __all__ = [
     "EDGE_DECISIONS",
@@ -561,14 +561,15 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 
 def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.ndarray | None = None,
-                 nonnegative: bool = False) -> np.ndarray:
+                 nonnegative: bool = False, minimum: list[float] | None = None) -> np.ndarray:
     """``S`` ``32FC1`` images ``{name}.{field}[i]`` -> one owned, aligned ``(S, H, W)`` float32 stack.
 
     Each image's bytes are copied once, straight into the stack (message buffers need not be
     4-byte aligned; big-endian data is swapped in place). With ``nonnegative``, the values must
     be finite and ``>= 0`` (depth: 0 marks invalid): checked by the stack's min and max (NaN
     propagates into both), and only a failure looks for the first offending frame. All images
-    must have the size of ``imgs[0]`` (or of ``like``, named ``depth[0]``).
+    must have the size of ``imgs[0]`` (or of ``like``, named ``depth[0]``). With ``nonnegative``
+    and a ``minimum`` list, the stack's minimum is appended to it (no second pass for the caller).
     """
     out: np.ndarray | None = None if like is None else np.empty_like(like)
     for i, im in enumerate(imgs):
@@ -596,6 +597,8 @@ def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.nd
     if lo < 0:
         i = int(np.argmax(out.min(axis=(1, 2)) < 0))
         raise MessageError(f"{name}.{field}[{i}]: negative {field} {float(out[i].min()):g} (0 marks invalid)")
+    if minimum is not None:
+        minimum.append(float(lo))
     return out
 
 
@@ -627,16 +630,24 @@ def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> 
     need("lost", len(msg.lost), S)
     if len(msg.iterations) < 1:
         raise MessageError(f"{name}.iterations: empty, expected L >= 1 camera-head iterations")
-    extr = poses_to_matrices(msg.cam_from_world, name=f"{name}.cam_from_world")
-    its = []
     for l, it in enumerate(msg.iterations):
         if len(it.cam_from_world) != S:
             raise MessageError(f"{name}.iterations[{l}].cam_from_world: length {len(it.cam_from_world)}, "
                                f"expected S = {S}")
-        its.append(poses_to_matrices(it.cam_from_world, name=f"{name}.iterations[{l}].cam_from_world"))
+    # every pose of the message in one vectorised pass (the same values as one call per field);
+    # a bad pose is then named by the per-field call
+    try:
+        all_T = poses_to_matrices([*msg.cam_from_world, *(p for it in msg.iterations for p in it.cam_from_world)])
+    except MessageError:
+        poses_to_matrices(msg.cam_from_world, name=f"{name}.cam_from_world")
+        for l, it in enumerate(msg.iterations):
+            poses_to_matrices(it.cam_from_world, name=f"{name}.iterations[{l}].cam_from_world")
+        raise  # pragma: no cover - the per-field calls raise first
+    extr, its = all_T[:S], all_T[S:].reshape(-1, S, 4, 4)
     K = _finite_f64(f"{name}.intrinsics", np.asarray(msg.intrinsics, dtype=np.float64), (9 * S,)).reshape(S, 3, 3)
 
-    depth = _float_stack(name, "depth", msg.depth, S, nonnegative=True)
+    depth_min: list[float] = []
+    depth = _float_stack(name, "depth", msg.depth, S, nonnegative=True, minimum=depth_min)
     # confidence: finite and in [0, 1] is the Prediction's own check (one min / max pass)
     conf = _float_stack(name, "confidence", msg.confidence, S, like=depth)
     lost = np.array([bool(x) for x in msg.lost], dtype=bool)
@@ -654,8 +665,11 @@ def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> 
         backbone = f"{backbone} {msg.backbone_version}"
     try:
         # the fresh stacks are frozen and handed over without a copy (Prediction adopts them)
+        # depth is finite and >= 0 (checked above): valid = depth > 0, all True when its minimum is > 0
+        valid = _frozen(np.ones(depth.shape, bool) if depth_min[0] > 0 else depth > 0)
+        certify_depth(_frozen(depth), valid)  # so the Prediction does not check the depth a second time
         return Prediction(frame_ids=fid, extrinsics=extr, intrinsics=K, depth=_frozen(depth),
-                          confidence=_frozen(conf), valid=_frozen(depth > 0), iterations=np.stack(its), lost=lost,
+                          confidence=_frozen(conf), valid=valid, iterations=its, lost=lost,
                           backbone=backbone, pair_stats=pair_stats)
     except PredictionError as exc:
         raise MessageError(f"{name}: {exc}") from exc
