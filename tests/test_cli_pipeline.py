@@ -93,9 +93,10 @@ def test_eval_on_a_rendered_scene_folder(workdir: Path):
     assert metrics["intervals"]["n_scenes"] == 1 and metrics["intervals"]["ause"]["geocond"] == [None, None]
 
 
-def test_eval_refuses_unknown_data(tmp_path: Path, workdir: Path):
-    with pytest.raises(SystemExit, match="neither a pair table"):
-        main(["eval", str(tmp_path), "--model", str(workdir / "head.pt"), "--report", str(tmp_path / "r")])
+def test_eval_refuses_unknown_data(tmp_path: Path, workdir: Path, capsys):
+    assert main(["eval", str(tmp_path), "--model", str(workdir / "head.pt"), "--report", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("geocond eval: error: ") and "neither a pair table" in err and err.count("\n") == 1
 
 
 def test_eval_with_the_posegraph_experiment(workdir: Path):
