@@ -4,7 +4,7 @@ SHELL := /bin/bash
 ENV := . scripts/env.sh
 PYTEST_ARGS ?=
 
-.PHONY: setup test demo bench model control lock clean help
+.PHONY: setup test demo bench model control real lock clean help
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -26,6 +26,9 @@ model: setup  ## rebuild the training table and the shipped checkpoints + report
 
 control: setup  ## the control-signal experiments (pose-graph fusion, calibration, curation, capture, streaming)
 	@$(ENV) && bash scripts/control.sh
+
+real: setup  ## the real-photo set and its reports: make real REAL=/path/to/strecha (see scripts/make_real.sh)
+	@$(ENV) && REAL="$(REAL)" bash scripts/make_real.sh
 
 lock:  ## re-resolve requirements.in into requirements.lock (needs the package registry)
 	@bash scripts/lock.sh
