@@ -90,18 +90,20 @@ def check_inputs(args: argparse.Namespace) -> None:
 
 def prepare_out(out: Path) -> None:
     """Make OUT ready: a new folder is created and marked; a folder this tool created (it holds
-    :data:`MARKER`) has only its own outputs replaced; an empty folder is adopted; any other
-    existing path is refused -- nothing the tool did not create is ever deleted. A symbolic link
+    :data:`MARKER`, or only ``outputs`` / ``logs`` / ``report`` as runs before the marker left it)
+    has only those outputs replaced; an empty folder is adopted; any other existing path is
+    refused -- nothing the tool did not create is ever deleted. A symbolic link
     at OUT or inside it is refused (:func:`geocond_core.safe_io.prepare_output_dir`)."""
     from geocond_core.errors import InputError
     from geocond_core.safe_io import prepare_output_dir
 
     if out.is_symlink() or (out.exists() and not out.is_dir()):
         raise InputError(f"--out: {out} is not a folder (or is a symbolic link); choose another --out")
-    if out.is_dir() and not (out / MARKER).is_file() and any(out.iterdir()):
+    ours = out.is_dir() and ((out / MARKER).is_file() or {p.name for p in out.iterdir()} <= set(_OWN))
+    if out.is_dir() and not ours:
         raise InputError(f"--out: {out} exists, is not empty and was not created by geocond demo; "
                          "nothing was changed (choose another --out or empty it)")
-    if (out / MARKER).is_file():
+    if ours:
         for name in _OWN:
             p = out / name
             if p.is_symlink() or p.is_file():
