@@ -60,7 +60,8 @@ from .geometry import matrix_to_axis_angle, quat_to_matrix
 __all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError", "CovarianceModel",
            "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
            "nees", "coverage", "table_errors", "fit_covariance_model", "save_covariance_model",
-           "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "consistency"]
+           "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "consistency", "covariance_nees",
+           "consistency_from_nees", "LEVELS"]
 
 FORMAT = "geocond-covariance"
 FORMAT_VERSION = 1
@@ -350,13 +351,16 @@ def _recommended(te: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, seed: int = 0, max_epochs: int = 3000,
                          lr: float = 1e-2, weight_decay: float = 1e-3, patience: int = 300, scale_std: float = 1.0,
-                         policy: Any = None) -> CovarianceModel:
-    """Train on ``train`` (every non-lost pair, FF and BA poses), early-stop and calibrate on ``val``."""
+                         policy: Any = None, rows: str = "trusted") -> CovarianceModel:
+    """Train on ``train`` (FF and BA poses of its ``rows``: ``"trusted"`` KEEP / REFINE pairs, the ones a
+    consumer fuses, or ``"all"`` non-lost pairs), early-stop and calibrate on ``val``."""
     import torch
 
     tr, va = table_errors(train, head, policy), table_errors(val, head, policy)
-    keep_tr = ~np.asarray(train["lost"], bool)
-    keep_va = ~np.asarray(val["lost"], bool)
+    if rows not in ("trusted", "all"):
+        raise CovarianceError(f"rows: expected 'trusted' or 'all', got {rows!r}")
+    keep_tr = ~np.asarray(train["lost"], bool) & (tr["trusted"] if rows == "trusted" else True)
+    keep_va = ~np.asarray(val["lost"], bool) & (va["trusted"] if rows == "trusted" else True)
     X = np.concatenate([tr["x_ff"][keep_tr], tr["x_ba"][keep_tr]])
     E = np.concatenate([tr["e_ff"][keep_tr], tr["e_ba"][keep_tr]])
     Xv = np.concatenate([va["x_ff"][keep_va], va["x_ba"][keep_va]])
@@ -405,16 +409,36 @@ def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, s
     if t.sum() < 5:
         raise CovarianceError(f"too few trusted validation pairs to calibrate ({int(t.sum())})")
     raw = np.exp(model.raw_log_variances(xr[t]))
-    scales = {}
-    for block, cols in BLOCKS.items():
-        c = list(cols)
-        scales[block] = float(np.median(nees(er[t][:, c], raw[:, c])) / CHI2_MEDIAN[block])
+    scales = {block: calibration_scale(nees(er[t][:, list(cols)], raw[:, list(cols)]), len(cols))
+              for block, cols in BLOCKS.items()}
     data = {"train_pairs": int(keep_tr.sum()), "val_pairs": int(keep_va.sum()), "val_trusted": int(t.sum()),
             "train_scenes": sorted(set(train["scene"].tolist())), "val_scenes": sorted(set(val["scene"].tolist())),
-            "epochs": epoch + 1, "val_nll": best, "hidden": hidden, "seed": seed,
+            "epochs": epoch + 1, "val_nll": best, "hidden": hidden, "seed": seed, "rows": rows,
             "table": str(train.meta.get("name", "")), "families": sorted(set(train["family"].tolist()))}
     return CovarianceModel(mean=mean, std=std, W1=W1, b1=b1, W2=W2, b2=b2, scales=scales, scale_std=scale_std,
                            head_model_id=head.model_id, data=data)
+
+
+#: the NEES median interval the calibration keeps (chi2(3) median 2.37 and chi2(2) median 1.39 lie inside)
+CALIBRATION_MEDIAN_RANGE = (1.5, 3.5)
+
+
+def calibration_scale(raw_nees: np.ndarray, dof: int) -> float:
+    """Variance scale ``c`` of one block from validation NEES under the raw variances (NEES / c after).
+
+    The scale that fits the chi2(dof) curve at its 50 % and 95 % points in log space (the geometric
+    mean of the two single-point scales ``q_p(raw) / chi2.ppf(p)``), limited so the calibrated median
+    stays in :data:`CALIBRATION_MEDIAN_RANGE`: heavy-tailed errors (a few failures among trusted edges)
+    cannot meet both points with one Gaussian, and this trades a lower median for a wider coverage.
+    """
+    from scipy.stats import chi2
+
+    v = np.asarray(raw_nees, np.float64)
+    med = float(np.median(v))
+    c50 = med / chi2.ppf(0.5, dof)
+    c95 = float(np.quantile(v, 0.95)) / chi2.ppf(0.95, dof)
+    lo, hi = CALIBRATION_MEDIAN_RANGE
+    return float(np.clip(math.sqrt(c50 * c95), med / hi, med / lo))
 
 
 LEVELS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
@@ -430,5 +454,38 @@ def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[floa
         out[block] = {"dof": len(c), "nees_median": float(np.median(v)) if len(v) else float("nan"),
                       "chi2_median": CHI2_MEDIAN[block],
                       "coverage95": float(cov[list(levels).index(0.95)]) if 0.95 in levels else float("nan"),
+                      "curve": {"levels": list(levels), "coverage": cov.tolist()}}
+    return out
+
+
+def covariance_nees(T_est: np.ndarray, T_true: np.ndarray, cov: np.ndarray) -> dict[str, np.ndarray]:
+    """Rotation (3 dof) and direction (2 dof) NEES ``(P,)`` of any ROS-order covariances ``cov (P, 6, 6)``
+    (or ``(P, 36)``) of ``T_est (P,4,4)`` against ``T_true`` (translation direction only).
+
+    The direction block is the translation block seen in the tangent basis at ``t_est``:
+    ``Sigma_dir = U^T Sigma_rho U / |t|^2`` with ``U = R_est^T B`` (``rho = |t| R^T B delta``).
+    Used for published messages (e.g. the u-derived fallback) as for the learned model.
+    """
+    C = np.asarray(cov, np.float64).reshape(-1, 6, 6)
+    T_est = np.asarray(T_est, np.float64)
+    phi, delta = error_vectors(T_est, T_true)
+    rot = np.einsum("pa,pab,pb->p", phi, np.linalg.inv(C[:, 3:, 3:]), phi)
+    t = T_est[:, :3, 3]
+    n = np.linalg.norm(t, axis=1)
+    B = tangent_basis(t)
+    U = np.swapaxes(T_est[:, :3, :3], 1, 2) @ B
+    S = np.swapaxes(U, 1, 2) @ C[:, :3, :3] @ U / np.maximum(n, 1e-300)[:, None, None] ** 2
+    dirn = np.einsum("pa,pab,pb->p", delta, np.linalg.inv(S), delta)
+    return {"rotation": rot, "direction": dirn}
+
+
+def consistency_from_nees(values: Mapping[str, np.ndarray], levels: Sequence[float] = LEVELS) -> dict[str, Any]:
+    """:func:`consistency`'s layout from per-block NEES arrays."""
+    out: dict[str, Any] = {"n": int(len(next(iter(values.values()))))}
+    for block, v in values.items():
+        dof = len(BLOCKS[block])
+        cov = coverage(v, dof, levels)
+        out[block] = {"dof": dof, "nees_median": float(np.median(v)) if len(v) else float("nan"),
+                      "chi2_median": CHI2_MEDIAN[block], "coverage95": float(cov[list(levels).index(0.95)]),
                       "curve": {"levels": list(levels), "coverage": cov.tolist()}}
     return out

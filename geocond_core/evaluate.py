@@ -588,3 +588,104 @@ def _plots(out_dir: Path, table: PairTable, scores: Mapping[str, np.ndarray]) ->
     fig.savefig(paths["error_vs_parallax"], dpi=110)
     plt.close(fig)
     return paths
+
+
+# --------------------------------------------------------------------------- edge covariance (issue 18)
+def covariance_consistency(table: PairTable, model: GeoCondModel, covariance_model: Any,
+                           policy: Any = None) -> dict[str, Any]:
+    """NEES and ellipsoid coverage of the calibrated edge covariances, per split and family.
+
+    Trusted edges (KEEP / REFINE under ``policy``, default :class:`~geocond_core.reliability.DecisionPolicy`)
+    of every split present in ``table`` (which needs the ``psi_gt`` column); the error is that of the
+    recommended pose (bundle-adjusted for REFINE, else feed-forward), rotation 3 dof and translation
+    direction 2 dof (:mod:`geocond_core.covariance`). Returns ``{split: {"all": block metrics,
+    family: ...}}`` with :func:`geocond_core.covariance.consistency` blocks (``nees_median``,
+    ``coverage95``, coverage curve) and the per-edge NEES of ``"all"`` under ``"_nees"`` for plots.
+    """
+    from . import covariance as cov
+
+    out: dict[str, Any] = {}
+    for split in [s for s in ("train", "val", "test") if (table["split"] == s).any()]:
+        t = table.split(split)
+        te = cov.table_errors(t, model, policy)
+        x, e = cov._recommended(te)
+        keep = te["trusted"]
+        var = np.exp(covariance_model.raw_log_variances(x))
+        for block, cols in cov.BLOCKS.items():
+            var[:, list(cols)] *= float(covariance_model.scales[block])
+        res = {"all": cov.consistency(e[keep], var[keep]) | {"n_pairs": int(len(t)), "n_scenes": len(t.scenes)}}
+        for fam in sorted(set(t["family"].tolist())):
+            m = keep & (t["family"] == fam)
+            res[fam] = cov.consistency(e[m], var[m])
+        res["_nees"] = {b: cov.nees(e[keep][:, list(c)], var[keep][:, list(c)]) for b, c in cov.BLOCKS.items()}
+        out[split] = res
+    return out
+
+
+#: the issue's consistency targets: NEES median interval and 95 % coverage interval per block
+COVARIANCE_TARGETS = {"nees_median": (1.5, 3.5), "coverage95": (0.90, 0.98)}
+
+
+def covariance_report_lines(consistency: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> list[str]:
+    """Markdown section of :func:`covariance_consistency` (``extra``: more ``{name: block metrics}`` rows)."""
+    rows = [(f"{split} / {grp}", r) for split, res in consistency.items() for grp, r in res.items()
+            if not grp.startswith("_")]
+    rows += list((extra or {}).items())
+    lo, hi = COVARIANCE_TARGETS["nees_median"]
+    clo, chi = COVARIANCE_TARGETS["coverage95"]
+    lines = ["## Edge covariance consistency (trusted edges: KEEP / REFINE)", "",
+             f"NEES of the recommended pose's error under the calibrated covariance; targets: median in [{lo}, {hi}] "
+             f"(chi2(3) median 2.37, chi2(2) median 1.39), 95 % ellipsoid coverage in [{clo}, {chi}].", "",
+             "| rows | n | rotation NEES median | rotation 95 % coverage | direction NEES median | direction 95 % coverage |",
+             "|---|---|---|---|---|---|"]
+    for name, r in rows:
+        if not r.get("n"):
+            continue
+        ro, di = r["rotation"], r["direction"]
+        lines.append(f"| {name} | {r['n']} | {ro['nees_median']:.2f} | {ro['coverage95']:.3f} | "
+                     f"{di['nees_median']:.2f} | {di['coverage95']:.3f} |")
+    return lines
+
+
+def covariance_plots(out_dir: str | Path, consistency: Mapping[str, Any]) -> dict[str, Path]:
+    """``covariance_coverage.png`` (observed vs nominal coverage per split and block) and
+    ``covariance_nees.png`` (NEES histograms with the chi2 densities)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.stats import chi2
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+    for ax, block in zip(axes, ("rotation", "direction")):
+        ax.plot([0, 1], [0, 1], "k--", lw=1, label="ideal")
+        for split, res in consistency.items():
+            c = res["all"][block]["curve"]
+            ax.plot(c["levels"], c["coverage"], "-o", ms=3, label=f"{split} (n={res['all']['n']})")
+        ax.set_title(f"{block} ({res['all'][block]['dof']} dof)")
+        ax.set_xlabel("nominal chi2 probability")
+        ax.set_ylabel("fraction of edges inside the ellipsoid")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths["covariance_coverage"] = out_dir / "covariance_coverage.png"
+    fig.savefig(paths["covariance_coverage"], dpi=110)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+    for ax, (block, dof) in zip(axes, (("rotation", 3), ("direction", 2))):
+        bins = np.logspace(-3, 3, 40)
+        for split, res in consistency.items():
+            v = np.asarray(res["_nees"][block])
+            ax.hist(np.clip(v, 1e-3, 1e3), bins=bins, density=True, histtype="step", label=split)
+        xs = np.logspace(-3, 3, 200)
+        ax.plot(xs, chi2.pdf(xs, dof), "k--", lw=1, label=f"chi2({dof})")
+        ax.set_xscale("log")
+        ax.set_xlabel(f"{block} NEES")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths["covariance_nees"] = out_dir / "covariance_nees.png"
+    fig.savefig(paths["covariance_nees"], dpi=110)
+    plt.close(fig)
+    return paths

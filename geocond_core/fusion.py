@@ -43,7 +43,8 @@ from .covariance import to_gtsam_order
 from .geometry import camera_centers
 
 __all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "recover_centres", "umeyama_sim3",
-           "ate_sim3", "tuple_scales", "fixed_sigma_covariance", "inlier_count_covariance"]
+           "ate_sim3", "tuple_scales", "fixed_sigma_covariance", "inlier_count_covariance", "SETTINGS", "stream_edges",
+           "setting_covariances", "coverage_scale", "ate_comparison"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -313,3 +314,106 @@ def ate_sim3(centres_est: np.ndarray, centres_gt: np.ndarray) -> float:
     s, R, t = umeyama_sim3(centres_est, centres_gt)
     aligned = s * centres_est @ R.T + t
     return float(np.sqrt(np.mean(np.sum((aligned - centres_gt) ** 2, 1))))
+
+
+# --------------------------------------------------------------------------- rendered-stream experiment
+#: the edge covariance settings compared by :func:`ate_comparison`
+SETTINGS = ("fixed", "inliers", "geocond")
+
+
+def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_frames: int = 16, window: int = 5,
+                 stride: int = 2, trajectory: str = "mixed", backbone: str = "classical-silent",
+                 policy: Any = None) -> dict[str, np.ndarray]:
+    """Render one stream, run ``backbone`` on overlapping windows, assess every pair with ``head``.
+
+    Returns per edge ``frame_ids (P,2)``, ``T (P,4,4)`` (feed-forward, tuple units), ``tuple_id``,
+    ``u``, ``weight``, ``decision``, ``num_inliers``, ``cov_geocond (P,6,6)``, and ``gt_cam_from_world
+    (n_frames,4,4)``. No refinement (the recommended pose is the feed-forward one, ``refined = 0``).
+    """
+    from .backbones import make_backbone
+    from .reliability import DecisionPolicy, assess
+    from .synth import render_scene
+
+    seq = render_scene(family, n_frames, trajectory, seed)
+    bb = make_backbone(backbone)
+    parts = []
+    for k, s0 in enumerate(range(0, n_frames - window + 1, stride)):
+        ids = np.arange(s0, s0 + window)
+        pred = bb(list(seq.images[ids]), seq.K[ids], ids)
+        a = assess(pred, head, policy or DecisionPolicy())
+        ni = pred.pair_stats.get("num_inliers")
+        n_inl = ni[a.pairs[:, 0], a.pairs[:, 1]] if ni is not None else np.full(len(a.u), np.nan)
+        cov = covariance_model.covariance(a.phi, a.u, a.g, np.zeros(len(a.u)), a.T_ff)
+        parts.append({"frame_ids": a.frame_ids.astype(np.int64), "T": a.T_ff, "tuple_id": np.full(len(a.u), k),
+                      "u": a.u, "weight": a.weight, "decision": a.decision, "num_inliers": n_inl.astype(np.float64),
+                      "cov_geocond": cov, "phi": a.phi})
+    out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    out["gt_cam_from_world"] = seq.cam_from_world
+    return out
+
+
+def setting_covariances(edges: dict[str, np.ndarray], setting: str) -> tuple[np.ndarray, np.ndarray]:
+    """(covariance ``(P,6,6)``, rotation-averaging weights ``(P,)``) of one of :data:`SETTINGS`:
+    ``fixed`` sigma 0.05 and uniform weights; ``inliers`` sigma ``0.05 sqrt(100 / n_inliers)`` and
+    weights ``1 / sigma^2``; ``geocond`` the calibrated covariances and the published weights."""
+    P = len(edges["u"])
+    if setting == "fixed":
+        return fixed_sigma_covariance(P, 0.05), np.ones(P)
+    if setting == "inliers":
+        n = np.nan_to_num(edges["num_inliers"], nan=1.0)
+        cov = inlier_count_covariance(n)
+        return cov, 1.0 / cov[:, 0, 0]
+    if setting == "geocond":
+        return edges["cov_geocond"], np.maximum(edges["weight"], 1e-9)
+    raise ValueError(f"setting: expected one of {SETTINGS}, got {setting!r}")
+
+
+def _relative_gt(edges: dict[str, np.ndarray]) -> np.ndarray:
+    from .geometry import relative_pose
+
+    g = edges["gt_cam_from_world"]
+    return relative_pose(g[edges["frame_ids"][:, 0]], g[edges["frame_ids"][:, 1]])
+
+
+def coverage_scale(edge_sets: list[dict[str, np.ndarray]], setting: str) -> float:
+    """Global variance factor of ``setting`` that puts the median rotation NEES of the trusted edges of
+    ``edge_sets`` (validation streams) at the chi2(3) median: "equal coverage" for every setting."""
+    from .covariance import CHI2_MEDIAN, covariance_nees
+    from .reliability import KEEP, REFINE
+
+    vals = []
+    for e in edge_sets:
+        cov, _ = setting_covariances(e, setting)
+        m = (e["decision"] == KEEP) | (e["decision"] == REFINE)
+        vals.append(covariance_nees(e["T"][m], _relative_gt(e)[m], cov[m])["rotation"])
+    return float(np.median(np.concatenate(vals)) / CHI2_MEDIAN["rotation"])
+
+
+def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.ndarray]], *,
+                   robust: str = "gnc", mode: str = "full", trusted_only: bool = True) -> dict[str, Any]:
+    """ATE (Sim(3)-aligned RMSE of camera centres, gt units) per stream and setting, every setting's
+    covariances scaled to equal coverage on ``val`` (:func:`coverage_scale`); the same edges (KEEP /
+    REFINE when ``trusted_only``) for every setting."""
+    from .reliability import KEEP, REFINE
+
+    scales = {s: coverage_scale(val, s) for s in SETTINGS}
+    rows = []
+    for k, e in enumerate(test):
+        m = ((e["decision"] == KEEP) | (e["decision"] == REFINE)) if trusted_only else np.ones(len(e["u"]), bool)
+        gt_c = camera_centers(e["gt_cam_from_world"])
+        row: dict[str, Any] = {"stream": k, "n_edges": int(m.sum())}
+        for s in SETTINGS:
+            cov, w = setting_covariances(e, s)
+            try:
+                r = fuse(e["frame_ids"][m], e["T"][m], e["tuple_id"][m], w[m], cov[m] * scales[s], mode=mode,
+                         robust=robust)
+                ids = r.node_ids[r.fused]
+                row[s] = ate_sim3(r.centres[r.fused], gt_c[ids]) if len(ids) >= 3 else float("nan")
+                row[f"{s}_nodes"] = int(len(ids))
+            except (ValueError, RuntimeError) as exc:
+                row[s], row[f"{s}_nodes"], row[f"{s}_error"] = float("nan"), 0, str(exc)
+        rows.append(row)
+    med = {s: float(np.nanmedian([r[s] for r in rows])) for s in SETTINGS}
+    mean = {s: float(np.nanmean([r[s] for r in rows])) for s in SETTINGS}
+    return {"streams": rows, "median_ate": med, "mean_ate": mean, "coverage_scales": scales, "robust": robust,
+            "mode": mode}

@@ -24,7 +24,7 @@ from geocond_ros.conversions import (MessageError, backbone_output_to_prediction
                                      edge_frame_ids, image_batch_to_arrays, transform_to_matrix)
 
 __all__ = ["BatchInputError", "BatchResult", "assess_batch", "edge_array_message", "markers_message",
-           "edges_from_message"]
+           "edges_from_message", "edge_covariances", "resolve_covariance_model"]
 
 
 class BatchInputError(ValueError):
@@ -102,16 +102,48 @@ def _transforms(T: np.ndarray) -> list[Any]:
             for a, b in zip(t, q)]
 
 
-def edge_array_message(header: Any, result: BatchResult, model_id: str) -> Any:
+def resolve_covariance_model(model_path: Any, value: str = "", head_model_id: str | None = None) -> Any:
+    """The covariance model the predictor uses: ``value`` a file path; ``""``: the file beside the
+    checkpoint (:func:`geocond_core.covariance.sidecar_path`) when it exists, else ``None``;
+    ``"none"``: ``None`` (the u-derived fallback). Raises
+    :class:`~geocond_core.covariance.CovarianceError` for a bad file or one fitted on another head."""
+    from pathlib import Path
+
+    from geocond_core.covariance import load_covariance_model, sidecar_path
+
+    if value == "none":
+        return None
+    path = Path(value) if value else sidecar_path(model_path)
+    if not value and not path.is_file():
+        return None
+    return load_covariance_model(path, head_model_id)
+
+
+def edge_covariances(result: BatchResult, covariance_model: Any = None) -> np.ndarray:
+    """``(P, 36)`` row-major covariances of the recommended poses (refined when refined), ROS order.
+
+    With a :class:`~geocond_core.covariance.CovarianceModel`: its calibrated covariance of
+    ``T_true = T_est Exp(xi)``; without one: the u-derived isotropic fallback
+    (:func:`~geocond_ros.conversions.covariance_from_uncertainty`).
+    """
+    a = result.assessment
+    T_rec = np.where(result.refined[:, None, None], result.T_refined, a.T_ff)
+    if covariance_model is None:
+        return covariance_from_uncertainty(a.u, np.linalg.norm(T_rec[:, :3, 3], axis=1))
+    cov = covariance_model.covariance(a.phi, a.u, a.g, result.refined.astype(np.float64), T_rec)
+    return cov.reshape(len(cov), 36)
+
+
+def edge_array_message(header: Any, result: BatchResult, model_id: str, covariance_model: Any = None) -> Any:
     """The ``msg_defs/EdgeReliabilityArray`` of a batch; ``model_id``: :attr:`GeoCondModel.model_id`
-    of the model that assessed it (a hash of the weights: compute it once per model, not per batch)."""
+    of the model that assessed it (a hash of the weights: compute it once per model, not per batch);
+    ``covariance_model``: see :func:`edge_covariances`."""
     from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
 
     a = result.assessment
     if not (np.isfinite(a.T_ff).all() and np.isfinite(result.T_refined).all()):
         raise BatchInputError(f"batch {result.batch_id}: non-finite relative pose")
-    n_t = np.linalg.norm(a.T_ff[:, :3, 3], axis=1)
-    cov = covariance_from_uncertainty(a.u, n_t)
+    cov = edge_covariances(result, covariance_model)
     ff, ref = _transforms(a.T_ff), _transforms(result.T_refined)
     phi = a.phi.astype(np.float32)
     msg = EdgeReliabilityArray(header=header, batch_id=result.batch_id, model_id=model_id,
@@ -159,7 +191,7 @@ def markers_message(header: Any, result: BatchResult) -> Any:
 
 def edges_from_message(msg: Any, *, name: str = "EdgeReliabilityArray") -> dict[str, np.ndarray]:
     """Arrays of an ``EdgeReliabilityArray``: frame_ids (P,2), T_ff / T_refined (P,4,4), refined,
-    u, g, p_fail, weight, decision, features (P,7).
+    u, g, p_fail, weight, decision, features (P,7), covariance (P,6,6) (ROS order).
 
     Validates what a recorded or received array may get wrong and raises
     :class:`~geocond_ros.conversions.MessageError` naming the field (``{name}.edges[k].<field>``):
@@ -192,6 +224,7 @@ def edges_from_message(msg: Any, *, name: str = "EdgeReliabilityArray") -> dict[
         "weight": np.array([e.weight for e in edges], np.float64),
         "decision": np.array([int(e.decision) for e in edges], np.uint8),
         "features": np.array([list(e.features) for e in edges], np.float64).reshape(-1, nf),
+        "covariance": np.array([list(e.covariance) for e in edges], np.float64).reshape(-1, 6, 6),
     }
     u, g, w, p, feats = out["u"], out["g"], out["weight"], out["p_fail"], out["features"]
     with np.errstate(invalid="ignore"):

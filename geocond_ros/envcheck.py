@@ -27,6 +27,7 @@ CRITICAL_PINS: Mapping[str, str] = {
     "ros-geometry-msgs": "5.3.6",
     "ros-diagnostic-msgs": "5.3.6",
     "ros-visualization-msgs": "5.3.6",
+    "ros-nav-msgs": "5.3.6",
     "ros-builtin-interfaces": "2.0.3",
     "ros-rosidl-generator-py": "0.22.2",
     "numpy": "2.4.6",

@@ -53,7 +53,7 @@ class GeoCondParser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
 #: Modules of ``geocond_core.cli`` that define subcommands, in ``--help`` order.
-CORE_COMMANDS: tuple[str, ...] = ("render", "importer", "dataset", "train", "eval", "control")
+CORE_COMMANDS: tuple[str, ...] = ("render", "importer", "dataset", "train", "eval", "control", "covariance")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -23,6 +23,15 @@ estimate (one estimate for several arrays; counted as ``coalesced`` on ``/diagno
 publication. With ``window`` = 0 the solve time grows with
 the graph; a streaming deployment bounds it with ``window``.
 
+``mode``: ``rotation`` (default) is the above. ``full`` fuses whole poses
+(:func:`geocond_core.fusion.fuse`): the same weighted rotation averaging, then 1DSfM (MFAS)
+filtering of the translation directions, ``gtsam.TranslationRecovery``, and a Pose3 factor graph
+whose noise models are the edges' published covariances (``T_true = T_est Exp(xi)``, ROS order
+permuted to gtsam's), each batch's translation scale a variable; ``sfm`` stops after the
+translation recovery. Both publish positions in the PoseArray and the trajectory as a
+``nav_msgs/Path`` on ``path_topic`` (frames in id order; the largest connected component; scale
+and origin are the gauge of the solve: first frame at the origin, the first batch's scale).
+
 With ``journal`` set, every accepted edge is appended to that file (one JSON line, flushed) and
 the graph is restored from it at start-up, so a restarted node loses no accepted edge.
 """
@@ -59,14 +68,22 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "input_depth": (100, "KEEP_LAST depth of the edge-array subscription (reliable; arrays are small, a deep "
                          "reader queue absorbs bursts while a solve holds the interpreter)."),
     "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
+    "mode": ("rotation", "rotation: rotation averaging only (positions zero); full: rotations, MFAS-filtered "
+                         "translation recovery and a Pose3 graph with the edges' covariances and per-batch scales; "
+                         "sfm: without the Pose3 graph (geocond_core.fusion)."),
+    "fusion_robust": ("none", "full mode: none, or gnc (truncated least squares on the Pose3 graph)."),
+    "path_topic": ("/geocond/path", "Output nav_msgs/Path of the fused trajectory (full / sfm modes)."),
 }
-_CLI = {"solver": "solver", "window": "window", "journal": "journal"}
+_CLI = {"solver": "solver", "window": "window", "journal": "journal", "mode": "mode"}
+MODES = ("rotation", "full", "sfm")
 #: Valid values of every numeric parameter, checked at start-up (exit 2 naming the first bad one).
 LIMITS: dict[str, Limit] = {
     "window": Limit(0, 10_000_000),
     "qos_depth": Limit(1, 100_000),
     "input_depth": Limit(1, 100_000),
     "diagnostics_period": Limit(0, 3600, lo_open=True),
+    "mode": Limit(choices=MODES),
+    "fusion_robust": Limit(choices=("none", "gnc")),
 }
 
 
@@ -82,8 +99,11 @@ class EdgeGraph:
         self.node_order: dict[int, int] = {}
         self._tick = 0
 
-    def add(self, i: int, j: int, R_ij: np.ndarray, weight: float, u: float) -> bool:
+    def add(self, i: int, j: int, R_ij: np.ndarray, weight: float, u: float, full: tuple | None = None) -> bool:
         """Insert or improve an edge; returns whether it was accepted.
+
+        ``full``: ``(T_ij (4,4), covariance (6,6) ROS order, batch_id)`` of the edge as received
+        (``i -> j``, not inverted), kept for full-pose fusion (:meth:`full_arrays`).
 
         Raises ``ValueError`` for a frame id outside the int64 range of core frame ids (e.g. a
         journal line written by a version that did not check)."""
@@ -91,13 +111,14 @@ class EdgeGraph:
             raise ValueError(f"frame ids ({i}, {j}) outside the int64 range of core frame ids")
         if i == j or not np.isfinite(R_ij).all() or not np.isfinite(weight) or weight <= 0:
             return False
+        extra = None if full is None else (int(i), int(j), *full)
         if i > j:
             i, j, R_ij = j, i, R_ij.T
         key = (int(i), int(j))
         old = self.edges.get(key)
         if old is not None and old[2] <= u:
             return False
-        self.edges[key] = (np.asarray(R_ij, np.float64), float(weight), float(u))
+        self.edges[key] = (np.asarray(R_ij, np.float64), float(weight), float(u), extra)
         for n in key:
             self._tick += 1
             self.node_order[n] = self._tick
@@ -118,6 +139,17 @@ class EdgeGraph:
         if not keys:
             return nodes, np.zeros((0, 2), np.int64), np.zeros((0, 3, 3)), np.zeros(0)
         return (nodes, np.array(keys, np.int64), np.stack([self.edges[k][0] for k in keys]),
+                np.array([self.edges[k][1] for k in keys]))
+
+    def full_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Edges added with ``full``: ``(frame_ids (P,2) as received, T (P,4,4), covariance (P,6,6),
+        batch ids (P,), weights (P,))`` in sorted key order."""
+        keys = [k for k in sorted(self.edges) if self.edges[k][3] is not None]
+        ex = [self.edges[k][3] for k in keys]
+        if not keys:
+            return np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)), np.zeros(0, np.int64), np.zeros(0)
+        return (np.array([(e[0], e[1]) for e in ex], np.int64), np.stack([e[2] for e in ex]),
+                np.stack([e[3] for e in ex]), np.array([e[4] for e in ex], np.int64),
                 np.array([self.edges[k][1] for k in keys]))
 
 
@@ -150,6 +182,11 @@ def _node_class() -> type:
             qos = output_qos(int(p["qos_depth"]))
             self.pub_est = self.create_publisher(PoseGraphEstimate, p["estimate_topic"], qos)
             self.pub_poses = self.create_publisher(PoseArray, p["poses_topic"], qos)
+            self.pub_path = None
+            if p["mode"] != "rotation":
+                from nav_msgs.msg import Path as PathMsg
+
+                self.pub_path = self.create_publisher(PathMsg, p["path_topic"], qos)
             self.create_subscription(EdgeReliabilityArray, p["edges_topic"], self._on_edges,
                                      output_qos(int(p["input_depth"])), raw=True)
             self.journal = None
@@ -171,8 +208,12 @@ def _node_class() -> type:
                 for n, line in enumerate(path.read_text().splitlines()):
                     try:
                         rec = json.loads(line)
+                        full = None
+                        if "T" in rec and self.params["mode"] != "rotation":
+                            full = (np.array(rec["T"], float).reshape(4, 4), np.array(rec["cov"], float).reshape(6, 6),
+                                    int(rec["batch"]))
                         ok = self.graph.add(int(rec["i"]), int(rec["j"]), np.array(rec["R"], float).reshape(3, 3),
-                                            float(rec["w"]), float(rec["u"]))
+                                            float(rec["w"]), float(rec["u"]), full)
                         restored += int(ok)
                     except (ValueError, KeyError, TypeError):
                         self.health.rejected(f"journal {path}: line {n + 1} unreadable (torn write?)")
@@ -208,7 +249,9 @@ def _node_class() -> type:
             for k, e in enumerate(msg.edges):
                 if e.decision in (PRUNE, REQUEST_VIEWS):
                     continue
-                use_ref = self.params["use_refined"] and e.decision == REFINE and e.refined
+                # full / sfm: the pose the covariance describes (refined whenever refined)
+                use_ref = self.params["use_refined"] and bool(e.refined) and (
+                    e.decision == REFINE or self.params["mode"] != "rotation")
                 field = "refined_j_from_i" if use_ref else "ff_j_from_i"
                 f = f"EdgeReliabilityArray.edges[{k}]"
                 u = float(e.uncertainty)
@@ -223,11 +266,20 @@ def _node_class() -> type:
                 except MessageError as exc:
                     self.health.rejected(str(exc))
                     continue
-                if self.graph.add(i, j, T[:3, :3], w, u):
+                full = None
+                if self.params["mode"] != "rotation":
+                    cov = np.asarray(e.covariance, np.float64).reshape(6, 6)
+                    if not (np.isfinite(cov).all() and np.all(np.linalg.eigvalsh(0.5 * (cov + cov.T)) > 0)):
+                        self.health.rejected(f"{f}.covariance: not finite and positive definite")
+                        continue
+                    full = (T, cov, int(msg.batch_id))
+                if self.graph.add(i, j, T[:3, :3], w, u, full):
                     accepted += 1
                     if self.journal is not None:
-                        self.journal.write(json.dumps({"i": i, "j": j, "u": u, "w": w,
-                                                       "R": T[:3, :3].ravel().tolist()}) + "\n")
+                        rec = {"i": i, "j": j, "u": u, "w": w, "R": T[:3, :3].ravel().tolist()}
+                        if full is not None:
+                            rec |= {"T": T.ravel().tolist(), "cov": full[1].ravel().tolist(), "batch": full[2]}
+                        self.journal.write(json.dumps(rec) + "\n")
             if self.journal is not None and accepted:
                 self.journal.flush()
                 os.fsync(self.journal.fileno())
@@ -242,6 +294,9 @@ def _node_class() -> type:
                 self.coalesced += n - 1
                 self.health.set_value("coalesced", str(self.coalesced))
             if len(edges) == 0:
+                return
+            if self.params["mode"] != "rotation":
+                self._fuse_and_publish(stamp, t0)
                 return
             res = average_rotations(edges, R, w, solver=self.params["solver"], node_ids=nodes)
             header = self.get_clock().now().to_msg()
@@ -263,6 +318,48 @@ def _node_class() -> type:
             self.health.set_value("nodes", str(len(nodes)))
             self.health.set_value("edges", str(len(edges)))
             self.health.set_value("components", str(res.n_components))
+
+        def _fuse_and_publish(self, stamp: Any, t0: float) -> None:
+            """Full-pose fusion (mode full / sfm) -> PoseGraphEstimate, PoseArray with positions, nav_msgs/Path."""
+            from geometry_msgs.msg import Point, PoseStamped
+            from nav_msgs.msg import Path as PathMsg
+
+            from geocond_core.fusion import fuse
+
+            with self.lock:
+                fids, T, cov, batch, w = self.graph.full_arrays()
+            if len(fids) == 0:
+                return
+            ts = time.perf_counter()
+            res = fuse(fids, T, batch, w, cov, mode=self.params["mode"], robust=self.params["fusion_robust"],
+                       rotation_solver=self.params["solver"] if self.params["solver"] != "shonan" else "chordal_lm")
+            solve_s = time.perf_counter() - ts
+            ids = res.node_ids[res.fused]
+            T_cw = res.cam_from_world[res.fused]
+            R_wc = np.swapaxes(T_cw[:, :3, :3], 1, 2)
+            centres = res.centres[res.fused]
+            q = matrix_to_quat(R_wc)
+            header = self.get_clock().now().to_msg()
+            est = PoseGraphEstimate(solver=f"{self.params['mode']}:{self.params['solver']}", solve_time=float(solve_s),
+                                    edges_used=int((res.used & res.direction_inlier).sum()),
+                                    edges_pruned=int(len(fids) - (res.used & res.direction_inlier).sum()))
+            est.header.stamp = stamp if stamp is not None else header
+            est.header.frame_id = self.params["frame_id"]
+            est.frame_ids = [int(n) for n in ids]
+            est.world_from_camera = [Quaternion(x=float(a[0]), y=float(a[1]), z=float(a[2]), w=float(a[3])) for a in q]
+            est.node_residual_deg = [0.0] * len(ids)
+            est.component = [0] * len(ids)
+            poses = [Pose(position=Point(x=float(c[0]), y=float(c[1]), z=float(c[2])), orientation=o)
+                     for c, o in zip(centres, est.world_from_camera)]
+            arr = PoseArray(header=est.header, poses=poses)
+            path = PathMsg(header=est.header, poses=[PoseStamped(header=est.header, pose=ps) for ps in poses])
+            self.pub_est.publish(est)
+            self.pub_poses.publish(arr)
+            self.pub_path.publish(path)
+            self.health.published(3)
+            self.health.record_latency(time.perf_counter() - t0)
+            self.health.set_value("nodes", str(len(ids)))
+            self.health.set_value("edges", str(len(fids)))
 
         def _solver(self) -> None:
             while True:
@@ -298,6 +395,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--solver", default=None, help=PARAMETERS["solver"][1])
     parser.add_argument("--window", type=int, default=None, help=PARAMETERS["window"][1])
     parser.add_argument("--journal", default=None, help=PARAMETERS["journal"][1])
+    parser.add_argument("--mode", default=None, choices=MODES, help=PARAMETERS["mode"][1])
     add_ros_args(parser)
 
 

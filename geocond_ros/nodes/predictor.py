@@ -49,6 +49,9 @@ DEFAULT_MODEL = str(Path(__file__).resolve().parents[2] / "geocond_core" / "mode
 
 PARAMETERS: dict[str, tuple[Any, str]] = {
     "model": (DEFAULT_MODEL, "GeoCond checkpoint file (.pt); validated at start-up."),
+    "covariance_model": ("", "Edge covariance model (.cov.json from `geocond covariance fit`, fitted on this "
+                             "checkpoint); empty: <model>.cov.json beside the checkpoint when present; 'none' (or "
+                             "no such file): the u-derived isotropic fallback. Validated at start-up."),
     "image_batch_topic": ("/geocond/image_batch", "Input msg_defs/ImageBatch topic."),
     "backbone_output_topic": ("/geocond/backbone_output", "Input msg_defs/BackboneOutput topic."),
     "edges_topic": ("/geocond/edges", "Output msg_defs/EdgeReliabilityArray topic."),
@@ -132,6 +135,10 @@ def _node_class() -> type:
             self.health = NodeHealth(self.get_fully_qualified_name(), "cpu", stale_after_s=None)
             self.model_id = self.model.model_id  # a hash of the weights (0.2 ms): once, not per batch
             self.health.set_value("model_id", self.model_id)
+            from geocond_ros.edges import resolve_covariance_model
+
+            self.cov_model = resolve_covariance_model(p["model"], p["covariance_model"], self.model_id)
+            self.health.set_value("covariance", "learned" if self.cov_model is not None else "u-derived fallback")
             if p["retain_freed_memory"]:
                 from geocond_ros.memory import retain_freed_memory
 
@@ -202,7 +209,7 @@ def _node_class() -> type:
                 self.health.rejected(str(exc))
                 return
             header = make_header(output.header.stamp, output.header.frame_id)
-            self.pub_edges.publish(edge_array_message(header, result, self.model_id))
+            self.pub_edges.publish(edge_array_message(header, result, self.model_id, self.cov_model))
             # latency = what a subscriber to the edges waits for: arrival of the batch's last half
             # -> edges published (markers and capture requests follow)
             self.health.record_latency(time.perf_counter() - t0)

@@ -28,6 +28,12 @@ uint8 decision
 # The conditioning features phi, in the order of EdgeReliabilityArray.feature_names (length 7;
 # degrees for angles, baseline normalised by the median depth, co-visibility a fraction).
 float32[] features
-# 6x6 covariance of the relative pose derived from u, row-major, in the ROS PoseWithCovariance order
-# (x, y, z, rotation about X, rotation about Y, rotation about Z); m^2 (world units^2) and rad^2.
+# 6x6 covariance of the recommended relative pose (refined_j_from_i when refined, else ff_j_from_i),
+# row-major, in the ROS PoseWithCovariance order (x, y, z, rotation about X, Y, Z): the covariance of
+# xi = (rho, phi) in T_true = T_est * Exp(xi) (right perturbation, camera-i axes; rho in the batch's
+# translation units^2, phi in rad^2). gtsam's Pose3 tangent is (phi, rho): permute rows and columns
+# with [3, 4, 5, 0, 1, 2] before building a noise model. Translation scale is the batch's: the
+# learned part of the translation block is its 2-dof direction (tangent to the unit sphere at
+# t / |t|); along t it carries the relative length variance scale_std^2 |t|^2. Learned and
+# calibrated on validation scenes (geocond_core.covariance; docs/conventions.md "Edge covariance").
 float64[36] covariance

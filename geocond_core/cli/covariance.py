@@ -1,0 +1,157 @@
+"""``geocond covariance fit|eval``: learn, calibrate and check the per-edge 6x6 covariance.
+
+* ``fit TABLE --model CKPT``: trains :class:`geocond_core.covariance.CovarianceModel` on the
+  table's train split (the head's ``u, g`` as inputs), early-stops and calibrates it on the val
+  split, writes ``--out`` (default: beside the checkpoint, ``X.pt`` -> ``X.cov.json``, where the
+  predictor finds it).
+* ``eval TABLE --model CKPT --report DIR``: NEES and ellipsoid coverage per split and family
+  (:func:`geocond_core.evaluate.covariance_consistency`), ``report.md``, ``metrics.json`` and plots.
+
+The table needs the ``psi_gt`` column (tables built by this version of ``geocond dataset build``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("covariance", help="learn / calibrate / check the per-edge 6x6 covariance",
+                       description=__doc__.split("\n\n")[0])
+    cmd = p.add_subparsers(dest="covariance_command", metavar="{fit,eval}")
+    f = cmd.add_parser("fit", help="train on the train split, calibrate on the val split")
+    f.add_argument("table", type=Path)
+    f.add_argument("--model", type=Path, required=True, help="head checkpoint whose u, g the model reads")
+    f.add_argument("--family", action="append", help="use these families only (repeatable)")
+    f.add_argument("--out", type=Path, default=None, help="output file (default: <model>.cov.json)")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--hidden", type=int, default=16)
+    f.set_defaults(func=run_fit)
+    e = cmd.add_parser("eval", help="NEES / coverage per split")
+    e.add_argument("table", type=Path)
+    e.add_argument("--model", type=Path, required=True)
+    e.add_argument("--covariance", type=Path, default=None, help="covariance model (default: <model>.cov.json)")
+    e.add_argument("--family", action="append")
+    e.add_argument("--report", type=Path, required=True)
+    e.add_argument("--title", default=None)
+    e.set_defaults(func=run_eval)
+    u = cmd.add_parser("fusion", help="ATE of full-pose fusion on rendered streams: fixed sigma vs inlier-count "
+                                      "sigmas vs GeoCond covariances, at equal coverage")
+    u.add_argument("--model", type=Path, required=True)
+    u.add_argument("--covariance", type=Path, default=None, help="covariance model (default: <model>.cov.json)")
+    u.add_argument("--family", default="outdoor")
+    u.add_argument("--backbone", default="classical-silent")
+    u.add_argument("--streams", type=int, default=6, help="test streams (seeds SEED .. SEED+N-1)")
+    u.add_argument("--val-streams", type=int, default=3, help="validation streams for the equal-coverage scales "
+                                                              "(seeds SEED+1000 ..)")
+    u.add_argument("--frames", type=int, default=16)
+    u.add_argument("--seed", type=int, default=500)
+    u.add_argument("--robust", default="gnc", choices=["none", "gnc"])
+    u.add_argument("--report", type=Path, required=True)
+    u.set_defaults(func=run_fusion)
+    p.set_defaults(func=lambda args: p.print_help() or 0)
+
+
+def _table(path: Path, families: list[str] | None):
+    from geocond_core.pairtable import load_table
+
+    t = load_table(path)
+    if families:
+        t = t.select(np.isin(t["family"], families))
+    if len(t) == 0:
+        raise SystemExit(f"geocond covariance: no rows in {path} for families {families}")
+    return t
+
+
+def run_fit(args: argparse.Namespace) -> int:
+    from geocond_core.covariance import fit_covariance_model, save_covariance_model, sidecar_path
+    from geocond_core.head import load_checkpoint
+
+    head = load_checkpoint(args.model)
+    t = _table(args.table, args.family)
+    model = fit_covariance_model(t.split("train"), t.split("val"), head, seed=args.seed, hidden=args.hidden)
+    argv = sys.argv[sys.argv.index("fit") + 1:] if "fit" in sys.argv else []
+    model.data["command"] = "geocond covariance fit " + " ".join(shlex.quote(a) for a in argv)  # type: ignore[index]
+    out = save_covariance_model(model, args.out or sidecar_path(args.model))
+    print(f"covariance model {out}: calibration scales {model.scales}, {model.data['train_pairs']} training pairs, "
+          f"{model.data['val_trusted']} trusted validation pairs")
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from geocond_core.covariance import load_covariance_model, sidecar_path
+    from geocond_core.evaluate import covariance_consistency, covariance_plots, covariance_report_lines
+    from geocond_core.head import load_checkpoint
+
+    head = load_checkpoint(args.model)
+    cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)
+    t = _table(args.table, args.family)
+    res = covariance_consistency(t, head, cov_model)
+    args.report.mkdir(parents=True, exist_ok=True)
+    paths = covariance_plots(args.report, res)
+    public = {s: {k: v for k, v in r.items() if not k.startswith("_")} for s, r in res.items()}
+    (args.report / "metrics.json").write_text(json.dumps({"covariance": public, "scales": dict(cov_model.scales),
+                                                          "model_id": head.model_id}, indent=2, sort_keys=True) + "\n")
+    argv = sys.argv[sys.argv.index("eval") + 1:] if "eval" in sys.argv else []
+    lines = [f"# {args.title or f'Edge covariance: {args.table.name}'}", "",
+             "Regenerate with:", "", "```bash", "geocond covariance eval " + " ".join(shlex.quote(a) for a in argv),
+             "```", "", f"Head `{head.model_id}`; calibration scales (fitted on the val split): "
+             + ", ".join(f"{k} {v:.3g}" for k, v in cov_model.scales.items()) + ".", ""]
+    lines += covariance_report_lines(res)
+    lines += ["", "## Plots", ""] + [f"![{k}]({p.name})" for k, p in paths.items()]
+    (args.report / "report.md").write_text("\n".join(lines) + "\n")
+    for split, r in res.items():
+        a = r["all"]
+        if a["n"]:
+            print(f"{split}: n={a['n']} rotation NEES median {a['rotation']['nees_median']:.2f} coverage95 "
+                  f"{a['rotation']['coverage95']:.3f} | direction NEES median {a['direction']['nees_median']:.2f} "
+                  f"coverage95 {a['direction']['coverage95']:.3f}")
+    print(f"report {args.report / 'report.md'}")
+    return 0
+
+
+def run_fusion(args: argparse.Namespace) -> int:
+    from geocond_core.covariance import load_covariance_model, sidecar_path
+    from geocond_core.fusion import SETTINGS, ate_comparison, stream_edges
+    from geocond_core.head import load_checkpoint
+
+    head = load_checkpoint(args.model)
+    cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)
+
+    def streams(seeds: range) -> list:
+        out = []
+        for s in seeds:
+            out.append(stream_edges(args.family, s, head, cov_model, n_frames=args.frames, backbone=args.backbone))
+            print(f"stream seed {s}: {len(out[-1]['u'])} edges", file=sys.stderr, flush=True)
+        return out
+
+    val = streams(range(args.seed + 1000, args.seed + 1000 + args.val_streams))
+    test = streams(range(args.seed, args.seed + args.streams))
+    res = {m: ate_comparison(test, val, robust=args.robust, mode=m) for m in ("sfm", "full")}
+    args.report.mkdir(parents=True, exist_ok=True)
+    (args.report / "metrics.json").write_text(json.dumps(res, indent=2, sort_keys=True, default=float) + "\n")
+    argv = sys.argv[sys.argv.index("fusion") + 1:] if "fusion" in sys.argv else []
+    lines = [f"# Full-pose fusion on rendered {args.family} streams ({args.backbone})", "", "Regenerate with:", "",
+             "```bash", "geocond covariance fusion " + " ".join(shlex.quote(a) for a in argv), "```", "",
+             f"{args.streams} test streams of {args.frames} frames (windows of 5, stride 2, trusted edges only), "
+             f"equal-coverage scales from {args.val_streams} validation streams. ATE: RMSE of camera centres after "
+             "Umeyama Sim(3) alignment, ground-truth units.", "",
+             "| route | " + " | ".join(f"{s} median ATE" for s in SETTINGS) + " | GeoCond / best baseline |",
+             "|---|" + "---|" * (len(SETTINGS) + 1)]
+    for m, r in res.items():
+        best = min(r["median_ate"]["fixed"], r["median_ate"]["inliers"])
+        lines.append(f"| {m} ({r['robust']}) | " + " | ".join(f"{r['median_ate'][s]:.4f}" for s in SETTINGS)
+                     + f" | {r['median_ate']['geocond'] / best:.2f} |")
+    lines += ["", "Per stream (full route):", "", "| stream | edges | " + " | ".join(SETTINGS) + " |",
+              "|---|---|" + "---|" * len(SETTINGS)]
+    for row in res["full"]["streams"]:
+        lines.append(f"| {row['stream']} | {row['n_edges']} | " + " | ".join(f"{row[s]:.4f}" for s in SETTINGS) + " |")
+    (args.report / "report.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines[-(len(res['full']['streams']) + 4 + len(res)):]))
+    return 0

@@ -1,0 +1,211 @@
+"""geocond_core.covariance: the xi convention against gtsam, error vectors, assembly, learning,
+calibration, serialisation; pair tables with and without the optional psi_gt column."""
+
+from __future__ import annotations
+
+import json
+
+import gtsam
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from geocond_core import covariance as C
+from geocond_core.features import pose_encoding
+from geocond_core.geometry import make_se3, so3_exp
+from geocond_core.pairtable import PairTable, load_table, write_shard
+
+
+def _se3_exp(xi: np.ndarray) -> np.ndarray:
+    """SE(3) exponential of xi = (rho, phi) (ROS order) through gtsam (rotation first)."""
+    return gtsam.Pose3.Expmap(np.concatenate([xi[3:], xi[:3]])).matrix()
+
+
+def _random_pose(rng) -> np.ndarray:
+    return make_se3(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+
+
+def test_xi_convention_matches_gtsam_between_factor():
+    """BetweenFactorPose3(j, i, T_est) on world-from-camera poses has the error xi (gtsam order)."""
+    rng = np.random.default_rng(0)
+    T_est = _random_pose(rng)
+    xi = np.array([0.02, -0.01, 0.03, 0.01, -0.02, 0.015])  # x y z rx ry rz
+    T_true = T_est @ _se3_exp(xi)
+    P_i = _random_pose(rng)                  # world-from-camera i
+    P_j = P_i @ np.linalg.inv(T_true)        # so that P_j^-1 P_i = T_true = T_j inv(T_i)
+    f = gtsam.BetweenFactorPose3(1, 0, gtsam.Pose3(T_est), gtsam.noiseModel.Unit.Create(6))
+    vals = gtsam.Values()
+    vals.insert(0, gtsam.Pose3(P_i))
+    vals.insert(1, gtsam.Pose3(P_j))
+    err = f.unwhitenedError(vals)
+    np.testing.assert_allclose(err, xi[C.gtsam_permutation], atol=1e-9)
+    # the permutation of a covariance: gtsam rows/cols are (rx ry rz x y z)
+    cov = np.diag([1.0, 2, 3, 4, 5, 6])
+    np.testing.assert_array_equal(np.diag(C.to_gtsam_order(cov)), [4, 5, 6, 1, 2, 3])
+    np.testing.assert_array_equal(C.to_gtsam_order(cov.ravel()), C.to_gtsam_order(cov))
+
+
+def test_error_vectors_recover_rotation_and_direction():
+    rng = np.random.default_rng(1)
+    T_est = np.stack([_random_pose(rng) for _ in range(20)])
+    xi = rng.normal(scale=0.01, size=(20, 6))
+    T_true = np.stack([T_est[k] @ _se3_exp(xi[k]) for k in range(20)])
+    phi, delta = C.error_vectors(T_est, T_true)
+    np.testing.assert_allclose(phi, xi[:, 3:], atol=1e-12)
+    # direction: |delta| is the angle between the translations; first order: delta = B^T dt / |t|
+    t_e, t_g = T_est[:, :3, 3], T_true[:, :3, 3]
+    cosang = np.sum(t_e * t_g, 1) / np.linalg.norm(t_e, axis=1) / np.linalg.norm(t_g, axis=1)
+    np.testing.assert_allclose(np.linalg.norm(delta, axis=1), np.arccos(np.clip(cosang, -1, 1)), atol=1e-9)
+    # pose encodings (unit translations) give the same errors; zero error gives zeros
+    phi2, delta2 = C.error_vectors(pose_encoding(T_est), pose_encoding(T_true))
+    np.testing.assert_allclose(phi2, phi, atol=1e-9)
+    np.testing.assert_allclose(delta2, delta, atol=1e-9)
+    z_phi, z_delta = C.error_vectors(T_est, T_est)
+    assert np.abs(z_phi).max() < 1e-7 and np.abs(z_delta).max() < 1e-7
+    B = C.tangent_basis(t_e)
+    d = t_e / np.linalg.norm(t_e, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.einsum("pk,pkc->pc", d, B), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("pkc,pkd->pcd", B, B), np.broadcast_to(np.eye(2), (20, 2, 2)), atol=1e-12)
+
+
+def test_assembled_covariance_blocks_and_nees_paths_agree():
+    rng = np.random.default_rng(2)
+    T = np.stack([_random_pose(rng) for _ in range(30)])
+    var = np.exp(rng.normal(size=(30, 5)) - 6)
+    cov = C.assemble_covariance(var, T, scale_std=0.5)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    np.testing.assert_allclose(np.diagonal(cov[:, 3:, 3:], axis1=1, axis2=2), var[:, :3])
+    # along t (camera-i axes: R^T d) the translation variance is (scale_std |t|)^2
+    t = T[:, :3, 3]
+    d_i = np.einsum("pba,pb->pa", T[:, :3, :3], t / np.linalg.norm(t, axis=1, keepdims=True))
+    along = np.einsum("pa,pab,pb->p", d_i, cov[:, :3, :3], d_i)
+    np.testing.assert_allclose(along, 0.25 * np.sum(t * t, 1), rtol=1e-9)
+    # NEES from the full 6x6 (as a consumer reads the message) equals NEES from the variances
+    T_true = np.stack([T[k] @ _se3_exp(rng.normal(scale=0.01, size=6)) for k in range(30)])
+    phi, delta = C.error_vectors(T, T_true)
+    full = C.covariance_nees(T, T_true, cov)
+    np.testing.assert_allclose(full["rotation"], C.nees(phi, var[:, :3]), rtol=1e-8)
+    np.testing.assert_allclose(full["direction"], C.nees(delta, var[:, 3:]), rtol=1e-8)
+
+
+def _cov_table(n_scenes: int = 24, per_scene: int = 40, seed: int = 0) -> PairTable:
+    """Pairs whose rotation error std is 0.2 deg and direction error std grows as parallax falls
+    (2 deg / parallax); scenes split 12 / 6 / 6."""
+    rng = np.random.default_rng(seed)
+    P = n_scenes * per_scene
+    sc = np.repeat(np.arange(n_scenes), per_scene)
+    par = np.exp(rng.uniform(np.log(0.3), np.log(20), P))
+    phi = np.column_stack([par, rng.uniform(0.3, 0.9, P), par / 50, rng.uniform(2, 30, P), rng.uniform(0, 1, P),
+                           rng.uniform(0, 5, P), -rng.uniform(0.5, 1, P)])
+    T_gt = np.stack([make_se3(so3_exp(rng.normal(size=3) * 0.3), rng.normal(size=3)) for _ in range(P)])
+    s_rot, s_dir = np.radians(0.2), np.radians(2.0) / par
+
+    def perturb(scale: float) -> np.ndarray:
+        out = []
+        for k in range(P):
+            R = T_gt[k, :3, :3] @ so3_exp(rng.normal(scale=s_rot * scale, size=3)).T
+            t = T_gt[k, :3, 3] / np.linalg.norm(T_gt[k, :3, 3])
+            B = C.tangent_basis(t)
+            t = t + B @ rng.normal(scale=min(s_dir[k] * scale, 0.5), size=2)
+            out.append(make_se3(R, t))
+        return pose_encoding(np.stack(out))
+
+    split = np.array(["train", "val", "test"])[np.digitize(sc, [n_scenes // 2, 3 * n_scenes // 4])]
+    cols = {"scene": np.array([f"c-{i:03d}" for i in sc]), "family": np.array(["indoor"] * P), "split": split,
+            "tuple_index": np.zeros(P, np.int64), "frame_i": np.zeros(P, np.int64), "frame_j": np.ones(P, np.int64),
+            "phi": phi, "psi": perturb(1.0), "psi_ba": perturb(0.5), "psi_gt": pose_encoding(T_gt),
+            "native": phi[:, 6], "inlier_ratio": np.ones(P), "err_ff": np.ones(P), "err_ba": np.ones(P),
+            "rot_err_ff": np.ones(P), "trans_err_ff": np.ones(P), "orbit": np.ones(P), "cycle": np.ones(P),
+            "gt_overlap": np.ones(P), "gt_parallax": par, "gt_rotation": np.ones(P), "lost": np.zeros(P, bool)}
+    return PairTable(cols, {"name": "cov-test"})
+
+
+@pytest.fixture(scope="module")
+def head():
+    from geocond_core.head import load_checkpoint
+    from geocond_core.cli.eval import DEFAULT_MODEL
+
+    return load_checkpoint(DEFAULT_MODEL)
+
+
+@pytest.fixture(scope="module")
+def fitted(head):
+    import torch
+
+    torch.set_num_threads(1)
+    t = _cov_table(n_scenes=16, per_scene=30)
+    m = C.fit_covariance_model(t.split("train"), t.split("val"), head, rows="all", max_epochs=600, lr=2e-2)
+    return t, m
+
+
+def test_learned_model_is_anisotropic_with_parallax_and_calibrated_on_held_out(fitted, head):
+    from geocond_core.evaluate import covariance_consistency
+
+    t, m = fitted
+    te = C.table_errors(t.split("test"), head)
+    var = m.variances(t.split("test")["phi"], te["u"], te["g"], te["recommended_ba"].astype(float))
+    par = t.split("test")["phi"][:, 0]
+    lo, hi = par < 1.0, par > 8.0
+    # direction variance grows as parallax falls (the generating law: std ~ 1 / parallax)
+    assert np.median(var[lo, 3:]) > 10 * np.median(var[hi, 3:])
+    # rotation variance does not depend on parallax in the data: within a factor 3
+    assert np.median(var[lo, :3]) < 3 * np.median(var[hi, :3])
+    res = covariance_consistency(t, head, m)
+    for block in C.BLOCKS:
+        r = res["test"]["all"][block]
+        assert 1.0 < r["nees_median"] < 4.0, (block, r)
+        assert 0.85 < r["coverage95"] <= 1.0, (block, r)
+    # the curve: observed coverage rises with the nominal level
+    assert np.all(np.diff(res["test"]["all"]["rotation"]["curve"]["coverage"]) >= 0)
+
+
+def test_serialisation_round_trip_and_errors(fitted, head, tmp_path):
+    t, m = fitted
+    path = C.save_covariance_model(m, tmp_path / "x.cov.json")
+    m2 = C.load_covariance_model(path, head.model_id)
+    te = C.table_errors(t.split("val"), head)
+    args = (t.split("val")["phi"], te["u"], te["g"], np.zeros(len(te["u"])))
+    np.testing.assert_allclose(m2.variances(*args), m.variances(*args), rtol=1e-12)
+    assert C.sidecar_path("/a/b/geocond_general.pt").name == "geocond_general.cov.json"
+    with pytest.raises(C.CovarianceError, match="fitted on head"):
+        C.load_covariance_model(path, "another-head")
+    d = json.loads(path.read_text())
+    for key, value, pattern in [("format", "x", "not a covariance model"), ("format_version", 99, "format_version"),
+                                ("W1", [[1.0]], "W1 has shape"), ("scales", {"rotation": -1, "direction": 1}, "scales")]:
+        bad = dict(d, **{key: value})
+        (tmp_path / "bad.json").write_text(json.dumps(bad))
+        with pytest.raises(C.CovarianceError, match=pattern):
+            C.load_covariance_model(tmp_path / "bad.json")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(C.CovarianceError, match="corrupt JSON"):
+        C.load_covariance_model(tmp_path / "bad.json")
+    with pytest.raises(C.CovarianceError, match="no such"):
+        C.load_covariance_model(tmp_path / "missing.json")
+
+
+def test_calibration_scale_keeps_the_median_in_range():
+    rng = np.random.default_rng(3)
+    gauss = chi2.rvs(3, size=20000, random_state=rng) * 7.0
+    assert C.calibration_scale(gauss, 3) == pytest.approx(7.0, rel=0.05)
+    heavy = np.concatenate([gauss[:18000], gauss[18000:] * 1e4])  # 10 % gross failures
+    c = C.calibration_scale(heavy, 3)
+    assert 1.5 - 1e-9 <= np.median(heavy / c) <= 3.5 + 1e-9
+
+
+def test_table_without_psi_gt_loads_and_is_refused_by_the_model(tmp_path, head):
+    t = _cov_table(n_scenes=4, per_scene=5)
+    (tmp_path / "meta.json").write_text("{}")
+    for sc in t.scenes:
+        rows = {k: v for k, v in t.select(t["scene"] == sc).columns.items()}
+        if sc == t.scenes[0]:
+            rows.pop("psi_gt")  # an old shard
+        write_shard(tmp_path, sc, rows)
+    mixed = load_table(tmp_path)
+    assert len(mixed) == len(t) and "psi_gt" not in mixed.columns
+    with pytest.raises(C.CovarianceError, match="psi_gt"):
+        C.table_errors(mixed, head)
+    write_shard(tmp_path, t.scenes[0], dict(t.select(t["scene"] == t.scenes[0]).columns))
+    full = load_table(tmp_path)
+    np.testing.assert_array_equal(full["psi_gt"], t["psi_gt"])
+    with pytest.raises(ValueError, match="psi_gt"):
+        PairTable(dict(t.columns, psi_gt=np.zeros((len(t), 3))), {})
