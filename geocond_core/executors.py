@@ -13,7 +13,8 @@ scene-folder evaluation (one job per tuple)::
   (``num_cpus``, and ``num_gpus`` when the job's backbone runs on a GPU, see
   :func:`backbone_resources`). With ``address=None`` it starts a private local Ray instance
   (``num_cpus`` = ``workers``) bound to 127.0.0.1, without the dashboard and with Ray's usage
-  statistics off: nothing leaves the host. With an address (``"auto"``, ``"HOST:6379"``,
+  statistics off: nothing leaves the host; its workers run at the driver's priority (Ray's default
+  is 15 nice levels lower). With an address (``"auto"``, ``"HOST:6379"``,
   ``"ray://HOST:10001"``) it joins that cluster; every node needs the same ``geocond`` install
   (the jobs import ``geocond_core``), no shared file system: results come back to the driver,
   which writes every file itself.
@@ -170,6 +171,9 @@ class RayExecutor(Executor):
             # A private instance listens on the loopback address only (on Linux Ray otherwise
             # binds its servers to the host's routable address; this switch is its own).
             os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+            # Ray starts its workers 15 nice levels below the driver by default; a private instance
+            # runs them at the driver's own priority, as the local process pool does.
+            os.environ.setdefault("RAY_worker_niceness", "0")
         try:
             import ray
         except ImportError as exc:  # pragma: no cover - ray is pinned in requirements.lock

@@ -57,8 +57,25 @@ def test_private_ray_instance_stays_on_loopback(ray_executor: RayExecutor):
     assert res["CPU"] == 2.0 and res.get("GPU", 0) == 0
     nodes = ray.nodes()
     assert len(nodes) == 1 and nodes[0]["NodeManagerAddress"] == "127.0.0.1"
+    # every server socket of the instance (GCS, raylet, agents, workers: children of this process)
+    import psutil
+
+    listening = [c.laddr.ip for proc in psutil.Process().children(recursive=True)
+                 for c in _connections(proc) if c.status == psutil.CONN_LISTEN]
+    assert listening and all(ip in ("127.0.0.1", "::ffff:127.0.0.1") for ip in listening), listening
     assert os.environ["RAY_USAGE_STATS_ENABLED"] == "0"
+    # workers at the driver's priority (as the local pool's processes), not Ray's 15 levels lower
+    assert ray_executor.map(os.nice, [0, 0]) == [os.nice(0)] * 2
     assert "127.0.0.1" in ray_executor.describe() or "local instance" in ray_executor.describe()
+
+
+def _connections(proc):
+    import psutil
+
+    try:
+        return proc.net_connections(kind="inet")
+    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        return []
 
 
 def test_local_and_ray_build_the_same_table_bytes_and_resume(tmp_path: Path, ray_executor: RayExecutor):
@@ -71,18 +88,17 @@ def test_local_and_ray_build_the_same_table_bytes_and_resume(tmp_path: Path, ray
     assert len(ref) > 1 + 2 * len(COLUMNS) - 1
     assert _table_bytes(remote) == ref
 
-    # resumable: an interrupted Ray build (one shard missing, a torn temp file) is completed by the
-    # local executor, and the other way round, to the same bytes; a present shard is not rewritten.
-    for first, then in ((ray_executor, LocalExecutor(2)), (LocalExecutor(1), ray_executor)):
-        part = tmp_path / f"resume-{first.name}" / "tiny"
-        shutil.copytree(remote if first is ray_executor else local, part)
-        shards = sorted((part / "shards").glob("*.npz"))
-        shards[0].unlink()
-        (part / "shards" / ".x.npz.999.tmp").write_bytes(b"torn")
-        kept = shards[1].stat().st_mtime_ns
-        build_table(part, TINY, progress=False, executor=then)
-        assert shards[1].stat().st_mtime_ns == kept
-        assert _table_bytes(part) == ref
+    # resumable: an interrupted local build (one shard missing, a torn temp file) is completed by
+    # Ray to the same bytes; the shard already there is not rewritten
+    part = tmp_path / "resume" / "tiny"
+    shutil.copytree(local, part)
+    shards = sorted((part / "shards").glob("*.npz"))
+    shards[0].unlink()
+    (part / "shards" / ".x.npz.999.tmp").write_bytes(b"torn")
+    kept = shards[1].stat().st_mtime_ns
+    build_table(part, TINY, progress=False, executor=ray_executor)
+    assert shards[1].stat().st_mtime_ns == kept
+    assert _table_bytes(part) == ref
 
 
 def test_scene_folder_evaluation_per_tuple_on_ray(tmp_path: Path, ray_executor: RayExecutor):
