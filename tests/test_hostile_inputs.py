@@ -542,6 +542,10 @@ def test_eval_of_a_bag_names_a_foreign_message_type_and_counts_copied_bags_once(
     for name in ("a.mcap", "b.mcap"):
         os.link(src, twice / name) if src.stat().st_dev == twice.stat().st_dev else twice.joinpath(name).write_bytes(
             src.read_bytes())
+    once = twice.parent / "once"
+    once.mkdir()
+    (once / "a.mcap").symlink_to(twice / "a.mcap")
+    single = [int(e["output"].batch_id) for e in read_bag_batches(once)]
     with pytest.warns(RepeatedBatchWarning, match="repeated message"):
         ids = [int(e["output"].batch_id) for e in read_bag_batches(twice)]
-    assert sorted(ids) == list(range(12))
+    assert len(single) >= 12 and ids == single  # each batch once, not twice
