@@ -52,6 +52,7 @@ class GeoCondParser(argparse.ArgumentParser):
         kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
 
+
 #: Modules of ``geocond_core.cli`` that define subcommands, in ``--help`` order.
 CORE_COMMANDS: tuple[str, ...] = ("render", "importer", "dataset", "train", "eval", "control", "covariance")
 
