@@ -37,10 +37,12 @@ __all__ = ["POSE_GRAPH_METHODS", "POSE_GRAPH_LABELS", "backbone_flag_score", "ed
            "summarize_run", "rotation_averaging_errors"]
 
 #: methods of :func:`pose_graph_comparison`, in report order (``uniform_unflagged`` needs lost flags).
-POSE_GRAPH_METHODS = ("uniform", "uniform_unflagged", "native", "gnc", "geocond", "geocond_gnc", "oracle")
+POSE_GRAPH_METHODS = ("uniform", "uniform_unflagged", "native", "gnc", "geocond", "geocond_gnc", "geocond_soft",
+                      "oracle")
 POSE_GRAPH_LABELS = {"uniform": "uniform", "uniform_unflagged": "uniform without flagged edges",
                      "native": "native-confidence weighted", "gnc": "GNC-TLS", "geocond": "GeoCond-weighted",
-                     "geocond_gnc": "GeoCond weights + GNC-TLS", "oracle": "oracle"}
+                     "geocond_gnc": "GeoCond weights + GNC-TLS", "geocond_soft": "GeoCond weights, none pruned",
+                     "oracle": "oracle"}
 
 
 def edge_errors(frame_ids: np.ndarray, T: np.ndarray, gt: Mapping[int, np.ndarray]) -> np.ndarray:
@@ -118,7 +120,8 @@ def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.
     of GeoCond's non-pruned log-weights (a label-free common scale; ``c = 1`` if either is
     constant); ``gnc`` GNC-TLS with uniform weights; ``geocond`` the published weights, pruned
     edges out, the lowest-``u`` occurrence (the ``pose_graph`` node's rule); ``geocond_gnc`` those
-    weights with GNC-TLS; ``oracle`` ``w = 1 / (d_R^2 + 1)`` from each edge's true rotation error,
+    weights with GNC-TLS; ``geocond_soft`` ``w = exp(-u)`` on every edge, pruned ones included
+    (weighting without the predictor's PRUNE decisions); ``oracle`` ``w = 1 / (d_R^2 + 1)`` from each edge's true rotation error,
     the lowest-error occurrence.
 
     Returns:
@@ -142,6 +145,7 @@ def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.
         "gnc": (order, np.ones(P), "gnc_tls"),
         "geocond": (np.where(pruned, np.inf, u), np.where(pruned, 0.0, weight), "chordal_lm"),
         "geocond_gnc": (np.where(pruned, np.inf, u), np.where(pruned, 0.0, weight), "gnc_tls"),
+        "geocond_soft": (u, np.exp(-(u - np.min(u))), "chordal_lm"),
         "oracle": (rot_err, 1.0 / (rot_err**2 + 1.0), "chordal_lm"),
     }
     if lost is not None:

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The control-signal experiments of issue 7 (paper Sec. 4.5 and appendix) for the shipped indoor head,
+# The control-signal experiments of issues 7 and 15 (paper Sec. 4.5 and appendix) for the shipped indoor head,
 # out of distribution on the outdoor family. Needs the table of `make model` (build/tables/mix-80).
 # Reports: reports/control_<name>/ (report.md, metrics.json, PNG). About 10 minutes on 2 cores.
 set -euo pipefail
@@ -9,5 +9,10 @@ MODEL=geocond_core/models/geocond_indoor.pt
 geocond control calibration --model "$MODEL" --table "$TABLE" --ood-family outdoor --report reports/control_calibration
 geocond control curation --model "$MODEL" --table "$TABLE" --ood-family outdoor --report reports/control_curation
 geocond control posegraph --model "$MODEL" --table "$TABLE" --family outdoor --workers 2 --report reports/control_posegraph
+geocond control posegraph --model "$MODEL" --table "$TABLE" --family outdoor --workers 2 --backbone classical-silent \
+    --report reports/control_posegraph_silent
+# the pipeline the nodes run: overlapping 5-frame tuples (stride 2), classical-silent and classical (no table needed)
+geocond control posegraph-streams --model "$MODEL" --streams 6 --frames 11 --workers 2 \
+    --report reports/control_posegraph_streams
 geocond control capture --model "$MODEL" --table "$TABLE" --family outdoor --workers 2 --report reports/control_capture
 geocond control streaming --model "$MODEL" --table "$TABLE" --family outdoor --workers 2 --report reports/control_streaming

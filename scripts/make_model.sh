@@ -39,3 +39,12 @@ for fam in indoor object outdoor; do
   geocond eval "$TABLE" --model "$MODELS/geocond_general.pt" --split test --family "$fam" \
       --report "reports/general_$fam" --title "General head, held-out $fam scenes"
 done
+# the silent backbone (issue 15): the same first outdoor scenes through classical-silent (never flags
+# a frame lost), the indoor head zero-shot on them
+SILENT_SCENES=${SILENT_SCENES:-12}
+SILENT=build/tables/silent-outdoor-$SILENT_SCENES
+python scripts/build_backbone_table.py --backbone classical-silent --family outdoor --scenes "$SILENT_SCENES" \
+    --workers 2 --out "$SILENT"
+geocond eval "$SILENT" --model "$MODELS/geocond_indoor.pt" --split all --family outdoor \
+    --report reports/silent_zero_shot_outdoor \
+    --title "Indoor head, zero-shot on outdoor, classical-silent backbone ($SILENT_SCENES scenes)"

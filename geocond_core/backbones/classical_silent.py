@@ -16,11 +16,12 @@ announces:
   placed cameras from camera 0 (1 when only frame 0 is placed; the tuple's scale is fixed by the
   final median-depth normalisation as usual). Its first iteration is the same composition with the
   minimal-solver (plain RANSAC) two-view estimate.
-* **Documented fallback pose** for a frame with no usable match to any placed frame (blank or
-  textureless image, no overlap): an exact duplicate of an earlier image gets that image's pose;
-  any other frame gets the pose of the nearest placed frame in tuple order (earlier one on ties),
-  i.e. a "did not move" hypothesis, in both iterations. When frame 0 itself relates to no frame it
-  keeps the identity (it anchors the world) and the others are placed from it as above.
+* **Documented fallback pose** when no unplaced frame has a usable match to a placed frame
+  (blank or textureless image, no overlap): the first unplaced frame gets, if it is an exact
+  duplicate of an earlier image, that image's pose, else the pose of the nearest placed frame in
+  tuple order (earlier one on ties), i.e. a "did not move" hypothesis, in both iterations; then
+  two-view placement resumes (later frames may be placed relative to it). When frame 0 itself
+  relates to no frame it keeps the identity (it anchors the world) and the others follow as above.
 * After placing, the structure is re-triangulated from all frames (observations reprojecting
   worse than ``max_reproj_px`` dropped, as in the classical step 6) and the tuple re-normalised
   to median depth 1 in frame 0. The native confidence is then computed exactly as in the
