@@ -35,10 +35,10 @@ def ray_executor():
 
 
 def _table_bytes(folder: Path) -> dict[str, bytes]:
-    """meta.json and the bytes of every array of every shard (the .npy members of the .npz files;
-    the zip container's own member timestamps are the only thing left out)."""
+    """meta.json, every shard file and every array in it (the .npy members of the .npz files)."""
     out = {"meta.json": (folder / "meta.json").read_bytes()}
     for shard in sorted((folder / "shards").glob("*.npz")):
+        out[shard.name] = shard.read_bytes()
         with zipfile.ZipFile(shard) as z:
             for name in sorted(z.namelist()):
                 out[f"{shard.name}/{name}"] = z.read(name)
@@ -85,7 +85,7 @@ def test_local_and_ray_build_the_same_table_bytes_and_resume(tmp_path: Path, ray
     table = build_table(remote, TINY, progress=False, executor=ray_executor)
     assert len(table) == 2 * 2 * 3 and set(COLUMNS) <= set(table.columns)
     ref = _table_bytes(local)
-    assert len(ref) > 1 + 2 * len(COLUMNS) - 1
+    assert len(ref) >= 1 + 2 * (1 + len(COLUMNS))  # meta.json, 2 shards and their arrays
     assert _table_bytes(remote) == ref
 
     # resumable: an interrupted local build (one shard missing, a torn temp file) is completed by
