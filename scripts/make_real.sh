@@ -5,7 +5,7 @@
 #         e.g. a clone's Benchmarking_Camera_Calibration_2008 folder, or shared/real/strecha.
 #   1. geocond import strecha: scene folders under build/real/strecha/<scene> (photos downscaled to
 #      320 px on the long side, K rescaled: the classical backbone's working size, the size of the
-#      rendered training frames; a 5-frame tuple with its K = 6 orbit costs ~3 s here, ~50 s at 1024 px),
+#      rendered training frames; benchmarks/bench_real_resolution.py times one tuple per size),
 #   2. two tables, splits disjoint by place (castle-P19 + castle-P30 = castle: train;
 #      fountain-P11: val; Herz-Jesus-P8 + Herz-Jesus-P25 and entry-P10: test):
 #        build/tables/real-tuples5: 5-frame tuples, 4 windows of consecutive views + 12 random
