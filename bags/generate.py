@@ -1,15 +1,17 @@
 """Generate the bundled sample bag ``bags/demo`` (deterministic, bit for bit).
 
-Two rendered camera streams — an ``indoor`` room (the shipped head's domain) and an ``outdoor``
-street (zero-shot) — each cut into overlapping tuples of S = 5 frames (stride 2). Per tuple the bag
-holds, at one log time:
+Three camera streams — an ``indoor`` room (the shipped head's domain), an ``outdoor`` street
+(zero-shot), and the same outdoor street through the ``classical-silent`` backbone (which, like
+feed-forward backbones, never flags a frame lost: failures it does not announce) — each cut into
+overlapping tuples of S = 5 frames (stride 2). Per tuple the bag holds, at one log time:
 
 * ``/geocond/image_batch``      ``msg_defs/ImageBatch`` (rgb8 images + camera_info),
-* ``/geocond/backbone_output``  ``msg_defs/BackboneOutput``, precomputed by the classical
-  front-end so the demo does not recompute it,
+* ``/geocond/backbone_output``  ``msg_defs/BackboneOutput``, precomputed by the stream's backbone
+  (``classical`` or ``classical-silent``) so the demo does not recompute it,
 * ``/geocond/ground_truth``     ``msg_defs/FramePoses`` (the rendered camera-from-world poses).
 
-Frame ids are stream-wide (indoor 0.., outdoor 1000..). MCAP chunks are zstd-compressed.
+Frame ids are stream-wide (indoor 0.., outdoor 1000.., silent outdoor 2000..). MCAP chunks are
+zstd-compressed.
 
     python bags/generate.py [--out bags/demo] [--frames 15] [--force]
 """
@@ -24,7 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-STREAMS = (("indoor", "mixed", 11, 0), ("outdoor", "mixed", 23, 1000))  # family, trajectory, seed, id offset
+# family, trajectory, seed, frame id offset, backbone (registry name)
+STREAMS = (("indoor", "mixed", 11, 0, "classical"), ("outdoor", "mixed", 23, 1000, "classical"),
+           ("outdoor", "mixed", 23, 2000, "classical-silent"))
 TUPLE_SIZE = 5
 STRIDE = 2
 START_NS = 1_700_000_000_000_000_000
@@ -38,12 +42,12 @@ TOPICS = {
 
 def batches(frames: int):
     """Yield ``(batch_id, family, frame_ids, images, K, gt_cam_from_world, prediction, seconds)``."""
-    from geocond_core.backbones.classical import ClassicalBackbone
+    from geocond_core.backbones import make_backbone
     from geocond_core.synth import render_scene
 
-    backbone = ClassicalBackbone()
     batch_id = 0
-    for family, trajectory, seed, offset in STREAMS:
+    for family, trajectory, seed, offset, name in STREAMS:
+        backbone = make_backbone(name)
         seq = render_scene(family, frames, trajectory, seed)
         for start in range(0, frames - TUPLE_SIZE + 1, STRIDE):
             idx = np.arange(start, start + TUPLE_SIZE)

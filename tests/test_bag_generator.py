@@ -30,7 +30,7 @@ def test_bundled_bag_content_and_size():
     counts = {t: 0 for t in ("/geocond/image_batch", "/geocond/backbone_output", "/geocond/ground_truth")}
     for m in reader.messages():
         counts[m.topic] += 1
-    assert counts == {t: 12 for t in counts}
+    assert counts == {t: 18 for t in counts}  # 3 streams x 6 tuples
     assert sum(p.stat().st_size for p in BAG.iterdir()) <= 20 * 2**20
 
 

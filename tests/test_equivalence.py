@@ -19,7 +19,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 sys.path.insert(0, str(Path(__file__).parent))
 from graph_helpers import BAG, NodeProcess  # noqa: E402
 
-N_BATCHES = 12
+N_BATCHES = 18  # 3 streams x 6 tuples (bags/generate.py)
 
 
 @pytest.fixture(scope="module")

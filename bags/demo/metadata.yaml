@@ -3,15 +3,15 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 5500000002
+    nanoseconds: 8500000002
   files:
   - duration:
-      nanoseconds: 5500000002
-    message_count: 36
+      nanoseconds: 8500000002
+    message_count: 54
     path: demo.mcap
     starting_time:
       nanoseconds_since_epoch: 1700000000000000000
-  message_count: 36
+  message_count: 54
   relative_file_paths:
   - demo.mcap
   ros_distro: rosbags
@@ -19,7 +19,7 @@ rosbag2_bagfile_information:
     nanoseconds_since_epoch: 1700000000000000000
   storage_identifier: mcap
   topics_with_message_count:
-  - message_count: 12
+  - message_count: 18
     topic_metadata:
       name: /geocond/image_batch
       offered_qos_profiles: []
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: msg_defs/msg/ImageBatch
       type_description_hash: 
         RIHS01_97220a177ae3049a26b8f67b42b631fcf1204de16925b91d19617da82b7ceb8e
-  - message_count: 12
+  - message_count: 18
     topic_metadata:
       name: /geocond/backbone_output
       offered_qos_profiles: []
@@ -35,7 +35,7 @@ rosbag2_bagfile_information:
       type: msg_defs/msg/BackboneOutput
       type_description_hash: 
         RIHS01_7cae7a8dd6cf87ae148f25faf26e7554cf8660a7ac6b5b12faef4ac4bf732218
-  - message_count: 12
+  - message_count: 18
     topic_metadata:
       name: /geocond/ground_truth
       offered_qos_profiles: []
