@@ -4,7 +4,8 @@
     python scripts/build_backbone_table.py --backbone classical-silent --family outdoor --scenes 16 \
         --out build/tables/silent-outdoor-16 [--workers 1]
 
-The scenes are those of ``build/tables/mix-80`` (same seeds and splits: the plan of
+Unlike ``geocond dataset build --backbone NAME --family outdoor`` (whose outdoor scenes then get the
+seeds of a one-family plan), the scenes are those of ``build/tables/mix-80`` (same seeds and splits: the plan of
 ``geocond dataset build --family indoor --family object --family outdoor --scenes 80 --seed 0``,
 here restricted to ``--family`` and scene indices ``< --scenes``), so a table of the classical
 backbone and one of ``classical-silent`` hold the same images. Every tuple runs exactly
@@ -49,7 +50,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=1)
     args = ap.parse_args(argv)
     families = tuple(args.family or ("outdoor",))
-    config = BuildConfig(families=MIX_FAMILIES, scenes=80, seed=0, name="mix-80")
+    config = BuildConfig(families=MIX_FAMILIES, scenes=80, seed=0, name="mix-80", backbone=args.backbone)
     plans = [p for p in plan_scenes(config) if p.family in families and p.index < args.scenes]
     meta = {"format": "geocond-pair-table", "format_version": 1, "backbone": args.backbone,
             "name": args.out.name, "config": asdict(config), "families": list(families),
