@@ -343,8 +343,9 @@ def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_
         a = assess(pred, head, policy or DecisionPolicy())
         ni = pred.pair_stats.get("num_inliers")
         n_inl = ni[a.pairs[:, 0], a.pairs[:, 1]] if ni is not None else np.full(len(a.u), np.nan)
+        var = covariance_model.variances(a.phi, a.u, a.g, np.zeros(len(a.u)))
         cov = covariance_model.covariance(a.phi, a.u, a.g, np.zeros(len(a.u)), a.T_ff)
-        parts.append({"frame_ids": a.frame_ids.astype(np.int64), "T": a.T_ff, "tuple_id": np.full(len(a.u), k),
+        parts.append({"var_geocond": var, "frame_ids": a.frame_ids.astype(np.int64), "T": a.T_ff, "tuple_id": np.full(len(a.u), k),
                       "u": a.u, "weight": a.weight, "decision": a.decision, "num_inliers": n_inl.astype(np.float64),
                       "cov_geocond": cov, "phi": a.phi})
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
@@ -352,7 +353,29 @@ def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_
     return out
 
 
-def setting_covariances(edges: dict[str, np.ndarray], setting: str) -> tuple[np.ndarray, np.ndarray]:
+def relative_length_std(edge_sets: list[dict[str, np.ndarray]]) -> float:
+    """Robust std (1.4826 MAD) of the relative translation-length error of trusted edges once each tuple's
+    scale is fitted to ground truth (least squares): the along-``t`` ``scale_std`` a consumer that
+    estimates the tuple scales can use (measured on validation streams)."""
+    from .reliability import KEEP, REFINE
+
+    r = []
+    for e in edge_sets:
+        g = _relative_gt(e)[:, :3, 3]
+        t = e["T"][:, :3, 3]
+        m = (e["decision"] == KEEP) | (e["decision"] == REFINE)
+        for k in np.unique(e["tuple_id"][m]):
+            mk = m & (e["tuple_id"] == k)
+            lam = np.sum(t[mk] * g[mk]) / max(np.sum(t[mk] * t[mk]), 1e-300)
+            ng = np.linalg.norm(g[mk], axis=1)
+            ok = ng > 0
+            r.append((lam * np.linalg.norm(t[mk], axis=1)[ok] - ng[ok]) / ng[ok])
+    r = np.concatenate(r) if r else np.zeros(1)
+    return float(max(1.4826 * np.median(np.abs(r - np.median(r))), 1e-3))
+
+
+def setting_covariances(edges: dict[str, np.ndarray], setting: str,
+                        scale_std: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(covariance ``(P,6,6)``, rotation-averaging weights ``(P,)``) of one of :data:`SETTINGS`:
     ``fixed`` sigma 0.05 and uniform weights; ``inliers`` sigma ``0.05 sqrt(100 / n_inliers)`` and
     weights ``1 / sigma^2``; ``geocond`` the calibrated covariances and the published weights."""
@@ -364,7 +387,11 @@ def setting_covariances(edges: dict[str, np.ndarray], setting: str) -> tuple[np.
         cov = inlier_count_covariance(n)
         return cov, 1.0 / cov[:, 0, 0]
     if setting == "geocond":
-        return edges["cov_geocond"], np.maximum(edges["weight"], 1e-9)
+        from .covariance import assemble_covariance
+
+        cov = edges["cov_geocond"] if scale_std is None else assemble_covariance(edges["var_geocond"], edges["T"],
+                                                                                 scale_std)
+        return cov, np.maximum(edges["weight"], 1e-9)
     raise ValueError(f"setting: expected one of {SETTINGS}, got {setting!r}")
 
 
@@ -397,13 +424,14 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
     from .reliability import KEEP, REFINE
 
     scales = {s: coverage_scale(val, s) for s in SETTINGS}
+    scale_std = relative_length_std(val)
     rows = []
     for k, e in enumerate(test):
         m = ((e["decision"] == KEEP) | (e["decision"] == REFINE)) if trusted_only else np.ones(len(e["u"]), bool)
         gt_c = camera_centers(e["gt_cam_from_world"])
         row: dict[str, Any] = {"stream": k, "n_edges": int(m.sum())}
         for s in SETTINGS:
-            cov, w = setting_covariances(e, s)
+            cov, w = setting_covariances(e, s, scale_std)
             try:
                 r = fuse(e["frame_ids"][m], e["T"][m], e["tuple_id"][m], w[m], cov[m] * scales[s], mode=mode,
                          robust=robust)
@@ -416,4 +444,4 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
     med = {s: float(np.nanmedian([r[s] for r in rows])) for s in SETTINGS}
     mean = {s: float(np.nanmean([r[s] for r in rows])) for s in SETTINGS}
     return {"streams": rows, "median_ate": med, "mean_ate": mean, "coverage_scales": scales, "robust": robust,
-            "mode": mode}
+            "mode": mode, "geocond_scale_std": scale_std}
