@@ -451,8 +451,11 @@ def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[floa
         c = list(cols)
         v = nees(errors[:, c], variances[:, c]) if len(errors) else np.zeros(0)
         cov = coverage(v, len(c), levels)
+        ang = np.degrees(np.linalg.norm(errors[:, c], axis=1)) if len(errors) else np.zeros(0)
         out[block] = {"dof": len(c), "nees_median": float(np.median(v)) if len(v) else float("nan"),
                       "chi2_median": CHI2_MEDIAN[block],
+                      "error_deg_p50": float(np.median(ang)) if len(ang) else float("nan"),
+                      "error_deg_p95": float(np.quantile(ang, 0.95)) if len(ang) else float("nan"),
                       "coverage95": float(cov[list(levels).index(0.95)]) if 0.95 in levels else float("nan"),
                       "curve": {"levels": list(levels), "coverage": cov.tolist()}}
     return out

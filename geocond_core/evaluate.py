@@ -636,14 +636,17 @@ def covariance_report_lines(consistency: Mapping[str, Any], extra: Mapping[str, 
     lines = ["## Edge covariance consistency (trusted edges: KEEP / REFINE)", "",
              f"NEES of the recommended pose's error under the calibrated covariance; targets: median in [{lo}, {hi}] "
              f"(chi2(3) median 2.37, chi2(2) median 1.39), 95 % ellipsoid coverage in [{clo}, {chi}].", "",
-             "| rows | n | rotation NEES median | rotation 95 % coverage | direction NEES median | direction 95 % coverage |",
-             "|---|---|---|---|---|---|"]
+             "| rows | n | rotation NEES median | rotation 95 % coverage | direction NEES median | direction 95 % coverage "
+             "| rotation error p50 / p95 (deg) | direction error p50 / p95 (deg) |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, r in rows:
         if not r.get("n"):
             continue
         ro, di = r["rotation"], r["direction"]
         lines.append(f"| {name} | {r['n']} | {ro['nees_median']:.2f} | {ro['coverage95']:.3f} | "
-                     f"{di['nees_median']:.2f} | {di['coverage95']:.3f} |")
+                     f"{di['nees_median']:.2f} | {di['coverage95']:.3f} | "
+                     f"{ro.get('error_deg_p50', float('nan')):.2f} / {ro.get('error_deg_p95', float('nan')):.2f} | "
+                     f"{di.get('error_deg_p50', float('nan')):.2f} / {di.get('error_deg_p95', float('nan')):.2f} |")
     return lines
 
 
