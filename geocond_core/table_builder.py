@@ -194,7 +194,8 @@ def scene_rows(plan: ScenePlan, config: BuildConfig, backbone: Any | None = None
 
 def scene_folder_table(folder: Any, tuple_size: int = 5, backbone: Any | None = None,
                        orbit_permutations: int = 6, seed: int = 0, family: str | None = None,
-                       executor: Executor | None = None, *, cycle: bool = True) -> PairTable:
+                       executor: Executor | None = None, *, cycle: bool = True,
+                       progress: bool = False) -> PairTable:
     """A :class:`PairTable` (split ``test``) for a user scene folder with ground-truth poses.
 
     Frame ids of the table are the frames' positions in ``scene.json`` (ids may be strings there).
@@ -202,7 +203,8 @@ def scene_folder_table(folder: Any, tuple_size: int = 5, backbone: Any | None = 
     on ``executor`` (default: this process); the images travel with the job (no shared disk), a
     ``backbone`` on a CUDA device asks for a GPU per job, ``None`` is the classical backbone.
     ``orbit_permutations`` 0 skips the orbit teacher (one pass per tuple), ``cycle`` False the cycle
-    teacher of a non-classical backbone (see :func:`rows_for_tuple`).
+    teacher of a non-classical backbone (see :func:`rows_for_tuple`). ``progress``: a tqdm bar on
+    stderr, one step per tuple.
     """
     if not folder.has_ground_truth:
         raise ValueError(f"{folder.root}: evaluation needs ground-truth cam_from_world for every frame")
@@ -218,9 +220,20 @@ def scene_folder_table(folder: Any, tuple_size: int = 5, backbone: Any | None = 
         jobs.append((images, folder.intrinsics(ids), folder.poses(ids), depth, valid, pos, backbone,
                      orbit_permutations, seed + t_idx, cycle))
     ex = executor if executor is not None else LocalExecutor(1)
+    results: list[Any] = [None] * len(jobs)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc=f"eval {scene}", unit="tuple", file=sys.stderr)
     try:
-        results = ex.map(_tuple_job, jobs, backbone_resources(backbone))
+        for i, rows in ex.map_unordered(_tuple_job, jobs, backbone_resources(backbone)):
+            results[i] = rows
+            if bar is not None:
+                bar.update(1)
     finally:
+        if bar is not None:
+            bar.close()
         if executor is None:
             ex.close()
     parts = []

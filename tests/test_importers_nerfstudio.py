@@ -72,3 +72,20 @@ def test_nerfstudio_malformed_names_file_and_line(scene, tmp_path, capsys):
     distorted.write_text(json.dumps({"fl_x": 100.0, "k1": 0.1, "frames": frames[:2]}))
     with pytest.raises(ImportFormatError, match="k1 = 0.1: distorted"):
         import_nerfstudio(distorted, tmp_path / "out3")
+
+
+def test_import_replaces_a_planted_link_instead_of_writing_through_it(scene, tmp_path):
+    K = scene.frames[0].K
+    doc = {"fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2] + 0.5, "cy": K[1, 2] + 0.5, "w": 128, "h": 96,
+           "frames": [{"file_path": f"images/{fr.image.name}", "transform_matrix": _c2w_gl(fr.cam_from_world)}
+                      for fr in scene.frames]}
+    (scene.root / "transforms_link.json").write_text(json.dumps(doc))
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    out = tmp_path / "out"
+    (out / "images").mkdir(parents=True)
+    (out / "scene.json").symlink_to(victim)
+    (out / "images" / f"000000{scene.frames[0].image.suffix.lower()}").symlink_to(victim)
+    folder = import_nerfstudio(scene.root / "transforms_link.json", out, overwrite=True)
+    assert victim.read_text() == "keep me"
+    assert not (out / "scene.json").is_symlink() and np.abs(folder.poses() - scene.poses()).max() <= 1e-9

@@ -75,6 +75,8 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--refinement", default="gated", choices=["off", "gated", "always"],
                    help="bags: bundle adjustment policy, as the predictor's parameter (default gated)")
     p.add_argument("--title", default=None, help="report title (default: one naming DATA and the split)")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar on scene folders (there is none without a terminal either)")
     p.set_defaults(func=run)
 
 
@@ -138,7 +140,7 @@ def _load_data(args: argparse.Namespace) -> PairTable:
         with executor:
             table = scene_folder_table(folder, tuple_size=args.tuple_size, executor=executor, backbone=backbone,
                                        orbit_permutations=args.permutations if "orbit" in chosen else 0,
-                                       cycle="cycle" in chosen)
+                                       cycle="cycle" in chosen, progress=not args.quiet and sys.stderr.isatty())
     else:
         raise SystemExit(f"geocond eval: {args.data} is neither a pair table (meta.json) nor a scene folder (scene.json)")
     if args.family:

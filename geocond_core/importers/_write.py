@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -28,6 +27,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..safe_io import write_bytes, write_text
 from ..scene_folder import SCENE_FILE, SceneFolder, load_scene_folder
 
 __all__ = ["ImportFormatError", "ImportedFrame", "write_imported_scene", "scale_intrinsics",
@@ -120,14 +120,16 @@ def write_imported_scene(out: str | os.PathLike[str], frames: Sequence[ImportedF
         if img is not None:
             (root / "images").mkdir(exist_ok=True)
             rel = f"images/{k:06d}.png"
-            if not cv2.imwrite(str(root / rel), cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)):
-                raise OSError(f"{root / rel}: cannot write image")
+            ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR))
+            if not ok:
+                raise OSError(f"{root / rel}: cannot encode image")
+            write_bytes(root / rel, png.tobytes())  # temp file + rename: never through a planted link
             image_ref = rel
         else:  # scene folders keep their files inside (the loader refuses paths that leave it)
             (root / "images").mkdir(exist_ok=True)
             image_ref = f"images/{k:06d}{Path(fr.image).suffix.lower()}"
             if Path(fr.image).resolve() != (root / image_ref).resolve():
-                shutil.copyfile(fr.image, root / image_ref)
+                write_bytes(root / image_ref, Path(fr.image).read_bytes())
         d: dict[str, Any] = {"id": k, "image": image_ref, "K": K}
         if fr.cam_from_world is not None:
             d["cam_from_world"] = np.asarray(fr.cam_from_world, np.float64)
@@ -144,9 +146,7 @@ def write_imported_scene(out: str | os.PathLike[str], frames: Sequence[ImportedF
             lines[-1] += ","
             lines.append(f' "{key}": ' + json.dumps(_dump(value)))
     lines.append("}")
-    tmp = root / (SCENE_FILE + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    os.replace(tmp, root / SCENE_FILE)
+    write_text(root / SCENE_FILE, "\n".join(lines) + "\n")
     return load_scene_folder(root)
 
 
