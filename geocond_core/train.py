@@ -35,12 +35,14 @@ import torch.nn.functional as F
 from .features import FEATURE_NAMES, PSI_NAMES
 from .head import GeoCondHead, GeoCondModel
 from .metrics import ause
-from .pairtable import PairTable
+from .pairtable import COLUMNS, PairTable, TableError
 
-__all__ = ["TEACHERS", "TrainConfig", "TrainResult", "select_teacher", "teacher_target", "train_head"]
+__all__ = ["TEACHERS", "TrainConfig", "TrainResult", "concat_tables", "select_teacher", "teacher_target", "train_head"]
 
 TEACHERS = ("orbit", "gt", "gt-fail", "cycle")
 LAMBDA_R = 2.0
+#: standardisation std of a dropped input (``TrainConfig.drop_features``); any |x| < 1e254 maps to 0.
+DROPPED_STD = 1e300
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,37 @@ def teacher_target(table: PairTable, teacher: str, tau_deg: float = 30.0) -> tup
     return np.where(ok, np.log1p(np.where(ok, np.maximum(raw, 0.0), 0.0)), 0.0), ok
 
 
+def concat_tables(tables: Sequence[PairTable]) -> PairTable:
+    """One table of the rows of ``tables`` (in order), every row keeping its scene's split.
+
+    For training on several sources at once (e.g. real-photo tables and a rendered one). Splits stay
+    disjoint by scene: a scene name found in more than one table (the same scene folder in a tuple
+    table and a pair table) must have the same split in each, else :class:`TableError`. A
+    column outside :data:`pairtable.COLUMNS` is kept only when every table has it. ``meta``: the first
+    table's ``backbone`` (all must agree), ``name`` the names joined by ``+``, ``families`` their union
+    and ``sources`` the names in order.
+    """
+    if not tables:
+        raise ValueError("concat_tables: no tables")
+    split_of: dict[str, tuple[str, str]] = {}
+    for t in tables:
+        name = str(t.meta.get("name", "?"))
+        for scene, split in sorted(set(zip(t["scene"].tolist(), t["split"].tolist()))):
+            seen = split_of.setdefault(scene, (split, name))
+            if seen[0] != split:
+                raise TableError(f"scene {scene!r} is in split {seen[0]} of table {seen[1]!r} and in split {split} of "
+                                 f"table {name!r}: splits must be disjoint by scene")
+    backbones = {str(t.meta.get("backbone", "unknown")) for t in tables}
+    if len(backbones) > 1:
+        raise TableError(f"tables come from different backbones {sorted(backbones)}: train one head per backbone")
+    keys = [k for k in tables[0].columns if k in COLUMNS or all(k in t.columns for t in tables)]
+    columns = {k: np.concatenate([np.asarray(t[k]) for t in tables]) for k in keys}
+    names = [str(t.meta.get("name", "")) for t in tables]
+    families = sorted({str(f) for t in tables for f in t.meta.get("families", [])})
+    return PairTable(columns, {"backbone": backbones.pop(), "name": "+".join(names), "families": families,
+                               "sources": names})
+
+
 def _residual_target(table: PairTable) -> np.ndarray:
     better_ba = table["err_ba"] < table["err_ff"]
     return np.where(better_ba[:, None], table["psi_ba"], table["psi"])
@@ -100,8 +133,10 @@ def _standardisation(x: np.ndarray, drop: Sequence[str]) -> tuple[np.ndarray, np
         raise ValueError(f"drop_features: unknown feature names {unknown}")
     mean, std = x.mean(axis=0), x.std(axis=0)
     std = np.where(std > 1e-9, std, 1.0)
-    for name in drop:  # x / inf == 0: the input carries nothing
-        mean[names.index(name)], std[names.index(name)] = 0.0, np.inf
+    # x / 1e300 underflows to exactly 0 in the head's float32 input: the input carries nothing (a finite
+    # std, so the checkpoint passes load_checkpoint's finiteness check; inf was used before, which does not)
+    for name in drop:
+        mean[names.index(name)], std[names.index(name)] = 0.0, DROPPED_STD
     return mean, std
 
 

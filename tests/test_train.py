@@ -120,3 +120,60 @@ def test_select_teacher_keeps_the_best_on_validation(table):
         select_teacher(noisy, FAST, teachers=("magic",))
     with pytest.raises(ValueError, match="no teacher"):
         select_teacher(noisy, FAST, teachers=("cycle",))
+
+
+def _write(table, out: Path, name: str, rename: str = "") -> Path:
+    import json
+
+    from geocond_core.pairtable import write_shard
+
+    out.mkdir(parents=True)
+    (out / "meta.json").write_text(json.dumps({"backbone": "synthetic", "name": name, "families": ["indoor"]}))
+    for scene in table.scenes:
+        part = table.select(table["scene"] == scene)
+        cols = dict(part.columns)
+        if rename:
+            cols["scene"] = np.char.add(rename, cols["scene"])
+        write_shard(out, rename + scene, cols)
+    return out
+
+
+def test_concat_tables_keeps_splits_and_rejects_a_scene_in_two_splits(table):
+    from geocond_core.pairtable import PairTable, TableError
+    from geocond_core.train import concat_tables
+
+    a = table.select(np.isin(table["scene"], table.scenes[:15]))
+    b = PairTable(dict(table.select(np.isin(table["scene"], table.scenes[15:])).columns), {**table.meta, "name": "b"})
+    both = concat_tables([a, b])
+    assert len(both) == len(table) and both.scenes == table.scenes
+    for k in ("phi", "err_ff", "split", "scene"):
+        np.testing.assert_array_equal(both[k], table[k])
+    assert both.meta["name"] == "synthetic+b" and both.meta["backbone"] == "synthetic"
+    assert concat_tables([a, a]).split("val").scenes == a.split("val").scenes  # same scene, same split: fine
+    moved = dict(a.columns)
+    moved["split"] = np.where(a["split"] == "val", "test", a["split"])
+    with pytest.raises(TableError, match="splits must be disjoint by scene"):
+        concat_tables([a, PairTable(moved, a.meta)])
+    with pytest.raises(TableError, match="different backbones"):
+        concat_tables([a, PairTable(dict(b.columns), {**b.meta, "backbone": "other"})])
+    with pytest.raises(ValueError, match="no tables"):
+        concat_tables([])
+
+
+def test_cli_trains_on_several_tables_with_dropped_features(table, tmp_path):
+    from geocond_core.cli import main
+    from geocond_core.head import load_checkpoint
+
+    half = table.scenes[::2]
+    t1 = _write(table.select(np.isin(table["scene"], half)), tmp_path / "t1", "t1")
+    t2 = _write(table.select(~np.isin(table["scene"], half)), tmp_path / "t2", "t2", rename="other-")
+    assert main(["train", str(t1), str(t2), "--teacher", "gt", "--max-epochs", "20", "--quiet",
+                 "--drop-feature", "native_conf", "--out", str(tmp_path / "h.pt")]) == 0
+    model = load_checkpoint(tmp_path / "h.pt")
+    assert model.data["table"] == "t1+t2" and model.data["drop_features"] == ["native_conf"]
+    assert model.data["n_train"] == int((table["split"] == "train").sum())
+    val = table.split("val")
+    phi = val["phi"].copy()
+    u0 = model.predict(phi, val["psi"]).uncertainty
+    phi[:, 6] += 100.0  # native_conf carries nothing
+    np.testing.assert_allclose(model.predict(phi, val["psi"]).uncertainty, u0, rtol=1e-6, atol=1e-6)

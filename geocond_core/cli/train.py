@@ -1,4 +1,7 @@
-"""``geocond train TABLE --teacher T [--residual] --seed K --out MODEL``: fit a GeoCond head.
+"""``geocond train TABLE [TABLE ...] --teacher T [--residual] --seed K --out MODEL``: fit a GeoCond head.
+
+Several tables are concatenated (:func:`geocond_core.train.concat_tables`), each row keeping its
+scene's split, e.g. real-photo tables and a rendered one; ``--drop-feature`` removes inputs.
 
 ``--teacher auto`` trains one head per teacher and keeps the one with the lowest validation AUSE
 (:func:`geocond_core.train.select_teacher`); the checkpoint records every teacher's score.
@@ -17,7 +20,8 @@ from geocond_core.evaluate import best_gate_threshold
 from geocond_core.head import save_checkpoint
 from geocond_core.metrics import ause
 from geocond_core.pairtable import load_table
-from geocond_core.train import TEACHERS, TrainConfig, select_teacher, train_head
+from geocond_core.features import FEATURE_NAMES, PSI_NAMES
+from geocond_core.train import TEACHERS, TrainConfig, concat_tables, select_teacher, train_head
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Train the GeoCond head (paper losses, early stopping on the val split), "
                                    "Platt-calibrate P(e > tau) and choose the gate threshold (best AUC@30) on the "
                                    "val split, and write one checkpoint file.")
-    p.add_argument("table", type=Path, help="pair table folder (from `geocond dataset build`)")
+    p.add_argument("table", type=Path, nargs="+",
+                   help="pair table folder(s) (from `geocond dataset build`); several are concatenated, every "
+                        "scene keeping its split (a scene in two tables must have the same split in both)")
     p.add_argument("--teacher", choices=TEACHERS + ("auto",), default="orbit",
                    help="uncertainty target: orbit variance, GT pose error, GT failure labels, or cycle residual; "
                         "auto: train each and keep the lowest validation AUSE")
@@ -36,18 +42,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-epochs", type=int, default=TrainConfig.max_epochs,
                    help="epochs at most (early stopping on the val split ends sooner)")
     p.add_argument("--tau", type=float, default=30.0, help="failure threshold of the calibration, degrees")
+    p.add_argument("--drop-feature", action="append", default=[], choices=FEATURE_NAMES + PSI_NAMES,
+                   metavar="NAME", help="remove this input feature (repeatable; its standardised value is always 0), "
+                                        f"one of {', '.join(FEATURE_NAMES + PSI_NAMES)}")
     p.add_argument("--quiet", action="store_true", help="no progress bar (there is none without a terminal either)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    table = load_table(args.table)
+    paths = args.table if isinstance(args.table, list) else [args.table]
+    tables = [load_table(p) for p in paths]
+    table = tables[0] if len(tables) == 1 else concat_tables(tables)
     if args.family:
         table = table.select(np.isin(table["family"], args.family))
         table = type(table)(table.columns, dict(table.meta, families=sorted(args.family)))
     auto = args.teacher == "auto"
     cfg = TrainConfig(teacher="orbit" if auto else args.teacher, residual=args.residual, seed=args.seed,
-                      max_epochs=args.max_epochs, tau_deg=args.tau)
+                      max_epochs=args.max_epochs, tau_deg=args.tau,
+                      drop_features=tuple(getattr(args, "drop_feature", None) or ()))
     bars: dict[str, object] = {}
 
     def progress(teacher: str, epoch: int, rec: dict) -> None:
