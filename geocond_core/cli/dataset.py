@@ -6,6 +6,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -63,18 +64,7 @@ def run_build(args: argparse.Namespace) -> int:
                          trajectory=args.trajectory, width=args.width, height=args.height, seed=args.seed,
                          orbit_permutations=args.permutations, name=args.out.name, backbone=args.backbone,
                          weights=args.weights)
-    t0 = time.perf_counter()
-    try:
-        executor = executor_from_args(args)
-    except ValueError as exc:
-        raise SystemExit(f"geocond dataset build: {exc}") from None
-    with executor:
-        table = build_table(args.out, config, progress=_progress(args), executor=executor)
-    dt = time.perf_counter() - t0
-    splits = {s: int((table["split"] == s).sum()) for s in ("train", "val", "test")}
-    print(f"{args.out}: {len(table)} pairs from {len(table.scenes)} scenes {splits}; "
-          f"median FF error {np.median(table['err_ff']):.2f} deg; {dt:.0f} s")
-    return 0
+    return _build_and_summarise(args, build_table, config)
 
 
 def _run_build_from(args: argparse.Namespace) -> int:
@@ -83,13 +73,18 @@ def _run_build_from(args: argparse.Namespace) -> int:
                                tuples_per_scene=args.tuples_per_scene, wide_tuples=args.wide_tuples,
                                orbit_permutations=args.permutations, cycle=not args.no_cycle,
                                backbone=args.backbone, weights=args.weights, seed=args.seed, name=args.out.name)
+    return _build_and_summarise(args, build_table_from_folders, config)
+
+
+def _build_and_summarise(args: argparse.Namespace, build: Callable[..., Any], config: Any) -> int:
+    """Run ``build(args.out, config, ...)`` on the chosen executor and print a one-line summary."""
     t0 = time.perf_counter()
     try:
         executor = executor_from_args(args)
     except ValueError as exc:
         raise SystemExit(f"geocond dataset build: {exc}") from None
     with executor:
-        table = build_table_from_folders(args.out, config, progress=_progress(args), executor=executor)
+        table = build(args.out, config, progress=_progress(args), executor=executor)
     dt = time.perf_counter() - t0
     splits = {s: int((table["split"] == s).sum()) for s in ("train", "val", "test")}
     print(f"{args.out}: {len(table)} pairs from {len(table.scenes)} scenes {splits}; "
