@@ -67,7 +67,7 @@ frontend:
 
 predictor:
   ros__parameters:
-    # model: default = the shipped geocond_core/models/geocond_indoor.pt (machine path)
+    # model: default = the shipped geocond_core/models/geocond_real.pt (machine path)
     image_batch_topic: "/geocond/image_batch"  # Input msg_defs/ImageBatch topic.
     backbone_output_topic: "/geocond/backbone_output"  # Input msg_defs/BackboneOutput topic.
     edges_topic: "/geocond/edges"  # Output msg_defs/EdgeReliabilityArray topic.

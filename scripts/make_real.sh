@@ -49,13 +49,15 @@ fi
 #    so none of the rendered scenes of the mix-80 reports is in it), early stopping and teacher choice on the
 #    val scenes (fountain-P11 + cov-16 val). Candidates compared on the val scenes only (VAL=1 prints them):
 #    all features (chosen: lowest mean AUSE over fountain-P11 tuples and pairs), no native_conf, no
-#    covisibility. geocond_real.pt is NOT the default head (see README, real photos).
+#    covisibility. geocond_real.pt is the shipped default head (see README, real photos); its edge
+#    covariance model geocond_real.cov.json is fitted on cov-16 beside it.
 if [[ "${REALHEAD:-1}" != 0 ]]; then
   geocond dataset build --family indoor --family object --family outdoor --scenes 16 --permutations 2 \
       --seed 1 --workers "$WORKERS" --out build/tables/cov-16
   MIX=(build/tables/real-tuples5 build/tables/real-pairs2 build/tables/cov-16)
   if [[ "${TRAIN:-1}" != 0 ]]; then
     geocond train "${MIX[@]}" --teacher auto --seed 0 --quiet --out "$MODELS/geocond_real.pt"
+    geocond covariance fit build/tables/cov-16 --model "$MODELS/geocond_real.pt"
   fi
   if [[ "${VAL:-0}" != 0 ]]; then
     mkdir -p build/real-heads

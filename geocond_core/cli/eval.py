@@ -23,7 +23,7 @@ from geocond_core.pairtable import PairTable, load_table
 
 #: Fewest pairs an evaluation ranks (AUSE and Spearman are undefined below).
 MIN_PAIRS = 2
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "geocond_indoor.pt"
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "geocond_real.pt"
 
 
 def register(sub: argparse._SubParsersAction) -> None:

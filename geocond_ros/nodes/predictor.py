@@ -45,7 +45,7 @@ import numpy as np
 from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, run_node, StopFlag
 
 NODE_NAME = "predictor"
-DEFAULT_MODEL = str(Path(__file__).resolve().parents[2] / "geocond_core" / "models" / "geocond_indoor.pt")
+DEFAULT_MODEL = str(Path(__file__).resolve().parents[2] / "geocond_core" / "models" / "geocond_real.pt")
 
 PARAMETERS: dict[str, tuple[Any, str]] = {
     "model": (DEFAULT_MODEL, "GeoCond checkpoint file (.pt); validated at start-up."),
