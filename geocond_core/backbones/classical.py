@@ -280,6 +280,21 @@ def _normalise(K: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return np.stack([x, y], axis=1)
 
 
+def _track_observations(tracks: np.ndarray, feats: Sequence["FrameFeatures"],
+                        K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-track observations: pixel ``uv`` and normalised ``xn``, both ``(T, S, 2)``, zero where
+    track ``t`` is not seen in frame ``s`` (``tracks[t, s] < 0``)."""
+    n_tr, S = tracks.shape
+    uv = np.zeros((n_tr, S, 2))
+    xn = np.zeros((n_tr, S, 2))
+    for s in range(S):
+        o = tracks[:, s] >= 0
+        if o.any():
+            uv[o, s] = feats[s].keypoints[tracks[o, s]]
+            xn[o, s] = _normalise(K[s], uv[o, s])
+    return uv, xn
+
+
 def _bearings(xn: np.ndarray) -> np.ndarray:
     b = np.concatenate([xn, np.ones((xn.shape[0], 1))], axis=1)
     return b / np.linalg.norm(b, axis=1, keepdims=True)
@@ -856,13 +871,7 @@ class ClassicalBackbone:
         if ref < 0 or n_tr == 0:
             return empty
         # per-track pixel / normalised observations (T, S, 2)
-        uv = np.zeros((n_tr, S, 2))
-        xn = np.zeros((n_tr, S, 2))
-        for s in range(S):
-            o = tracks[:, s] >= 0
-            if o.any():
-                uv[o, s] = feats[s].keypoints[tracks[o, s]]
-                xn[o, s] = _normalise(K[s], uv[o, s])
+        uv, xn = _track_observations(tracks, feats, K)
         tv = two_view[(0, ref)]
         T[ref] = make_se3(tv.rotation, tv.translation)
         mini = self.minimal_two_view(feats[0], feats[ref], K[0], K[ref], tv.matches)

@@ -39,7 +39,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..geometry import make_se3
-from .classical import ClassicalBackbone, FrameFeatures, TwoViewGeometry, _normalise
+from .classical import ClassicalBackbone, FrameFeatures, TwoViewGeometry, _track_observations
 
 __all__ = ["SilentClassicalBackbone", "MIN_TWO_VIEW_INLIERS"]
 
@@ -95,15 +95,8 @@ class SilentClassicalBackbone(ClassicalBackbone):
                 self._place_fallback(feats, T, T_init, reg, order)
         # structure from all frames, then the classical median-depth normalisation again
         tracks = out["tracks"]
-        n_tr = tracks.shape[0]
-        uv = np.zeros((n_tr, S, 2))
-        xn = np.zeros((n_tr, S, 2))
-        for s in range(S):
-            o = tracks[:, s] >= 0
-            if o.any():
-                uv[o, s] = feats[s].keypoints[tracks[o, s]]
-                xn[o, s] = _normalise(K[s], uv[o, s])
-        X, obs, rms = self._triangulate(tracks, xn, uv, T, K, reg, np.arange(n_tr))
+        uv, xn = _track_observations(tracks, feats, K)
+        X, obs, rms = self._triangulate(tracks, xn, uv, T, K, reg, np.arange(tracks.shape[0]))
         valid = np.isfinite(X).all(1)
         z0 = X[obs[:, 0] & valid, 2]
         scale = float(np.median(z0)) if z0.size and np.median(z0) > 0 else 1.0
