@@ -347,6 +347,11 @@ def test_outputs_never_follow_planted_symlinks(tmp_path, capsys):
     os.symlink(victim, rep / "report.md")
     assert main(["eval", str(ROOT / "bags" / "demo"), "--report", str(rep)]) == 2
     assert "--report" in capsys.readouterr().err
+    # every subcommand's --report is checked the same way, before its work
+    for argv in (["covariance", "eval", str(tmp_path / "no-table"), "--model", str(SHIPPED), "--report", str(rep)],
+                 ["control", "posegraph", "--table", str(tmp_path / "no-table"), "--report", str(rep)]):
+        assert main(argv) == 2, argv
+        assert "holds a symbolic link" in capsys.readouterr().err, argv
     assert time.perf_counter() - t0 < 30  # refused before any rendering / evaluation
     assert victim.read_text() == "precious"
     # a link planted after the check is replaced by the atomic rename, not followed

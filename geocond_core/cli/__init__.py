@@ -123,6 +123,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     name = command_name(parser, args) or "geocond"
     prefix = f"geocond {name}: error: "
     try:
+        if getattr(args, "report", None) is not None:  # every --report is an output folder: checked before any work
+            from geocond_core.safe_io import prepare_output_dir
+
+            prepare_output_dir(args.report, "--report")
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"geocond {name}: interrupted", file=sys.stderr)

@@ -152,9 +152,6 @@ def _load_data(args: argparse.Namespace) -> PairTable:
 
 
 def run(args: argparse.Namespace) -> int:
-    from geocond_core.safe_io import prepare_output_dir
-
-    prepare_output_dir(args.report, "--report")  # before any work: no link inside, writable
     for ep in entry_points(group="geocond.eval_sources"):
         source = ep.load()
         if source.accepts(args.data):
