@@ -43,7 +43,7 @@ TOPICS = {
 def batches(frames: int):
     """Yield ``(batch_id, family, frame_ids, images, K, gt_cam_from_world, prediction, seconds)``."""
     from geocond_core.backbones import make_backbone
-    from geocond_core.synth import render_scene
+    from geocond_core.data.synth import render_scene
 
     batch_id = 0
     for family, trajectory, seed, offset, name in STREAMS:

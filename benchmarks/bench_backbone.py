@@ -1,6 +1,6 @@
 """Benchmark of the classical backbone: wall time per 5-frame 320 x 240 tuple.
 
-Prints one JSON object. Tuples are rendered once (untimed) with :mod:`geocond_core.synth`
+Prints one JSON object. Tuples are rendered once (untimed) with :mod:`geocond_core.data.synth`
 (indoor / object / outdoor, forward and orbit trajectories); each tuple is run ``--runs`` times
 after one warm-up call and the per-tuple median is taken; the reported median / p90 are over
 tuples. Stage times (SIFT extraction, matching + two-view geometry of all 10 pairs,
@@ -26,9 +26,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core.backbones.classical import ClassicalBackbone  # noqa: E402
-from geocond_core.synth import render_scene  # noqa: E402
-from geocond_core.features import all_pairs  # noqa: E402
-from geocond_core.teachers import gt_pose_error  # noqa: E402
+from geocond_core.data.synth import render_scene  # noqa: E402
+from geocond_core.learn.features import all_pairs  # noqa: E402
+from geocond_core.learn.teachers import gt_pose_error  # noqa: E402
 
 
 def main() -> None:

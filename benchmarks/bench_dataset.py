@@ -26,7 +26,7 @@ import zipfile
 from pathlib import Path
 
 from geocond_core.executors import LocalExecutor, RayExecutor
-from geocond_core.table_builder import BuildConfig, build_table
+from geocond_core.data.table_builder import BuildConfig, build_table
 
 
 def _digest(folder: Path) -> str:

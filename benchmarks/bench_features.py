@@ -32,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core import geometry as g  # noqa: E402
-from geocond_core.features import DEFAULT_STRIDE, FEATURE_NAMES, conditioning_features  # noqa: E402
+from geocond_core.learn.features import DEFAULT_STRIDE, FEATURE_NAMES, conditioning_features  # noqa: E402
 from geocond_core.prediction import Prediction  # noqa: E402
 
 

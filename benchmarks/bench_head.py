@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geocond_core.head import load_checkpoint
+from geocond_core.learn.head import load_checkpoint
 
 MODEL = Path(__file__).resolve().parents[1] / "geocond_core" / "models" / "geocond_indoor.pt"
 

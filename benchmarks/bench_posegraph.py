@@ -32,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core import geometry as g  # noqa: E402
-from geocond_core import posegraph as pg  # noqa: E402
+from geocond_core.control import posegraph as pg  # noqa: E402
 
 TARGET_MS = 50.0
 TARGET_SIZE = (200, 2000)

@@ -29,9 +29,9 @@ def main() -> None:
     import torch
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from geocond_core.features import conditioning_features
-    from geocond_core.head import load_checkpoint
-    from geocond_core.reliability import DecisionPolicy, assess
+    from geocond_core.learn.features import conditioning_features
+    from geocond_core.learn.head import load_checkpoint
+    from geocond_core.control.decisions import DecisionPolicy, assess
     from geocond_ros.conversions import backbone_output_to_prediction, image_batch_to_arrays, make_header
     from geocond_ros.edges import assess_batch, edge_array_message, markers_message
     from geocond_ros.memory import retain_freed_memory

@@ -22,9 +22,9 @@ import cv2
 import numpy as np
 
 from geocond_core.backbones.classical import ClassicalBackbone
-from geocond_core.importers import scale_intrinsics
-from geocond_core.importers.strecha import read_camera_file
-from geocond_core.table_builder import rows_for_tuple
+from geocond_core.data.importers import scale_intrinsics
+from geocond_core.data.importers.strecha import read_camera_file
+from geocond_core.data.table_builder import rows_for_tuple
 
 
 def main() -> None:

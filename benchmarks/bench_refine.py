@@ -3,7 +3,7 @@
 Prints one JSON object. Target (issue 4) on the 2-core CPU: median <= 100 ms per tuple. The
 tuples (320 x 240, rendered once, untimed) cover well-conditioned (forward, orbit) and
 low-parallax (tiny_baseline) trajectories of the three scene families; the backbone runs once
-per tuple (untimed) and :func:`geocond_core.refine.bundle_adjust` is timed ``--runs`` times
+per tuple (untimed) and :func:`geocond_core.control.refine.bundle_adjust` is timed ``--runs`` times
 (median per tuple; median / p90 / max over tuples). Problem sizes and the reprojection error
 before / after are reported alongside.
 
@@ -26,8 +26,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core.backbones.classical import ClassicalBackbone  # noqa: E402
-from geocond_core.refine import bundle_adjust  # noqa: E402
-from geocond_core.synth import render_scene  # noqa: E402
+from geocond_core.control.refine import bundle_adjust  # noqa: E402
+from geocond_core.data.synth import render_scene  # noqa: E402
 
 
 def main() -> None:

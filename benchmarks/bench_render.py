@@ -1,4 +1,4 @@
-"""Render speed of geocond_core.synth: median milliseconds per 320 x 240 frame per family.
+"""Render speed of geocond_core.data.synth: median milliseconds per 320 x 240 frame per family.
 
 Prints one JSON object. Target: <= 50 ms per frame (issue 4). Scene construction (texture
 generation) is reported separately; it happens once per scene.
@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from geocond_core.synth import (  # noqa: E402
+from geocond_core.data.synth import (  # noqa: E402
     FAMILIES,
     default_intrinsics,
     make_scene,

@@ -29,7 +29,7 @@ batcher:
     min_motion: 4.0
     motion_thumbnail: 64  # motion: width in pixels of the grey thumbnails compared.
     # '' = sliding window with stride; else a bounded buffer of batch_size frames with this
-    # geocond_core.streaming eviction policy (uncertainty, native, fusion, overlap, uniform, reservoir,
+    # geocond_core.experiments.streaming eviction policy (uncertainty, native, fusion, overlap, uniform, reservoir,
     # fifo).
     eviction_policy: ""
     eviction_options: "{}"  # JSON object of keyword arguments of the eviction policy (e.g. {"k": 3}).

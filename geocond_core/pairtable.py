@@ -41,7 +41,7 @@ a column is loaded only when every shard holds it):
 
 =====================  ========  ===========================================================
 psi_gt                 (P, 7)    pose encoding of the ground-truth ``T_ij`` (the covariance
-                                 model's target, :mod:`geocond_core.covariance`)
+                                 model's target, :mod:`geocond_core.learn.covariance`)
 =====================  ========  ===========================================================
 """
 

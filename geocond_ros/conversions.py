@@ -732,7 +732,7 @@ def covariance_from_uncertainty(u: Any, translation_norm: Any = 1.0, *, angular_
 # --------------------------------------------------------------------------- edges
 EDGE_DECISIONS: tuple[int, ...] = (0, 1, 2, 3)
 """``EdgeReliability`` KEEP, REFINE, PRUNE, REQUEST_VIEWS (the message's constants;
-:mod:`geocond_core.reliability` uses the same values)."""
+:mod:`geocond_core.control.decisions` uses the same values)."""
 
 
 def edge_frame_ids(e: Any, prefix: str) -> tuple[int, int]:

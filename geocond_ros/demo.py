@@ -7,7 +7,7 @@
 3. prints one line per batch (decisions of its edges, mean u, worst edge) and the quality
    summary (AUSE of GeoCond, native confidence and the backbone's own lost flag, GeoCond on the
    edges the backbone did not flag, AUC@30 FF / BA / gate, and rotation averaging of every method
-   of :func:`geocond_core.run_summary.pose_graph_comparison` on the same frames, unlocalised
+   of :func:`geocond_core.evaluation.run_summary.pose_graph_comparison` on the same frames, unlocalised
    frames at 180 deg, with coverage within 5 / 10 deg), and writes ``OUT/report`` (report.md,
    metrics.json, edges.csv).
 
@@ -46,8 +46,8 @@ def recorded_edges(out_bag: Path) -> list:
 
 def batch_table(run) -> list[str]:
     """One line per batch: frames, decision counts, mean u, the least reliable edge."""
-    from geocond_core.reliability import DECISION_NAMES
-    from geocond_core.run_summary import edge_errors
+    from geocond_core.control.decisions import DECISION_NAMES
+    from geocond_core.evaluation.run_summary import edge_errors
 
     e = run.edges
     err = edge_errors(e["frame_ids"], e["T_ff"], run.gt)
@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     from geocond_ros.edges import edges_from_message
     from geocond_ros.offline import (BagRun, concat_edges, format_summary, ground_truth_from_bag, lost_flags_from_bag,
                                      write_run_report)
-    from geocond_core.run_summary import summarize_run
+    from geocond_core.evaluation.run_summary import summarize_run
 
     out = Path(args.out)
     check_inputs(args)

@@ -1,7 +1,7 @@
 """One batch's messages -> reliability -> messages: shared by the predictor node and ``geocond eval BAG``.
 
 :func:`assess_batch` converts an ``ImageBatch`` and its ``BackboneOutput`` (rclpy messages, or
-rosbags-deserialised ones) to core objects, runs :func:`geocond_core.reliability.assess` and, by
+rosbags-deserialised ones) to core objects, runs :func:`geocond_core.control.decisions.assess` and, by
 the refinement mode, bundle adjustment; :func:`edge_array_message` and :func:`markers_message`
 build the outputs. :func:`edges_from_message` reads an ``EdgeReliabilityArray`` back into arrays
 (for evaluation of recorded output).
@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from geocond_core.features import FEATURE_NAMES
+from geocond_core.learn.features import FEATURE_NAMES
 from geocond_core.geometry import relative_poses
-from geocond_core.head import GeoCondModel
+from geocond_core.learn.head import GeoCondModel
 from geocond_core.prediction import Prediction
-from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
+from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
 from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
                                      edge_frame_ids, image_batch_to_arrays, transform_to_matrix)
 
@@ -73,7 +73,7 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
         raise BatchInputError(f"BackboneOutput: {exc}") from exc
     T_ref, refined = a.T_ff.copy(), np.zeros(len(a.u), bool)
     if refinement == "always" or (refinement == "gated" and (a.decision == REFINE).any()):
-        from geocond_core.refine import refine_from_images
+        from geocond_core.control.refine import refine_from_images
 
         K_img = _image_intrinsics(pred, K_batch, images[0].shape[:2])
         ba = refine_from_images(images, K_img, frame_ids)
@@ -104,12 +104,12 @@ def _transforms(T: np.ndarray) -> list[Any]:
 
 def resolve_covariance_model(model_path: Any, value: str = "", head_model_id: str | None = None) -> Any:
     """The covariance model the predictor uses: ``value`` a file path; ``""``: the file beside the
-    checkpoint (:func:`geocond_core.covariance.sidecar_path`) when it exists, else ``None``;
+    checkpoint (:func:`geocond_core.learn.covariance.sidecar_path`) when it exists, else ``None``;
     ``"none"``: ``None`` (the u-derived fallback). Raises
-    :class:`~geocond_core.covariance.CovarianceError` for a bad file or one fitted on another head."""
+    :class:`~geocond_core.learn.covariance.CovarianceError` for a bad file or one fitted on another head."""
     from pathlib import Path
 
-    from geocond_core.covariance import load_covariance_model, sidecar_path
+    from geocond_core.learn.covariance import load_covariance_model, sidecar_path
 
     if value == "none":
         return None
@@ -122,7 +122,7 @@ def resolve_covariance_model(model_path: Any, value: str = "", head_model_id: st
 def edge_covariances(result: BatchResult, covariance_model: Any = None) -> np.ndarray:
     """``(P, 36)`` row-major covariances of the recommended poses (refined when refined), ROS order.
 
-    With a :class:`~geocond_core.covariance.CovarianceModel`: its calibrated covariance of
+    With a :class:`~geocond_core.learn.covariance.CovarianceModel`: its calibrated covariance of
     ``T_true = T_est Exp(xi)``; without one: the u-derived isotropic fallback
     (:func:`~geocond_ros.conversions.covariance_from_uncertainty`).
     """

@@ -4,7 +4,7 @@ Reads the bag's ``ImageBatch``, ``BackboneOutput`` and ``FramePoses`` ground tru
 ``batch_id``), runs exactly the predictor's code (:func:`geocond_ros.edges.assess_batch`, and the
 same ``EdgeReliabilityArray`` construction, passed through CDR so float32 rounding is identical
 too), and summarises
-the run against ground truth (:func:`geocond_core.run_summary.summarize_run`). The live graph
+the run against ground truth (:func:`geocond_core.evaluation.run_summary.summarize_run`). The live graph
 on the same bag produces equal per-edge outputs and summary (``tests/test_equivalence.py``).
 """
 
@@ -19,9 +19,9 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from geocond_core.head import GeoCondModel
-from geocond_core.reliability import DECISION_NAMES, DecisionPolicy
-from geocond_core.run_summary import edge_errors, summarize_run
+from geocond_core.learn.head import GeoCondModel
+from geocond_core.control.decisions import DECISION_NAMES, DecisionPolicy
+from geocond_core.evaluation.run_summary import edge_errors, summarize_run
 
 __all__ = ["BAG_TOPICS", "BagRun", "read_bag_batches", "evaluate_bag", "ground_truth_from_bag", "lost_flags_from_bag",
            "concat_edges", "write_run_report", "EVAL_SOURCE"]
@@ -156,7 +156,7 @@ def edge_table_rows(run: BagRun) -> list[dict[str, Any]]:
 
 def format_summary(summary: dict[str, Any]) -> list[str]:
     """The compact summary as text lines (the rotation-averaging table: every method on the same frames)."""
-    from geocond_core.run_summary import POSE_GRAPH_LABELS
+    from geocond_core.evaluation.run_summary import POSE_GRAPH_LABELS
 
     a, auc30 = summary["ause"], summary["auc30"]
     lines = [f"{summary['n_batches']} batches, {summary['n_edges']} edges: " +
@@ -209,7 +209,7 @@ class _BagEvalSource:
 
     @staticmethod
     def run(args: argparse.Namespace) -> int:
-        from geocond_core.head import load_checkpoint
+        from geocond_core.learn.head import load_checkpoint
 
         from geocond_ros.edges import resolve_covariance_model
 

@@ -9,7 +9,7 @@ seeds of a one-family plan), the scenes are those of ``build/tables/mix-80`` (sa
 ``geocond dataset build --family indoor --family object --family outdoor --scenes 80 --seed 0``,
 here restricted to ``--family`` and scene indices ``< --scenes``), so a table of the classical
 backbone and one of ``classical-silent`` hold the same images. Every tuple runs exactly
-``geocond_core.table_builder.rows_for_tuple`` (backbone from the registry, its K = 6 frame
+``geocond_core.data.table_builder.rows_for_tuple`` (backbone from the registry, its K = 6 frame
 permutations for the orbit teacher, BA, teachers). Resumable: finished scenes' shards are kept.
 """
 
@@ -30,7 +30,7 @@ def _job(args):
     import cv2
 
     from geocond_core.backbones import make_backbone
-    from geocond_core.table_builder import scene_rows
+    from geocond_core.data.table_builder import scene_rows
 
     cv2.setNumThreads(1)
     plan, config, backbone = args
@@ -40,7 +40,7 @@ def _job(args):
 
 def main(argv=None) -> int:
     from geocond_core.pairtable import load_table, shard_path, write_shard
-    from geocond_core.table_builder import BuildConfig, plan_scenes
+    from geocond_core.data.table_builder import BuildConfig, plan_scenes
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--backbone", default="classical-silent", help="registry name (geocond_core.backbones)")

@@ -21,9 +21,9 @@ import numpy as np
 
 
 def bag_consistency(run) -> dict:
-    from geocond_core.covariance import consistency_from_nees, covariance_nees
+    from geocond_core.learn.covariance import consistency_from_nees, covariance_nees
     from geocond_core.geometry import relative_pose
-    from geocond_core.reliability import KEEP, REFINE
+    from geocond_core.control.decisions import KEEP, REFINE
 
     e = run.edges
     m = (e["decision"] == KEEP) | (e["decision"] == REFINE)
@@ -35,7 +35,7 @@ def bag_consistency(run) -> dict:
 
 
 def main(argv=None) -> int:
-    from geocond_core.head import load_checkpoint
+    from geocond_core.learn.head import load_checkpoint
     from geocond_ros.edges import resolve_covariance_model
     from geocond_ros.offline import evaluate_bag
 

@@ -68,7 +68,7 @@ if [[ "${REALHEAD:-1}" != 0 ]]; then
     python - "$MODELS"/geocond_{indoor,general,real}.pt build/real-heads/{mix-nonative,mix-nocovis,real-nonative}.pt <<'PY'
 import sys
 
-from geocond_core.head import load_checkpoint
+from geocond_core.learn.head import load_checkpoint
 from geocond_core.metrics import ause
 from geocond_core.pairtable import load_table
 

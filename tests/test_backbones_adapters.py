@@ -28,11 +28,11 @@ from geocond_core.backbones import (
     prediction_from_mapanything,
     prediction_from_pi3,
 )
-from geocond_core.backbones._common import conf_from_expp1, conf_from_logits
-from geocond_core.features import FEATURE_NAMES, conditioning_features
+from geocond_core.backbones.feedforward import conf_from_expp1, conf_from_logits
+from geocond_core.learn.features import FEATURE_NAMES, conditioning_features
 from geocond_core.geometry import rotation_error_deg
 from geocond_core.prediction import Prediction, PredictionError
-from geocond_core.synth import render_scene
+from geocond_core.data.synth import render_scene
 
 H, W, S = 48, 64, 4
 

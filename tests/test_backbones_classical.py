@@ -14,9 +14,9 @@ from geocond_core.backbones.classical import (
 )
 from geocond_core.geometry import axis_angle_to_matrix, make_se3, relative_poses, rotation_error_deg
 from geocond_core.prediction import Prediction
-from geocond_core.synth import render_scene
-from geocond_core.features import all_pairs
-from geocond_core.teachers import gt_pose_error
+from geocond_core.data.synth import render_scene
+from geocond_core.learn.features import all_pairs
+from geocond_core.learn.teachers import gt_pose_error
 
 S = 5
 GOOD = [("indoor", "forward", 0), ("indoor", "orbit", 0), ("object", "orbit", 0),

@@ -7,8 +7,8 @@ import pytest
 
 from geocond_core.backbones import BACKBONES, SilentClassicalBackbone, make_backbone
 from geocond_core.prediction import Prediction
-from geocond_core.synth import render_scene
-from geocond_core.teachers import gt_pose_error
+from geocond_core.data.synth import render_scene
+from geocond_core.learn.teachers import gt_pose_error
 
 S = 5
 

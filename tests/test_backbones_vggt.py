@@ -16,10 +16,10 @@ from scipy.spatial.transform import Rotation
 
 from geocond_core.backbones import BackboneUnavailableError, VGGTRunner, make_backbone
 from geocond_core.backbones.vggt import preprocess_images, prediction_from_vggt
-from geocond_core.features import FEATURE_NAMES, conditioning_features
+from geocond_core.learn.features import FEATURE_NAMES, conditioning_features
 from geocond_core.geometry import camera_centers, rotation_error_deg
 from geocond_core.prediction import PredictionError
-from geocond_core.synth import render_scene
+from geocond_core.data.synth import render_scene
 
 H, W, S = 48, 64, 4
 

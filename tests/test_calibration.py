@@ -1,4 +1,4 @@
-"""Tests of geocond_core.calibration: Platt scaling recovery and the conformal risk guarantee."""
+"""Tests of geocond_core.learn.calibration: Platt scaling recovery and the conformal risk guarantee."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from scipy.special import expit
 from scipy.stats import beta
 
-from geocond_core.calibration import PlattScaler, clopper_pearson_upper, conformal_threshold
+from geocond_core.learn.calibration import PlattScaler, clopper_pearson_upper, conformal_threshold
 
 
 def test_platt_recovers_logistic_parameters():

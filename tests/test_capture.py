@@ -1,4 +1,4 @@
-"""Tests of geocond_core.capture: the stop rule, conformal stop thresholds, policy evaluation."""
+"""Tests of geocond_core.experiments.capture: the stop rule, conformal stop thresholds, policy evaluation."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from geocond_core.calibration import clopper_pearson_upper
-from geocond_core.capture import (
+from geocond_core.learn.calibration import clopper_pearson_upper
+from geocond_core.experiments.capture import (
     POLICIES,
     CaptureConfig,
     capture_experiment,
@@ -20,8 +20,8 @@ from geocond_core.capture import (
     stopping_index,
     write_capture_report,
 )
-from geocond_core.curation import fit_failure_calibration
-from geocond_core.train import TrainConfig, train_head
+from geocond_core.experiments.curation import fit_failure_calibration
+from geocond_core.learn.train import TrainConfig, train_head
 from synthetic_table import synthetic_table
 
 

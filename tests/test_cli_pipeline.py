@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from geocond_core.cli import main
-from geocond_core.head import load_checkpoint
+from geocond_core.learn.head import load_checkpoint
 from geocond_core.metrics import ause
 from geocond_core.pairtable import load_table
 
@@ -43,7 +43,7 @@ def test_train_auto_selects_a_teacher_on_validation(workdir: Path, capsys):
     assert {"orbit", "gt", "gt-fail"} <= set(sel) and model.teacher == min(sel, key=sel.get)
     assert model.metrics["val_ause"] == pytest.approx(sel[model.teacher])
     assert f"-> {model.teacher}" in capsys.readouterr().out
-    from geocond_core.evaluate import best_gate_threshold
+    from geocond_core.evaluation.evaluate import best_gate_threshold
 
     val = load_table(workdir / "table").split("val")
     assert model.gate_threshold == best_gate_threshold(val["err_ff"], val["err_ba"],
@@ -114,8 +114,8 @@ def test_eval_with_the_posegraph_experiment(workdir: Path):
 def test_eval_on_a_scene_folder_without_depth(tmp_path: Path):
     """Depth-less folders (imported photos) evaluate end to end: gt_* NaN, no parallax plot, the
     single-pass baselines by default (no orbit column)."""
-    from geocond_core.scene_folder import write_scene_folder
-    from geocond_core.synth import render_scene
+    from geocond_core.data.scene_folder import write_scene_folder
+    from geocond_core.data.synth import render_scene
 
     seq = render_scene("object", 5, "orbit", 3, 160, 120)
     folder = tmp_path / "nodepth"

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from geocond_core.cli import CORE_COMMANDS, build_parser, main
-from geocond_core.scene_folder import load_scene_folder
-from geocond_core.synth import render_scene
+from geocond_core.data.scene_folder import load_scene_folder
+from geocond_core.data.synth import render_scene
 
 
 def _args(out, *extra):

@@ -384,7 +384,7 @@ def test_covariance_from_uncertainty_closed_form():
 
 
 def test_edge_decisions_are_the_message_constants():
-    from geocond_core import reliability
+    from geocond_core.control import decisions as reliability
     from msg_defs.msg import EdgeReliability
 
     assert cv.EDGE_DECISIONS == (EdgeReliability.KEEP, EdgeReliability.REFINE, EdgeReliability.PRUNE,

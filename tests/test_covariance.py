@@ -1,4 +1,4 @@
-"""geocond_core.covariance: the xi convention against gtsam, error vectors, assembly, learning,
+"""geocond_core.learn.covariance: the xi convention against gtsam, error vectors, assembly, learning,
 calibration, serialisation; pair tables with and without the optional psi_gt column."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from geocond_core import covariance as C
-from geocond_core.features import pose_encoding
+from geocond_core.learn import covariance as C
+from geocond_core.learn.features import pose_encoding
 from geocond_core.geometry import make_se3, so3_exp
 from geocond_core.pairtable import PairTable, load_table, write_shard
 
@@ -122,7 +122,7 @@ def _cov_table(n_scenes: int = 24, per_scene: int = 40, seed: int = 0) -> PairTa
 
 @pytest.fixture(scope="module")
 def head():
-    from geocond_core.head import load_checkpoint
+    from geocond_core.learn.head import load_checkpoint
     from geocond_core.cli.eval import DEFAULT_MODEL
 
     return load_checkpoint(DEFAULT_MODEL)
@@ -139,7 +139,7 @@ def fitted(head):
 
 
 def test_learned_model_is_anisotropic_with_parallax_and_calibrated_on_held_out(fitted, head):
-    from geocond_core.evaluate import covariance_consistency
+    from geocond_core.evaluation.evaluate import covariance_consistency
 
     t, m = fitted
     te = C.table_errors(t.split("test"), head)

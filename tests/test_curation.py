@@ -1,4 +1,4 @@
-"""Tests of geocond_core.curation: calibration metrics, Platt sources, conformal curation risk."""
+"""Tests of geocond_core.experiments.curation: calibration metrics, Platt sources, conformal curation risk."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from geocond_core.calibration import PlattScaler
-from geocond_core.curation import (
+from geocond_core.learn.calibration import PlattScaler
+from geocond_core.experiments.curation import (
     calibration_metrics,
     calibration_table,
     conformal_curation,
@@ -17,8 +17,8 @@ from geocond_core.curation import (
     write_calibration_report,
     write_curation_report,
 )
-from geocond_core.curation import _scene_split
-from geocond_core.train import TrainConfig, train_head
+from geocond_core.experiments.curation import _scene_split
+from geocond_core.learn.train import TrainConfig, train_head
 from synthetic_table import synthetic_table
 
 

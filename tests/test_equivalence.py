@@ -127,8 +127,8 @@ def test_recording_reopens_with_rosbags_and_mcap(live_run):
 
 
 def test_live_equals_offline(live_run):
-    from geocond_core.head import load_checkpoint
-    from geocond_core.run_summary import summarize_run
+    from geocond_core.learn.head import load_checkpoint
+    from geocond_core.evaluation.run_summary import summarize_run
     from geocond_ros.edges import edges_from_message
     from geocond_ros.nodes.predictor import DEFAULT_MODEL
     from geocond_ros.offline import concat_edges, evaluate_bag, lost_flags_from_bag

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geocond_core.evaluate import (STRATA, auc_policies, evaluate, ranking_metrics, scene_intervals,
+from geocond_core.evaluation.evaluate import (STRATA, auc_policies, evaluate, ranking_metrics, scene_intervals,
                                    stratified_metrics, write_report)
 from geocond_core.metrics import auc
 from geocond_core.pairtable import PairTable
-from geocond_core.train import TrainConfig, train_head
+from geocond_core.learn.train import TrainConfig, train_head
 
 sys.path.insert(0, str(Path(__file__).parent))
 from synthetic_table import synthetic_table  # noqa: E402
@@ -56,7 +56,7 @@ def test_auc_policies():
 
 
 def test_gate_operating_points():
-    from geocond_core.evaluate import gate_operating_points
+    from geocond_core.evaluation.evaluate import gate_operating_points
 
     ff = np.array([1.0, 40.0, 3.0, 50.0])
     ba = np.array([2.0, 5.0, 30.0, 60.0])
@@ -68,7 +68,7 @@ def test_gate_operating_points():
 
 
 def test_best_gate_threshold():
-    from geocond_core.evaluate import best_gate_threshold
+    from geocond_core.evaluation.evaluate import best_gate_threshold
 
     ff = np.array([1.0, 40.0, 3.0, 50.0])
     ba = np.array([2.0, 5.0, 30.0, 60.0])
@@ -148,7 +148,7 @@ def test_evaluate_without_intervals(table, model):
 
 
 def test_input_coverage(table):
-    from geocond_core.evaluate import input_coverage
+    from geocond_core.evaluation.evaluate import input_coverage
 
     train = table.split("train")
     assert input_coverage(table, train) == {"inside": 1.0, "outside": {}}
@@ -161,7 +161,7 @@ def test_input_coverage(table):
 
 
 def test_learning_curve(tmp_path: Path, table, model):
-    from geocond_core.evaluate import learning_curve
+    from geocond_core.evaluation.evaluate import learning_curve
 
     n_train = len(table.split("train").scenes)
     cfg = TrainConfig(teacher="gt", max_epochs=15, patience=5)
@@ -182,7 +182,7 @@ def test_learning_curve(tmp_path: Path, table, model):
 
 
 def test_ablation_reports_every_group(table, model):
-    from geocond_core.evaluate import ABLATION_GROUPS, run_ablation
+    from geocond_core.evaluation.evaluate import ABLATION_GROUPS, run_ablation
 
     out = run_ablation(table, {"val": table.split("val")}, TrainConfig(teacher="gt"), seeds=(0, 1), max_epochs=15)
     assert set(out) == {"all features"} | set(ABLATION_GROUPS)

@@ -18,7 +18,7 @@ import pytest
 from geocond_core.executors import (JobError, LocalExecutor, RayExecutor, TaskResources, backbone_resources,
                                     make_executor)
 from geocond_core.pairtable import COLUMNS
-from geocond_core.table_builder import BuildConfig, build_table, scene_folder_table
+from geocond_core.data.table_builder import BuildConfig, build_table, scene_folder_table
 
 # Two tiny scenes (train / val / test needs 3; the splits of 2 are train and test): each a couple of
 # seconds of rendering, 3 backbone passes per tuple, BA and teachers.
@@ -103,7 +103,7 @@ def test_local_and_ray_build_the_same_table_bytes_and_resume(tmp_path: Path, ray
 
 def test_scene_folder_evaluation_per_tuple_on_ray(tmp_path: Path, ray_executor: RayExecutor):
     from geocond_core.cli import main
-    from geocond_core.scene_folder import load_scene_folder
+    from geocond_core.data.scene_folder import load_scene_folder
 
     scene = tmp_path / "scene"
     assert main(["render", str(scene), "--family", "object", "--frames", "4", "--trajectory", "orbit",

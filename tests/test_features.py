@@ -1,4 +1,4 @@
-"""Tests of geocond_core.features: closed forms, a brute-force reference, invariances, edge cases.
+"""Tests of geocond_core.learn.features: closed forms, a brute-force reference, invariances, edge cases.
 
 Depth maps are built analytically (ray casting onto a plane or the inside of a box), so every
 scene is exactly consistent across views.
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from geocond_core import geometry as g
-from geocond_core.features import (
+from geocond_core.learn.features import (
     DEFAULT_STRIDE,
     FEATURE_NAMES,
     LOST_PAIR_FEATURES,
@@ -412,7 +412,7 @@ def test_validation_errors():
 
 
 def test_chunked_evaluation_and_nan_depth_outside_valid(monkeypatch):
-    import geocond_core.features as F
+    import geocond_core.learn.features as F
 
     pred = room_prediction(seed=12, S=4, H=20, W=26)
     _, ref = conditioning_features(pred, stride=2)

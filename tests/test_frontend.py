@@ -16,7 +16,7 @@ from geocond_ros.nodes.frontend import parse_options, validated_weights_path  # 
 
 @pytest.fixture(scope="module")
 def scene():
-    from geocond_core.synth import render_scene
+    from geocond_core.data.synth import render_scene
 
     return render_scene("indoor", 5, "forward", seed=3)
 

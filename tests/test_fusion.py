@@ -1,4 +1,4 @@
-"""geocond_core.fusion (global-SfM route + Pose3 graph with per-tuple scales, Umeyama ATE) and the
+"""geocond_core.control.fusion (global-SfM route + Pose3 graph with per-tuple scales, Umeyama ATE) and the
 pose_graph node's full mode over real DDS (nav_msgs/Path and PoseArray with positions)."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geocond_core.fusion import (ate_sim3, fixed_sigma_covariance, fuse, relative_length_std, umeyama_sim3,
+from geocond_core.control.fusion import (ate_sim3, fixed_sigma_covariance, fuse, relative_length_std, umeyama_sim3,
                                  world_directions)
 from geocond_core.geometry import camera_centers, look_at, relative_poses, so3_exp
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from geocond_core.features import FEATURE_NAMES, PSI_NAMES
-from geocond_core.head import (CHECKPOINT_VERSION, CheckpointError, GeoCondHead, GeoCondModel,
+from geocond_core.learn.features import FEATURE_NAMES, PSI_NAMES
+from geocond_core.learn.head import (CHECKPOINT_VERSION, CheckpointError, GeoCondHead, GeoCondModel,
                                load_checkpoint, save_checkpoint)
 
 

@@ -27,8 +27,8 @@ import torch
 
 from geocond_core.cli import HelpFormatter, build_parser, main
 from geocond_core.errors import GeoCondError, SizeLimitError
-from geocond_core.head import CheckpointError, load_checkpoint, save_checkpoint
-from geocond_core.scene_folder import SceneFolderError, load_scene_folder, write_scene_folder
+from geocond_core.learn.head import CheckpointError, load_checkpoint, save_checkpoint
+from geocond_core.data.scene_folder import SceneFolderError, load_scene_folder, write_scene_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "geocond_core" / "models" / "geocond_indoor.pt"
@@ -438,7 +438,7 @@ def test_size_guards_refuse_before_decoding_or_rendering(tmp_path, monkeypatch, 
 
 def test_render_streams_frames_to_disk(tmp_path, monkeypatch):
     """Defect 9: every frame was held in memory until the end; now each is on disk once rendered."""
-    import geocond_core.synth.render as render
+    import geocond_core.data.synth.render as render
 
     real, calls = render.render_frame, []
 

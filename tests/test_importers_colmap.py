@@ -1,4 +1,4 @@
-"""geocond_core.importers.colmap: COLMAP models written by pycolmap's own writer, read back exactly."""
+"""geocond_core.data.importers.colmap: COLMAP models written by pycolmap's own writer, read back exactly."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import pycolmap
 import pytest
 
 from geocond_core.cli import main
-from geocond_core.importers import ImportFormatError, import_colmap
-from geocond_core.scene_folder import write_scene_folder
-from geocond_core.synth import render_scene
+from geocond_core.data.importers import ImportFormatError, import_colmap
+from geocond_core.data.scene_folder import write_scene_folder
+from geocond_core.data.synth import render_scene
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""geocond_core.importers.nerfstudio: transforms.json (nerfstudio and instant-ngp) round trips."""
+"""geocond_core.data.importers.nerfstudio: transforms.json (nerfstudio and instant-ngp) round trips."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from geocond_core.cli import main
-from geocond_core.importers import ImportFormatError, import_nerfstudio
-from geocond_core.importers.nerfstudio import GL_TO_CV
-from geocond_core.scene_folder import write_scene_folder
-from geocond_core.synth import render_scene
+from geocond_core.data.importers import ImportFormatError, import_nerfstudio
+from geocond_core.data.importers.nerfstudio import GL_TO_CV
+from geocond_core.data.scene_folder import write_scene_folder
+from geocond_core.data.synth import render_scene
 
 
 @pytest.fixture(scope="module")

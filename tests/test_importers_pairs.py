@@ -1,4 +1,4 @@
-"""geocond_core.importers.pairs: SuperGlue / LoFTR pair lists, with and without EXIF turns."""
+"""geocond_core.data.importers.pairs: SuperGlue / LoFTR pair lists, with and without EXIF turns."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from geocond_core.cli import main
-from geocond_core.importers import ImportFormatError, import_pairs
-from geocond_core.importers.pairs import turn_camera
-from geocond_core.scene_folder import write_scene_folder
-from geocond_core.synth import render_scene
+from geocond_core.data.importers import ImportFormatError, import_pairs
+from geocond_core.data.importers.pairs import turn_camera
+from geocond_core.data.scene_folder import write_scene_folder
+from geocond_core.data.synth import render_scene
 
 
 @pytest.fixture(scope="module")

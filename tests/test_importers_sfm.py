@@ -1,4 +1,4 @@
-"""geocond_core.importers.sfm: pycolmap incremental mapping on a tiny rendered scene."""
+"""geocond_core.data.importers.sfm: pycolmap incremental mapping on a tiny rendered scene."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import shutil
 import numpy as np
 import pytest
 
-from geocond_core.features import all_pairs
+from geocond_core.learn.features import all_pairs
 from geocond_core.geometry import pose_error_deg, relative_poses
-from geocond_core.importers import SfmRefused, import_sfm
-from geocond_core.scene_folder import write_scene_folder
-from geocond_core.synth import render_scene
+from geocond_core.data.importers import SfmRefused, import_sfm
+from geocond_core.data.scene_folder import write_scene_folder
+from geocond_core.data.synth import render_scene
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""geocond_core.importers.strecha: the benchmark's .camera files, places, rescaled images."""
+"""geocond_core.data.importers.strecha: the benchmark's .camera files, places, rescaled images."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from geocond_core.cli import main
-from geocond_core.importers import ImportFormatError, import_strecha
-from geocond_core.importers.strecha import place_of
-from geocond_core.scene_folder import write_scene_folder
-from geocond_core.synth import render_scene
+from geocond_core.data.importers import ImportFormatError, import_strecha
+from geocond_core.data.importers.strecha import place_of
+from geocond_core.data.scene_folder import write_scene_folder
+from geocond_core.data.synth import render_scene
 
 
 @pytest.fixture(scope="module")

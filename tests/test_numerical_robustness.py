@@ -1,10 +1,10 @@
 """Degenerate geometry (issue 9): finite features with the meaning documented in
-:mod:`geocond_core.features` ("Degenerate geometry"), finite head outputs, never NaN fed to the head.
+:mod:`geocond_core.learn.features` ("Degenerate geometry"), finite head outputs, never NaN fed to the head.
 
 Cases: all cameras identical, collinear centres (forward motion), points at infinity, a single
 valid pixel, a frame with no valid pixel, zero translation; and the float64 range limit
 (refused with a ``ValueError`` naming the features) and absurd-but-finite features (saturated
-by the head, :data:`geocond_core.head.INPUT_CLIP`).
+by the head, :data:`geocond_core.learn.head.INPUT_CLIP`).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from geocond_core import geometry as g
-from geocond_core.features import FEATURE_NAMES, conditioning_features, pose_encoding
-from geocond_core.head import INPUT_CLIP, load_checkpoint
+from geocond_core.learn.features import FEATURE_NAMES, conditioning_features, pose_encoding
+from geocond_core.learn.head import INPUT_CLIP, load_checkpoint
 from geocond_core.prediction import Prediction
 from geocond_ros.nodes.predictor import DEFAULT_MODEL
 

@@ -1,4 +1,4 @@
-"""Tests of geocond_core.posegraph: conventions against ground truth, weighting, robustness, graphs."""
+"""Tests of geocond_core.control.posegraph: conventions against ground truth, weighting, robustness, graphs."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from geocond_core import geometry as g
-from geocond_core import posegraph as pg
+from geocond_core.control import posegraph as pg
 
 
 def _graph(rng: np.random.Generator, N: int, P: int) -> np.ndarray:
@@ -293,7 +293,7 @@ def test_input_validation_names_the_field():
 
 def test_fair_rotation_errors_same_nodes_unlocalised_180_and_robust_gauge():
     from geocond_core.geometry import axis_angle_to_matrix
-    from geocond_core.posegraph import coverage_summary, fair_rotation_errors
+    from geocond_core.control.posegraph import coverage_summary, fair_rotation_errors
 
     rng = np.random.default_rng(5)
     N = 6

@@ -8,9 +8,9 @@ import pytest
 
 from geocond_core.backbones.classical import ClassicalBackbone
 from geocond_core.geometry import axis_angle_to_matrix, look_at, make_se3
-from geocond_core.refine import bundle_adjust, bundle_adjust_tracks, mean_reprojection_error
-from geocond_core.synth import render_scene
-from geocond_core.teachers import gt_pose_error
+from geocond_core.control.refine import bundle_adjust, bundle_adjust_tracks, mean_reprojection_error
+from geocond_core.data.synth import render_scene
+from geocond_core.learn.teachers import gt_pose_error
 
 H, W = 240, 320
 K0 = np.array([[280.0, 0.0, 159.5], [0.0, 280.0, 119.5], [0.0, 0.0, 1.0]])

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from geocond_core.features import FEATURE_NAMES
+from geocond_core.learn.features import FEATURE_NAMES
 from geocond_core.geometry import axis_angle_to_matrix, make_se3
-from geocond_core.head import GeoCondHead, GeoCondModel
+from geocond_core.learn.head import GeoCondHead, GeoCondModel
 from geocond_core.prediction import Prediction
-from geocond_core.reliability import KEEP, PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, assess, decide
+from geocond_core.control.decisions import KEEP, PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, assess, decide
 
 
 def _phi(parallax, covis):

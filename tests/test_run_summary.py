@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from geocond_core.geometry import axis_angle_to_matrix, make_se3
-from geocond_core.reliability import KEEP, PRUNE, REFINE
-from geocond_core.run_summary import summarize_run
+from geocond_core.control.decisions import KEEP, PRUNE, REFINE
+from geocond_core.evaluation.run_summary import summarize_run
 
 
 def _stream(seed: int = 0):
@@ -77,7 +77,7 @@ def test_fair_accounting_same_frames_unlocalised_at_180_and_coverage():
 
 
 def test_backbone_flag_baseline_and_unflagged_scores():
-    from geocond_core.run_summary import backbone_flag_score
+    from geocond_core.evaluation.run_summary import backbone_flag_score
 
     gt, pairs, T = _stream(4)
     bad = T.copy()

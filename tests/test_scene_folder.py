@@ -1,4 +1,4 @@
-"""Tests of geocond_core.scene_folder: round trip, RGB/BGR handling, default tuples and
+"""Tests of geocond_core.data.scene_folder: round trip, RGB/BGR handling, default tuples and
 validation errors that name the file, frame and field."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from geocond_core.scene_folder import (
+from geocond_core.data.scene_folder import (
     SceneFolderError,
     load_scene_folder,
     write_scene_folder,

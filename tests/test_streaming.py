@@ -1,4 +1,4 @@
-"""Tests of geocond_core.streaming: bounded buffer, eviction policies, selection helpers."""
+"""Tests of geocond_core.experiments.streaming: bounded buffer, eviction policies, selection helpers."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from geocond_core.curation import fit_failure_calibration
-from geocond_core.streaming import (
+from geocond_core.experiments.curation import fit_failure_calibration
+from geocond_core.experiments.streaming import (
     POLICY_NAMES,
     FrameBuffer,
     StreamingConfig,
@@ -19,7 +19,7 @@ from geocond_core.streaming import (
     streaming_experiment,
     write_streaming_report,
 )
-from geocond_core.train import TrainConfig, train_head
+from geocond_core.learn.train import TrainConfig, train_head
 from synthetic_table import synthetic_table
 
 

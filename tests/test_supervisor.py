@@ -201,7 +201,7 @@ class _Run:
 def small_bag(tmp_path_factory):
     """Two batches of three rendered 320x240 frames with precomputed classical outputs."""
     from geocond_core.backbones.classical import ClassicalBackbone
-    from geocond_core.synth import render_scene
+    from geocond_core.data.synth import render_scene
     from geocond_ros.bag import BagWriter
     from geocond_ros.conversions import make_header, make_image_batch, prediction_to_backbone_output
     from geocond_ros.typestore import canonical_cdr

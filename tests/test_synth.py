@@ -1,4 +1,4 @@
-"""Tests of geocond_core.synth: primitives against brute force, textures, camera conventions
+"""Tests of geocond_core.data.synth: primitives against brute force, textures, camera conventions
 end to end (depth reprojection), trajectory regimes, family statistics, determinism."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from geocond_core.synth import (
+from geocond_core.data.synth import (
     FAMILIES,
     TRAJECTORIES,
     CameraSpace,
@@ -132,7 +132,7 @@ def test_box_quads_are_outward_and_closed():
 def test_screen_box_contains_all_hits(scenes):
     """The renderer only casts rays inside a primitive's projected box: casting every ray
     must give the same depth map."""
-    from geocond_core.synth.primitives import Quad as _Q
+    from geocond_core.data.synth.primitives import Quad as _Q
 
     sc = scenes["indoor"]
     tr = make_trajectory(sc, "rotation", 3, 4)
@@ -316,7 +316,7 @@ def test_rendering_is_bit_deterministic_across_processes():
     a = render_scene("outdoor", 3, "mixed", 5, 128, 96)
     b = render_scene("outdoor", 3, "mixed", 5, 128, 96)
     assert _digest(a) == _digest(b)
-    code = ("import hashlib, numpy as np; from geocond_core.synth import render_scene;"
+    code = ("import hashlib, numpy as np; from geocond_core.data.synth import render_scene;"
             "s = render_scene('outdoor', 3, 'mixed', 5, 128, 96); h = hashlib.sha256();"
             "[h.update(np.ascontiguousarray(x).tobytes()) for x in "
             "(s.images, s.depth, s.valid, s.K, s.cam_from_world)]; print(h.hexdigest())")

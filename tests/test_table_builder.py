@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from geocond_core.pairtable import COLUMNS, TableError, load_table, shard_path
-from geocond_core.table_builder import BuildConfig, build_table, plan_scenes, tuple_windows
+from geocond_core.data.table_builder import BuildConfig, build_table, plan_scenes, tuple_windows
 
 TINY = BuildConfig(families=("indoor",), scenes=3, frames_per_scene=6, tuple_size=3, tuples_per_scene=2,
                    orbit_permutations=3, width=240, height=180, seed=5)
@@ -94,8 +94,8 @@ def test_corrupt_shard_is_named(tmp_path: Path, tiny_table: Path):
 @pytest.fixture(scope="module")
 def folders(tmp_path_factory) -> Path:
     """Three scene folders: s0 and s1 share place 'a' (only s0 has depth files), s2 is place 'b'."""
-    from geocond_core.scene_folder import write_scene_folder
-    from geocond_core.synth import render_scene
+    from geocond_core.data.scene_folder import write_scene_folder
+    from geocond_core.data.synth import render_scene
 
     root = tmp_path_factory.mktemp("folders")
     for k, place in enumerate(["a", "a", "b"]):
@@ -106,7 +106,7 @@ def folders(tmp_path_factory) -> Path:
 
 
 def test_folder_table_uses_what_the_folders_hold(folders: Path, tmp_path: Path):
-    from geocond_core.table_builder import FolderBuildConfig, build_table_from_folders, plan_folders
+    from geocond_core.data.table_builder import FolderBuildConfig, build_table_from_folders, plan_folders
 
     cfg = FolderBuildConfig(folders=(str(folders),), tuple_size=3, tuples_per_scene=1, wide_tuples=1,
                             orbit_permutations=0, seed=1)
@@ -124,7 +124,7 @@ def test_folder_table_uses_what_the_folders_hold(folders: Path, tmp_path: Path):
 
 
 def test_folder_splits_refuse_a_place_in_two_splits(folders: Path):
-    from geocond_core.table_builder import FolderBuildConfig, plan_folders
+    from geocond_core.data.table_builder import FolderBuildConfig, plan_folders
 
     cfg = FolderBuildConfig(folders=(f"train={folders / 's0'}", f"test={folders / 's1'}", str(folders / "s2")))
     with pytest.raises(ValueError, match="place 'a' is in both train and test"):
@@ -134,8 +134,8 @@ def test_folder_splits_refuse_a_place_in_two_splits(folders: Path):
 
 
 def test_folder_tuples_windows_and_wide_draws(folders: Path):
-    from geocond_core.scene_folder import load_scene_folder
-    from geocond_core.table_builder import folder_tuples
+    from geocond_core.data.scene_folder import load_scene_folder
+    from geocond_core.data.table_builder import folder_tuples
 
     f = load_scene_folder(folders / "s2")
     t = folder_tuples(f, 3, 2, 4, seed=0)

@@ -14,8 +14,8 @@ from geocond_core.geometry import (
     rotation_error_deg,
     translation_angle_deg,
 )
-from geocond_core.synth import render_scene
-from geocond_core.teachers import (
+from geocond_core.data.synth import render_scene
+from geocond_core.learn.teachers import (
     all_pairs,
     cycle_residuals,
     failure_labels,
@@ -237,7 +237,7 @@ def test_cycle_residuals_on_independent_backbone_edges(backbone, seqs):
 
 
 def test_pairwise_edges_from_result_equals_independent_estimation(backbone, seqs):
-    from geocond_core.teachers import pairwise_edges_from_result
+    from geocond_core.learn.teachers import pairwise_edges_from_result
 
     seq = seqs[("indoor", 5, "forward", 0)]
     res = backbone.run(list(seq.images), seq.K)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from geocond_core.baselines import nll_log_variance
+from geocond_core.learn.baselines import nll_log_variance
 from geocond_core.metrics import ause
-from geocond_core.train import TrainConfig, teacher_target, train_head
+from geocond_core.learn.train import TrainConfig, teacher_target, train_head
 
 sys.path.insert(0, str(Path(__file__).parent))
 from synthetic_table import synthetic_table  # noqa: E402
@@ -104,7 +104,7 @@ def test_residual_branch_learns_its_target(table):
 
 def test_select_teacher_keeps_the_best_on_validation(table):
     from geocond_core.pairtable import PairTable
-    from geocond_core.train import select_teacher
+    from geocond_core.learn.train import select_teacher
 
     rng = np.random.default_rng(5)
     # the orbit column carries no information here, and no pair has a cycle residual
@@ -140,7 +140,7 @@ def _write(table, out: Path, name: str, rename: str = "") -> Path:
 
 def test_concat_tables_keeps_splits_and_rejects_a_scene_in_two_splits(table):
     from geocond_core.pairtable import PairTable, TableError
-    from geocond_core.train import concat_tables
+    from geocond_core.learn.train import concat_tables
 
     a = table.select(np.isin(table["scene"], table.scenes[:15]))
     b = PairTable(dict(table.select(np.isin(table["scene"], table.scenes[15:])).columns), {**table.meta, "name": "b"})
@@ -162,7 +162,7 @@ def test_concat_tables_keeps_splits_and_rejects_a_scene_in_two_splits(table):
 
 def test_cli_trains_on_several_tables_with_dropped_features(table, tmp_path):
     from geocond_core.cli import main
-    from geocond_core.head import load_checkpoint
+    from geocond_core.learn.head import load_checkpoint
 
     half = table.scenes[::2]
     t1 = _write(table.select(np.isin(table["scene"], half)), tmp_path / "t1", "t1")

@@ -1,4 +1,4 @@
-"""Tests of geocond_core.viewsets: edge weights, per-method solves, the pose-graph experiment."""
+"""Tests of geocond_core.experiments.viewsets: edge weights, per-method solves, the pose-graph experiment."""
 
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from geocond_core.backbones.classical import ClassicalBackbone
-from geocond_core.curation import fit_failure_calibration
-from geocond_core.features import all_pairs
+from geocond_core.experiments.curation import fit_failure_calibration
+from geocond_core.learn.features import all_pairs
 from geocond_core.geometry import axis_angle_to_matrix, relative_poses, rotation_error_deg
-from geocond_core.teachers import pairwise_edges
-from geocond_core.train import TrainConfig, train_head
-from geocond_core.viewsets import (
+from geocond_core.learn.teachers import pairwise_edges
+from geocond_core.learn.train import TrainConfig, train_head
+from geocond_core.experiments.viewsets import (
     METHODS,
     PairPasses,
     ViewSet,

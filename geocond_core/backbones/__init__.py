@@ -13,7 +13,7 @@
   ``prediction_from_*`` function named in :data:`BACKBONES`.
 
 Every backbone callable has the protocol ``backbone(images, intrinsics, frame_ids) -> Prediction``
-used by :func:`geocond_core.teachers.orbit_variance`. :data:`BACKBONES` also records which
+used by :func:`geocond_core.learn.teachers.orbit_variance`. :data:`BACKBONES` also records which
 teacher fits a model: permutation-equivariant models (pi3) have zero orbit variance by
 construction, so they are labelled with the cycle teacher or ground truth.
 """
@@ -23,19 +23,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
-from ._common import BackboneUnavailableError, focal_from_pointmap, intrinsics_from_pointmap
-from .classical import ClassicalBackbone
-from .classical_silent import SilentClassicalBackbone
-from .cut3r import prediction_from_cut3r
-from .dust3r import (
+from geocond_core.backbones.feedforward import BackboneUnavailableError, focal_from_pointmap, intrinsics_from_pointmap
+from geocond_core.backbones.classical import ClassicalBackbone
+from geocond_core.backbones.classical_silent import SilentClassicalBackbone
+from geocond_core.backbones.cut3r import prediction_from_cut3r
+from geocond_core.backbones.dust3r import (
     dust3r_outputs_from_scene,
     mast3r_outputs_from_scene,
     prediction_from_dust3r,
     prediction_from_mast3r,
 )
-from .mapanything import prediction_from_mapanything
-from .pi3 import Pi3Runner, prediction_from_pi3
-from .vggt import VGGTRunner, prediction_from_vggt
+from geocond_core.backbones.mapanything import prediction_from_mapanything
+from geocond_core.backbones.pi3 import Pi3Runner, prediction_from_pi3
+from geocond_core.backbones.vggt import VGGTRunner, prediction_from_vggt
 
 __all__ = [
     "BACKBONES",

@@ -33,7 +33,7 @@ ch. 12 triangulation; Schoenberger & Frahm, *Structure-from-Motion Revisited*, C
    Levenberg-Marquardt refinement of the reprojection error on the inliers (motion only);
    newly observed tracks are then triangulated. A frame with fewer than ``min_pnp_inliers``
    inliers is *lost*. There is **no joint bundle adjustment** here: that is the REFINE action
-   (:mod:`geocond_core.refine`), so ``e_BA < e_FF`` is a meaningful gate target.
+   (:mod:`geocond_core.control.refine`), so ``e_BA < e_FF`` is a meaningful gate target.
 6. **Structure**: all tracks are re-triangulated from all registered views; observations
    reprojecting worse than ``max_reproj_px`` are dropped, points behind a camera discarded.
 7. **Scale**: translations and points are divided by the median depth in frame 0 of the points
@@ -85,8 +85,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from ..geometry import make_se3
-from ..prediction import Prediction
+from geocond_core.geometry import make_se3
+from geocond_core.prediction import Prediction
 
 __all__ = [
     "ClassicalBackbone",

@@ -38,8 +38,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..geometry import make_se3
-from .classical import ClassicalBackbone, FrameFeatures, TwoViewGeometry, _track_observations
+from geocond_core.geometry import make_se3
+from geocond_core.backbones.classical import ClassicalBackbone, FrameFeatures, TwoViewGeometry, _track_observations
 
 __all__ = ["SilentClassicalBackbone", "MIN_TWO_VIEW_INLIERS"]
 

@@ -21,7 +21,7 @@ Conversion (this module): ``extrinsics = inv([R(q_wxyz / |q|) | t])``; **iterati
 revisit passes** (``L = revisit``; pass ``l`` re-estimates every view with the state updated by
 all views of pass ``l - 1``; ``revisit = 1`` gives ``L = 1``); depth ``pts3d_in_self_view[..., 2]``,
 confidence ``1 - 1/conf_self`` and intrinsics (estimated as in
-:func:`~geocond_core.backbones._common.intrinsics_from_pointmap`; default principal point at the
+:func:`~geocond_core.backbones.feedforward.intrinsics_from_pointmap`; default principal point at the
 image centre ``((W-1)/2, (H-1)/2)``, Weiszfeld focal; pass ``principal_point=(W // 2, H // 2)`` to
 reproduce the demo) from the last pass. Sequences with state resets (``views[k]["reset"]``) are
 not supported (poses would live in different world frames).
@@ -33,9 +33,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..geometry import invert_se3, make_se3
-from ..prediction import Prediction, PredictionError
-from ._common import build_prediction, conf_from_expp1, intrinsics_from_pointmap, quat_to_rotation, take_batch, to_numpy
+from geocond_core.geometry import invert_se3, make_se3
+from geocond_core.prediction import Prediction, PredictionError
+from geocond_core.backbones.feedforward import build_prediction, conf_from_expp1, intrinsics_from_pointmap, quat_to_rotation, take_batch, to_numpy
 
 __all__ = ["prediction_from_cut3r"]
 
@@ -59,7 +59,7 @@ def prediction_from_cut3r(
         revisit: number of passes over the views in ``pred`` (``len(pred) = revisit * S``).
         batch_index: element of a batch ``B > 1``.
         principal_point, focal_method: see
-            :func:`~geocond_core.backbones._common.intrinsics_from_pointmap`.
+            :func:`~geocond_core.backbones.feedforward.intrinsics_from_pointmap`.
     """
     if isinstance(outputs, Mapping):
         if outputs.get("pred") is None:

@@ -40,8 +40,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..prediction import Prediction, PredictionError
-from ._common import build_prediction, conf_from_expp1, rigid_from_matrices, stack_views, to_numpy
+from geocond_core.prediction import Prediction, PredictionError
+from geocond_core.backbones.feedforward import build_prediction, conf_from_expp1, rigid_from_matrices, stack_views, to_numpy
 
 __all__ = ["prediction_from_dust3r", "prediction_from_mast3r", "dust3r_outputs_from_scene",
            "mast3r_outputs_from_scene"]

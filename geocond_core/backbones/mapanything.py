@@ -20,7 +20,7 @@ Metric 3D Reconstruction*, 2025), files:
 Conversion (this module): ``extrinsics = inv(camera_poses)`` (rotation projected onto SO(3)),
 else ``inv([R(cam_quats_xyzw) | cam_trans])``; **L = 1** (no iterative camera head); intrinsics
 ``intrinsics``, else recovered from ``ray_directions`` or ``pts3d_cam`` (per-axis least
-squares, :func:`~geocond_core.backbones._common.intrinsics_from_pointmap` with
+squares, :func:`~geocond_core.backbones.feedforward.intrinsics_from_pointmap` with
 ``principal_point="estimate"``); depth ``depth_z`` (else ``pts3d_cam[..., 2]``, else
 ``depth_along_ray * ray_z / |ray|``); ``valid = isfinite & depth > 0`` AND ``mask``;
 confidence ``1 - 1/conf``.
@@ -32,9 +32,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..geometry import make_se3
-from ..prediction import Prediction, PredictionError
-from ._common import (
+from geocond_core.geometry import make_se3
+from geocond_core.prediction import Prediction, PredictionError
+from geocond_core.backbones.feedforward import (
     build_prediction,
     conf_from_expp1,
     intrinsics_from_pointmap,

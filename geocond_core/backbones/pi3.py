@@ -23,13 +23,13 @@ Conversion (this module):
 * depth = ``local_points[..., 2]`` (or, without ``local_points``, the z of ``points`` in the
   camera); ``valid = isfinite & depth > 0`` (AND an optional ``mask``).
 * intrinsics estimated from ``local_points`` by
-  :func:`~geocond_core.backbones._common.intrinsics_from_pointmap` (default: principal point
+  :func:`~geocond_core.backbones.feedforward.intrinsics_from_pointmap` (default: principal point
   at the image centre ``((W-1)/2, (H-1)/2)``, one focal, robust Weiszfeld fit over valid
   pixels; ``principal_point="estimate"`` fits ``fx, fy, cx, cy``).
 * confidence = ``sigmoid(conf)`` (same scale as the ``1 - 1/c`` of the ``1 + exp`` models).
 * pi3 is **permutation-equivariant**: re-ordering the frames permutes the outputs, so the
   frame-permutation orbit variance vanishes and carries no signal -- label with the cycle
-  teacher (:func:`geocond_core.teachers.cycle_residuals`) or ground truth instead.
+  teacher (:func:`geocond_core.learn.teachers.cycle_residuals`) or ground truth instead.
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..prediction import Prediction, PredictionError
-from ._common import (
+from geocond_core.prediction import Prediction, PredictionError
+from geocond_core.backbones.feedforward import (
     LocalCheckpointRunner,
     build_prediction,
     conf_from_logits,
@@ -77,7 +77,7 @@ def prediction_from_pi3(
         frame_ids: ``(S,)`` unique ids (default ``0..S-1``).
         batch_index: element of a batch ``B > 1``.
         principal_point, focal_method: see
-            :func:`~geocond_core.backbones._common.intrinsics_from_pointmap`.
+            :func:`~geocond_core.backbones.feedforward.intrinsics_from_pointmap`.
         conf_is_logits: ``conf`` holds pi3's raw logits (default); False if already sigmoided.
         mask: optional ``(S, H, W)`` bool AND-ed into ``valid``.
     """

@@ -52,9 +52,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..geometry import make_se3
-from ..prediction import Prediction, PredictionError
-from ._common import (
+from geocond_core.geometry import make_se3
+from geocond_core.prediction import Prediction, PredictionError
+from geocond_core.backbones.feedforward import (
     BackboneUnavailableError,
     LocalCheckpointRunner,
     build_prediction,

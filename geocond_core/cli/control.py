@@ -2,22 +2,22 @@
 
 Every subcommand loads a head (``--model``) and the in-domain table (``--table``, restricted to
 ``--table-family``, by default the families the head was trained on) whose ``val`` split is the
-calibration split of the Platt scalers (:func:`geocond_core.curation.fit_failure_calibration`),
+calibration split of the Platt scalers (:func:`geocond_core.experiments.curation.fit_failure_calibration`),
 runs one experiment of the paper's Sec. 4.5 / appendix and writes ``report.md``,
 ``metrics.json`` and a PNG into ``--report``:
 
 * ``posegraph``: rotation averaging of independent pairwise edges over rendered view sets
-  (:mod:`geocond_core.viewsets`);
+  (:mod:`geocond_core.experiments.viewsets`);
 * ``posegraph-streams``: rotation averaging of the edges the predictor publishes for streams of
   overlapping 5-frame tuples (stride 2), fused as the ``pose_graph`` node fuses them, per
-  ``--backbone`` (:mod:`geocond_core.tuple_streams`; no table: the predictor's own policy and the
+  ``--backbone`` (:mod:`geocond_core.experiments.tuple_streams`; no table: the predictor's own policy and the
   checkpoint's calibration);
 * ``calibration``: ECE / Brier / AUROC of P(e > tau), native vs GeoCond, in domain (the
   table's test split) and OOD (``--ood-table`` rows of ``--ood-family``);
 * ``curation``: split-conformal pseudo-label curation on the OOD rows (or the in-domain test
-  split without ``--ood-family``) (:mod:`geocond_core.curation`);
-* ``capture``: adaptive capture on rendered sequences (:mod:`geocond_core.capture`);
-* ``streaming``: bounded-buffer eviction policies on rendered streams (:mod:`geocond_core.streaming`).
+  split without ``--ood-family``) (:mod:`geocond_core.experiments.curation`);
+* ``capture``: adaptive capture on rendered sequences (:mod:`geocond_core.experiments.capture`);
+* ``streaming``: bounded-buffer eviction policies on rendered streams (:mod:`geocond_core.experiments.streaming`).
 """
 
 from __future__ import annotations
@@ -151,8 +151,8 @@ def _command() -> str:
 
 
 def _load(args: argparse.Namespace):
-    from geocond_core.curation import fit_failure_calibration
-    from geocond_core.head import load_checkpoint
+    from geocond_core.experiments.curation import fit_failure_calibration
+    from geocond_core.learn.head import load_checkpoint
     from geocond_core.pairtable import load_table
 
     model = load_checkpoint(args.model)
@@ -189,7 +189,7 @@ def _ood_rows(args: argparse.Namespace, table, model):
 
 # --------------------------------------------------------------------------- runners
 def run_posegraph(args: argparse.Namespace) -> int:
-    from geocond_core.viewsets import ViewSetConfig, posegraph_experiment, write_posegraph_report
+    from geocond_core.experiments.viewsets import ViewSetConfig, posegraph_experiment, write_posegraph_report
 
     model, _, cal = _load(args)
     cfg = ViewSetConfig(family=args.family, n_sets=args.sets, n_views=args.views, frames_per_scene=args.frames,
@@ -207,8 +207,8 @@ def run_posegraph(args: argparse.Namespace) -> int:
 
 
 def run_posegraph_streams(args: argparse.Namespace) -> int:
-    from geocond_core.head import load_checkpoint
-    from geocond_core.tuple_streams import StreamConfig, tuple_stream_experiment, write_tuple_stream_report
+    from geocond_core.learn.head import load_checkpoint
+    from geocond_core.experiments.tuple_streams import StreamConfig, tuple_stream_experiment, write_tuple_stream_report
 
     model = load_checkpoint(args.model)
     results = {}
@@ -229,7 +229,7 @@ def run_posegraph_streams(args: argparse.Namespace) -> int:
 
 
 def run_calibration(args: argparse.Namespace) -> int:
-    from geocond_core.curation import calibration_table, write_calibration_report
+    from geocond_core.experiments.curation import calibration_table, write_calibration_report
 
     model, table, cal = _load(args)
     evals = {"in-domain": table.split("test")}
@@ -246,7 +246,7 @@ def run_calibration(args: argparse.Namespace) -> int:
 
 
 def run_curation(args: argparse.Namespace) -> int:
-    from geocond_core.curation import ALPHAS, curation_experiment, write_curation_report
+    from geocond_core.experiments.curation import ALPHAS, curation_experiment, write_curation_report
 
     model, table, cal = _load(args)
     ood = _ood_rows(args, table, model)
@@ -264,7 +264,7 @@ def run_curation(args: argparse.Namespace) -> int:
 
 
 def run_capture(args: argparse.Namespace) -> int:
-    from geocond_core.capture import CaptureConfig, capture_experiment, write_capture_report
+    from geocond_core.experiments.capture import CaptureConfig, capture_experiment, write_capture_report
 
     model, _, cal = _load(args)
     cfg = CaptureConfig(family=args.family, n_sequences=args.sequences, max_frames=args.frames,
@@ -280,7 +280,7 @@ def run_capture(args: argparse.Namespace) -> int:
 
 
 def run_streaming(args: argparse.Namespace) -> int:
-    from geocond_core.streaming import StreamingConfig, streaming_experiment, write_streaming_report
+    from geocond_core.experiments.streaming import StreamingConfig, streaming_experiment, write_streaming_report
 
     model, _, cal = _load(args)
     cfg = StreamingConfig(family=args.family, n_streams=args.streams, stream_length=args.frames,

@@ -1,11 +1,11 @@
 """``geocond covariance fit|eval``: learn, calibrate and check the per-edge 6x6 covariance.
 
-* ``fit TABLE --model CKPT``: trains :class:`geocond_core.covariance.CovarianceModel` on the
+* ``fit TABLE --model CKPT``: trains :class:`geocond_core.learn.covariance.CovarianceModel` on the
   table's train split (the head's ``u, g`` as inputs), early-stops and calibrates it on the val
   split, writes ``--out`` (default: beside the checkpoint, ``X.pt`` -> ``X.cov.json``, where the
   predictor finds it).
 * ``eval TABLE --model CKPT --report DIR``: NEES and ellipsoid coverage per split and family
-  (:func:`geocond_core.evaluate.covariance_consistency`), ``report.md``, ``metrics.json`` and plots.
+  (:func:`geocond_core.evaluation.evaluate.covariance_consistency`), ``report.md``, ``metrics.json`` and plots.
 
 The table needs the ``psi_gt`` column (tables built by this version of ``geocond dataset build``).
 """
@@ -70,8 +70,8 @@ def _table(path: Path, families: list[str] | None):
 
 
 def run_fit(args: argparse.Namespace) -> int:
-    from geocond_core.covariance import fit_covariance_model, save_covariance_model, sidecar_path
-    from geocond_core.head import load_checkpoint
+    from geocond_core.learn.covariance import fit_covariance_model, save_covariance_model, sidecar_path
+    from geocond_core.learn.head import load_checkpoint
 
     head = load_checkpoint(args.model)
     t = _table(args.table, args.family)
@@ -85,9 +85,9 @@ def run_fit(args: argparse.Namespace) -> int:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from geocond_core.covariance import load_covariance_model, sidecar_path
-    from geocond_core.evaluate import covariance_consistency, covariance_plots, covariance_report_lines
-    from geocond_core.head import load_checkpoint
+    from geocond_core.learn.covariance import load_covariance_model, sidecar_path
+    from geocond_core.evaluation.evaluate import covariance_consistency, covariance_plots, covariance_report_lines
+    from geocond_core.learn.head import load_checkpoint
 
     head = load_checkpoint(args.model)
     cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)
@@ -117,9 +117,9 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def run_fusion(args: argparse.Namespace) -> int:
-    from geocond_core.covariance import load_covariance_model, sidecar_path
-    from geocond_core.fusion import SETTINGS, ate_comparison, stream_edges
-    from geocond_core.head import load_checkpoint
+    from geocond_core.learn.covariance import load_covariance_model, sidecar_path
+    from geocond_core.control.fusion import SETTINGS, ate_comparison, stream_edges
+    from geocond_core.learn.head import load_checkpoint
 
     head = load_checkpoint(args.model)
     cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)

@@ -11,7 +11,7 @@ from typing import Any, Callable
 import numpy as np
 
 from geocond_core.executors import add_executor_arguments, executor_from_args
-from geocond_core.table_builder import BuildConfig, FolderBuildConfig, build_table, build_table_from_folders
+from geocond_core.data.table_builder import BuildConfig, FolderBuildConfig, build_table, build_table_from_folders
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -16,9 +16,9 @@ import numpy as np
 
 from importlib.metadata import entry_points
 
-from geocond_core.evaluate import evaluate, write_report
+from geocond_core.evaluation.evaluate import evaluate, write_report
 from geocond_core.executors import add_executor_arguments, executor_from_args
-from geocond_core.head import load_checkpoint
+from geocond_core.learn.head import load_checkpoint
 from geocond_core.pairtable import PairTable, load_table
 
 #: Fewest pairs an evaluation ranks (AUSE and Spearman are undefined below).
@@ -87,7 +87,7 @@ def _backbone_choices() -> list[str]:
 
 
 def _baseline_list(text: str) -> tuple[str, ...]:
-    from geocond_core.evaluate import SELECTABLE_BASELINES
+    from geocond_core.evaluation.evaluate import SELECTABLE_BASELINES
 
     names = tuple(x.strip() for x in text.split(",") if x.strip())
     bad = [n for n in names if n not in SELECTABLE_BASELINES]
@@ -121,8 +121,8 @@ def _load_data(args: argparse.Namespace) -> PairTable:
         if args.split != "all":
             table = table.split(args.split)
     elif (args.data / "scene.json").is_file():
-        from geocond_core.scene_folder import load_scene_folder
-        from geocond_core.table_builder import scene_folder_table
+        from geocond_core.data.scene_folder import load_scene_folder
+        from geocond_core.data.table_builder import scene_folder_table
 
         from geocond_core.backbones import make_backbone
 
@@ -186,12 +186,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_posegraph(args: argparse.Namespace, model, cal_table: PairTable, paths: dict) -> None:
-    """The view-set pose-graph experiment (geocond_core.viewsets); the native score's Platt scaling is
+    """The view-set pose-graph experiment (geocond_core.experiments.viewsets); the native score's Platt scaling is
     fitted on ``cal_table``'s val split (the model's own calibration is used for GeoCond)."""
     import json
 
-    from geocond_core.curation import fit_failure_calibration
-    from geocond_core.viewsets import ViewSetConfig, posegraph_experiment, write_posegraph_report
+    from geocond_core.experiments.curation import fit_failure_calibration
+    from geocond_core.experiments.viewsets import ViewSetConfig, posegraph_experiment, write_posegraph_report
 
     cal = fit_failure_calibration(model, cal_table, args.posegraph_tau)
     res = posegraph_experiment(model, cal, ViewSetConfig(family=args.posegraph_family, n_sets=args.posegraph_sets),
@@ -218,7 +218,7 @@ def register_law(sub: argparse._SubParsersAction) -> None:
 
 
 def run_law(args: argparse.Namespace) -> int:
-    from geocond_core.evaluate import HIGH_PARALLAX_DEG, LOW_PARALLAX_DEG, conditioning_law
+    from geocond_core.evaluation.evaluate import HIGH_PARALLAX_DEG, LOW_PARALLAX_DEG, conditioning_law
 
     table = load_table(args.table)
     if args.split != "all":

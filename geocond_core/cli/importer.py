@@ -1,6 +1,6 @@
 """``geocond import {colmap,nerfstudio,pairs,sfm,strecha}``: other datasets -> scene folders.
 
-Each action writes a scene folder (:mod:`geocond_core.scene_folder`) that ``geocond eval`` and
+Each action writes a scene folder (:mod:`geocond_core.data.scene_folder`) that ``geocond eval`` and
 ``geocond dataset build --from`` read. Source images are copied into the folder (byte for byte)
 unless they are rewritten (``--max-size`` downscaling, undistortion, EXIF turns).
 A malformed input prints one line naming the file (and line) and exits with status 2.
@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from geocond_core.importers import ImportFormatError
+from geocond_core.data.importers import ImportFormatError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -64,7 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from geocond_core import importers
+    from geocond_core.data import importers
 
     kw = {"max_size": args.max_size, "overwrite": args.overwrite}
     cmd = args.import_command

@@ -20,8 +20,8 @@ from geocond_core import __version__
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``render`` subcommand."""
-    from geocond_core.synth.scenes import FAMILIES
-    from geocond_core.synth.trajectories import TRAJECTORIES
+    from geocond_core.data.synth.scenes import FAMILIES
+    from geocond_core.data.synth.trajectories import TRAJECTORIES
 
     p = subparsers.add_parser(
         "render", help="render a synthetic scene with ground truth into a scene folder",
@@ -47,8 +47,8 @@ def run(args: argparse.Namespace) -> int:
     raise :class:`~geocond_core.errors.GeoCondError` subclasses before anything is rendered (the
     ``geocond`` main turns them into one line and exit status 2)."""
     from geocond_core.errors import InputError
-    from geocond_core.scene_folder import SCENE_FILE
-    from geocond_core.synth.render import render_scene_to_folder
+    from geocond_core.data.scene_folder import SCENE_FILE
+    from geocond_core.data.synth.render import render_scene_to_folder
 
     for name, lo in (("frames", 1), ("width", 8), ("height", 8), ("seed", 0)):
         if getattr(args, name) < lo:
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     if (out / SCENE_FILE).exists() and not args.overwrite:
         raise InputError(f"{out / SCENE_FILE} exists (use --overwrite)")
     t0 = time.perf_counter()
-    meta = {"generator": f"geocond_core.synth {__version__}", "depth_units": "m", "invalid_depth": 0.0}
+    meta = {"generator": f"geocond_core.data.synth {__version__}", "depth_units": "m", "invalid_depth": 0.0}
     folder = render_scene_to_folder(out, args.family, args.frames, args.trajectory, args.seed, args.width,
                                     args.height, meta=meta, overwrite=args.overwrite, progress=not args.quiet)
     t1 = time.perf_counter()

@@ -1,10 +1,10 @@
 """``geocond train TABLE [TABLE ...] --teacher T [--residual] --seed K --out MODEL``: fit a GeoCond head.
 
-Several tables are concatenated (:func:`geocond_core.train.concat_tables`), each row keeping its
+Several tables are concatenated (:func:`geocond_core.learn.train.concat_tables`), each row keeping its
 scene's split, e.g. real-photo tables and a rendered one; ``--drop-feature`` removes inputs.
 
 ``--teacher auto`` trains one head per teacher and keeps the one with the lowest validation AUSE
-(:func:`geocond_core.train.select_teacher`); the checkpoint records every teacher's score.
+(:func:`geocond_core.learn.train.select_teacher`); the checkpoint records every teacher's score.
 """
 
 from __future__ import annotations
@@ -15,13 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from geocond_core.calibration import PlattScaler
-from geocond_core.evaluate import best_gate_threshold
-from geocond_core.head import save_checkpoint
+from geocond_core.learn.calibration import PlattScaler
+from geocond_core.evaluation.evaluate import best_gate_threshold
+from geocond_core.learn.head import save_checkpoint
 from geocond_core.metrics import ause
 from geocond_core.pairtable import load_table
-from geocond_core.features import FEATURE_NAMES, PSI_NAMES
-from geocond_core.train import TEACHERS, TrainConfig, concat_tables, select_teacher, train_head
+from geocond_core.learn.features import FEATURE_NAMES, PSI_NAMES
+from geocond_core.learn.train import TEACHERS, TrainConfig, concat_tables, select_teacher, train_head
 
 
 def register(sub: argparse._SubParsersAction) -> None:

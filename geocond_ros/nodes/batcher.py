@@ -29,9 +29,9 @@ Pipeline per received image (in arrival order):
 5. **Batching**: batch ``b`` holds keyframes ``b * stride .. b * stride + S - 1``
    (``S = batch_size``): ``stride < S`` gives overlapping batches, ``stride = S`` disjoint ones,
    ``stride > S`` skips keyframes between batches. Batch ids count from ``first_batch_id``.
-   With ``eviction_policy`` set (a name of :data:`geocond_core.streaming.POLICY_NAMES`, options
+   With ``eviction_policy`` set (a name of :data:`geocond_core.experiments.streaming.POLICY_NAMES`, options
    in ``eviction_options`` JSON), keyframes go instead into a bounded
-   :class:`geocond_core.streaming.FrameBuffer` of capacity S: when it overflows the policy evicts
+   :class:`geocond_core.experiments.streaming.FrameBuffer` of capacity S: when it overflows the policy evicts
    one frame, and the buffer (arrival order) is published as a batch when it first fills and then
    after every ``stride`` further keyframes (``fifo`` reproduces the plain window for
    ``stride <= S``). Score policies read the edge scores of buffered pairs from the predictor's
@@ -85,7 +85,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                         "of a frame and of the last keyframe."),
     "motion_thumbnail": (64, "motion: width in pixels of the grey thumbnails compared."),
     "eviction_policy": ("", "'' = sliding window with stride; else a bounded buffer of batch_size frames with this "
-                            "geocond_core.streaming eviction policy (uncertainty, native, fusion, overlap, uniform, "
+                            "geocond_core.experiments.streaming eviction policy (uncertainty, native, fusion, overlap, uniform, "
                             "reservoir, fifo)."),
     "eviction_options": ("{}", "JSON object of keyword arguments of the eviction policy (e.g. {\"k\": 3})."),
     "edges_topic": ("/geocond/edges", "Input msg_defs/EdgeReliabilityArray topic: edge scores for eviction policies."),
@@ -223,12 +223,12 @@ class BatchWindow:
 class EvictionWindow:
     """Batches from a bounded, policy-evicted frame buffer (module docstring, step 5).
 
-    ``policy`` / ``options``: :func:`geocond_core.streaming.make_eviction_policy` arguments; the
-    buffer (:class:`geocond_core.streaming.FrameBuffer`) holds ``size`` frames.
+    ``policy`` / ``options``: :func:`geocond_core.experiments.streaming.make_eviction_policy` arguments; the
+    buffer (:class:`geocond_core.experiments.streaming.FrameBuffer`) holds ``size`` frames.
     """
 
     def __init__(self, size: int, stride: int, policy: str, options: dict[str, Any] | None = None) -> None:
-        from geocond_core.streaming import FrameBuffer
+        from geocond_core.experiments.streaming import FrameBuffer
 
         if int(size) < 2:
             raise ValueError(f"batch_size: must be >= 2, got {size}")
@@ -268,7 +268,7 @@ class EvictionWindow:
 
     def reset(self) -> None:
         """Forget the buffered frames (a new stream)."""
-        from geocond_core.streaming import FrameBuffer
+        from geocond_core.experiments.streaming import FrameBuffer
 
         self.buffer = FrameBuffer(self.size, self.buffer.policy)
         self.items.clear()

@@ -9,7 +9,7 @@ with its feed-forward relative rotation (the refined one for REFINE edges that w
 weight ``w = exp(-gamma u)``; PRUNE / REQUEST_VIEWS edges are kept out. An edge seen again in a
 later batch is replaced when the new one has a lower uncertainty. ``window`` > 0 keeps the
 newest ``window`` frames only (sliding window); 0 keeps all. Once the arrays that have arrived are
-in the graph, the weighted rotation averaging of :mod:`geocond_core.posegraph` runs (``solver``:
+in the graph, the weighted rotation averaging of :mod:`geocond_core.control.posegraph` runs (``solver``:
 chordal_lm, shonan, gnc_tls) and the node publishes ``msg_defs/PoseGraphEstimate`` and a
 ``geometry_msgs/PoseArray`` (orientation = world-from-camera rotation; positions are zero: only
 rotations are averaged).
@@ -24,7 +24,7 @@ publication. With ``window`` = 0 the solve time grows with
 the graph; a streaming deployment bounds it with ``window``.
 
 ``mode``: ``rotation`` (default) is the above. ``full`` fuses whole poses
-(:func:`geocond_core.fusion.fuse`): the same weighted rotation averaging, then 1DSfM (MFAS)
+(:func:`geocond_core.control.fusion.fuse`): the same weighted rotation averaging, then 1DSfM (MFAS)
 filtering of the translation directions, ``gtsam.TranslationRecovery``, and a Pose3 factor graph
 whose noise models are the edges' published covariances (``T_true = T_est Exp(xi)``, ROS order
 permuted to gtsam's), each batch's translation scale a variable; ``sfm`` stops after the
@@ -70,7 +70,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
     "mode": ("rotation", "rotation: rotation averaging only (positions zero); full: rotations, MFAS-filtered "
                          "translation recovery and a Pose3 graph with the edges' covariances and per-batch scales; "
-                         "sfm: without the Pose3 graph (geocond_core.fusion)."),
+                         "sfm: without the Pose3 graph (geocond_core.control.fusion)."),
     "fusion_robust": ("none", "full mode: none, or gnc (truncated least squares on the Pose3 graph)."),
     "path_topic": ("/geocond/path", "Output nav_msgs/Path of the fused trajectory (full / sfm modes)."),
 }
@@ -160,8 +160,8 @@ def _node_class() -> type:
     from rclpy.serialization import deserialize_message
 
     from geocond_core.geometry import matrix_to_quat
-    from geocond_core.posegraph import SOLVERS, average_rotations
-    from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS
+    from geocond_core.control.posegraph import SOLVERS, average_rotations
+    from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS
     from geocond_ros.conversions import MessageError, edge_frame_ids, transform_to_matrix
     from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
     from geocond_ros.qos import output_qos
@@ -324,7 +324,7 @@ def _node_class() -> type:
             from geometry_msgs.msg import Point, PoseStamped
             from nav_msgs.msg import Path as PathMsg
 
-            from geocond_core.fusion import fuse
+            from geocond_core.control.fusion import fuse
 
             with self.lock:
                 fids, T, cov, batch, w = self.graph.full_arrays()

@@ -11,7 +11,7 @@ are matched by ``batch_id`` in a bounded cache (``cache_size`` batches, oldest
 evicted first); a half that waits longer than ``match_timeout`` seconds is dropped. Subscription
 callbacks only decode and match (so the DDS reader queues never overflow unseen); matched batches
 wait in a bounded work queue (``queue_size``; when it is full the oldest waiting batch is dropped
-and counted) for the worker thread. Each matched batch runs :func:`geocond_core.reliability.assess` (features -> head -> decisions, the same code
+and counted) for the worker thread. Each matched batch runs :func:`geocond_core.control.decisions.assess` (features -> head -> decisions, the same code
 as ``geocond eval BAG``), optional bundle-adjustment refinement, and publishes:
 
 * ``edges`` (``msg_defs/EdgeReliabilityArray``): every pair with u, g, calibrated failure
@@ -104,8 +104,8 @@ def _node_class() -> type:
     from rclpy.node import Node
     from visualization_msgs.msg import MarkerArray
 
-    from geocond_core.head import load_checkpoint
-    from geocond_core.reliability import DecisionPolicy
+    from geocond_core.learn.head import load_checkpoint
+    from geocond_core.control.decisions import DecisionPolicy
     from geocond_ros.conversions import make_header
     from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
     from geocond_ros.qos import output_qos

@@ -1,0 +1,447 @@
+"""Full-pose fusion of GeoCond edges on gtsam: the global-SfM route, then a Pose3 graph with per-tuple scales.
+
+Input: the edges of many tuples (backbone passes). Edge ``k`` joins frames ``(i, j)`` with the
+recommended relative pose ``T_k = T_j inv(T_i)`` (camera-from-world ``T``, OpenCV axes), in the
+units of its tuple ``tuple_id[k]`` (feed-forward backbones give translations up to one scale per
+tuple), a rotation-averaging weight ``w_k >= 0`` (0: not used) and, optionally, a 6x6 covariance in
+ROS order (:mod:`geocond_core.learn.covariance`: ``T_true = T_est Exp(xi)``, ``xi = (rho, phi)``).
+
+Route (:func:`fuse`):
+
+1. **Rotation averaging** (:func:`geocond_core.control.posegraph.average_rotations`, weights ``w``) ->
+   world-from-camera ``R_wi``; the largest connected component of the used edges is fused.
+2. **Translation directions** in the world frame: camera ``i``'s centre seen from camera ``j`` is
+   ``t_k`` in camera-j axes, so ``c_i - c_j`` points along ``R_wj t_k``
+   (:func:`world_directions`).
+3. **1DSfM outlier filtering** (``gtsam.MFAS`` over ``n_projections`` projection directions
+   drawn from the measurements with ``seed``; an edge whose mean outlier weight reaches
+   ``mfas_threshold`` is dropped; Wilson & Snavely, ECCV 2014).
+4. **Translation recovery** (``gtsam.TranslationRecovery``, Unit3 factors with isotropic
+   ``sigma_dir`` per edge) -> camera centres up to a global similarity.
+5. **Pose3 refinement with the published covariances**: one ``BetweenFactorPose3(j, i, T_k')``
+   per inlier edge on world-from-camera poses (its error is exactly ``xi`` in gtsam's
+   ``(phi, rho)`` order), ``T_k'`` = ``T_k`` with its translation times the tuple's scale
+   ``s``; every tuple's scale is a variable, updated in closed form (weighted least squares of
+   ``s t_k`` against the current relative translations) between ``rounds`` Gauss-Newton / LM
+   solves, the first tuple's scale held (the global scale gauge), the first node held by a prior
+   (the SE(3) gauge). ``robust="gnc"`` wraps the graph in ``gtsam.GncLMOptimizer`` (truncated
+   least squares, inlier threshold ``gnc_chi2`` on the 6-dof whitened error).
+
+The evaluation metric :func:`ate_sim3` aligns the estimated camera centres to ground truth with the
+Umeyama similarity (scale, rotation, translation; as ``evo_ape --align --correct_scale``) and
+returns the RMSE of the aligned centres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from geocond_core.learn.covariance import to_gtsam_order
+from geocond_core.geometry import camera_centers
+
+__all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "recover_centres", "umeyama_sim3",
+           "ate_sim3", "tuple_scales", "fixed_sigma_covariance", "inlier_count_covariance", "SETTINGS", "stream_edges",
+           "setting_covariances", "coverage_scale", "ate_comparison"]
+
+
+@dataclass(frozen=True, eq=False)
+class FusionResult:
+    """``node_ids (N,)``; ``cam_from_world (N,4,4)`` (NaN for nodes outside the fused component);
+    ``fused (N,)`` bool; per edge ``used``/``direction_inlier (P,)`` bool, ``gnc_weight (P,)``;
+    ``scales``: tuple id -> scale; ``centres_sfm (N,3)``: the translation-recovery centres."""
+
+    node_ids: np.ndarray
+    cam_from_world: np.ndarray
+    fused: np.ndarray
+    used: np.ndarray
+    direction_inlier: np.ndarray
+    gnc_weight: np.ndarray
+    scales: dict[int, float]
+    centres_sfm: np.ndarray
+    mode: str
+
+    @property
+    def centres(self) -> np.ndarray:
+        """Camera centres ``(N, 3)`` in the fused world frame."""
+        return camera_centers(self.cam_from_world)
+
+
+def _check(frame_ids: Any, T: Any, tuple_id: Any, weights: Any, covariance: Any) -> tuple:
+    f = np.asarray(frame_ids)
+    T = np.asarray(T, np.float64)
+    if f.ndim != 2 or f.shape[1] != 2:
+        raise ValueError(f"frame_ids: expected (P, 2), got {f.shape}")
+    P = len(f)
+    if T.shape != (P, 4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"T: expected finite ({P}, 4, 4) relative poses, got {T.shape}")
+    tid = np.asarray(tuple_id, np.int64).reshape(-1)
+    w = np.ones(P) if weights is None else np.asarray(weights, np.float64).reshape(-1)
+    if len(tid) != P or len(w) != P:
+        raise ValueError(f"tuple_id and weights: expected length {P}, got {len(tid)}, {len(w)}")
+    if not (np.isfinite(w).all() and (w >= 0).all()):
+        raise ValueError("weights: must be finite and >= 0")
+    cov = None
+    if covariance is not None:
+        cov = np.asarray(covariance, np.float64).reshape(P, 6, 6)
+        if not np.isfinite(cov).all():
+            raise ValueError("covariance: non-finite values")
+    if (f[:, 0] == f[:, 1]).any():
+        raise ValueError("frame_ids: an edge joins a frame to itself")
+    return f.astype(np.int64), T, tid, w, cov
+
+
+def world_directions(T: np.ndarray, R_wj: np.ndarray) -> np.ndarray:
+    """Unit world directions ``(P, 3)`` of ``c_i - c_j`` from ``T (P,4,4)`` and ``R_wj (P,3,3)``."""
+    d = np.einsum("pab,pb->pa", R_wj, T[:, :3, 3])
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return d / np.where(n > 0, n, 1.0)
+
+
+def mfas_inliers(keys: np.ndarray, directions: np.ndarray, n_projections: int = 48, threshold: float = 0.1,
+                 seed: int = 0) -> np.ndarray:
+    """1DSfM / MFAS inlier mask ``(P,)`` of world directions ``directions (P,3)`` of ``c_b - c_a``, ``keys (P,2) = (a, b)``."""
+    import gtsam
+
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 0.01)
+    meas = [gtsam.BinaryMeasurementUnit3(int(a), int(b), gtsam.Unit3(d), noise) for (a, b), d in zip(keys, directions)]
+    if len(meas) < 3:
+        return np.ones(len(meas), bool)
+    rng = np.random.default_rng(seed)
+    picks = rng.choice(len(meas), size=min(n_projections, len(meas)), replace=False)
+    total: dict[tuple[int, int], float] = {}
+    for p in picks:
+        w = gtsam.MFAS(meas, gtsam.Unit3(directions[p])).computeOutlierWeights()
+        for kp, v in w.items():
+            total[tuple(kp)] = total.get(tuple(kp), 0.0) + v / len(picks)
+    return np.array([total.get((int(a), int(b)), 0.0) < threshold for a, b in keys])
+
+
+def recover_centres(keys: np.ndarray, directions: np.ndarray, sigmas: np.ndarray, n_nodes: int) -> np.ndarray:
+    """Camera centres ``(n_nodes, 3)`` from world directions of ``c_b - c_a`` (``gtsam.TranslationRecovery``)."""
+    import gtsam
+
+    meas = [gtsam.BinaryMeasurementUnit3(int(a), int(b), gtsam.Unit3(d), gtsam.noiseModel.Isotropic.Sigma(2, float(s)))
+            for (a, b), d, s in zip(keys, directions, sigmas)]
+    vals = gtsam.TranslationRecovery().run(meas, 1.0)
+    out = np.full((n_nodes, 3), np.nan)
+    for k in range(n_nodes):
+        if vals.exists(k):
+            out[k] = vals.atPoint3(k)
+    return out
+
+
+def tuple_scales(keys: np.ndarray, T: np.ndarray, tuple_id: np.ndarray, T_cw: np.ndarray,
+                 inv_var: np.ndarray | None = None) -> dict[int, float]:
+    """Per tuple, the scale ``s`` minimising ``sum w |s t_k - t(T_j T_i^-1)|^2`` over its edges (keys ``(j, i)``
+    rows of ``T_cw``, the current camera-from-world poses)."""
+    j, i = keys[:, 0], keys[:, 1]
+    rel_t = T_cw[j, :3, 3] - np.einsum("pab,pb->pa", T_cw[j, :3, :3] @ np.swapaxes(T_cw[i, :3, :3], 1, 2),
+                                       T_cw[i, :3, 3])
+    t = T[:, :3, 3]
+    w = np.ones(len(t)) if inv_var is None else inv_var
+    out = {}
+    for k in np.unique(tuple_id):
+        m = tuple_id == k
+        den = float(np.sum(w[m] * np.sum(t[m] * t[m], 1)))
+        num = float(np.sum(w[m] * np.sum(t[m] * rel_t[m], 1)))
+        out[int(k)] = num / den if den > 0 and num > 0 else float("nan")
+    return out
+
+
+def fixed_sigma_covariance(P: int, sigma: float = 0.05) -> np.ndarray:
+    """One isotropic ``sigma`` (rad and tuple units) for every edge ``(P, 6, 6)`` (as VGGT-SLAM's 0.05)."""
+    return np.broadcast_to(np.eye(6) * sigma**2, (P, 6, 6)).copy()
+
+
+def inlier_count_covariance(num_inliers: np.ndarray, sigma_at_100: float = 0.05) -> np.ndarray:
+    """Isotropic ``sigma = sigma_at_100 sqrt(100 / n_inliers)`` per edge ``(P, 6, 6)`` (n clipped to >= 1)."""
+    n = np.maximum(np.asarray(num_inliers, np.float64), 1.0)
+    s2 = sigma_at_100**2 * 100.0 / n
+    return np.eye(6)[None] * s2[:, None, None]
+
+
+def _pose3(T_wc: np.ndarray) -> Any:
+    import gtsam
+
+    return gtsam.Pose3(gtsam.Rot3(T_wc[:3, :3]), gtsam.Point3(*T_wc[:3, 3]))
+
+
+def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance: Any = None, *,
+         mode: Literal["sfm", "full"] = "full", robust: Literal["none", "gnc"] = "none", rounds: int = 3,
+         n_projections: int = 48, mfas_threshold: float = 0.1, gnc_chi2: float = 16.81, seed: int = 0,
+         rotation_solver: str = "chordal_lm", max_iterations: int = 100) -> FusionResult:
+    """Fuse edges into camera poses (see the module docstring).
+
+    ``mode="sfm"`` stops after translation recovery (rotations + centres); ``"full"`` adds the Pose3
+    refinement with ``covariance`` (``None``: identity covariance). ``gnc_chi2``: TLS inlier threshold
+    on the squared whitened 6-dof error (default chi2(6) at 0.99).
+    """
+    import gtsam
+
+    from geocond_core.control.posegraph import average_rotations
+
+    f, T, tid, w, cov = _check(frame_ids, T, tuple_id, weights, covariance)
+    if mode not in ("sfm", "full") or robust not in ("none", "gnc"):
+        raise ValueError(f"mode must be sfm or full and robust none or gnc, got {mode!r}, {robust!r}")
+    if cov is None:
+        cov = np.broadcast_to(np.eye(6), (len(f), 6, 6)).copy()
+    ra = average_rotations(f, T[:, :3, :3], w, solver=rotation_solver)
+    node_ids = ra.node_ids
+    N = len(node_ids)
+    index = {int(n): k for k, n in enumerate(node_ids)}
+    ki = np.array([index[int(a)] for a in f[:, 0]], np.int64)
+    kj = np.array([index[int(b)] for b in f[:, 1]], np.int64)
+    main = int(np.argmax(ra.component_sizes))
+    in_main = ra.labels == main
+    used = ra.used & in_main[ki] & in_main[kj] & (np.linalg.norm(T[:, :3, 3], axis=1) > 0)
+    comp = np.flatnonzero(in_main)
+    local = -np.ones(N, np.int64)
+    local[comp] = np.arange(len(comp))
+    R_wc = ra.rotations
+    # directions of c_i - c_j in the world frame: measurement (a, b) = (j, i)
+    d = world_directions(T, R_wc[kj])
+    keys = np.column_stack([local[kj], local[ki]])
+    # the translation block split into the direction (tangent) part and the length part along
+    # t, both in camera-i axes (rho = R^T dt): direction sigma [rad] = tangent std / |t|
+    tn2 = np.maximum(np.sum(T[:, :3, 3] ** 2, axis=1), 1e-300)
+    d_i = np.einsum("pba,pb->pa", T[:, :3, :3], T[:, :3, 3]) / np.sqrt(tn2)[:, None]
+    along = np.einsum("pa,pab,pb->p", d_i, cov[:, :3, :3], d_i)
+    tangent = (np.trace(cov[:, :3, :3], axis1=1, axis2=2) - along) / 2.0
+    sig_dir = np.minimum(np.sqrt(np.maximum(tangent / tn2, 1e-12)), 1.0)
+    inl = np.zeros(len(f), bool)
+    idx = np.flatnonzero(used)
+    inl[idx] = mfas_inliers(keys[idx], d[idx], n_projections, mfas_threshold, seed)
+    idx = np.flatnonzero(used & inl)
+    if len(idx) == 0:
+        raise ValueError("no translation direction survived: the graph has no usable edge")
+    c = recover_centres(keys[idx], d[idx], sig_dir[idx], len(comp))
+    T_wc = np.full((N, 4, 4), np.nan)
+    T_wc[comp] = np.eye(4)
+    T_wc[comp, :3, :3] = R_wc[comp]
+    T_wc[comp, :3, 3] = c
+    centres_sfm = np.full((N, 3), np.nan)
+    centres_sfm[comp] = c
+    fused = in_main & np.isfinite(c).all(1)[np.clip(local, 0, None)]
+    gnc_w = np.where(used & inl, 1.0, 0.0)
+    scales: dict[int, float] = {}
+
+    def cw(Twc: np.ndarray) -> np.ndarray:
+        out = np.tile(np.eye(4), (len(Twc), 1, 1))
+        R = np.swapaxes(Twc[:, :3, :3], 1, 2)
+        out[:, :3, :3] = R
+        out[:, :3, 3] = -np.einsum("pab,pb->pa", R, Twc[:, :3, 3])
+        return out
+
+    if mode == "full":
+        kk = np.column_stack([kj, ki])[idx]
+        inv_var = 1.0 / np.maximum(along[idx], 1e-300)
+        scales = tuple_scales(kk, T[idx], tid[idx], cw(np.nan_to_num(T_wc)), inv_var)
+        anchor = int(tid[idx[0]])
+        G = to_gtsam_order(cov[idx])
+        for r in range(max(int(rounds), 1)):
+            graph = gtsam.NonlinearFactorGraph()
+            init = gtsam.Values()
+            for n in comp:
+                init.insert(int(local[n]), _pose3(T_wc[n]))
+            first = int(local[comp[0]])
+            graph.add(gtsam.PriorFactorPose3(first, _pose3(T_wc[comp[0]]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+            for m, e in enumerate(idx):
+                s = scales.get(int(tid[e]), float("nan"))
+                if not np.isfinite(s):
+                    continue
+                Tm = T[e].copy()
+                Tm[:3, 3] *= s
+                C = G[m].copy()
+                C[3:, 3:] *= s**2
+                C[3:, :3] *= s
+                C[:3, 3:] *= s
+                noise = gtsam.noiseModel.Gaussian.Covariance(C)
+                graph.add(gtsam.BetweenFactorPose3(int(local[kj[e]]), int(local[ki[e]]), _pose3(Tm), noise))
+            if robust == "gnc":
+                lm = gtsam.LevenbergMarquardtParams()
+                lm.setMaxIterations(max_iterations)
+                gp = gtsam.GncLMParams(lm)
+                gp.setLossType(gtsam.GncLossType.TLS)
+                gp.setKnownInliers([0])
+                opt = gtsam.GncLMOptimizer(graph, init, gp)
+                opt.setInlierCostThresholds(float(gnc_chi2))
+                vals = opt.optimize()
+                gw = np.asarray(opt.getWeights())
+            else:
+                lm = gtsam.LevenbergMarquardtParams()
+                lm.setMaxIterations(max_iterations)
+                vals = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
+                gw = None
+            for n in comp:
+                T_wc[n] = vals.atPose3(int(local[n])).matrix()
+            if gw is not None:
+                factor_edges = [e for e in idx if np.isfinite(scales.get(int(tid[e]), np.nan))]
+                gnc_w[:] = 0.0
+                gnc_w[factor_edges] = gw[1:1 + len(factor_edges)]
+            if r + 1 < rounds:
+                new = tuple_scales(kk, T[idx], tid[idx], cw(T_wc), inv_var)
+                scales = {k: (scales[k] if k == anchor else v) for k, v in new.items()}
+    T_cw = np.full((N, 4, 4), np.nan)
+    T_cw[fused] = cw(T_wc[fused])
+    return FusionResult(node_ids=node_ids, cam_from_world=T_cw, fused=fused, used=used, direction_inlier=inl,
+                        gnc_weight=gnc_w, scales=scales, centres_sfm=centres_sfm, mode=mode)
+
+
+def umeyama_sim3(X: np.ndarray, Y: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity ``(s, R, t)`` minimising ``sum |Y - (s R X + t)|^2`` over points ``X, Y (N, 3)`` (Umeyama 1991)."""
+    X, Y = np.asarray(X, np.float64), np.asarray(Y, np.float64)
+    if X.shape != Y.shape or X.ndim != 2 or X.shape[1] != 3 or len(X) < 3:
+        raise ValueError(f"umeyama_sim3: need two (N >= 3, 3) point sets, got {X.shape}, {Y.shape}")
+    mx, my = X.mean(0), Y.mean(0)
+    Xc, Yc = X - mx, Y - my
+    S = Yc.T @ Xc / len(X)
+    U, D, Vt = np.linalg.svd(S)
+    E = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        E[2, 2] = -1.0
+    R = U @ E @ Vt
+    var_x = np.mean(np.sum(Xc**2, 1))
+    s = float(np.trace(np.diag(D) @ E) / var_x) if var_x > 0 else 1.0
+    t = my - s * R @ mx
+    return s, R, t
+
+
+def ate_sim3(centres_est: np.ndarray, centres_gt: np.ndarray) -> float:
+    """RMSE of camera centres after the Umeyama Sim(3) alignment of ``centres_est`` onto ``centres_gt``."""
+    s, R, t = umeyama_sim3(centres_est, centres_gt)
+    aligned = s * centres_est @ R.T + t
+    return float(np.sqrt(np.mean(np.sum((aligned - centres_gt) ** 2, 1))))
+
+
+# --------------------------------------------------------------------------- rendered-stream experiment
+#: the edge covariance settings compared by :func:`ate_comparison`
+SETTINGS = ("fixed", "inliers", "geocond")
+
+
+def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_frames: int = 16, window: int = 5,
+                 stride: int = 2, trajectory: str = "mixed", backbone: str = "classical-silent",
+                 policy: Any = None) -> dict[str, np.ndarray]:
+    """Render one stream, run ``backbone`` on overlapping windows, assess every pair with ``head``.
+
+    Returns per edge ``frame_ids (P,2)``, ``T (P,4,4)`` (feed-forward, tuple units), ``tuple_id``,
+    ``u``, ``weight``, ``decision``, ``num_inliers``, ``cov_geocond (P,6,6)``, and ``gt_cam_from_world
+    (n_frames,4,4)``. No refinement (the recommended pose is the feed-forward one, ``refined = 0``).
+    """
+    from geocond_core.backbones import make_backbone
+    from geocond_core.control.decisions import DecisionPolicy, assess
+    from geocond_core.data.synth import render_scene
+
+    seq = render_scene(family, n_frames, trajectory, seed)
+    bb = make_backbone(backbone)
+    parts = []
+    for k, s0 in enumerate(range(0, n_frames - window + 1, stride)):
+        ids = np.arange(s0, s0 + window)
+        pred = bb(list(seq.images[ids]), seq.K[ids], ids)
+        a = assess(pred, head, policy or DecisionPolicy())
+        ni = pred.pair_stats.get("num_inliers")
+        n_inl = ni[a.pairs[:, 0], a.pairs[:, 1]] if ni is not None else np.full(len(a.u), np.nan)
+        var = covariance_model.variances(a.phi, a.u, a.g, np.zeros(len(a.u)))
+        cov = covariance_model.covariance(a.phi, a.u, a.g, np.zeros(len(a.u)), a.T_ff)
+        parts.append({"var_geocond": var, "frame_ids": a.frame_ids.astype(np.int64), "T": a.T_ff, "tuple_id": np.full(len(a.u), k),
+                      "u": a.u, "weight": a.weight, "decision": a.decision, "num_inliers": n_inl.astype(np.float64),
+                      "cov_geocond": cov, "phi": a.phi})
+    out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    out["gt_cam_from_world"] = seq.cam_from_world
+    return out
+
+
+def relative_length_std(edge_sets: list[dict[str, np.ndarray]]) -> float:
+    """Robust std (1.4826 MAD) of the relative translation-length error of trusted edges once each tuple's
+    scale is fitted to ground truth (least squares): the along-``t`` ``scale_std`` a consumer that
+    estimates the tuple scales can use (measured on validation streams)."""
+    from geocond_core.control.decisions import KEEP, REFINE
+
+    r = []
+    for e in edge_sets:
+        g = _relative_gt(e)[:, :3, 3]
+        t = e["T"][:, :3, 3]
+        m = (e["decision"] == KEEP) | (e["decision"] == REFINE)
+        for k in np.unique(e["tuple_id"][m]):
+            mk = m & (e["tuple_id"] == k)
+            lam = np.sum(t[mk] * g[mk]) / max(np.sum(t[mk] * t[mk]), 1e-300)
+            ng = np.linalg.norm(g[mk], axis=1)
+            ok = ng > 0
+            r.append((lam * np.linalg.norm(t[mk], axis=1)[ok] - ng[ok]) / ng[ok])
+    r = np.concatenate(r) if r else np.zeros(1)
+    return float(max(1.4826 * np.median(np.abs(r - np.median(r))), 1e-3))
+
+
+def setting_covariances(edges: dict[str, np.ndarray], setting: str,
+                        scale_std: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(covariance ``(P,6,6)``, rotation-averaging weights ``(P,)``) of one of :data:`SETTINGS`:
+    ``fixed`` sigma 0.05 and uniform weights; ``inliers`` sigma ``0.05 sqrt(100 / n_inliers)`` and
+    weights ``1 / sigma^2``; ``geocond`` the calibrated covariances and the published weights."""
+    P = len(edges["u"])
+    if setting == "fixed":
+        return fixed_sigma_covariance(P, 0.05), np.ones(P)
+    if setting == "inliers":
+        n = np.nan_to_num(edges["num_inliers"], nan=1.0)
+        cov = inlier_count_covariance(n)
+        return cov, 1.0 / cov[:, 0, 0]
+    if setting == "geocond":
+        from geocond_core.learn.covariance import assemble_covariance
+
+        cov = edges["cov_geocond"] if scale_std is None else assemble_covariance(edges["var_geocond"], edges["T"],
+                                                                                 scale_std)
+        return cov, np.maximum(edges["weight"], 1e-9)
+    raise ValueError(f"setting: expected one of {SETTINGS}, got {setting!r}")
+
+
+def _relative_gt(edges: dict[str, np.ndarray]) -> np.ndarray:
+    from geocond_core.geometry import relative_pose
+
+    g = edges["gt_cam_from_world"]
+    return relative_pose(g[edges["frame_ids"][:, 0]], g[edges["frame_ids"][:, 1]])
+
+
+def coverage_scale(edge_sets: list[dict[str, np.ndarray]], setting: str) -> float:
+    """Global variance factor of ``setting`` that puts the median rotation NEES of the trusted edges of
+    ``edge_sets`` (validation streams) at the chi2(3) median: "equal coverage" for every setting."""
+    from geocond_core.learn.covariance import CHI2_MEDIAN, covariance_nees
+    from geocond_core.control.decisions import KEEP, REFINE
+
+    vals = []
+    for e in edge_sets:
+        cov, _ = setting_covariances(e, setting)
+        m = (e["decision"] == KEEP) | (e["decision"] == REFINE)
+        vals.append(covariance_nees(e["T"][m], _relative_gt(e)[m], cov[m])["rotation"])
+    return float(np.median(np.concatenate(vals)) / CHI2_MEDIAN["rotation"])
+
+
+def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.ndarray]], *,
+                   robust: str = "gnc", mode: str = "full", trusted_only: bool = True) -> dict[str, Any]:
+    """ATE (Sim(3)-aligned RMSE of camera centres, gt units) per stream and setting, every setting's
+    covariances scaled to equal coverage on ``val`` (:func:`coverage_scale`); the same edges (KEEP /
+    REFINE when ``trusted_only``) for every setting."""
+    from geocond_core.control.decisions import KEEP, REFINE
+
+    scales = {s: coverage_scale(val, s) for s in SETTINGS}
+    scale_std = relative_length_std(val)
+    rows = []
+    for k, e in enumerate(test):
+        m = ((e["decision"] == KEEP) | (e["decision"] == REFINE)) if trusted_only else np.ones(len(e["u"]), bool)
+        gt_c = camera_centers(e["gt_cam_from_world"])
+        row: dict[str, Any] = {"stream": k, "n_edges": int(m.sum())}
+        for s in SETTINGS:
+            cov, w = setting_covariances(e, s, scale_std)
+            try:
+                r = fuse(e["frame_ids"][m], e["T"][m], e["tuple_id"][m], w[m], cov[m] * scales[s], mode=mode,
+                         robust=robust)
+                ids = r.node_ids[r.fused]
+                row[s] = ate_sim3(r.centres[r.fused], gt_c[ids]) if len(ids) >= 3 else float("nan")
+                row[f"{s}_nodes"] = int(len(ids))
+            except (ValueError, RuntimeError) as exc:
+                row[s], row[f"{s}_nodes"], row[f"{s}_error"] = float("nan"), 0, str(exc)
+        rows.append(row)
+    med = {s: float(np.nanmedian([r[s] for r in rows])) for s in SETTINGS}
+    mean = {s: float(np.nanmean([r[s] for r in rows])) for s in SETTINGS}
+    return {"streams": rows, "median_ate": med, "mean_ate": mean, "coverage_scales": scales, "robust": robust,
+            "mode": mode, "geocond_scale_std": scale_std}

@@ -1,0 +1,466 @@
+"""Adaptive capture: add frames until the set's calibrated pairwise uncertainty is low enough.
+
+Paper Sec. 4.5 and Table "control" (left). A capture sequence delivers frames one at a time;
+after ``n`` frames (``n = 2 .. max_frames``) the backbone runs on the ``n``-frame tuple, the head
+scores every pair, the pairwise failure probabilities ``p_ij = P(e_ij > tau)`` (Platt-calibrated,
+:mod:`geocond_core.experiments.curation`) are aggregated into a *set score* (:func:`set_failure_score`,
+default the mean: the expected fraction of catastrophic pairs), and capture stops as soon as
+the set score is at most a threshold (:func:`should_request_views` is the negation: "request
+more views"). The ROS predictor's ``CaptureRequest`` applies the same rule to each tuple.
+
+Accuracy of a set of ``n`` frames: ``A(n)`` = AUC@``acc_tau`` (integer thresholds, percent,
+:func:`geocond_core.metrics.auc`) of the pose errors of all its pairs. A set *matches* the
+all-frames accuracy when ``A(n) >= (1 - slack) A(max_frames)``; ``slack = 0`` is "strict",
+``slack = 0.05`` "within 5 %". The full set matches by definition.
+
+Thresholds are conformal at the level of sequences (:func:`capture_threshold`, Learn-then-Test
+with a Clopper-Pearson bound): on the calibration sequences the largest threshold is chosen
+whose *stopped* sets fail to match in at most a fraction ``alpha`` (certified with probability
+``1 - delta``). Sequences are split at random into calibration and held-out halves
+(``n_trials`` seeded splits); held-out sequences report the mean number of frames used, the
+realised match rate and the mean accuracy at stopping. The certificate is strict with few
+calibration sequences (with 40 and ``alpha = 0.1``, ``delta = 0.05`` no calibration miss is
+allowed), so the report adds a *plug-in* diagnostic (calibration miss rate ``<= alpha``, no
+finite-sample guarantee) showing what each score could do with unlimited calibration data.
+
+Policies: ``oracle`` (stop at the first matching prefix, uses ground truth), ``geocond``
+(set score of the GeoCond probabilities), ``geocond+native`` (of their mean), ``native``
+(of the Platt-scaled native-confidence probabilities), ``fixed`` (the smallest fixed ``N``
+certified in the same way, :func:`fixed_prefix_index`) and ``all`` (``max_frames``).
+"""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from geocond_core.learn.features import all_pairs, conditioning_features, pose_encoding
+from geocond_core.geometry import relative_poses
+from geocond_core.learn.head import GeoCondModel
+from geocond_core.metrics import auc
+from geocond_core.learn.teachers import gt_pose_error
+
+__all__ = [
+    "AGGREGATES",
+    "BOUNDS",
+    "POLICIES",
+    "CaptureConfig",
+    "CaptureSequence",
+    "set_failure_score",
+    "should_request_views",
+    "stopping_index",
+    "capture_threshold",
+    "fixed_prefix_index",
+    "render_capture_sequence",
+    "capture_sequence_passes",
+    "score_capture_sequences",
+    "evaluate_capture",
+    "capture_experiment",
+    "write_capture_report",
+]
+
+AGGREGATES = ("mean", "max")
+POLICIES = ("oracle", "geocond", "geocond+native", "native", "fixed", "all")
+_SEED_SALT = 7102
+
+
+# --------------------------------------------------------------------------- the decision rule
+def set_failure_score(edge_failure_probs: Sequence[float], aggregate: str = "mean") -> float:
+    """Set-level score of a tuple from its edges' calibrated failure probabilities.
+
+    Args:
+        edge_failure_probs: ``(P,)`` ``P(e_ij > tau)`` of the tuple's edges, each in [0, 1];
+            NaN (edge without an estimate) counts as 1 (certain failure).
+        aggregate: ``"mean"`` (expected fraction of catastrophic edges) or ``"max"`` (worst edge).
+
+    Returns:
+        The score in [0, 1]; 1 for an empty tuple (nothing is known).
+    """
+    p = np.asarray(edge_failure_probs, np.float64)
+    if p.ndim != 1:
+        raise ValueError(f"edge_failure_probs: expected shape (P,), got {p.shape}")
+    if aggregate not in AGGREGATES:
+        raise ValueError(f"aggregate: expected one of {AGGREGATES}, got {aggregate!r}")
+    p = np.where(np.isnan(p), 1.0, p)
+    if ((p < 0) | (p > 1)).any():
+        raise ValueError("edge_failure_probs: values must lie in [0, 1]")
+    if p.size == 0:
+        return 1.0
+    return float(p.mean() if aggregate == "mean" else p.max())
+
+
+def should_request_views(edge_failure_probs: Sequence[float], threshold: float, *, aggregate: str = "mean",
+                         min_edges: int = 1) -> bool:
+    """Adaptive-capture rule: ``True`` = the tuple is not reliable enough, capture more views.
+
+    Args:
+        edge_failure_probs: ``(P,)`` calibrated ``P(e_ij > tau)`` of every edge of the current
+            tuple (the predictor's ``failure_probability`` field; NaN = no estimate, counted as 1).
+        threshold: stop threshold on the set score, in [0, 1] (from :func:`capture_threshold`
+            on calibration sequences; ``-inf`` never stops, ``1`` always stops).
+        aggregate: how edges are pooled, see :func:`set_failure_score`.
+        min_edges: fewer edges than this always requests views (e.g. a single frame).
+
+    Returns:
+        ``set_failure_score(p) > threshold`` or too few edges.
+    """
+    if np.isnan(threshold):
+        raise ValueError("threshold: NaN")
+    if int(min_edges) < 0:
+        raise ValueError(f"min_edges: expected >= 0, got {min_edges}")
+    p = np.asarray(edge_failure_probs, np.float64)
+    score = set_failure_score(p, aggregate)
+    return bool(p.size < int(min_edges) or score > threshold)
+
+
+def stopping_index(set_scores: np.ndarray, threshold: float) -> np.ndarray:
+    """Index of the first prefix whose score is ``<= threshold`` per sequence; the last if none.
+
+    ``set_scores``: ``(M, L)`` scores of the ``L`` prefixes of ``M`` sequences (prefix ``k`` has
+    ``k + 2`` frames). Returns ``(M,)`` int64 in ``[0, L - 1]``.
+    """
+    s = np.asarray(set_scores, np.float64)
+    if s.ndim != 2 or s.shape[1] < 1:
+        raise ValueError(f"set_scores: expected shape (M, L >= 1), got {s.shape}")
+    ok = s <= threshold
+    ok[:, -1] = True
+    return np.argmax(ok, axis=1).astype(np.int64)
+
+
+BOUNDS = ("clopper-pearson", "plug-in")
+
+
+def _upper(fails: int, n: int, delta: float, bound: str) -> float:
+    from geocond_core.learn.calibration import clopper_pearson_upper
+
+    if bound == "plug-in":
+        return fails / n
+    return float(clopper_pearson_upper(fails, n, delta))
+
+
+def capture_threshold(set_scores: np.ndarray, matched: np.ndarray, alpha: float, delta: float = 0.05,
+                      bound: str = "clopper-pearson") -> float:
+    """Stop threshold with a finite-sample guarantee on the stopped sets (Learn-then-Test).
+
+    Args:
+        set_scores: ``(M, L)`` set scores of the ``L`` prefixes of ``M`` calibration sequences.
+        matched: ``(M, L)`` bool, the prefix matches the full set (the last column is the full set).
+        alpha: allowed rate of stopped sets that do not match, in (0, 1).
+        delta: allowed probability that the held-out rate exceeds ``alpha``, in (0, 1).
+        bound: ``"clopper-pearson"`` (the guarantee below) or ``"plug-in"`` (the calibration
+            miss rate itself: no finite-sample guarantee, a diagnostic of what the score could do
+            with unlimited calibration data).
+
+    The rule "stop at the first prefix with score <= t" is applied to every calibration
+    sequence; its loss is 1 when the stopped set does not match. Thresholds are tested in the
+    fixed sequence ``-inf`` (always capture everything), then the distinct prefix scores in
+    increasing order (earlier and earlier stops); ``H_t: risk(t) > alpha`` is rejected while the
+    one-sided Clopper-Pearson bound of the calibration non-match count is ``<= alpha``. The last
+    rejected ``t`` is returned (``-inf`` if none; needs at least ``log(delta) / log(1 - alpha)``
+    sequences, 29 at alpha = 0.1, delta = 0.05). For exchangeable sequences the held-out
+    non-match rate exceeds ``alpha`` with probability ``<= delta`` (Angelopoulos et al. 2021,
+    "Learn then Test"). Prefix-level conformal thresholds do not have this guarantee, because
+    the rule selects the *first* low-score prefix of each sequence.
+    """
+    s = np.asarray(set_scores, np.float64)
+    y = np.asarray(matched, bool)
+    if s.shape != y.shape or s.ndim != 2 or s.shape[1] < 2:
+        raise ValueError(f"set_scores / matched: expected equal shapes (M, L >= 2), got {s.shape}, {y.shape}")
+    if not np.isfinite(s).all():
+        raise ValueError("set_scores: non-finite values")
+    if not (0 < alpha < 1 and 0 < delta < 1):
+        raise ValueError(f"alpha and delta must lie in (0, 1), got {alpha}, {delta}")
+    if bound not in BOUNDS:
+        raise ValueError(f"bound: expected one of {BOUNDS}, got {bound!r}")
+    M = s.shape[0]
+    rows = np.arange(M)
+    best = float("-inf")
+    for t in np.concatenate([[-np.inf], np.unique(s[:, :-1])]):
+        fails = int((~y[rows, stopping_index(s, t)]).sum())
+        if _upper(fails, M, delta, bound) > alpha:
+            break
+        best = float(t)
+    return best
+
+
+def fixed_prefix_index(matched: np.ndarray, alpha: float, delta: float = 0.05, bound: str = "clopper-pearson") -> int:
+    """Best fixed ``N`` as a prefix index: the smallest ``k`` certified like :func:`capture_threshold`.
+
+    Prefixes are tested from the full set downwards (fixed sequence); ``k`` is accepted while the
+    Clopper-Pearson bound of the calibration non-match count of prefix ``k`` is ``<= alpha``.
+    Returns the last accepted index (the full set, ``L - 1``, if none is).
+    """
+    y = np.asarray(matched, bool)
+    if y.ndim != 2 or y.shape[1] < 1:
+        raise ValueError(f"matched: expected shape (M, L), got {y.shape}")
+    M, L = y.shape
+    best = L - 1
+    for k in range(L - 1, -1, -1):
+        if _upper(int((~y[:, k]).sum()), M, delta, bound) > alpha:
+            break
+        best = k
+    return best
+
+
+# --------------------------------------------------------------------------- sequences
+@dataclass(frozen=True)
+class CaptureConfig:
+    """Capture sequences and evaluation settings (stored in ``metrics.json``)."""
+
+    family: str = "outdoor"
+    n_sequences: int = 80
+    max_frames: int = 8
+    trajectory: str = "mixed"
+    width: int = 320
+    height: int = 240
+    seed: int = 0
+    acc_tau: int = 30
+    slacks: tuple[float, ...] = (0.0, 0.05)
+    alpha: float = 0.1
+    delta: float = 0.05
+    aggregate: str = "mean"
+    n_trials: int = 20
+    cal_fraction: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.max_frames < 3:
+            raise ValueError(f"max_frames: expected >= 3, got {self.max_frames}")
+        if self.n_sequences < 2:
+            raise ValueError(f"n_sequences: expected >= 2, got {self.n_sequences}")
+        if self.aggregate not in AGGREGATES:
+            raise ValueError(f"aggregate: expected one of {AGGREGATES}, got {self.aggregate!r}")
+        if not 0 < self.alpha < 1 or not 0 < self.delta < 1:
+            raise ValueError("alpha and delta must lie in (0, 1)")
+
+
+@dataclass(frozen=True, eq=False)
+class CaptureSequence:
+    """Backbone passes over the prefixes ``n = 2 .. max_frames`` of one capture sequence.
+
+    ``phi``/``psi``/``errors`` are lists over prefixes (prefix ``k`` has ``k + 2`` frames and
+    ``(k + 2)(k + 1) / 2`` pairs in :func:`all_pairs` order); errors in degrees (lost: 180).
+    """
+
+    index: int
+    seed: int
+    phi: list[np.ndarray]
+    psi: list[np.ndarray]
+    errors: list[np.ndarray]
+    regime: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype="U1"))
+
+
+def render_capture_sequence(config: CaptureConfig, index: int):
+    """Render capture sequence ``index`` (``max_frames`` frames); returns ``(sequence, seed)``."""
+    from geocond_core.data.synth import FAMILIES, render_scene
+
+    f = FAMILIES.index(config.family) if config.family in FAMILIES else 99
+    seed = int(np.random.SeedSequence([config.seed, f, int(index), _SEED_SALT]).generate_state(1)[0] % (2**31))
+    return render_scene(config.family, config.max_frames, config.trajectory, seed, config.width, config.height), seed
+
+
+def capture_sequence_passes(config: CaptureConfig, index: int, backbone: Any | None = None) -> CaptureSequence:
+    """Render sequence ``index`` and run the backbone on each prefix (features/matches shared)."""
+    from geocond_core.backbones.classical import ClassicalBackbone
+
+    backbone = backbone or ClassicalBackbone()
+    seq, seed = render_capture_sequence(config, index)
+    images = list(seq.images)
+    feats = backbone.extract(images)
+    M = {(i, j): backbone.match(feats[i], feats[j]) for i, j in all_pairs(len(images)).tolist()}
+    phis, psis, errs = [], [], []
+    for n in range(2, config.max_frames + 1):
+        pairs = all_pairs(n)
+        res = backbone.run(images[:n], seq.K[:n], np.arange(n), features=feats[:n],
+                           matches={(i, j): M[(i, j)] for i, j in pairs.tolist()})
+        _, phi = conditioning_features(res.prediction, pairs)
+        phis.append(phi)
+        psis.append(pose_encoding(relative_poses(res.prediction.extrinsics, pairs)))
+        errs.append(np.asarray(gt_pose_error(res.prediction, seq.cam_from_world[:n], pairs), np.float64))
+    return CaptureSequence(index, seed, phis, psis, errs, np.asarray(seq.regime))
+
+
+def _passes_job(args: tuple[CaptureConfig, int]) -> CaptureSequence:
+    import cv2
+
+    cv2.setNumThreads(1)
+    return capture_sequence_passes(*args)
+
+
+def _accuracy(errors: np.ndarray, tau: int) -> float:
+    e = np.where(np.isfinite(errors), errors, 180.0)
+    return float(auc(e, tau))
+
+
+def score_capture_sequences(sequences: Sequence[CaptureSequence], model: GeoCondModel, calibration: Any,
+                            acc_tau: int = 30, aggregate: str = "mean") -> dict[str, np.ndarray]:
+    """Set scores and accuracies ``(M, L)`` of every prefix of every sequence.
+
+    Returns ``{"geocond", "geocond+native", "native"}`` set scores, ``"accuracy"`` ``A(n)``
+    (percent) and ``"frames"`` ``(L,)`` = ``2 .. max_frames``.
+    """
+    if not sequences:
+        raise ValueError("sequences: empty")
+    L = len(sequences[0].errors)
+    out = {k: np.zeros((len(sequences), L)) for k in ("geocond", "geocond+native", "native", "accuracy")}
+    for m, sq in enumerate(sequences):
+        if len(sq.errors) != L:
+            raise ValueError("sequences: all must have the same number of prefixes")
+        for k in range(L):
+            u = model.predict(sq.phi[k], sq.psi[k]).uncertainty
+            p = calibration.probabilities(u, sq.phi[k][:, 6])
+            out["geocond"][m, k] = set_failure_score(p["geocond"], aggregate)
+            out["native"][m, k] = set_failure_score(p["native"], aggregate)
+            out["geocond+native"][m, k] = set_failure_score(p["fusion"], aggregate)
+            out["accuracy"][m, k] = _accuracy(sq.errors[k], acc_tau)
+    out["frames"] = np.arange(2, L + 2)
+    return out
+
+
+# --------------------------------------------------------------------------- evaluation
+def evaluate_capture(scores: Mapping[str, np.ndarray], *, slack: float = 0.0, alpha: float = 0.1,
+                     delta: float = 0.05, n_trials: int = 20, cal_fraction: float = 0.5,
+                     seed: int = 0, bound: str = "clopper-pearson") -> dict[str, dict[str, float]]:
+    """Frames used, realised match rate and accuracy of every policy of :data:`POLICIES`.
+
+    ``scores`` as returned by :func:`score_capture_sequences`. Means over ``n_trials`` random
+    calibration / held-out splits of the sequences. ``bound`` as in :func:`capture_threshold`
+    (it applies to the score policies and to the best fixed ``N``).
+    """
+    A = np.asarray(scores["accuracy"], np.float64)
+    M, L = A.shape
+    if M < 2:
+        raise ValueError("need at least 2 sequences")
+    frames = np.asarray(scores["frames"])
+    matched = A >= (1.0 - slack) * A[:, -1:] - 1e-9
+    rng = np.random.default_rng(seed)
+    rec: dict[str, dict[str, list[float]]] = {p: {"frames": [], "match": [], "accuracy": [], "threshold": []}
+                                               for p in POLICIES}
+    rows = np.arange(M)
+    for _ in range(int(n_trials)):
+        n_cal = min(max(int(round(cal_fraction * M)), 1), M - 1)
+        perm = rng.permutation(M)
+        cal, test = perm[:n_cal], perm[n_cal:]
+        stops: dict[str, tuple[np.ndarray, float]] = {}
+        stops["oracle"] = (np.argmax(matched[test], axis=1), float("nan"))
+        for p in ("geocond", "geocond+native", "native"):
+            thr = capture_threshold(scores[p][cal], matched[cal], alpha, delta, bound)
+            stops[p] = (stopping_index(scores[p][test], thr), thr)
+        k_fixed = fixed_prefix_index(matched[cal], alpha, delta, bound)
+        stops["fixed"] = (np.full(test.size, k_fixed), float(frames[k_fixed]))
+        stops["all"] = (np.full(test.size, L - 1), float("nan"))
+        for p, (k, thr) in stops.items():
+            r = rows[: test.size]
+            rec[p]["frames"].append(float(frames[k].mean()))
+            rec[p]["match"].append(float(matched[test][r, k].mean()))
+            rec[p]["accuracy"].append(float(A[test][r, k].mean()))
+            rec[p]["threshold"].append(thr)
+    out = {}
+    for p in POLICIES:
+        f = np.array(rec[p]["frames"])
+        out[p] = {"frames": float(f.mean()), "frames_std": float(f.std()),
+                  "match_rate": float(np.mean(rec[p]["match"])), "accuracy": float(np.mean(rec[p]["accuracy"])),
+                  "threshold": float(np.nanmean(rec[p]["threshold"])) if np.isfinite(rec[p]["threshold"]).any()
+                  else float("nan")}
+    return out
+
+
+def capture_experiment(model: GeoCondModel, calibration: Any, config: CaptureConfig = CaptureConfig(), *,
+                       workers: int = 1, progress: Callable[[str], None] | None = None,
+                       sequences: Sequence[CaptureSequence] | None = None) -> dict[str, Any]:
+    """Run the adaptive-capture experiment (module docstring); returns its metrics."""
+    say = progress or (lambda _m: None)
+    if sequences is None:
+        jobs = [(config, k) for k in range(config.n_sequences)]
+        sequences = []
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for k, sq in enumerate(pool.map(_passes_job, jobs)):
+                    sequences.append(sq)
+                    say(f"capture sequence {k + 1}/{len(jobs)}")
+        else:
+            for k, job in enumerate(jobs):
+                sequences.append(_passes_job(job))
+                say(f"capture sequence {k + 1}/{len(jobs)}")
+    sc = score_capture_sequences(sequences, model, calibration, config.acc_tau, config.aggregate)
+    results: dict[str, Any] = {}
+    plugin: dict[str, Any] = {}
+    for slack in config.slacks:
+        kw = dict(slack=slack, alpha=config.alpha, delta=config.delta, n_trials=config.n_trials,
+                  cal_fraction=config.cal_fraction, seed=config.seed)
+        results[f"{slack:g}"] = evaluate_capture(sc, **kw)
+        plugin[f"{slack:g}"] = evaluate_capture(sc, bound="plug-in", **kw)
+    A = sc["accuracy"]
+    return {"config": asdict(config), "model_id": model.model_id, "n_sequences": len(sequences),
+            "mean_accuracy_by_frames": A.mean(axis=0).tolist(), "frames": sc["frames"].tolist(),
+            "mean_set_score_by_frames": {p: sc[p].mean(axis=0).tolist() for p in ("geocond", "geocond+native", "native")},
+            "results": results, "results_plugin": plugin, "_scores": sc}
+
+
+LABELS = {"oracle": "Oracle", "geocond": "GeoCond set-u", "geocond+native": "set-u + native",
+          "native": "Native confidence", "fixed": "Best fixed N", "all": "Capture all"}
+
+
+def write_capture_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Adaptive capture",
+                         command: str = "") -> dict[str, Path]:
+    """``report.md``, ``metrics.json`` and ``capture.png`` for :func:`capture_experiment`."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "capture": out / "capture.png"}
+    public = {k: v for k, v in result.items() if not k.startswith("_")}
+    paths["metrics"].write_text(json.dumps(public, indent=2, sort_keys=True) + "\n")
+    c = result["config"]
+    slacks = list(result["results"])
+    lines = [f"# {title}", ""]
+    if command:
+        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    lines += [f"{result['n_sequences']} capture sequences of {c['max_frames']} frames ({c['family']}, {c['trajectory']}); "
+              f"model `{result['model_id']}`. Set accuracy = AUC@{c['acc_tau']} of all pairs of the set; a set matches "
+              f"when its accuracy is >= (1 - slack) x the all-{c['max_frames']}-frames accuracy. Stop thresholds: "
+              f"conformal at alpha = {c['alpha']:g} (delta = {c['delta']:g}) on the {c['aggregate']} pairwise "
+              f"failure probability, fitted on a random {100 * c['cal_fraction']:.0f}% of the sequences and applied "
+              f"to the rest; means over {c['n_trials']} splits.", "",
+              "| policy | " + " | ".join(f"frames (slack {s}) | match rate | accuracy" for s in slacks) + " |",
+              "|---" * (1 + 3 * len(slacks)) + "|"]
+    for p in POLICIES:
+        cells = []
+        for s in slacks:
+            r = result["results"][s][p]
+            cells.append(f"{r['frames']:.2f} | {100 * r['match_rate']:.0f}% | {r['accuracy']:.1f}")
+        lines.append(f"| {LABELS[p]} | " + " | ".join(cells) + " |")
+    lines += ["", "Diagnostic without a finite-sample guarantee (plug-in: calibration miss rate <= alpha, the "
+              "same splits):", "",
+              "| policy | " + " | ".join(f"frames (slack {s}) | match rate | accuracy" for s in slacks) + " |",
+              "|---" * (1 + 3 * len(slacks)) + "|"]
+    for p in POLICIES:
+        cells = []
+        for s in slacks:
+            r = result["results_plugin"][s][p]
+            cells.append(f"{r['frames']:.2f} | {100 * r['match_rate']:.0f}% | {r['accuracy']:.1f}")
+        lines.append(f"| {LABELS[p]} | " + " | ".join(cells) + " |")
+    lines += ["", "Mean set accuracy by number of frames: " + ", ".join(
+        f"{n}: {a:.1f}" for n, a in zip(result["frames"], result["mean_accuracy_by_frames"])), "",
+        f"![capture]({paths['capture'].name})"]
+    paths["report"].write_text("\n".join(lines) + "\n")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x = np.arange(len(POLICIES))
+    for k, s in enumerate(slacks):
+        ax.bar(x + (k - 0.5) * 0.38, [result["results"][s][p]["frames"] for p in POLICIES], 0.38, label=f"slack {s}")
+    ax.set_xticks(x, [LABELS[p] for p in POLICIES], rotation=20, ha="right")
+    ax.set_ylabel("frames captured (mean)")
+    ax.set_title("Adaptive capture")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(paths["capture"], dpi=110)
+    plt.close(fig)
+    return paths

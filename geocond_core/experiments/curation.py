@@ -1,0 +1,383 @@
+"""Calibrated failure probabilities and conformal pseudo-label curation (paper Sec. 4.5, supp. B).
+
+Two reliability scores are turned into a catastrophic-failure probability ``P(e_ij > tau)``
+(``tau`` = 30 deg by default; ``e = max(d_R, d_t)`` the feed-forward pose error, degrees) by
+Platt scaling (Platt 1999) fitted on a *calibration split* of the in-domain table (its ``val``
+split, the one ``geocond train`` uses):
+
+* ``geocond``: the head's ``u``; the checkpoint's stored calibration ``{"a", "b", "tau_deg"}``
+  is used when its ``tau_deg`` matches, otherwise it is refitted on the calibration split;
+* ``native``: the backbone's native-confidence score (``table["native"]``, higher = less
+  confident), Platt-scaled on the same split.
+
+:func:`calibration_table` reports ECE (15 equal-width bins), Brier score and AUROC of both
+probabilities on each evaluation table (in domain and OOD; paper supp. Table "calibration").
+
+:func:`conformal_curation` keeps a pose pseudo-label iff its score is at most a split-conformal
+threshold (:func:`geocond_core.learn.calibration.conformal_threshold`, Learn-then-Test with a
+Clopper-Pearson bound: the catastrophic rate among kept labels exceeds ``alpha`` with
+probability at most ``delta`` over the calibration draw; Angelopoulos et al. 2021, Bates et al.
+2021). Split-conformal control needs calibration and test labels to be exchangeable, so the
+evaluation table's *scenes* are split at random into a conformal-calibration part and a
+held-out part (``n_trials`` seeded splits); the threshold is fitted on the first and
+``yield`` (fraction of held-out pairs kept) and ``risk`` (catastrophic rate among the kept
+held-out pairs; 0 when none is kept) are measured on the second. The ``oracle`` keeps by the
+true error. Scores are compared at the same ``alpha`` and ``delta``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from geocond_core.learn.calibration import PlattScaler, conformal_threshold
+from geocond_core.learn.head import GeoCondModel
+from geocond_core.metrics import auroc, bootstrap_ci, brier, ece
+from geocond_core.pairtable import PairTable
+from geocond_core.learn.teachers import failure_labels
+
+__all__ = [
+    "ALPHAS",
+    "DEFAULT_TAU_DEG",
+    "ECE_BINS",
+    "FailureCalibration",
+    "fit_failure_calibration",
+    "calibration_metrics",
+    "calibration_table",
+    "conformal_curation",
+    "curation_experiment",
+    "write_calibration_report",
+    "write_curation_report",
+]
+
+DEFAULT_TAU_DEG = 30.0
+ALPHAS = (0.05, 0.1, 0.2)
+ECE_BINS = 15
+
+
+# --------------------------------------------------------------------------- calibration
+@dataclass(frozen=True)
+class FailureCalibration:
+    """Platt scalers mapping ``u`` and the native score to ``P(e > tau_deg)``.
+
+    ``source`` says where each came from (``"checkpoint"`` or ``"<split> split, n=..."``).
+    """
+
+    tau_deg: float
+    geocond: PlattScaler
+    native: PlattScaler
+    source: Mapping[str, str]
+
+    def probabilities(self, u: np.ndarray, native: np.ndarray) -> dict[str, np.ndarray]:
+        """``{"geocond", "native", "fusion"}`` failure probabilities ``(P,)``; ``fusion`` is their mean."""
+        pg = self.geocond.predict_proba(np.asarray(u, np.float64))
+        pn = self.native.predict_proba(np.asarray(native, np.float64))
+        return {"geocond": pg, "native": pn, "fusion": 0.5 * (pg + pn)}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"tau_deg": self.tau_deg, "geocond": self.geocond.to_dict(), "native": self.native.to_dict(),
+                "source": dict(self.source)}
+
+
+def _fit(scores: np.ndarray, fail: np.ndarray, what: str) -> PlattScaler:
+    ok = np.isfinite(scores)
+    if ok.sum() < 2 or fail[ok].all() or not fail[ok].any():
+        raise ValueError(f"{what}: the calibration split needs both failures and successes "
+                         f"({int(fail[ok].sum())} of {int(ok.sum())} are failures)")
+    return PlattScaler().fit(scores[ok], fail[ok])
+
+
+def fit_failure_calibration(model: GeoCondModel, cal_table: PairTable, tau_deg: float | None = None,
+                            split: str = "val") -> FailureCalibration:
+    """Platt scalers for ``u`` and ``native`` at ``tau_deg`` (default: the checkpoint's, else 30).
+
+    The native scaler is always fitted on ``cal_table.split(split)``; the GeoCond one comes from
+    the checkpoint when it is calibrated at the same ``tau``, else it is fitted on that split.
+    """
+    ckpt = dict(model.calibration) if model.calibration else None
+    tau = float(tau_deg if tau_deg is not None else (ckpt or {}).get("tau_deg", DEFAULT_TAU_DEG))
+    if not (np.isfinite(tau) and 0 < tau <= 180):
+        raise ValueError(f"tau_deg: expected a value in (0, 180], got {tau}")
+    cal = cal_table.split(split)
+    if len(cal) == 0:
+        raise ValueError(f"cal_table: its {split!r} split is empty")
+    fail = failure_labels(cal["err_ff"], tau)
+    source = {"native": f"{split} split of {cal_table.meta.get('name', 'table')}, n={len(cal)}"}
+    native = _fit(cal["native"].astype(np.float64), fail, "native")
+    if ckpt and abs(float(ckpt.get("tau_deg", np.nan)) - tau) < 1e-9:
+        geocond = PlattScaler.from_dict({"a": ckpt["a"], "b": ckpt["b"]})
+        source["geocond"] = f"checkpoint ({ckpt.get('split', '?')} split, n={ckpt.get('n', '?')})"
+    else:
+        u = model.predict(cal["phi"], cal["psi"]).uncertainty
+        geocond = _fit(u, fail, "geocond")
+        source["geocond"] = source["native"]
+    return FailureCalibration(tau, geocond, native, source)
+
+
+def calibration_metrics(probs: np.ndarray, failures: np.ndarray, n_bins: int = ECE_BINS,
+                        n_boot: int = 0, seed: int = 0) -> dict[str, float]:
+    """ECE, Brier, AUROC of failure probabilities ``(P,)`` against binary ``failures`` ``(P,)``.
+
+    With ``n_boot > 0`` also a percentile bootstrap 95% CI of the AUROC (``auroc_low/high``).
+    """
+    p = np.asarray(probs, np.float64)
+    y = np.asarray(failures, bool)
+    out = {"n": int(p.size), "failure_rate": float(y.mean()), "mean_prob": float(p.mean()),
+           "ece": ece(p, y, n_bins), "brier": brier(p, y), "auroc": auroc(y, p)}
+    if n_boot > 0:
+        ci = bootstrap_ci(lambda a, b: auroc(a, b), y, p, n_boot=n_boot, seed=seed)
+        out["auroc_low"], out["auroc_high"] = ci.low, ci.high
+    return out
+
+
+def calibration_table(model: GeoCondModel, cal_table: PairTable, eval_tables: Mapping[str, PairTable], *,
+                      tau_deg: float | None = None, n_bins: int = ECE_BINS, n_boot: int = 200,
+                      calibration: FailureCalibration | None = None) -> dict[str, Any]:
+    """Paper calibration table: ``{"tau_deg", "calibration", "rows": {eval: {score: metrics}}}``.
+
+    ``eval_tables`` maps a name (e.g. ``"in-domain"``, ``"OOD"``) to the rows to evaluate; the
+    calibration split of ``cal_table`` must not be among them (it is the fitting data).
+    """
+    cal = calibration or fit_failure_calibration(model, cal_table, tau_deg)
+    rows: dict[str, Any] = {}
+    curves: dict[str, Any] = {}
+    for name, t in eval_tables.items():
+        if len(t) == 0:
+            raise ValueError(f"eval table {name!r} has no rows")
+        u = model.predict(t["phi"], t["psi"]).uncertainty
+        probs = cal.probabilities(u, t["native"])
+        fail = failure_labels(t["err_ff"], cal.tau_deg)
+        rows[name] = {s: calibration_metrics(probs[s], fail, n_bins, n_boot) for s in ("native", "geocond")}
+        rows[name]["n_scenes"] = len(t.scenes)
+        rows[name]["families"] = sorted(set(t["family"].tolist()))
+        curves[name] = {s: _reliability(probs[s], fail, n_bins) for s in ("native", "geocond")}
+    return {"tau_deg": cal.tau_deg, "calibration": cal.to_dict(), "n_bins": n_bins, "rows": rows,
+            "_curves": curves}
+
+
+def _reliability(p: np.ndarray, y: np.ndarray, n_bins: int) -> dict[str, list[float]]:
+    b = np.minimum((p * n_bins).astype(np.int64), n_bins - 1)
+    n = np.bincount(b, minlength=n_bins)
+    with np.errstate(invalid="ignore"):
+        conf = np.bincount(b, weights=p, minlength=n_bins) / n
+        acc = np.bincount(b, weights=y.astype(float), minlength=n_bins) / n
+    keep = n > 0
+    return {"conf": conf[keep].tolist(), "freq": acc[keep].tolist(), "n": n[keep].tolist()}
+
+
+# --------------------------------------------------------------------------- conformal curation
+def _scene_split(groups: np.ndarray, cal_fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """Boolean mask ``(P,)``: rows whose group was drawn into the calibration part."""
+    uniq = np.unique(groups)
+    n_cal = int(round(cal_fraction * uniq.size))
+    n_cal = min(max(n_cal, 1), uniq.size - 1)
+    cal_groups = rng.choice(uniq, size=n_cal, replace=False)
+    return np.isin(groups, cal_groups)
+
+
+def conformal_curation(scores: Mapping[str, np.ndarray], errors: np.ndarray, groups: np.ndarray, *,
+                       alphas: Sequence[float] = ALPHAS, tau_deg: float = DEFAULT_TAU_DEG, n_trials: int = 20,
+                       cal_fraction: float = 0.5, delta: float = 0.05, seed: int = 0) -> dict[str, Any]:
+    """Yield and realised risk of split-conformal curation for each score (see module docstring).
+
+    Args:
+        scores: name -> ``(P,)`` finite scores, higher = less reliable (e.g. calibrated failure
+            probabilities; ``"oracle"`` is added as the error itself unless given).
+        errors: ``(P,)`` pose errors in degrees (NaN counts as a failure).
+        groups: ``(P,)`` exchangeable units (scene ids): calibration and held-out parts never
+            share a group.
+        alphas: target catastrophic-label rates in (0, 1).
+        tau_deg: failure threshold ``e > tau``.
+        n_trials: random calibration / held-out splits (seeded, the same for every score).
+        cal_fraction: fraction of the groups used for calibration.
+        delta: failure probability of the risk guarantee (:func:`conformal_threshold`).
+
+    Returns:
+        ``{"alphas", "n_trials", ..., "scores": {name: {str(alpha): {"yield", "yield_std",
+        "risk", "risk_max", "exceed_rate"}}}}``; ``exceed_rate`` is the fraction of trials whose
+        held-out risk exceeds ``alpha``.
+    """
+    e = np.asarray(errors, np.float64)
+    if e.ndim != 1 or e.size == 0:
+        raise ValueError(f"errors: expected a non-empty (P,) array, got shape {e.shape}")
+    g = np.asarray(groups)
+    if g.shape != e.shape:
+        raise ValueError(f"groups: expected shape {e.shape}, got {g.shape}")
+    if np.unique(g).size < 2:
+        raise ValueError("groups: need at least 2 groups (scenes) to split")
+    S = {k: np.asarray(v, np.float64) for k, v in scores.items()}
+    S.setdefault("oracle", np.where(np.isfinite(e), e, 180.0))
+    for k, v in S.items():
+        if v.shape != e.shape:
+            raise ValueError(f"scores[{k!r}]: expected shape {e.shape}, got {v.shape}")
+        if not np.isfinite(v).all():
+            raise ValueError(f"scores[{k!r}]: non-finite values")
+    for a in alphas:
+        if not 0 < a < 1:
+            raise ValueError(f"alphas: expected values in (0, 1), got {a}")
+    if not 0 < cal_fraction < 1:
+        raise ValueError(f"cal_fraction: expected a value in (0, 1), got {cal_fraction}")
+    if int(n_trials) < 1:
+        raise ValueError(f"n_trials: expected >= 1, got {n_trials}")
+    fail = failure_labels(e, tau_deg)
+    rng = np.random.default_rng(seed)
+    raw = {k: {a: ([], []) for a in alphas} for k in S}
+    n_cal, n_test = [], []
+    for _ in range(int(n_trials)):
+        cal = _scene_split(g, cal_fraction, rng)
+        test = ~cal
+        n_cal.append(int(cal.sum()))
+        n_test.append(int(test.sum()))
+        for k, s in S.items():
+            for a in alphas:
+                thr = conformal_threshold(s[cal], fail[cal], a, delta)
+                kept = s[test] <= thr
+                y = float(kept.mean())
+                r = float(fail[test][kept].mean()) if kept.any() else 0.0
+                raw[k][a][0].append(y)
+                raw[k][a][1].append(r)
+    out: dict[str, Any] = {"alphas": list(alphas), "n_trials": int(n_trials), "delta": delta, "tau_deg": tau_deg,
+                           "cal_fraction": cal_fraction, "n_pairs": int(e.size), "n_groups": int(np.unique(g).size),
+                           "failure_rate": float(fail.mean()), "n_cal_mean": float(np.mean(n_cal)),
+                           "n_test_mean": float(np.mean(n_test)), "scores": {}}
+    for k in S:
+        out["scores"][k] = {}
+        for a in alphas:
+            y, r = np.array(raw[k][a][0]), np.array(raw[k][a][1])
+            out["scores"][k][str(a)] = {"yield": float(y.mean()), "yield_std": float(y.std()),
+                                        "risk": float(r.mean()), "risk_max": float(r.max()),
+                                        "exceed_rate": float(np.mean(r > a))}
+    return out
+
+
+def curation_experiment(model: GeoCondModel, cal_table: PairTable, eval_table: PairTable, *,
+                        alphas: Sequence[float] = ALPHAS, tau_deg: float | None = None, n_trials: int = 20,
+                        cal_fraction: float = 0.5, delta: float = 0.05, seed: int = 0,
+                        calibration: FailureCalibration | None = None) -> dict[str, Any]:
+    """Conformal curation of ``eval_table``'s pairs with native, GeoCond and oracle scores.
+
+    Failure probabilities come from :func:`fit_failure_calibration` on ``cal_table``; the
+    conformal thresholds from random scene halves of ``eval_table`` (:func:`conformal_curation`).
+    """
+    cal = calibration or fit_failure_calibration(model, cal_table, tau_deg)
+    if len(eval_table) == 0:
+        raise ValueError("eval_table has no rows")
+    u = model.predict(eval_table["phi"], eval_table["psi"]).uncertainty
+    probs = cal.probabilities(u, eval_table["native"])
+    res = conformal_curation({"native": probs["native"], "geocond": probs["geocond"]}, eval_table["err_ff"],
+                             eval_table["scene"], alphas=alphas, tau_deg=cal.tau_deg, n_trials=n_trials,
+                             cal_fraction=cal_fraction, delta=delta, seed=seed)
+    res["calibration"] = cal.to_dict()
+    res["families"] = sorted(set(eval_table["family"].tolist()))
+    res["model_id"] = model.model_id
+    return res
+
+
+# --------------------------------------------------------------------------- reports
+def _public(d: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in d.items() if not k.startswith("_")}
+
+
+def write_calibration_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Calibration of P(e > tau)",
+                             command: str = "") -> dict[str, Path]:
+    """``report.md``, ``metrics.json`` and ``reliability.png`` for :func:`calibration_table`."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "reliability": out / "reliability.png"}
+    paths["metrics"].write_text(json.dumps(_public(result), indent=2, sort_keys=True) + "\n")
+    tau = result["tau_deg"]
+    lines = [f"# {title}", ""]
+    if command:
+        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    src = result["calibration"]["source"]
+    lines += [f"Platt scaling of P(e > {tau:g} deg): GeoCond from {src['geocond']}; native from {src['native']}. "
+              f"ECE with {result['n_bins']} equal-width bins; AUROC with a bootstrap 95% CI.", "",
+              "| eval set | pairs | failure rate | score | ECE | Brier | AUROC [95% CI] |", "|---|---|---|---|---|---|---|"]
+    for name, row in result["rows"].items():
+        for s in ("native", "geocond"):
+            m = row[s]
+            ci = f" [{m['auroc_low']:.2f}, {m['auroc_high']:.2f}]" if "auroc_low" in m else ""
+            lines.append(f"| {name} ({', '.join(row['families'])}) | {m['n']} | {m['failure_rate']:.3f} | {s} | "
+                         f"{m['ece']:.3f} | {m['brier']:.3f} | {m['auroc']:.3f}{ci} |")
+    lines += ["", f"![reliability]({paths['reliability'].name})"]
+    paths["report"].write_text("\n".join(lines) + "\n")
+    _reliability_plot(paths["reliability"], result.get("_curves", {}))
+    return paths
+
+
+def _reliability_plot(path: Path, curves: Mapping[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = max(len(curves), 1)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4), squeeze=False)
+    for ax, (name, c) in zip(axes[0], curves.items()):
+        ax.plot([0, 1], [0, 1], "k--", lw=1)
+        for s, style in (("native", "s-"), ("geocond", "o-")):
+            ax.plot(c[s]["conf"], c[s]["freq"], style, label=s)
+        ax.set_title(name)
+        ax.set_xlabel("predicted P(e > tau)")
+        ax.set_ylabel("observed failure rate")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_curation_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Conformal pseudo-label curation",
+                          command: str = "") -> dict[str, Path]:
+    """``report.md``, ``metrics.json`` and ``curation.png`` for :func:`curation_experiment`."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "curation": out / "curation.png"}
+    paths["metrics"].write_text(json.dumps(_public(result), indent=2, sort_keys=True) + "\n")
+    lines = [f"# {title}", ""]
+    if command:
+        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    lines += [f"{result['n_pairs']} pairs from {result['n_groups']} scenes "
+              f"({', '.join(result.get('families', []))}), {100 * result['failure_rate']:.1f}% catastrophic "
+              f"(e > {result['tau_deg']:g} deg). Each of {result['n_trials']} trials fits the split-conformal threshold "
+              f"(delta = {result['delta']:g}) on a random {100 * result['cal_fraction']:.0f}% of the scenes "
+              f"(~{result['n_cal_mean']:.0f} pairs) and measures yield and realised risk on the other scenes "
+              f"(~{result['n_test_mean']:.0f} pairs); means over trials.", "",
+              "| alpha | native yield | GeoCond yield | oracle yield | native risk | GeoCond risk | oracle risk | "
+              "GeoCond / native |", "|---|---|---|---|---|---|---|---|"]
+    sc = result["scores"]
+    for a in result["alphas"]:
+        k = str(a)
+        n, g, o = sc["native"][k], sc["geocond"][k], sc["oracle"][k]
+        ratio = g["yield"] / n["yield"] if n["yield"] > 0 else float("inf")
+        lines.append(f"| {a:g} | {100 * n['yield']:.1f}% | {100 * g['yield']:.1f}% | {100 * o['yield']:.1f}% | "
+                     f"{n['risk']:.3f} | {g['risk']:.3f} | {o['risk']:.3f} | {ratio:.2f}x |")
+    lines += ["", "Risk = catastrophic rate among kept held-out pairs (0 when none is kept); worst trial and "
+              "fraction of trials above alpha:", "", "| alpha | score | max risk | P(risk > alpha) |", "|---|---|---|---|"]
+    for a in result["alphas"]:
+        for s in ("native", "geocond", "oracle"):
+            m = sc[s][str(a)]
+            lines.append(f"| {a:g} | {s} | {m['risk_max']:.3f} | {m['exceed_rate']:.2f} |")
+    lines += ["", f"![curation]({paths['curation'].name})"]
+    paths["report"].write_text("\n".join(lines) + "\n")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    x = np.arange(len(result["alphas"]))
+    for k, s in enumerate(("native", "geocond", "oracle")):
+        ax.bar(x + (k - 1) * 0.27, [100 * sc[s][str(a)]["yield"] for a in result["alphas"]], 0.27, label=s)
+    ax.set_xticks(x, [f"alpha={a:g}" for a in result["alphas"]])
+    ax.set_ylabel("yield (% of held-out pairs kept)")
+    ax.set_title("Conformal curation")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(paths["curation"], dpi=110)
+    plt.close(fig)
+    return paths

@@ -1,0 +1,494 @@
+"""Calibrated 6x6 relative-pose covariance per edge: convention, error vectors, model, calibration.
+
+Convention (binding; ``docs/conventions.md`` "Edge covariance", ``msg_defs/msg/EdgeReliability.msg``)::
+
+    T_true = T_est * Exp(xi),    xi = (rho, phi) in R^6, ordered (x, y, z, rx, ry, rz)
+
+* ``T_est`` is the pose the edge recommends: the refined ``j_from_i`` when the edge is refined,
+  else the feed-forward one (``T_ij = T_j inv(T_i)``, maps camera-i coordinates to camera j).
+* ``Exp`` is the SE(3) exponential with the perturbation on the right, so ``phi`` is a rotation
+  vector [rad] about camera-i axes (``R_true = R_est Exp(phi)``) and ``rho`` a displacement in
+  camera-i axes, to first order ``rho = R_est^T (t_true - t_est)``, in the units of ``t_est``.
+* The order is ROS ``geometry_msgs/PoseWithCovariance``'s (translation first). gtsam's ``Pose3``
+  tangent is ``(phi, rho)`` (rotation first): permute with :func:`to_gtsam_order` before building
+  ``noiseModel.Gaussian.Covariance``; ``BetweenFactorPose3(j, i, T_est)`` on world-from-camera
+  poses then has exactly the error ``Log(T_est^-1 P_j^-1 P_i) = xi`` (gtsam order).
+
+Scale is the tuple's: a feed-forward backbone (ours included) gives translations up to one scale
+per tuple, and ground truth for learning exists only as a direction. So the translation error
+that is measured and learned is the **direction** error, 2 dof tangent to the unit sphere at
+``d = t_est / |t_est|``: ``delta = theta v`` with ``theta`` the angle between the directions and
+``v`` the unit tangent towards the true one, in the tangent basis :func:`tangent_basis` (``b1``:
+the camera-j "down" axis made orthogonal to ``d``; ``b2 = d x b1``). The 6x6 is built as
+
+* ``Sigma_phi = diag(s_rx, s_ry, s_rz)`` [rad^2] (camera-i axes),
+* ``Sigma_rho = |t|^2 R^T (B diag(s_b1, s_b2) B^T + scale_std^2 d d^T) R`` [world units^2],
+  ``B = [b1 b2]`` in camera-j axes, ``R = R_est``; ``scale_std`` (relative length std along ``d``)
+  is not learned (no ground-truth length exists per tuple): a consumer that estimates each tuple's
+  scale (:mod:`geocond_core.control.fusion`) uses the direction block;
+* no cross terms.
+
+Learning: :class:`CovarianceModel` maps the conditioning features, the head's ``u`` and ``g``
+and the ``refined`` flag to the five log-variances (``rx, ry, rz, b1, b2``); it is a 1-hidden-layer
+tanh MLP trained with the Gaussian negative log-likelihood of the error vector
+``0.5 sum_k (e_k^2 / s_k + log s_k)`` on the training split (every pair twice: feed-forward pose
+with ``refined = 0`` and bundle-adjusted pose with ``refined = 1``), early-stopped on the
+validation NLL. The parallax, baseline and rotation features enter as ``log1p``, so the
+direction variance can grow as parallax falls. Calibration: one scale per block
+(rotation, direction) so that the median NEES of the validation split's trusted edges
+(KEEP / REFINE) equals the chi2 median (3 dof: 2.366, 2 dof: 1.386).
+
+Serialisation: its own versioned JSON file (:func:`save_covariance_model`,
+:func:`load_covariance_model`), by default beside the head's checkpoint
+(``geocond_general.pt`` -> ``geocond_general.cov.json``, :func:`sidecar_path`); it records the
+``model_id`` of the head whose ``u, g`` it was trained on, and loading it for another head fails.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from geocond_core.learn.features import FEATURE_NAMES
+from geocond_core.geometry import matrix_to_axis_angle, quat_to_matrix
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError", "CovarianceModel",
+           "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
+           "nees", "coverage", "table_errors", "fit_covariance_model", "save_covariance_model",
+           "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "consistency", "covariance_nees",
+           "consistency_from_nees", "LEVELS"]
+
+FORMAT = "geocond-covariance"
+FORMAT_VERSION = 1
+#: log-variance outputs, in order: rotation about camera-i x, y, z; direction tangents b1, b2
+OUTPUT_NAMES = ("rot_x", "rot_y", "rot_z", "dir_b1", "dir_b2")
+#: the two calibrated blocks and their output columns
+BLOCKS: Mapping[str, tuple[int, ...]] = {"rotation": (0, 1, 2), "direction": (3, 4)}
+#: medians of chi2(3) and chi2(2)
+CHI2_MEDIAN: Mapping[str, float] = {"rotation": 2.365973884375338, "direction": 1.3862943611198906}
+#: model inputs: the conditioning features (some log1p-transformed), u, g, refined flag
+INPUT_NAMES: tuple[str, ...] = tuple(FEATURE_NAMES) + ("u", "g", "refined")
+_LOG1P = ("parallax", "baseline", "rel_rotation", "head_corr_rot", "head_corr_trans")
+#: ROS (x, y, z, rx, ry, rz) -> gtsam Pose3 tangent (rx, ry, rz, x, y, z)
+gtsam_permutation = np.array([3, 4, 5, 0, 1, 2])
+
+
+class CovarianceError(ValueError):
+    """A covariance model file or input that is wrong (the message names what)."""
+
+
+# --------------------------------------------------------------------------- geometry
+def tangent_basis(d: np.ndarray) -> np.ndarray:
+    """Orthonormal tangent basis ``(*, 3, 2)`` of the unit sphere at unit vectors ``d (*, 3)``.
+
+    ``b1`` is the camera "down" axis ``(0, 1, 0)`` made orthogonal to ``d`` (the x axis where
+    ``|d_y| > 0.9``), ``b2 = d x b1``; a zero ``d`` gets the basis of ``(0, 0, 1)``.
+    """
+    d = np.asarray(d, np.float64)
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    d = np.where(n > 0, d / np.where(n > 0, n, 1.0), np.array([0.0, 0.0, 1.0]))
+    ref = np.where(np.abs(d[..., 1:2]) > 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    b1 = ref - np.sum(ref * d, axis=-1, keepdims=True) * d
+    b1 /= np.linalg.norm(b1, axis=-1, keepdims=True)
+    b2 = np.cross(d, b1)
+    return np.stack([b1, b2], axis=-1)
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    axis, angle = matrix_to_axis_angle(R)
+    return axis * np.radians(angle)[..., None]
+
+
+def _split_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    T = np.asarray(T, np.float64)
+    if T.shape[-2:] == (4, 4):
+        return T[..., :3, :3], T[..., :3, 3]
+    if T.shape[-1] == 7:  # pose encoding psi = (q xyzw, unit t)
+        return quat_to_matrix(T[..., :4]), T[..., 4:]
+    raise CovarianceError(f"pose: expected (*, 4, 4) transforms or (*, 7) pose encodings, got {T.shape}")
+
+
+def error_vectors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The measurable error of ``T_true = T_est Exp(xi)``: rotation ``phi (P, 3)`` and direction ``delta (P, 2)``.
+
+    ``T_est``, ``T_true``: ``(P, 4, 4)`` ``j_from_i`` transforms or ``(P, 7)`` pose encodings
+    (only translation directions are used). ``phi = Log(R_est^T R_true)`` [rad, camera-i axes];
+    ``delta``: the tangent vector at ``d_est`` towards ``d_true`` (length = angle between them,
+    rad) in :func:`tangent_basis` coordinates. A zero translation gives ``delta = 0``.
+    """
+    R_e, t_e = _split_pose(T_est)
+    R_g, t_g = _split_pose(T_true)
+    phi = _rotvec(np.swapaxes(R_e, -1, -2) @ R_g)
+    d_e = t_e / np.maximum(np.linalg.norm(t_e, axis=-1, keepdims=True), 1e-300)
+    d_g = t_g / np.maximum(np.linalg.norm(t_g, axis=-1, keepdims=True), 1e-300)
+    c = np.clip(np.sum(d_e * d_g, axis=-1), -1.0, 1.0)
+    theta = np.arccos(c)
+    v = d_g - c[..., None] * d_e
+    nv = np.linalg.norm(v, axis=-1, keepdims=True)
+    # antipodal directions: any tangent is as good; take b1
+    B = tangent_basis(d_e)
+    v = np.where(nv > 1e-12, v / np.maximum(nv, 1e-300), B[..., :, 0])
+    delta = theta[..., None] * np.einsum("...k,...kc->...c", v, B)
+    zero = (np.linalg.norm(t_e, axis=-1) == 0) | (np.linalg.norm(t_g, axis=-1) == 0)
+    delta[zero] = 0.0
+    return phi, delta
+
+
+def assemble_covariance(variances: np.ndarray, T_est: np.ndarray, scale_std: float = 1.0) -> np.ndarray:
+    """6x6 covariances ``(P, 6, 6)`` in ROS order from the five variances ``(P, 5)`` (see module docstring).
+
+    ``T_est (P, 4, 4)``: the recommended ``j_from_i``; ``|t|`` scales the translation block.
+    """
+    var = np.asarray(variances, np.float64)
+    T = np.asarray(T_est, np.float64)
+    if var.ndim != 2 or var.shape[1] != 5:
+        raise CovarianceError(f"variances: expected (P, 5), got {var.shape}")
+    if T.shape != (len(var), 4, 4):
+        raise CovarianceError(f"T_est: expected ({len(var)}, 4, 4), got {T.shape}")
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    n = np.linalg.norm(t, axis=1)
+    d = t / np.where(n > 0, n, 1.0)[:, None]
+    B = tangent_basis(d)
+    S_j = np.einsum("pkc,pc,plc->pkl", B, var[:, 3:5], B) + (scale_std**2) * np.einsum("pk,pl->pkl", d, d)
+    S_i = np.swapaxes(R, 1, 2) @ S_j @ R
+    cov = np.zeros((len(var), 6, 6))
+    cov[:, :3, :3] = (n**2)[:, None, None] * S_i
+    cov[:, [3, 4, 5], [3, 4, 5]] = var[:, :3]
+    # a zero translation (pure rotation) still needs a positive-definite block
+    tiny = n == 0
+    cov[tiny, :3, :3] = np.eye(3) * 1e-12
+    return cov
+
+
+def to_gtsam_order(cov: np.ndarray) -> np.ndarray:
+    """ROS-order ``(*, 6, 6)`` (or ``(*, 36)``) covariance -> gtsam Pose3 tangent order ``(*, 6, 6)``."""
+    c = np.asarray(cov, np.float64)
+    if c.shape[-1] == 36:
+        c = c.reshape(c.shape[:-1] + (6, 6))
+    p = gtsam_permutation
+    return c[..., p[:, None], p[None, :]]
+
+
+def nees(err: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """NEES ``sum_k err_k^2 / var_k`` of diagonal-covariance errors ``(P, D)``."""
+    return np.sum(np.asarray(err) ** 2 / np.asarray(var), axis=-1)
+
+
+def coverage(nees_values: np.ndarray, dof: int, levels: Sequence[float]) -> np.ndarray:
+    """Fraction of ``nees_values`` inside the chi2(dof) ellipsoid of each probability in ``levels``."""
+    from scipy.stats import chi2
+
+    q = chi2.ppf(np.asarray(levels, np.float64), dof)
+    v = np.asarray(nees_values)
+    return np.array([float(np.mean(v <= x)) if len(v) else float("nan") for x in q])
+
+
+# --------------------------------------------------------------------------- model
+def model_inputs(phi: np.ndarray, u: np.ndarray, g: np.ndarray, refined: np.ndarray) -> np.ndarray:
+    """Raw model inputs ``(P, 10)`` in :data:`INPUT_NAMES` order (``log1p`` on angle/ratio features)."""
+    phi = np.asarray(phi, np.float64)
+    if phi.ndim != 2 or phi.shape[1] != len(FEATURE_NAMES):
+        raise CovarianceError(f"phi: expected (P, {len(FEATURE_NAMES)}), got {phi.shape}")
+    x = phi.copy()
+    for name in _LOG1P:
+        k = FEATURE_NAMES.index(name)
+        x[:, k] = np.log1p(np.maximum(x[:, k], 0.0))
+    P = len(phi)
+    cols = [np.broadcast_to(np.asarray(a, np.float64), (P,)) for a in (u, g, refined)]
+    out = np.column_stack([x, *cols])
+    if not np.isfinite(out).all():
+        raise CovarianceError("covariance model inputs: non-finite features, u, g or refined flag")
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class CovarianceModel:
+    """The learned covariance model (numpy inference; see the module docstring).
+
+    ``mean``/``std (10,)`` input standardisation, ``W1 (H, 10)``, ``b1 (H,)``, ``W2 (5, H)``,
+    ``b2 (5,)``, ``scales``: calibration factor per block, ``scale_std``: relative length std,
+    ``head_model_id``: the head whose outputs it reads; ``data``: provenance and metrics.
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+    W1: np.ndarray
+    b1: np.ndarray
+    W2: np.ndarray
+    b2: np.ndarray
+    scales: Mapping[str, float] = field(default_factory=lambda: {"rotation": 1.0, "direction": 1.0})
+    scale_std: float = 1.0
+    head_model_id: str = ""
+    data: Mapping[str, Any] = field(default_factory=dict)
+    min_log_var: float = math.log(1e-10)
+    max_log_var: float = math.log(10.0)
+
+    def raw_log_variances(self, x: np.ndarray) -> np.ndarray:
+        """Uncalibrated log-variances ``(P, 5)`` of raw inputs ``x (P, 10)``."""
+        z = (x - self.mean) / self.std
+        h = np.tanh(z @ self.W1.T + self.b1)
+        return np.clip(h @ self.W2.T + self.b2, self.min_log_var, self.max_log_var)
+
+    def variances(self, phi: np.ndarray, u: np.ndarray, g: np.ndarray, refined: np.ndarray,
+                  calibrated: bool = True) -> np.ndarray:
+        """Variances ``(P, 5)`` [rad^2]: ``rx, ry, rz`` (camera-i axes), direction ``b1, b2``."""
+        var = np.exp(self.raw_log_variances(model_inputs(phi, u, g, refined)))
+        if calibrated:
+            for block, cols in BLOCKS.items():
+                var[:, list(cols)] *= float(self.scales[block])
+        return var
+
+    def covariance(self, phi: np.ndarray, u: np.ndarray, g: np.ndarray, refined: np.ndarray,
+                   T_est: np.ndarray) -> np.ndarray:
+        """Calibrated 6x6 covariances ``(P, 6, 6)``, ROS order, of the recommended poses ``T_est (P,4,4)``."""
+        return assemble_covariance(self.variances(phi, u, g, refined), T_est, self.scale_std)
+
+    def check_head(self, head_model_id: str) -> None:
+        """Raise :class:`CovarianceError` when this model was trained on another head's outputs."""
+        if self.head_model_id and head_model_id != self.head_model_id:
+            raise CovarianceError(f"covariance model was fitted on head {self.head_model_id}, "
+                                  f"not on the loaded head {head_model_id}: refit it (geocond covariance fit)")
+
+
+def sidecar_path(checkpoint: str | Path) -> Path:
+    """The covariance model file beside a head checkpoint: ``X.pt`` -> ``X.cov.json``."""
+    p = Path(checkpoint)
+    return p.with_name(p.stem + ".cov.json")
+
+
+def save_covariance_model(model: CovarianceModel, path: str | Path) -> Path:
+    """Write ``model`` as versioned JSON (atomically)."""
+    path = Path(path)
+    payload = {"format": FORMAT, "format_version": FORMAT_VERSION, "input_names": list(INPUT_NAMES),
+               "output_names": list(OUTPUT_NAMES), "mean": model.mean.tolist(), "std": model.std.tolist(),
+               "W1": model.W1.tolist(), "b1": model.b1.tolist(), "W2": model.W2.tolist(), "b2": model.b2.tolist(),
+               "scales": dict(model.scales), "scale_std": model.scale_std, "head_model_id": model.head_model_id,
+               "min_log_var": model.min_log_var, "max_log_var": model.max_log_var, "data": dict(model.data)}
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(payload, indent=1) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def load_covariance_model(path: str | Path, head_model_id: str | None = None) -> CovarianceModel:
+    """Read and validate a covariance model file; with ``head_model_id``, check it belongs to that head."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CovarianceError(f"{path}: no such covariance model file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CovarianceError(f"{path}: not a covariance model (corrupt JSON: {exc})") from exc
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise CovarianceError(f"{path}: not a covariance model (format {d.get('format') if isinstance(d, dict) else None!r})")
+    if d.get("format_version") != FORMAT_VERSION:
+        raise CovarianceError(f"{path}: format_version {d.get('format_version')!r}, this code reads {FORMAT_VERSION}")
+    if d.get("input_names") != list(INPUT_NAMES):
+        raise CovarianceError(f"{path}: input_names {d.get('input_names')} differ from this code's {list(INPUT_NAMES)}")
+    if d.get("output_names") != list(OUTPUT_NAMES):
+        raise CovarianceError(f"{path}: output_names {d.get('output_names')} differ from {list(OUTPUT_NAMES)}")
+    try:
+        arr = {k: np.asarray(d[k], np.float64) for k in ("mean", "std", "W1", "b1", "W2", "b2")}
+        scales = {b: float(d["scales"][b]) for b in BLOCKS}
+        scale_std = float(d["scale_std"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CovarianceError(f"{path}: missing or malformed field ({type(exc).__name__}: {exc})") from exc
+    n_in, H = len(INPUT_NAMES), len(arr["b1"])
+    want = {"mean": (n_in,), "std": (n_in,), "W1": (H, n_in), "b1": (H,), "W2": (5, H), "b2": (5,)}
+    for k, shape in want.items():
+        if arr[k].shape != shape:
+            raise CovarianceError(f"{path}: {k} has shape {arr[k].shape}, expected {shape}")
+        if not np.isfinite(arr[k]).all():
+            raise CovarianceError(f"{path}: {k} has non-finite values")
+    if (arr["std"] <= 0).any():
+        raise CovarianceError(f"{path}: std must be > 0")
+    if not all(math.isfinite(s) and s > 0 for s in scales.values()) or not (math.isfinite(scale_std) and scale_std > 0):
+        raise CovarianceError(f"{path}: scales {scales} and scale_std {scale_std} must be finite and > 0")
+    model = CovarianceModel(scales=scales, scale_std=scale_std, head_model_id=str(d.get("head_model_id", "")),
+                            data=dict(d.get("data", {})), min_log_var=float(d.get("min_log_var", math.log(1e-10))),
+                            max_log_var=float(d.get("max_log_var", math.log(10.0))), **arr)
+    if head_model_id is not None:
+        model.check_head(head_model_id)
+    return model
+
+
+# --------------------------------------------------------------------------- table
+def table_errors(table: Any, head: Any, policy: Any = None) -> dict[str, np.ndarray]:
+    """Per-row model inputs and errors of a pair table with the ``psi_gt`` column.
+
+    Returns ``x_ff``/``x_ba (P, 10)`` inputs (``refined`` 0 / 1), ``e_ff``/``e_ba (P, 5)`` errors
+    (``phi`` then ``delta``, rad) of the feed-forward and bundle-adjusted poses, ``decision (P,)``,
+    ``trusted (P,)`` (KEEP / REFINE), ``recommended_ba (P,)`` (REFINE: the BA pose is the one
+    recommended), ``u``, ``g``.
+    """
+    from geocond_core.control.decisions import KEEP, REFINE, DecisionPolicy, decide
+
+    if "psi_gt" not in table.columns:
+        raise CovarianceError("table has no psi_gt column (ground-truth relative pose): rebuild it with this "
+                              "version of geocond dataset build")
+    policy = (policy or DecisionPolicy()).for_model(head)
+    out = head.predict(table["phi"], table["psi"])
+    u, g = out.uncertainty, out.gate
+    p_fail = head.failure_probability(u) if head.calibration else np.full(len(u), np.nan)
+    decision = decide(table["phi"], u, g, p_fail, table["lost"], policy)
+    phi_ff, d_ff = error_vectors(table["psi"], table["psi_gt"])
+    phi_ba, d_ba = error_vectors(table["psi_ba"], table["psi_gt"])
+    return {"x_ff": model_inputs(table["phi"], u, g, 0.0), "x_ba": model_inputs(table["phi"], u, g, 1.0),
+            "e_ff": np.column_stack([phi_ff, d_ff]), "e_ba": np.column_stack([phi_ba, d_ba]),
+            "decision": decision, "trusted": (decision == KEEP) | (decision == REFINE),
+            "recommended_ba": decision == REFINE, "u": u, "g": g}
+
+
+def _recommended(te: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    ba = te["recommended_ba"][:, None]
+    return np.where(ba, te["x_ba"], te["x_ff"]), np.where(ba, te["e_ba"], te["e_ff"])
+
+
+def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, seed: int = 0, max_epochs: int = 3000,
+                         lr: float = 1e-2, weight_decay: float = 1e-3, patience: int = 300, scale_std: float = 1.0,
+                         policy: Any = None, rows: str = "trusted") -> CovarianceModel:
+    """Train on ``train`` (FF and BA poses of its ``rows``: ``"trusted"`` KEEP / REFINE pairs, the ones a
+    consumer fuses, or ``"all"`` non-lost pairs), early-stop and calibrate on ``val``."""
+    import torch
+
+    tr, va = table_errors(train, head, policy), table_errors(val, head, policy)
+    if rows not in ("trusted", "all"):
+        raise CovarianceError(f"rows: expected 'trusted' or 'all', got {rows!r}")
+    keep_tr = ~np.asarray(train["lost"], bool) & (tr["trusted"] if rows == "trusted" else True)
+    keep_va = ~np.asarray(val["lost"], bool) & (va["trusted"] if rows == "trusted" else True)
+    X = np.concatenate([tr["x_ff"][keep_tr], tr["x_ba"][keep_tr]])
+    E = np.concatenate([tr["e_ff"][keep_tr], tr["e_ba"][keep_tr]])
+    Xv = np.concatenate([va["x_ff"][keep_va], va["x_ba"][keep_va]])
+    Ev = np.concatenate([va["e_ff"][keep_va], va["e_ba"][keep_va]])
+    if len(X) < 20 or len(Xv) < 10:
+        raise CovarianceError(f"too few pairs to fit a covariance model (train {len(X)}, val {len(Xv)})")
+    mean, std = X.mean(0), X.std(0)
+    std = np.where(std > 1e-9, std, 1.0)
+    torch.manual_seed(seed)
+    Xt, Et = torch.tensor((X - mean) / std), torch.tensor(E)
+    Xvt, Evt = torch.tensor((Xv - mean) / std), torch.tensor(Ev)
+    lo, hi = math.log(1e-10), math.log(10.0)
+    net = torch.nn.Sequential(torch.nn.Linear(X.shape[1], hidden), torch.nn.Tanh(), torch.nn.Linear(hidden, 5)).double()
+    with torch.no_grad():
+        net[2].weight.mul_(0.1)
+        net[2].bias.copy_(torch.log(Et.pow(2).mean(0).clamp_min(1e-10)))
+    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
+
+    def nll(x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        s = net(x).clamp(lo, hi)
+        return 0.5 * (e.pow(2) * torch.exp(-s) + s).sum(1).mean()
+
+    best, best_state, since = float("inf"), None, 0
+    for epoch in range(max_epochs):
+        opt.zero_grad()
+        loss = nll(Xt, Et)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            v = float(nll(Xvt, Evt))
+        if v < best - 1e-6:
+            best, best_state, since = v, [p.detach().clone() for p in net.parameters()], 0
+        else:
+            since += 1
+            if since > patience:
+                break
+    with torch.no_grad():
+        for p, b in zip(net.parameters(), best_state):
+            p.copy_(b)
+    W1, b1, W2, b2 = (p.detach().numpy().copy() for p in net.parameters())
+    model = CovarianceModel(mean=mean, std=std, W1=W1, b1=b1, W2=W2, b2=b2, scale_std=scale_std,
+                            head_model_id=head.model_id)
+    # calibration: per block, the median NEES of the validation split's trusted edges -> chi2 median
+    xr, er = _recommended(va)
+    t = va["trusted"] & keep_va
+    if t.sum() < 5:
+        raise CovarianceError(f"too few trusted validation pairs to calibrate ({int(t.sum())})")
+    raw = np.exp(model.raw_log_variances(xr[t]))
+    scales = {block: calibration_scale(nees(er[t][:, list(cols)], raw[:, list(cols)]), len(cols))
+              for block, cols in BLOCKS.items()}
+    data = {"train_pairs": int(keep_tr.sum()), "val_pairs": int(keep_va.sum()), "val_trusted": int(t.sum()),
+            "train_scenes": sorted(set(train["scene"].tolist())), "val_scenes": sorted(set(val["scene"].tolist())),
+            "epochs": epoch + 1, "val_nll": best, "hidden": hidden, "seed": seed, "rows": rows,
+            "table": str(train.meta.get("name", "")), "families": sorted(set(train["family"].tolist()))}
+    return CovarianceModel(mean=mean, std=std, W1=W1, b1=b1, W2=W2, b2=b2, scales=scales, scale_std=scale_std,
+                           head_model_id=head.model_id, data=data)
+
+
+#: the NEES median interval the calibration keeps (chi2(3) median 2.37 and chi2(2) median 1.39 lie inside)
+CALIBRATION_MEDIAN_RANGE = (1.5, 3.5)
+
+
+def calibration_scale(raw_nees: np.ndarray, dof: int) -> float:
+    """Variance scale ``c`` of one block from validation NEES under the raw variances (NEES / c after).
+
+    The scale that fits the chi2(dof) curve at its 50 % and 95 % points in log space (the geometric
+    mean of the two single-point scales ``q_p(raw) / chi2.ppf(p)``), limited so the calibrated median
+    stays in :data:`CALIBRATION_MEDIAN_RANGE`: heavy-tailed errors (a few failures among trusted edges)
+    cannot meet both points with one Gaussian, and this trades a lower median for a wider coverage.
+    """
+    from scipy.stats import chi2
+
+    v = np.asarray(raw_nees, np.float64)
+    med = float(np.median(v))
+    c50 = med / chi2.ppf(0.5, dof)
+    c95 = float(np.quantile(v, 0.95)) / chi2.ppf(0.95, dof)
+    lo, hi = CALIBRATION_MEDIAN_RANGE
+    return float(np.clip(math.sqrt(c50 * c95), med / hi, med / lo))
+
+
+LEVELS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
+
+
+def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[float] = LEVELS) -> dict[str, Any]:
+    """NEES median and ellipsoid coverage per block of errors / variances ``(P, 5)`` (rad, rad^2)."""
+    out: dict[str, Any] = {"n": int(len(errors))}
+    for block, cols in BLOCKS.items():
+        c = list(cols)
+        v = nees(errors[:, c], variances[:, c]) if len(errors) else np.zeros(0)
+        cov = coverage(v, len(c), levels)
+        ang = np.degrees(np.linalg.norm(errors[:, c], axis=1)) if len(errors) else np.zeros(0)
+        out[block] = {"dof": len(c), "nees_median": float(np.median(v)) if len(v) else float("nan"),
+                      "chi2_median": CHI2_MEDIAN[block],
+                      "error_deg_p50": float(np.median(ang)) if len(ang) else float("nan"),
+                      "error_deg_p95": float(np.quantile(ang, 0.95)) if len(ang) else float("nan"),
+                      "coverage95": float(cov[list(levels).index(0.95)]) if 0.95 in levels else float("nan"),
+                      "curve": {"levels": list(levels), "coverage": cov.tolist()}}
+    return out
+
+
+def covariance_nees(T_est: np.ndarray, T_true: np.ndarray, cov: np.ndarray) -> dict[str, np.ndarray]:
+    """Rotation (3 dof) and direction (2 dof) NEES ``(P,)`` of any ROS-order covariances ``cov (P, 6, 6)``
+    (or ``(P, 36)``) of ``T_est (P,4,4)`` against ``T_true`` (translation direction only).
+
+    The direction block is the translation block seen in the tangent basis at ``t_est``:
+    ``Sigma_dir = U^T Sigma_rho U / |t|^2`` with ``U = R_est^T B`` (``rho = |t| R^T B delta``).
+    Used for published messages (e.g. the u-derived fallback) as for the learned model.
+    """
+    C = np.asarray(cov, np.float64).reshape(-1, 6, 6)
+    T_est = np.asarray(T_est, np.float64)
+    phi, delta = error_vectors(T_est, T_true)
+    rot = np.einsum("pa,pab,pb->p", phi, np.linalg.inv(C[:, 3:, 3:]), phi)
+    t = T_est[:, :3, 3]
+    n = np.linalg.norm(t, axis=1)
+    B = tangent_basis(t)
+    U = np.swapaxes(T_est[:, :3, :3], 1, 2) @ B
+    S = np.swapaxes(U, 1, 2) @ C[:, :3, :3] @ U / np.maximum(n, 1e-300)[:, None, None] ** 2
+    dirn = np.einsum("pa,pab,pb->p", delta, np.linalg.inv(S), delta)
+    return {"rotation": rot, "direction": dirn}
+
+
+def consistency_from_nees(values: Mapping[str, np.ndarray], levels: Sequence[float] = LEVELS) -> dict[str, Any]:
+    """:func:`consistency`'s layout from per-block NEES arrays."""
+    out: dict[str, Any] = {"n": int(len(next(iter(values.values()))))}
+    for block, v in values.items():
+        dof = len(BLOCKS[block])
+        cov = coverage(v, dof, levels)
+        out[block] = {"dof": dof, "nees_median": float(np.median(v)) if len(v) else float("nan"),
+                      "chi2_median": CHI2_MEDIAN[block], "coverage95": float(cov[list(levels).index(0.95)]),
+                      "curve": {"levels": list(levels), "coverage": cov.tolist()}}
+    return out
