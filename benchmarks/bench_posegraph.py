@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core import geometry as g  # noqa: E402
 from geocond_core.control import posegraph as pg  # noqa: E402
+from geocond_core.evaluation import rotation_errors as re_  # noqa: E402
 
 TARGET_MS = 50.0
 TARGET_SIZE = (200, 2000)
@@ -82,7 +83,7 @@ def main() -> None:
                 res = pg.average_rotations(e, R_rel, w, solver=solver)
                 times.append((time.perf_counter() - t0) * 1e3)
                 inner.append(res.solve_time_s * 1e3)
-            err = pg.global_rotation_error_deg(res.rotations_cw, R_cw, frame="camera_from_world")
+            err = re_.global_rotation_error_deg(res.rotations_cw, R_cw, frame="camera_from_world")
             case = {
                 "scenario": scenario,
                 "nodes": N,

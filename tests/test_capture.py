@@ -8,18 +8,9 @@ import numpy as np
 import pytest
 
 from geocond_core.learn.calibration import clopper_pearson_upper
-from geocond_core.experiments.capture import (
-    POLICIES,
-    CaptureConfig,
-    capture_experiment,
-    capture_threshold,
-    fixed_prefix_index,
-    evaluate_capture,
-    set_failure_score,
-    should_request_views,
-    stopping_index,
-    write_capture_report,
-)
+from geocond_core.experiments.capture import POLICIES, CaptureConfig, capture_experiment, evaluate_capture
+from geocond_core.reports.capture import write_capture_report
+from geocond_core.control.capture import capture_threshold, fixed_prefix_index, set_failure_score, should_request_views, stopping_index
 from geocond_core.experiments.curation import fit_failure_calibration
 from geocond_core.learn.train import TrainConfig, train_head
 from synthetic_table import synthetic_table

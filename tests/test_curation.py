@@ -8,15 +8,8 @@ import numpy as np
 import pytest
 
 from geocond_core.learn.calibration import PlattScaler
-from geocond_core.experiments.curation import (
-    calibration_metrics,
-    calibration_table,
-    conformal_curation,
-    curation_experiment,
-    fit_failure_calibration,
-    write_calibration_report,
-    write_curation_report,
-)
+from geocond_core.experiments.curation import calibration_metrics, calibration_table, conformal_curation, curation_experiment, fit_failure_calibration
+from geocond_core.reports.curation import write_calibration_report, write_curation_report
 from geocond_core.experiments.curation import _scene_split
 from geocond_core.learn.train import TrainConfig, train_head
 from synthetic_table import synthetic_table

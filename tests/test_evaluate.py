@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geocond_core.evaluation.evaluate import (STRATA, auc_policies, evaluate, ranking_metrics, scene_intervals,
-                                   stratified_metrics, write_report)
+from geocond_core.evaluation.evaluate import STRATA, auc_policies, evaluate, ranking_metrics, scene_intervals, stratified_metrics
+from geocond_core.reports.evaluation import write_report
 from geocond_core.metrics import auc
 from geocond_core.pairtable import PairTable
 from geocond_core.learn.train import TrainConfig, train_head

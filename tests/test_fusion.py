@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geocond_core.control.fusion import (ate_sim3, fixed_sigma_covariance, fuse, relative_length_std, umeyama_sim3,
-                                 world_directions)
+from geocond_core.control.fusion import fixed_sigma_covariance, fuse, world_directions
+from geocond_core.geometry.alignment import ate_sim3, umeyama_sim3
+from geocond_core.experiments.fusion import relative_length_std
 from geocond_core.geometry import camera_centers, look_at, relative_poses, so3_exp
 
 

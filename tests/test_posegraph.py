@@ -12,6 +12,7 @@ from scipy.sparse.csgraph import connected_components
 
 from geocond_core import geometry as g
 from geocond_core.control import posegraph as pg
+from geocond_core.evaluation import rotation_errors as re_
 
 
 def _graph(rng: np.random.Generator, N: int, P: int) -> np.ndarray:
@@ -68,7 +69,7 @@ def test_each_solver_recovers_ground_truth_from_exact_edges(solver):
     assert res.connected and res.n_components == 1 and res.solver == solver
     np.testing.assert_array_equal(res.node_ids, ids[order])
     R_cw_gt = T[order, :3, :3]
-    err = pg.global_rotation_error_deg(res.rotations_cw, R_cw_gt, frame="camera_from_world")
+    err = re_.global_rotation_error_deg(res.rotations_cw, R_cw_gt, frame="camera_from_world")
     assert err.max() < 1e-6
     # gauge: the first node of the node order is the identity; then rotations match exactly
     np.testing.assert_allclose(res.rotations[0], np.eye(3), atol=1e-12)
@@ -79,7 +80,7 @@ def test_each_solver_recovers_ground_truth_from_exact_edges(solver):
     assert res.certified is (True if solver == "shonan" else None)
     # the transposed (wrong-convention) input does not recover the truth
     bad = pg.average_rotations(ids[e], np.swapaxes(R_rel, -1, -2), solver=solver, node_ids=ids[order])
-    assert np.median(pg.global_rotation_error_deg(bad.rotations_cw, R_cw_gt, frame="camera_from_world")) > 5.0
+    assert np.median(re_.global_rotation_error_deg(bad.rotations_cw, R_cw_gt, frame="camera_from_world")) > 5.0
 
 
 def test_chordal_relaxation_is_exact_on_noiseless_edges():
@@ -112,8 +113,8 @@ def test_true_sigma_weights_beat_uniform_on_heteroscedastic_edges(solver):
         kw = dict(frame="camera_from_world")
         uni = pg.average_rotations(e, noisy, solver=solver)
         wtd = pg.average_rotations(e, noisy, w, solver=solver)
-        e_uni = np.median(pg.global_rotation_error_deg(uni.rotations_cw, gt, **kw))
-        e_wtd = np.median(pg.global_rotation_error_deg(wtd.rotations_cw, gt, **kw))
+        e_uni = np.median(re_.global_rotation_error_deg(uni.rotations_cw, gt, **kw))
+        e_wtd = np.median(re_.global_rotation_error_deg(wtd.rotations_cw, gt, **kw))
         assert e_wtd < 0.5 * e_uni, (seed, e_wtd, e_uni)
         # relative weights: a global scale changes nothing
         big = pg.average_rotations(e, noisy, 1e3 * w, solver=solver)
@@ -131,14 +132,14 @@ def test_gnc_rejects_planted_outlier_edge():
     lm = pg.average_rotations(e, noisy, solver="chordal_lm")
     assert np.flatnonzero(gnc.rejected).tolist() == [k]
     assert gnc.gnc_weights[k] < 0.5 and np.delete(gnc.gnc_weights, k).min() > 0.5
-    err_gnc = pg.global_rotation_error_deg(gnc.rotations_cw, gt, frame="camera_from_world")
-    err_lm = pg.global_rotation_error_deg(lm.rotations_cw, gt, frame="camera_from_world")
+    err_gnc = re_.global_rotation_error_deg(gnc.rotations_cw, gt, frame="camera_from_world")
+    err_lm = re_.global_rotation_error_deg(lm.rotations_cw, gt, frame="camera_from_world")
     assert err_gnc.max() < 2.0 and err_gnc.max() < err_lm.max()
     # near truth = the non-robust solution without the outlier edge
     keep = np.ones(len(e))
     keep[k] = 0.0
     clean = pg.average_rotations(e, noisy, keep, solver="chordal_lm")
-    assert pg.global_rotation_error_deg(gnc.rotations, clean.rotations).max() < 0.05
+    assert re_.global_rotation_error_deg(gnc.rotations, clean.rotations).max() < 0.05
     assert gnc.edge_residual_deg[k] > 90.0
     assert not lm.rejected.any()
 
@@ -159,14 +160,14 @@ def test_disconnected_graph_is_reported_as_components():
         np.testing.assert_array_equal(res.labels, [0] * 6 + [1] * 6 + [2])
         np.testing.assert_array_equal(res.component_sizes, [6, 6, 1])
         gt = np.concatenate([T[:, :3, :3], T2[:, :3, :3], np.eye(3)[None]])
-        err = pg.global_rotation_error_deg(res.rotations_cw, gt, res.labels, frame="camera_from_world")
+        err = re_.global_rotation_error_deg(res.rotations_cw, gt, res.labels, frame="camera_from_world")
         assert np.nanmax(err) < 1e-6 and np.isnan(err[12])
         # each component has its own gauge: its first node is the identity
         for anchor in (0, 6, 12):
             np.testing.assert_allclose(res.rotations[anchor], np.eye(3), atol=1e-12)
         assert np.isnan(res.node_residual_deg[12]) and np.nanmax(res.node_residual_deg) < 1e-6
     # aligning across components as one graph would be wrong: their gauges are unrelated
-    assert np.nanmax(pg.global_rotation_error_deg(res.rotations_cw[:12], gt[:12], frame="camera_from_world")) > 1.0
+    assert np.nanmax(re_.global_rotation_error_deg(res.rotations_cw[:12], gt[:12], frame="camera_from_world")) > 1.0
     with pytest.raises(ValueError, match="3 connected components"):
         pg.average_rotations(e, R_rel, node_ids=nodes, on_disconnected="raise")
 
@@ -254,13 +255,13 @@ def test_global_rotation_error_aligns_the_gauge():
     rng = np.random.default_rng(9)
     gt = g.so3_exp(rng.normal(size=(7, 3)))
     G = g.so3_exp(rng.normal(size=3))
-    assert pg.global_rotation_error_deg(G @ gt, gt).max() < 1e-6  # world-from-camera: left gauge
-    assert pg.global_rotation_error_deg(gt @ G, gt, frame="camera_from_world").max() < 1e-6
-    assert pg.global_rotation_error_deg(gt @ G, gt).max() > 1.0  # wrong side is not a gauge
+    assert re_.global_rotation_error_deg(G @ gt, gt).max() < 1e-6  # world-from-camera: left gauge
+    assert re_.global_rotation_error_deg(gt @ G, gt, frame="camera_from_world").max() < 1e-6
+    assert re_.global_rotation_error_deg(gt @ G, gt).max() > 1.0  # wrong side is not a gauge
     # a single wrong node among many: its error is close to the perturbation
     est = gt.copy()
     est[3] = g.axis_angle_to_matrix(np.array([0.0, 0, 1]), 10.0) @ gt[3]
-    err = pg.global_rotation_error_deg(G @ est, gt)
+    err = re_.global_rotation_error_deg(G @ est, gt)
     assert err[3] == pytest.approx(10.0 * 6 / 7, abs=0.3) and np.delete(err, 3).max() < 2.0
 
 
@@ -293,7 +294,7 @@ def test_input_validation_names_the_field():
 
 def test_fair_rotation_errors_same_nodes_unlocalised_180_and_robust_gauge():
     from geocond_core.geometry import axis_angle_to_matrix
-    from geocond_core.control.posegraph import coverage_summary, fair_rotation_errors
+    from geocond_core.evaluation.rotation_errors import coverage_summary, fair_rotation_errors
 
     rng = np.random.default_rng(5)
     N = 6

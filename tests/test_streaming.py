@@ -8,17 +8,9 @@ import numpy as np
 import pytest
 
 from geocond_core.experiments.curation import fit_failure_calibration
-from geocond_core.experiments.streaming import (
-    POLICY_NAMES,
-    FrameBuffer,
-    StreamingConfig,
-    largest_gap,
-    make_eviction_policy,
-    offline_min_u_selection,
-    run_buffer,
-    streaming_experiment,
-    write_streaming_report,
-)
+from geocond_core.experiments.streaming import StreamingConfig, streaming_experiment
+from geocond_core.control.frame_buffer import POLICY_NAMES, FrameBuffer, largest_gap, make_eviction_policy, offline_min_u_selection, run_buffer
+from geocond_core.reports.streaming import write_streaming_report
 from geocond_core.learn.train import TrainConfig, train_head
 from synthetic_table import synthetic_table
 

@@ -7,7 +7,8 @@ import json
 import pytest
 
 from geocond_core.learn.head import load_checkpoint
-from geocond_core.experiments.tuple_streams import StreamConfig, tuple_stream_experiment, write_tuple_stream_report
+from geocond_core.experiments.tuple_streams import StreamConfig, tuple_stream_experiment
+from geocond_core.reports.tuple_streams import write_tuple_stream_report
 
 
 def test_one_silent_stream_end_to_end_with_cache(tmp_path):

@@ -13,18 +13,8 @@ from geocond_core.learn.features import all_pairs
 from geocond_core.geometry import axis_angle_to_matrix, relative_poses, rotation_error_deg
 from geocond_core.learn.teachers import pairwise_edges
 from geocond_core.learn.train import TrainConfig, train_head
-from geocond_core.experiments.viewsets import (
-    METHODS,
-    PairPasses,
-    ViewSet,
-    ViewSetConfig,
-    method_weights,
-    pairwise_passes,
-    posegraph_experiment,
-    render_view_set,
-    solve_view_set,
-    write_posegraph_report,
-)
+from geocond_core.experiments.viewsets import METHODS, PairPasses, ViewSet, ViewSetConfig, method_weights, pairwise_passes, posegraph_experiment, render_view_set, solve_view_set
+from geocond_core.reports.viewsets import write_posegraph_report
 from synthetic_table import synthetic_table
 
 

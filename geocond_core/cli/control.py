@@ -189,7 +189,8 @@ def _ood_rows(args: argparse.Namespace, table, model):
 
 # --------------------------------------------------------------------------- runners
 def run_posegraph(args: argparse.Namespace) -> int:
-    from geocond_core.experiments.viewsets import ViewSetConfig, posegraph_experiment, write_posegraph_report
+    from geocond_core.experiments.viewsets import ViewSetConfig, posegraph_experiment
+    from geocond_core.reports.viewsets import write_posegraph_report
 
     model, _, cal = _load(args)
     cfg = ViewSetConfig(family=args.family, n_sets=args.sets, n_views=args.views, frames_per_scene=args.frames,
@@ -208,7 +209,8 @@ def run_posegraph(args: argparse.Namespace) -> int:
 
 def run_posegraph_streams(args: argparse.Namespace) -> int:
     from geocond_core.learn.head import load_checkpoint
-    from geocond_core.experiments.tuple_streams import StreamConfig, tuple_stream_experiment, write_tuple_stream_report
+    from geocond_core.experiments.tuple_streams import StreamConfig, tuple_stream_experiment
+    from geocond_core.reports.tuple_streams import write_tuple_stream_report
 
     model = load_checkpoint(args.model)
     results = {}
@@ -229,7 +231,8 @@ def run_posegraph_streams(args: argparse.Namespace) -> int:
 
 
 def run_calibration(args: argparse.Namespace) -> int:
-    from geocond_core.experiments.curation import calibration_table, write_calibration_report
+    from geocond_core.experiments.curation import calibration_table
+    from geocond_core.reports.curation import write_calibration_report
 
     model, table, cal = _load(args)
     evals = {"in-domain": table.split("test")}
@@ -246,7 +249,8 @@ def run_calibration(args: argparse.Namespace) -> int:
 
 
 def run_curation(args: argparse.Namespace) -> int:
-    from geocond_core.experiments.curation import ALPHAS, curation_experiment, write_curation_report
+    from geocond_core.experiments.curation import ALPHAS, curation_experiment
+    from geocond_core.reports.curation import write_curation_report
 
     model, table, cal = _load(args)
     ood = _ood_rows(args, table, model)
@@ -264,7 +268,8 @@ def run_curation(args: argparse.Namespace) -> int:
 
 
 def run_capture(args: argparse.Namespace) -> int:
-    from geocond_core.experiments.capture import CaptureConfig, capture_experiment, write_capture_report
+    from geocond_core.experiments.capture import CaptureConfig, capture_experiment
+    from geocond_core.reports.capture import write_capture_report
 
     model, _, cal = _load(args)
     cfg = CaptureConfig(family=args.family, n_sequences=args.sequences, max_frames=args.frames,
@@ -280,7 +285,8 @@ def run_capture(args: argparse.Namespace) -> int:
 
 
 def run_streaming(args: argparse.Namespace) -> int:
-    from geocond_core.experiments.streaming import StreamingConfig, streaming_experiment, write_streaming_report
+    from geocond_core.experiments.streaming import StreamingConfig, streaming_experiment
+    from geocond_core.reports.streaming import write_streaming_report
 
     model, _, cal = _load(args)
     cfg = StreamingConfig(family=args.family, n_streams=args.streams, stream_length=args.frames,

@@ -86,7 +86,8 @@ def run_fit(args: argparse.Namespace) -> int:
 
 def run_eval(args: argparse.Namespace) -> int:
     from geocond_core.learn.covariance import load_covariance_model, sidecar_path
-    from geocond_core.evaluation.evaluate import covariance_consistency, covariance_plots, covariance_report_lines
+    from geocond_core.evaluation.evaluate import covariance_consistency
+    from geocond_core.reports.evaluation import covariance_plots, covariance_report_lines
     from geocond_core.learn.head import load_checkpoint
 
     head = load_checkpoint(args.model)
@@ -118,7 +119,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def run_fusion(args: argparse.Namespace) -> int:
     from geocond_core.learn.covariance import load_covariance_model, sidecar_path
-    from geocond_core.control.fusion import SETTINGS, ate_comparison, stream_edges
+    from geocond_core.experiments.fusion import SETTINGS, ate_comparison, stream_edges
     from geocond_core.learn.head import load_checkpoint
 
     head = load_checkpoint(args.model)

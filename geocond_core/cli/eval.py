@@ -16,7 +16,8 @@ import numpy as np
 
 from importlib.metadata import entry_points
 
-from geocond_core.evaluation.evaluate import evaluate, write_report
+from geocond_core.evaluation.evaluate import evaluate
+from geocond_core.reports.evaluation import write_report
 from geocond_core.executors import add_executor_arguments, executor_from_args
 from geocond_core.learn.head import load_checkpoint
 from geocond_core.pairtable import PairTable, load_table
@@ -191,7 +192,8 @@ def _run_posegraph(args: argparse.Namespace, model, cal_table: PairTable, paths:
     import json
 
     from geocond_core.experiments.curation import fit_failure_calibration
-    from geocond_core.experiments.viewsets import ViewSetConfig, posegraph_experiment, write_posegraph_report
+    from geocond_core.experiments.viewsets import ViewSetConfig, posegraph_experiment
+    from geocond_core.reports.viewsets import write_posegraph_report
 
     cal = fit_failure_calibration(model, cal_table, args.posegraph_tau)
     res = posegraph_experiment(model, cal, ViewSetConfig(family=args.posegraph_family, n_sets=args.posegraph_sets),

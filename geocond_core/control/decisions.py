@@ -141,7 +141,7 @@ def assess(pred: Prediction, model: GeoCondModel, policy: DecisionPolicy = Decis
     trusted = int(((decision == KEEP) | (decision == REFINE)).sum())
     request = trusted < min(policy.min_trusted_edges, len(pairs))
     if model.calibration:
-        from geocond_core.experiments.capture import should_request_views
+        from geocond_core.control.capture import should_request_views
 
         request = request or should_request_views(p_fail, policy.capture_threshold)
     return EdgeAssessment(pairs=pairs, frame_ids=pred.frame_ids[pairs], T_ff=T_ff, phi=phi, psi=psi, u=u, g=g,

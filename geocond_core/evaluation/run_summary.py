@@ -29,7 +29,7 @@ import numpy as np
 from geocond_core.learn.features import FEATURE_NAMES
 from geocond_core.geometry import pose_error_deg, rotation_error_deg
 from geocond_core.metrics import auc, ause
-from geocond_core.control.posegraph import coverage_summary, fair_rotation_errors
+from geocond_core.evaluation.rotation_errors import coverage_summary, fair_rotation_errors
 from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS
 
 __all__ = ["POSE_GRAPH_METHODS", "POSE_GRAPH_LABELS", "backbone_flag_score", "edge_errors", "edge_lost_flags",

@@ -31,10 +31,8 @@ certified in the same way, :func:`fixed_prefix_index`) and ``all`` (``max_frames
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -44,167 +42,15 @@ from geocond_core.geometry import relative_poses
 from geocond_core.learn.head import GeoCondModel
 from geocond_core.metrics import auc
 from geocond_core.learn.teachers import gt_pose_error
+from geocond_core.control.capture import AGGREGATES, capture_threshold, fixed_prefix_index, set_failure_score, stopping_index
 
-__all__ = [
-    "AGGREGATES",
-    "BOUNDS",
-    "POLICIES",
-    "CaptureConfig",
-    "CaptureSequence",
-    "set_failure_score",
-    "should_request_views",
-    "stopping_index",
-    "capture_threshold",
-    "fixed_prefix_index",
-    "render_capture_sequence",
-    "capture_sequence_passes",
-    "score_capture_sequences",
-    "evaluate_capture",
-    "capture_experiment",
-    "write_capture_report",
-]
+__all__ = ["POLICIES", "CaptureConfig", "CaptureSequence", "render_capture_sequence", "capture_sequence_passes", "score_capture_sequences", "evaluate_capture", "capture_experiment"]
 
-AGGREGATES = ("mean", "max")
 POLICIES = ("oracle", "geocond", "geocond+native", "native", "fixed", "all")
 _SEED_SALT = 7102
 
 
 # --------------------------------------------------------------------------- the decision rule
-def set_failure_score(edge_failure_probs: Sequence[float], aggregate: str = "mean") -> float:
-    """Set-level score of a tuple from its edges' calibrated failure probabilities.
-
-    Args:
-        edge_failure_probs: ``(P,)`` ``P(e_ij > tau)`` of the tuple's edges, each in [0, 1];
-            NaN (edge without an estimate) counts as 1 (certain failure).
-        aggregate: ``"mean"`` (expected fraction of catastrophic edges) or ``"max"`` (worst edge).
-
-    Returns:
-        The score in [0, 1]; 1 for an empty tuple (nothing is known).
-    """
-    p = np.asarray(edge_failure_probs, np.float64)
-    if p.ndim != 1:
-        raise ValueError(f"edge_failure_probs: expected shape (P,), got {p.shape}")
-    if aggregate not in AGGREGATES:
-        raise ValueError(f"aggregate: expected one of {AGGREGATES}, got {aggregate!r}")
-    p = np.where(np.isnan(p), 1.0, p)
-    if ((p < 0) | (p > 1)).any():
-        raise ValueError("edge_failure_probs: values must lie in [0, 1]")
-    if p.size == 0:
-        return 1.0
-    return float(p.mean() if aggregate == "mean" else p.max())
-
-
-def should_request_views(edge_failure_probs: Sequence[float], threshold: float, *, aggregate: str = "mean",
-                         min_edges: int = 1) -> bool:
-    """Adaptive-capture rule: ``True`` = the tuple is not reliable enough, capture more views.
-
-    Args:
-        edge_failure_probs: ``(P,)`` calibrated ``P(e_ij > tau)`` of every edge of the current
-            tuple (the predictor's ``failure_probability`` field; NaN = no estimate, counted as 1).
-        threshold: stop threshold on the set score, in [0, 1] (from :func:`capture_threshold`
-            on calibration sequences; ``-inf`` never stops, ``1`` always stops).
-        aggregate: how edges are pooled, see :func:`set_failure_score`.
-        min_edges: fewer edges than this always requests views (e.g. a single frame).
-
-    Returns:
-        ``set_failure_score(p) > threshold`` or too few edges.
-    """
-    if np.isnan(threshold):
-        raise ValueError("threshold: NaN")
-    if int(min_edges) < 0:
-        raise ValueError(f"min_edges: expected >= 0, got {min_edges}")
-    p = np.asarray(edge_failure_probs, np.float64)
-    score = set_failure_score(p, aggregate)
-    return bool(p.size < int(min_edges) or score > threshold)
-
-
-def stopping_index(set_scores: np.ndarray, threshold: float) -> np.ndarray:
-    """Index of the first prefix whose score is ``<= threshold`` per sequence; the last if none.
-
-    ``set_scores``: ``(M, L)`` scores of the ``L`` prefixes of ``M`` sequences (prefix ``k`` has
-    ``k + 2`` frames). Returns ``(M,)`` int64 in ``[0, L - 1]``.
-    """
-    s = np.asarray(set_scores, np.float64)
-    if s.ndim != 2 or s.shape[1] < 1:
-        raise ValueError(f"set_scores: expected shape (M, L >= 1), got {s.shape}")
-    ok = s <= threshold
-    ok[:, -1] = True
-    return np.argmax(ok, axis=1).astype(np.int64)
-
-
-BOUNDS = ("clopper-pearson", "plug-in")
-
-
-def _upper(fails: int, n: int, delta: float, bound: str) -> float:
-    from geocond_core.learn.calibration import clopper_pearson_upper
-
-    if bound == "plug-in":
-        return fails / n
-    return float(clopper_pearson_upper(fails, n, delta))
-
-
-def capture_threshold(set_scores: np.ndarray, matched: np.ndarray, alpha: float, delta: float = 0.05,
-                      bound: str = "clopper-pearson") -> float:
-    """Stop threshold with a finite-sample guarantee on the stopped sets (Learn-then-Test).
-
-    Args:
-        set_scores: ``(M, L)`` set scores of the ``L`` prefixes of ``M`` calibration sequences.
-        matched: ``(M, L)`` bool, the prefix matches the full set (the last column is the full set).
-        alpha: allowed rate of stopped sets that do not match, in (0, 1).
-        delta: allowed probability that the held-out rate exceeds ``alpha``, in (0, 1).
-        bound: ``"clopper-pearson"`` (the guarantee below) or ``"plug-in"`` (the calibration
-            miss rate itself: no finite-sample guarantee, a diagnostic of what the score could do
-            with unlimited calibration data).
-
-    The rule "stop at the first prefix with score <= t" is applied to every calibration
-    sequence; its loss is 1 when the stopped set does not match. Thresholds are tested in the
-    fixed sequence ``-inf`` (always capture everything), then the distinct prefix scores in
-    increasing order (earlier and earlier stops); ``H_t: risk(t) > alpha`` is rejected while the
-    one-sided Clopper-Pearson bound of the calibration non-match count is ``<= alpha``. The last
-    rejected ``t`` is returned (``-inf`` if none; needs at least ``log(delta) / log(1 - alpha)``
-    sequences, 29 at alpha = 0.1, delta = 0.05). For exchangeable sequences the held-out
-    non-match rate exceeds ``alpha`` with probability ``<= delta`` (Angelopoulos et al. 2021,
-    "Learn then Test"). Prefix-level conformal thresholds do not have this guarantee, because
-    the rule selects the *first* low-score prefix of each sequence.
-    """
-    s = np.asarray(set_scores, np.float64)
-    y = np.asarray(matched, bool)
-    if s.shape != y.shape or s.ndim != 2 or s.shape[1] < 2:
-        raise ValueError(f"set_scores / matched: expected equal shapes (M, L >= 2), got {s.shape}, {y.shape}")
-    if not np.isfinite(s).all():
-        raise ValueError("set_scores: non-finite values")
-    if not (0 < alpha < 1 and 0 < delta < 1):
-        raise ValueError(f"alpha and delta must lie in (0, 1), got {alpha}, {delta}")
-    if bound not in BOUNDS:
-        raise ValueError(f"bound: expected one of {BOUNDS}, got {bound!r}")
-    M = s.shape[0]
-    rows = np.arange(M)
-    best = float("-inf")
-    for t in np.concatenate([[-np.inf], np.unique(s[:, :-1])]):
-        fails = int((~y[rows, stopping_index(s, t)]).sum())
-        if _upper(fails, M, delta, bound) > alpha:
-            break
-        best = float(t)
-    return best
-
-
-def fixed_prefix_index(matched: np.ndarray, alpha: float, delta: float = 0.05, bound: str = "clopper-pearson") -> int:
-    """Best fixed ``N`` as a prefix index: the smallest ``k`` certified like :func:`capture_threshold`.
-
-    Prefixes are tested from the full set downwards (fixed sequence); ``k`` is accepted while the
-    Clopper-Pearson bound of the calibration non-match count of prefix ``k`` is ``<= alpha``.
-    Returns the last accepted index (the full set, ``L - 1``, if none is).
-    """
-    y = np.asarray(matched, bool)
-    if y.ndim != 2 or y.shape[1] < 1:
-        raise ValueError(f"matched: expected shape (M, L), got {y.shape}")
-    M, L = y.shape
-    best = L - 1
-    for k in range(L - 1, -1, -1):
-        if _upper(int((~y[:, k]).sum()), M, delta, bound) > alpha:
-            break
-        best = k
-    return best
 
 
 # --------------------------------------------------------------------------- sequences
@@ -401,66 +247,3 @@ def capture_experiment(model: GeoCondModel, calibration: Any, config: CaptureCon
             "results": results, "results_plugin": plugin, "_scores": sc}
 
 
-LABELS = {"oracle": "Oracle", "geocond": "GeoCond set-u", "geocond+native": "set-u + native",
-          "native": "Native confidence", "fixed": "Best fixed N", "all": "Capture all"}
-
-
-def write_capture_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Adaptive capture",
-                         command: str = "") -> dict[str, Path]:
-    """``report.md``, ``metrics.json`` and ``capture.png`` for :func:`capture_experiment`."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "capture": out / "capture.png"}
-    public = {k: v for k, v in result.items() if not k.startswith("_")}
-    paths["metrics"].write_text(json.dumps(public, indent=2, sort_keys=True) + "\n")
-    c = result["config"]
-    slacks = list(result["results"])
-    lines = [f"# {title}", ""]
-    if command:
-        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
-    lines += [f"{result['n_sequences']} capture sequences of {c['max_frames']} frames ({c['family']}, {c['trajectory']}); "
-              f"model `{result['model_id']}`. Set accuracy = AUC@{c['acc_tau']} of all pairs of the set; a set matches "
-              f"when its accuracy is >= (1 - slack) x the all-{c['max_frames']}-frames accuracy. Stop thresholds: "
-              f"conformal at alpha = {c['alpha']:g} (delta = {c['delta']:g}) on the {c['aggregate']} pairwise "
-              f"failure probability, fitted on a random {100 * c['cal_fraction']:.0f}% of the sequences and applied "
-              f"to the rest; means over {c['n_trials']} splits.", "",
-              "| policy | " + " | ".join(f"frames (slack {s}) | match rate | accuracy" for s in slacks) + " |",
-              "|---" * (1 + 3 * len(slacks)) + "|"]
-    for p in POLICIES:
-        cells = []
-        for s in slacks:
-            r = result["results"][s][p]
-            cells.append(f"{r['frames']:.2f} | {100 * r['match_rate']:.0f}% | {r['accuracy']:.1f}")
-        lines.append(f"| {LABELS[p]} | " + " | ".join(cells) + " |")
-    lines += ["", "Diagnostic without a finite-sample guarantee (plug-in: calibration miss rate <= alpha, the "
-              "same splits):", "",
-              "| policy | " + " | ".join(f"frames (slack {s}) | match rate | accuracy" for s in slacks) + " |",
-              "|---" * (1 + 3 * len(slacks)) + "|"]
-    for p in POLICIES:
-        cells = []
-        for s in slacks:
-            r = result["results_plugin"][s][p]
-            cells.append(f"{r['frames']:.2f} | {100 * r['match_rate']:.0f}% | {r['accuracy']:.1f}")
-        lines.append(f"| {LABELS[p]} | " + " | ".join(cells) + " |")
-    lines += ["", "Mean set accuracy by number of frames: " + ", ".join(
-        f"{n}: {a:.1f}" for n, a in zip(result["frames"], result["mean_accuracy_by_frames"])), "",
-        f"![capture]({paths['capture'].name})"]
-    paths["report"].write_text("\n".join(lines) + "\n")
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    x = np.arange(len(POLICIES))
-    for k, s in enumerate(slacks):
-        ax.bar(x + (k - 0.5) * 0.38, [result["results"][s][p]["frames"] for p in POLICIES], 0.38, label=f"slack {s}")
-    ax.set_xticks(x, [LABELS[p] for p in POLICIES], rotation=20, ha="right")
-    ax.set_ylabel("frames captured (mean)")
-    ax.set_title("Adaptive capture")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(paths["capture"], dpi=110)
-    plt.close(fig)
-    return paths

@@ -55,10 +55,8 @@ and 10 deg is reported beside the median.
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -67,30 +65,10 @@ from geocond_core.learn.features import all_pairs, conditioning_features, pose_e
 from geocond_core.geometry import make_se3, pose_error_deg, relative_poses, rotation_error_deg
 from geocond_core.learn.head import GeoCondModel
 from geocond_core.metrics import auroc, bootstrap_ci, spearman
-from geocond_core.control.posegraph import (
-    COVERAGE_DEG,
-    fair_rotation_errors,
-    random_spanning_tree,
-    uncertainty_spanning_tree,
-    weights_from_uncertainty,
-)
+from geocond_core.control.posegraph import random_spanning_tree, uncertainty_spanning_tree, weights_from_uncertainty
+from geocond_core.evaluation.rotation_errors import COVERAGE_DEG, fair_rotation_errors
 
-__all__ = [
-    "METHODS",
-    "FEATURE_MODES",
-    "PairPasses",
-    "ViewSet",
-    "ViewSetConfig",
-    "pairwise_passes",
-    "set_pass",
-    "render_view_set",
-    "view_set_passes",
-    "score_view_set",
-    "method_weights",
-    "solve_view_set",
-    "posegraph_experiment",
-    "write_posegraph_report",
-]
+__all__ = ["METHODS", "FEATURE_MODES", "PairPasses", "ViewSet", "ViewSetConfig", "pairwise_passes", "set_pass", "render_view_set", "view_set_passes", "score_view_set", "method_weights", "solve_view_set", "posegraph_experiment"]
 
 METHODS: tuple[str, ...] = ("uniform", "native", "geocond", "geocond_tree", "random_tree", "gnc", "gnc_geocond",
                             "oracle")
@@ -451,67 +429,5 @@ def posegraph_experiment(model: GeoCondModel, calibration: Any, config: ViewSetC
 
 
 # --------------------------------------------------------------------------- report
-LABELS = {"uniform": "uniform", "native": "native-confidence weighted", "geocond": "GeoCond weighted",
-          "geocond_tree": "GeoCond-selected tree", "random_tree": "random tree", "gnc": "GNC-TLS",
-          "gnc_geocond": "GNC-TLS + GeoCond weights", "oracle": "oracle weights"}
 
-
-def write_posegraph_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Pose-graph fusion",
-                           command: str = "") -> dict[str, Path]:
-    """``report.md``, ``metrics.json`` and ``posegraph.png`` (bar plot with 95% CIs)."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "posegraph": out / "posegraph.png"}
-    public = {k: v for k, v in result.items() if not k.startswith("_")}
-    paths["metrics"].write_text(json.dumps(public, indent=2, sort_keys=True) + "\n")
-    c = result["config"]
-    ed = result["edges"]
-    lines = [f"# {title}", ""]
-    if command:
-        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
-    lines += [f"{result['n_sets']} view sets of N = {c['n_views']} frames ({c['family']}, {c['trajectory']} trajectories "
-              f"of {c['frames_per_scene']} poses, seed {c['seed']}); per-pair head inputs: `{c['features']}` passes; "
-              f"model `{result['model_id']}`. {ed['n']} edges, {100 * ed['valid_rate']:.1f}% estimated; of those "
-              f"{100 * ed['rot_fail_rate_valid']:.1f}% have a rotation error > 30 deg (median "
-              f"{ed['median_rot_err_valid']:.2f} deg). Spearman with the edge rotation error: u "
-              f"{ed['spearman_u_rot']:.3f}, native {ed['spearman_native_rot']:.3f}; AUROC of rotation failure: u "
-              f"{ed['auroc_u_rot30']:.3f}, native {ed['auroc_native_rot30']:.3f}.", "",
-              f"Weights: GeoCond w = exp(-{result['gamma_u']:.3f} u), native w = exp(-{result['slope_native']:.3f} s) "
-              "(Platt slopes unless gamma was set). Median over all nodes, 95% CI from "
-              f"{c['n_boot']} bootstrap resamples of the view sets; backbone `{c.get('backbone', 'classical')}`. Every "
-              f"method is scored on all {result['n_nodes']} nodes: a node outside the largest component of the "
-              f"edges a method used counts 180 deg ({result['n_nodes_unconstrained']} nodes are unlocalised even "
-              "for uniform).", "",
-              "| method | median rot. error (deg) [95% CI] | mean | within 5 / 10 deg | ratio to uniform [95% CI] | "
-              "sets better / worse |",
-              "|---|---|---|---|---|---|"]
-    for m in METHODS:
-        r = result["methods"][m]
-        q = result["ratios"].get(f"{m}/uniform")
-        qs = f"{q['ratio']:.3f} [{q['low']:.3f}, {q['high']:.3f}] | {100 * q['sets_better']:.0f}% / {100 * q['sets_worse']:.0f}%" \
-            if q else "1 | -"
-        cov = f"{100 * r.get('within_5', float('nan')):.1f}% / {100 * r.get('within_10', float('nan')):.1f}%"
-        lines.append(f"| {LABELS[m]} | {r['median']:.2f} [{r['low']:.2f}, {r['high']:.2f}] | {r['mean']:.2f} | {cov} | "
-                     f"{qs} |")
-    lines += ["", f"![posegraph]({paths['posegraph'].name})"]
-    paths["report"].write_text("\n".join(lines) + "\n")
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 4))
-    meds = [result["methods"][m]["median"] for m in METHODS]
-    lo = [result["methods"][m]["median"] - result["methods"][m]["low"] for m in METHODS]
-    hi = [result["methods"][m]["high"] - result["methods"][m]["median"] for m in METHODS]
-    colours = ["0.6", "tab:orange", "tab:blue", "tab:cyan", "0.8", "tab:olive", "tab:green", "k"]
-    ax.bar(np.arange(len(METHODS)), meds, yerr=[lo, hi], capsize=4, color=colours)
-    ax.set_xticks(np.arange(len(METHODS)), [LABELS[m] for m in METHODS], rotation=30, ha="right")
-    ax.set_ylabel("median global rotation error (deg)")
-    ax.set_title(f"Rotation averaging, N = {c['n_views']}, {result['n_sets']} view sets ({c['family']})")
-    fig.tight_layout()
-    fig.savefig(paths["posegraph"], dpi=110)
-    plt.close(fig)
-    return paths
 

@@ -1,0 +1,145 @@
+"""The full-pose fusion experiment (issue 18): rendered streams through backbone + head, fused with
+one fixed sigma, inlier-count sigmas and GeoCond covariances, compared by ATE after Sim(3)
+alignment at equal coverage. The fusion itself is :mod:`geocond_core.control.fusion`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from geocond_core.control.fusion import fixed_sigma_covariance, fuse, inlier_count_covariance
+from geocond_core.geometry import camera_centers
+from geocond_core.geometry.alignment import ate_sim3
+
+__all__ = ["SETTINGS", "stream_edges", "setting_covariances", "coverage_scale", "ate_comparison"]
+
+
+#: the edge covariance settings compared by :func:`ate_comparison`
+SETTINGS = ("fixed", "inliers", "geocond")
+
+
+def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_frames: int = 16, window: int = 5,
+                 stride: int = 2, trajectory: str = "mixed", backbone: str = "classical-silent",
+                 policy: Any = None) -> dict[str, np.ndarray]:
+    """Render one stream, run ``backbone`` on overlapping windows, assess every pair with ``head``.
+
+    Returns per edge ``frame_ids (P,2)``, ``T (P,4,4)`` (feed-forward, tuple units), ``tuple_id``,
+    ``u``, ``weight``, ``decision``, ``num_inliers``, ``cov_geocond (P,6,6)``, and ``gt_cam_from_world
+    (n_frames,4,4)``. No refinement (the recommended pose is the feed-forward one, ``refined = 0``).
+    """
+    from geocond_core.backbones import make_backbone
+    from geocond_core.control.decisions import DecisionPolicy, assess
+    from geocond_core.data.synth import render_scene
+
+    seq = render_scene(family, n_frames, trajectory, seed)
+    bb = make_backbone(backbone)
+    parts = []
+    for k, s0 in enumerate(range(0, n_frames - window + 1, stride)):
+        ids = np.arange(s0, s0 + window)
+        pred = bb(list(seq.images[ids]), seq.K[ids], ids)
+        a = assess(pred, head, policy or DecisionPolicy())
+        ni = pred.pair_stats.get("num_inliers")
+        n_inl = ni[a.pairs[:, 0], a.pairs[:, 1]] if ni is not None else np.full(len(a.u), np.nan)
+        var = covariance_model.variances(a.phi, a.u, a.g, np.zeros(len(a.u)))
+        cov = covariance_model.covariance(a.phi, a.u, a.g, np.zeros(len(a.u)), a.T_ff)
+        parts.append({"var_geocond": var, "frame_ids": a.frame_ids.astype(np.int64), "T": a.T_ff, "tuple_id": np.full(len(a.u), k),
+                      "u": a.u, "weight": a.weight, "decision": a.decision, "num_inliers": n_inl.astype(np.float64),
+                      "cov_geocond": cov, "phi": a.phi})
+    out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    out["gt_cam_from_world"] = seq.cam_from_world
+    return out
+
+
+def relative_length_std(edge_sets: list[dict[str, np.ndarray]]) -> float:
+    """Robust std (1.4826 MAD) of the relative translation-length error of trusted edges once each tuple's
+    scale is fitted to ground truth (least squares): the along-``t`` ``scale_std`` a consumer that
+    estimates the tuple scales can use (measured on validation streams)."""
+    from geocond_core.control.decisions import KEEP, REFINE
+
+    r = []
+    for e in edge_sets:
+        g = _relative_gt(e)[:, :3, 3]
+        t = e["T"][:, :3, 3]
+        m = (e["decision"] == KEEP) | (e["decision"] == REFINE)
+        for k in np.unique(e["tuple_id"][m]):
+            mk = m & (e["tuple_id"] == k)
+            lam = np.sum(t[mk] * g[mk]) / max(np.sum(t[mk] * t[mk]), 1e-300)
+            ng = np.linalg.norm(g[mk], axis=1)
+            ok = ng > 0
+            r.append((lam * np.linalg.norm(t[mk], axis=1)[ok] - ng[ok]) / ng[ok])
+    r = np.concatenate(r) if r else np.zeros(1)
+    return float(max(1.4826 * np.median(np.abs(r - np.median(r))), 1e-3))
+
+
+def setting_covariances(edges: dict[str, np.ndarray], setting: str,
+                        scale_std: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(covariance ``(P,6,6)``, rotation-averaging weights ``(P,)``) of one of :data:`SETTINGS`:
+    ``fixed`` sigma 0.05 and uniform weights; ``inliers`` sigma ``0.05 sqrt(100 / n_inliers)`` and
+    weights ``1 / sigma^2``; ``geocond`` the calibrated covariances and the published weights."""
+    P = len(edges["u"])
+    if setting == "fixed":
+        return fixed_sigma_covariance(P, 0.05), np.ones(P)
+    if setting == "inliers":
+        n = np.nan_to_num(edges["num_inliers"], nan=1.0)
+        cov = inlier_count_covariance(n)
+        return cov, 1.0 / cov[:, 0, 0]
+    if setting == "geocond":
+        from geocond_core.learn.covariance import assemble_covariance
+
+        cov = edges["cov_geocond"] if scale_std is None else assemble_covariance(edges["var_geocond"], edges["T"],
+                                                                                 scale_std)
+        return cov, np.maximum(edges["weight"], 1e-9)
+    raise ValueError(f"setting: expected one of {SETTINGS}, got {setting!r}")
+
+
+def _relative_gt(edges: dict[str, np.ndarray]) -> np.ndarray:
+    from geocond_core.geometry import relative_pose
+
+    g = edges["gt_cam_from_world"]
+    return relative_pose(g[edges["frame_ids"][:, 0]], g[edges["frame_ids"][:, 1]])
+
+
+def coverage_scale(edge_sets: list[dict[str, np.ndarray]], setting: str) -> float:
+    """Global variance factor of ``setting`` that puts the median rotation NEES of the trusted edges of
+    ``edge_sets`` (validation streams) at the chi2(3) median: "equal coverage" for every setting."""
+    from geocond_core.learn.covariance import CHI2_MEDIAN, covariance_nees
+    from geocond_core.control.decisions import KEEP, REFINE
+
+    vals = []
+    for e in edge_sets:
+        cov, _ = setting_covariances(e, setting)
+        m = (e["decision"] == KEEP) | (e["decision"] == REFINE)
+        vals.append(covariance_nees(e["T"][m], _relative_gt(e)[m], cov[m])["rotation"])
+    return float(np.median(np.concatenate(vals)) / CHI2_MEDIAN["rotation"])
+
+
+def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.ndarray]], *,
+                   robust: str = "gnc", mode: str = "full", trusted_only: bool = True) -> dict[str, Any]:
+    """ATE (Sim(3)-aligned RMSE of camera centres, gt units) per stream and setting, every setting's
+    covariances scaled to equal coverage on ``val`` (:func:`coverage_scale`); the same edges (KEEP /
+    REFINE when ``trusted_only``) for every setting."""
+    from geocond_core.control.decisions import KEEP, REFINE
+
+    scales = {s: coverage_scale(val, s) for s in SETTINGS}
+    scale_std = relative_length_std(val)
+    rows = []
+    for k, e in enumerate(test):
+        m = ((e["decision"] == KEEP) | (e["decision"] == REFINE)) if trusted_only else np.ones(len(e["u"]), bool)
+        gt_c = camera_centers(e["gt_cam_from_world"])
+        row: dict[str, Any] = {"stream": k, "n_edges": int(m.sum())}
+        for s in SETTINGS:
+            cov, w = setting_covariances(e, s, scale_std)
+            try:
+                r = fuse(e["frame_ids"][m], e["T"][m], e["tuple_id"][m], w[m], cov[m] * scales[s], mode=mode,
+                         robust=robust)
+                ids = r.node_ids[r.fused]
+                row[s] = ate_sim3(r.centres[r.fused], gt_c[ids]) if len(ids) >= 3 else float("nan")
+                row[f"{s}_nodes"] = int(len(ids))
+            except (ValueError, RuntimeError) as exc:
+                row[s], row[f"{s}_nodes"], row[f"{s}_error"] = float("nan"), 0, str(exc)
+        rows.append(row)
+    med = {s: float(np.nanmedian([r[s] for r in rows])) for s in SETTINGS}
+    mean = {s: float(np.nanmean([r[s] for r in rows])) for s in SETTINGS}
+    return {"streams": rows, "median_ate": med, "mean_ate": mean, "coverage_scales": scales, "robust": robust,
+            "mode": mode, "geocond_scale_std": scale_std}

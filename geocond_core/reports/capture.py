@@ -1,0 +1,78 @@
+"""Report of the adaptive-capture experiment (:mod:`geocond_core.experiments.capture`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+from geocond_core.experiments.capture import POLICIES
+
+
+__all__ = ["write_capture_report"]
+
+
+LABELS = {"oracle": "Oracle", "geocond": "GeoCond set-u", "geocond+native": "set-u + native",
+          "native": "Native confidence", "fixed": "Best fixed N", "all": "Capture all"}
+
+
+def write_capture_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Adaptive capture",
+                         command: str = "") -> dict[str, Path]:
+    """``report.md``, ``metrics.json`` and ``capture.png`` for :func:`capture_experiment`."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "capture": out / "capture.png"}
+    public = {k: v for k, v in result.items() if not k.startswith("_")}
+    paths["metrics"].write_text(json.dumps(public, indent=2, sort_keys=True) + "\n")
+    c = result["config"]
+    slacks = list(result["results"])
+    lines = [f"# {title}", ""]
+    if command:
+        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    lines += [f"{result['n_sequences']} capture sequences of {c['max_frames']} frames ({c['family']}, {c['trajectory']}); "
+              f"model `{result['model_id']}`. Set accuracy = AUC@{c['acc_tau']} of all pairs of the set; a set matches "
+              f"when its accuracy is >= (1 - slack) x the all-{c['max_frames']}-frames accuracy. Stop thresholds: "
+              f"conformal at alpha = {c['alpha']:g} (delta = {c['delta']:g}) on the {c['aggregate']} pairwise "
+              f"failure probability, fitted on a random {100 * c['cal_fraction']:.0f}% of the sequences and applied "
+              f"to the rest; means over {c['n_trials']} splits.", "",
+              "| policy | " + " | ".join(f"frames (slack {s}) | match rate | accuracy" for s in slacks) + " |",
+              "|---" * (1 + 3 * len(slacks)) + "|"]
+    for p in POLICIES:
+        cells = []
+        for s in slacks:
+            r = result["results"][s][p]
+            cells.append(f"{r['frames']:.2f} | {100 * r['match_rate']:.0f}% | {r['accuracy']:.1f}")
+        lines.append(f"| {LABELS[p]} | " + " | ".join(cells) + " |")
+    lines += ["", "Diagnostic without a finite-sample guarantee (plug-in: calibration miss rate <= alpha, the "
+              "same splits):", "",
+              "| policy | " + " | ".join(f"frames (slack {s}) | match rate | accuracy" for s in slacks) + " |",
+              "|---" * (1 + 3 * len(slacks)) + "|"]
+    for p in POLICIES:
+        cells = []
+        for s in slacks:
+            r = result["results_plugin"][s][p]
+            cells.append(f"{r['frames']:.2f} | {100 * r['match_rate']:.0f}% | {r['accuracy']:.1f}")
+        lines.append(f"| {LABELS[p]} | " + " | ".join(cells) + " |")
+    lines += ["", "Mean set accuracy by number of frames: " + ", ".join(
+        f"{n}: {a:.1f}" for n, a in zip(result["frames"], result["mean_accuracy_by_frames"])), "",
+        f"![capture]({paths['capture'].name})"]
+    paths["report"].write_text("\n".join(lines) + "\n")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x = np.arange(len(POLICIES))
+    for k, s in enumerate(slacks):
+        ax.bar(x + (k - 0.5) * 0.38, [result["results"][s][p]["frames"] for p in POLICIES], 0.38, label=f"slack {s}")
+    ax.set_xticks(x, [LABELS[p] for p in POLICIES], rotation=20, ha="right")
+    ax.set_ylabel("frames captured (mean)")
+    ax.set_title("Adaptive capture")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(paths["capture"], dpi=110)
+    plt.close(fig)
+    return paths
