@@ -41,7 +41,7 @@ a column is loaded only when every shard holds it):
 
 =====================  ========  ===========================================================
 psi_gt                 (P, 7)    pose encoding of the ground-truth ``T_ij`` (the covariance
-                                 model's target, :mod:`geocond_core.learn.covariance`)
+                                 model's target, :mod:`geocond_core.control.covariance`)
 =====================  ========  ===========================================================
 """
 
@@ -54,6 +54,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+
+from geocond_core.errors import InputError
 
 __all__ = ["COLUMNS", "OPTIONAL_COLUMNS", "PairTable", "TableError", "load_table", "write_shard", "shard_path", "SPLITS"]
 
@@ -90,7 +92,7 @@ OPTIONAL_COLUMNS: Mapping[str, tuple[tuple[int, ...], str]] = {
 }
 
 
-class TableError(ValueError):
+class TableError(InputError):
     """A table folder or shard that is missing, corrupt or has the wrong columns."""
 
 

@@ -40,17 +40,16 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from geocond_core.checks import HOMOGENEOUS_TOL, ROTATION_TOL, check_shape, orthonormality
+from geocond_core.errors import InputError
+
 __all__ = ["Prediction", "PredictionError", "ROTATION_TOL", "HOMOGENEOUS_TOL", "ITERATION_TOL", "certify_depth"]
 
-ROTATION_TOL: float = 1e-4
-"""Maximum ``||R^T R - I||_F`` accepted for a rotation block."""
-HOMOGENEOUS_TOL: float = 1e-6
-"""Maximum deviation of the constant rows of ``T`` (0,0,0,1) and ``K`` (0,0,1)."""
 ITERATION_TOL: float = 1e-6
 """Maximum ``|iterations[-1] - extrinsics|`` (element-wise)."""
 
 
-class PredictionError(ValueError):
+class PredictionError(InputError):
     """Invalid input for :class:`Prediction`; the message names the field (and frame)."""
 
 
@@ -107,10 +106,7 @@ def _as_array(name: str, value: Any, dtype: Any) -> np.ndarray:
 
 
 def _check_shape(name: str, arr: np.ndarray, shape: tuple[int | None, ...]) -> None:
-    ok = arr.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, arr.shape))
-    if not ok:
-        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
-        raise PredictionError(f"{name}: expected shape {want}, got {tuple(arr.shape)}")
+    check_shape(name, arr, shape, PredictionError)
 
 
 def _check_se3(name: str, T: np.ndarray, frame_ids: np.ndarray, prefix: str = "") -> None:
@@ -120,9 +116,7 @@ def _check_se3(name: str, T: np.ndarray, frame_ids: np.ndarray, prefix: str = ""
     finite = np.isfinite(flat).all(axis=(-2, -1))
     R = flat[:, :3, :3]
     bottom = np.abs(flat[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1)
-    with np.errstate(invalid="ignore", over="ignore"):
-        orth = np.linalg.norm(np.swapaxes(R, -1, -2) @ R - np.eye(3), axis=(-2, -1))
-        det = np.linalg.det(np.where(np.isfinite(R), R, 0.0))
+    orth, det = orthonormality(R)
     if finite.all() and (bottom <= HOMOGENEOUS_TOL).all() and (orth <= ROTATION_TOL).all() and (det > 0.0).all():
         return  # all good: the per-matrix loop below only names the first bad one
     for k in range(flat.shape[0]):

@@ -104,12 +104,12 @@ def _transforms(T: np.ndarray) -> list[Any]:
 
 def resolve_covariance_model(model_path: Any, value: str = "", head_model_id: str | None = None) -> Any:
     """The covariance model the predictor uses: ``value`` a file path; ``""``: the file beside the
-    checkpoint (:func:`geocond_core.learn.covariance.sidecar_path`) when it exists, else ``None``;
+    checkpoint (:func:`geocond_core.control.covariance.sidecar_path`) when it exists, else ``None``;
     ``"none"``: ``None`` (the u-derived fallback). Raises
-    :class:`~geocond_core.learn.covariance.CovarianceError` for a bad file or one fitted on another head."""
+    :class:`~geocond_core.control.covariance.CovarianceError` for a bad file or one fitted on another head."""
     from pathlib import Path
 
-    from geocond_core.learn.covariance import load_covariance_model, sidecar_path
+    from geocond_core.control.covariance import load_covariance_model, sidecar_path
 
     if value == "none":
         return None
@@ -122,7 +122,7 @@ def resolve_covariance_model(model_path: Any, value: str = "", head_model_id: st
 def edge_covariances(result: BatchResult, covariance_model: Any = None) -> np.ndarray:
     """``(P, 36)`` row-major covariances of the recommended poses (refined when refined), ROS order.
 
-    With a :class:`~geocond_core.learn.covariance.CovarianceModel`: its calibrated covariance of
+    With a :class:`~geocond_core.control.covariance.CovarianceModel`: its calibrated covariance of
     ``T_true = T_est Exp(xi)``; without one: the u-derived isotropic fallback
     (:func:`~geocond_ros.conversions.covariance_from_uncertainty`).
     """

@@ -1,4 +1,4 @@
-"""geocond_core.learn.covariance: the xi convention against gtsam, error vectors, assembly, learning,
+"""geocond_core.control.covariance: the xi convention against gtsam, error vectors, assembly, learning,
 calibration, serialisation; pair tables with and without the optional psi_gt column."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from geocond_core.learn import covariance as C
+from geocond_core.control import covariance as C
 from geocond_core.learn.features import pose_encoding
 from geocond_core.geometry import make_se3, so3_exp
 from geocond_core.pairtable import PairTable, load_table, write_shard

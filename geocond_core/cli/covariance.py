@@ -1,6 +1,6 @@
 """``geocond covariance fit|eval``: learn, calibrate and check the per-edge 6x6 covariance.
 
-* ``fit TABLE --model CKPT``: trains :class:`geocond_core.learn.covariance.CovarianceModel` on the
+* ``fit TABLE --model CKPT``: trains :class:`geocond_core.control.covariance.CovarianceModel` on the
   table's train split (the head's ``u, g`` as inputs), early-stops and calibrates it on the val
   split, writes ``--out`` (default: beside the checkpoint, ``X.pt`` -> ``X.cov.json``, where the
   predictor finds it).
@@ -70,7 +70,7 @@ def _table(path: Path, families: list[str] | None):
 
 
 def run_fit(args: argparse.Namespace) -> int:
-    from geocond_core.learn.covariance import fit_covariance_model, save_covariance_model, sidecar_path
+    from geocond_core.control.covariance import fit_covariance_model, save_covariance_model, sidecar_path
     from geocond_core.learn.head import load_checkpoint
 
     head = load_checkpoint(args.model)
@@ -85,7 +85,7 @@ def run_fit(args: argparse.Namespace) -> int:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from geocond_core.learn.covariance import load_covariance_model, sidecar_path
+    from geocond_core.control.covariance import load_covariance_model, sidecar_path
     from geocond_core.evaluation.evaluate import covariance_consistency
     from geocond_core.reports.evaluation import covariance_plots, covariance_report_lines
     from geocond_core.learn.head import load_checkpoint
@@ -118,7 +118,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def run_fusion(args: argparse.Namespace) -> int:
-    from geocond_core.learn.covariance import load_covariance_model, sidecar_path
+    from geocond_core.control.covariance import load_covariance_model, sidecar_path
     from geocond_core.experiments.fusion import SETTINGS, ate_comparison, stream_edges
     from geocond_core.learn.head import load_checkpoint
 

@@ -4,7 +4,7 @@ Input: the edges of many tuples (backbone passes). Edge ``k`` joins frames ``(i,
 recommended relative pose ``T_k = T_j inv(T_i)`` (camera-from-world ``T``, OpenCV axes), in the
 units of its tuple ``tuple_id[k]`` (feed-forward backbones give translations up to one scale per
 tuple), a rotation-averaging weight ``w_k >= 0`` (0: not used) and, optionally, a 6x6 covariance in
-ROS order (:mod:`geocond_core.learn.covariance`: ``T_true = T_est Exp(xi)``, ``xi = (rho, phi)``).
+ROS order (:mod:`geocond_core.control.covariance`: ``T_true = T_est Exp(xi)``, ``xi = (rho, phi)``).
 
 Route (:func:`fuse`):
 
@@ -39,7 +39,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from geocond_core.learn.covariance import to_gtsam_order
+from geocond_core.control.covariance import to_gtsam_order
 from geocond_core.geometry import camera_centers
 
 __all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "recover_centres", "tuple_scales", "fixed_sigma_covariance", "inlier_count_covariance"]

@@ -74,6 +74,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
+from geocond_core.checks import check_rotations
 from geocond_core.geometry import project_to_so3, rotation_error_deg
 
 __all__ = ["SOLVERS", "RotationAveragingResult", "average_rotations", "weights_from_uncertainty", "prune_by_threshold", "uncertainty_spanning_tree", "random_spanning_tree", "gtsam_measurement", "chordal_rotations"]
@@ -82,7 +83,6 @@ SOLVERS = ("chordal_lm", "shonan", "gnc_tls")
 Solver = Literal["chordal_lm", "shonan", "gnc_tls"]
 
 #: Orthonormality tolerance of input rotations: max |R^T R - I| and |det R - 1|.
-ROTATION_TOL = 1e-5
 _MIN_REL_WEIGHT = 1e-12
 _SHONAN_P_MAX = 10
 _PRIOR_SIGMA = 1e-3  # gauge prior on the anchor (radians), relative to edge sigmas >= 1
@@ -130,7 +130,7 @@ class RotationAveragingResult:
 
 
 # --------------------------------------------------------------------------- validation
-def _check_edges(edges: object) -> np.ndarray:
+def check_edges(edges: object) -> np.ndarray:
     e = np.asarray(edges)
     if e.ndim != 2 or e.shape[1] != 2:
         raise ValueError(f"edges: expected shape (P, 2), got {tuple(e.shape)}")
@@ -155,20 +155,7 @@ def _check_vector(name: str, a: object, P: int) -> np.ndarray:
 
 
 def _check_rotations(R: object, P: int) -> np.ndarray:
-    R = np.asarray(R, dtype=np.float64)
-    if R.shape != (P, 3, 3):
-        raise ValueError(f"relative_rotations: expected shape ({P}, 3, 3), got {tuple(R.shape)}")
-    if not np.all(np.isfinite(R)):
-        raise ValueError("relative_rotations: non-finite entries")
-    dev = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-2, -1)) if P else np.zeros(0)
-    ddet = np.abs(np.linalg.det(R) - 1.0) if P else np.zeros(0)
-    bad = np.flatnonzero((dev > ROTATION_TOL) | (ddet > ROTATION_TOL))
-    if bad.size:
-        k = int(bad[0])
-        raise ValueError(
-            f"relative_rotations: edge {k} is not a rotation (|R^T R - I| = {dev[k]:.2e}, "
-            f"|det - 1| = {ddet[k]:.2e}, tolerance {ROTATION_TOL:g})"
-        )
+    R = check_rotations("relative_rotations", R, (P, 3, 3), item="edge")
     return project_to_so3(R) if P else R
 
 
@@ -235,7 +222,7 @@ def uncertainty_spanning_tree(edges: np.ndarray, u: np.ndarray) -> np.ndarray:
     (they count as absent); ties are broken by input order (deterministic); parallel edges are
     allowed (the cheaper one wins).
     """
-    e = _check_edges(edges)
+    e = check_edges(edges)
     u = np.asarray(u, dtype=np.float64)
     if u.shape != (len(e),):
         raise ValueError(f"u: expected shape ({len(e)},), got {tuple(u.shape)}")
@@ -250,7 +237,7 @@ def random_spanning_tree(edges: np.ndarray, seed: int | np.random.Generator | No
     Kruskal on a uniformly random edge order, i.e. the minimum spanning forest for i.i.d. random
     edge weights (a random tree, not uniform over all spanning trees).
     """
-    e = _check_edges(edges)
+    e = check_edges(edges)
     rng = np.random.default_rng(seed)
     return _kruskal(e, rng.permutation(len(e)))
 
@@ -424,7 +411,7 @@ def average_rotations(
         edges: ``(P, 2)`` int node ids ``(i, j)`` (arbitrary int64, no self-loops; parallel
             edges allowed).
         relative_rotations: ``(P, 3, 3)`` ``R_ij = R_j R_i^T`` (camera-from-world ``R_i``), i.e.
-            the rotation of ``T_ij = T_j inv(T_i)``; orthonormal within :data:`ROTATION_TOL`.
+            the rotation of ``T_ij = T_j inv(T_i)``; orthonormal within :data:`geocond_core.checks.ROTATION_TOL`.
         weights: ``(P,)`` relative weights ``>= 0`` (e.g. :func:`weights_from_uncertainty`);
             ``0`` prunes the edge; ``None`` = uniform.
         solver: ``"chordal_lm"``, ``"shonan"`` or ``"gnc_tls"``.
@@ -440,7 +427,7 @@ def average_rotations(
     Returns:
         :class:`RotationAveragingResult` (rotations world-from-camera).
     """
-    e = _check_edges(edges)
+    e = check_edges(edges)
     P = len(e)
     R_rel = _check_rotations(relative_rotations, P)
     w = np.ones(P) if weights is None else _check_vector("weights", weights, P)

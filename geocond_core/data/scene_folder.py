@@ -49,11 +49,11 @@ import cv2
 import numpy as np
 
 from geocond_core.errors import GeoCondError, Limits, SizeLimitError, limits as current_limits
-from geocond_core.prediction import ROTATION_TOL as _PREDICTION_ROTATION_TOL
+from geocond_core.checks import ROTATION_TOL as _PREDICTION_ROTATION_TOL
 
 SCENE_FILE = "scene.json"
 #: Tolerance on ``||R^T R - I||_F`` for ground-truth rotations read from JSON: the same norm and
-#: tolerance as :data:`geocond_core.prediction.ROTATION_TOL`, so what loads here passes there.
+#: tolerance as :data:`geocond_core.checks.ROTATION_TOL` (the prediction schema's), so what loads here passes there.
 ROTATION_TOL = _PREDICTION_ROTATION_TOL
 #: Smallest image side accepted (pixels): features and matching need some extent.
 MIN_IMAGE_SIDE = 4

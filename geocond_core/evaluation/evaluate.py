@@ -435,11 +435,11 @@ def covariance_consistency(table: PairTable, model: GeoCondModel, covariance_mod
     Trusted edges (KEEP / REFINE under ``policy``, default :class:`~geocond_core.control.decisions.DecisionPolicy`)
     of every split present in ``table`` (which needs the ``psi_gt`` column); the error is that of the
     recommended pose (bundle-adjusted for REFINE, else feed-forward), rotation 3 dof and translation
-    direction 2 dof (:mod:`geocond_core.learn.covariance`). Returns ``{split: {"all": block metrics,
-    family: ...}}`` with :func:`geocond_core.learn.covariance.consistency` blocks (``nees_median``,
+    direction 2 dof (:mod:`geocond_core.control.covariance`). Returns ``{split: {"all": block metrics,
+    family: ...}}`` with :func:`geocond_core.control.covariance.consistency` blocks (``nees_median``,
     ``coverage95``, coverage curve) and the per-edge NEES of ``"all"`` under ``"_nees"`` for plots.
     """
-    from geocond_core.learn import covariance as cov
+    from geocond_core.control import covariance as cov
 
     out: dict[str, Any] = {}
     for split in [s for s in ("train", "val", "test") if (table["split"] == s).any()]:

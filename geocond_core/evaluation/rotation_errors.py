@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from geocond_core.geometry import project_to_so3, rotation_angle_deg
-from geocond_core.control.posegraph import Solver, _check_edges, average_rotations
+from geocond_core.control.posegraph import Solver, check_edges, average_rotations
 
 __all__ = ["global_rotation_error_deg", "fair_rotation_errors", "robust_gauge_errors", "coverage_summary", "UNLOCALISED_DEG", "COVERAGE_DEG"]
 
@@ -102,7 +102,7 @@ def fair_rotation_errors(
     Returns:
         ``(N,)`` errors; :data:`UNLOCALISED_DEG` for nodes outside their group's largest used component.
     """
-    e = _check_edges(edges)
+    e = check_edges(edges)
     nodes = np.asarray(node_ids).astype(np.int64)
     N = len(nodes)
     gt = np.asarray(gt_world_from_camera, dtype=np.float64)

@@ -85,7 +85,7 @@ def setting_covariances(edges: dict[str, np.ndarray], setting: str,
         cov = inlier_count_covariance(n)
         return cov, 1.0 / cov[:, 0, 0]
     if setting == "geocond":
-        from geocond_core.learn.covariance import assemble_covariance
+        from geocond_core.control.covariance import assemble_covariance
 
         cov = edges["cov_geocond"] if scale_std is None else assemble_covariance(edges["var_geocond"], edges["T"],
                                                                                  scale_std)
@@ -103,7 +103,7 @@ def _relative_gt(edges: dict[str, np.ndarray]) -> np.ndarray:
 def coverage_scale(edge_sets: list[dict[str, np.ndarray]], setting: str) -> float:
     """Global variance factor of ``setting`` that puts the median rotation NEES of the trusted edges of
     ``edge_sets`` (validation streams) at the chi2(3) median: "equal coverage" for every setting."""
-    from geocond_core.learn.covariance import CHI2_MEDIAN, covariance_nees
+    from geocond_core.control.covariance import CHI2_MEDIAN, covariance_nees
     from geocond_core.control.decisions import KEEP, REFINE
 
     vals = []

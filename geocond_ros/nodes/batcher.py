@@ -228,7 +228,7 @@ class EvictionWindow:
     """
 
     def __init__(self, size: int, stride: int, policy: str, options: dict[str, Any] | None = None) -> None:
-        from geocond_core.experiments.streaming import FrameBuffer
+        from geocond_core.control.frame_buffer import FrameBuffer
 
         if int(size) < 2:
             raise ValueError(f"batch_size: must be >= 2, got {size}")
@@ -268,7 +268,7 @@ class EvictionWindow:
 
     def reset(self) -> None:
         """Forget the buffered frames (a new stream)."""
-        from geocond_core.experiments.streaming import FrameBuffer
+        from geocond_core.control.frame_buffer import FrameBuffer
 
         self.buffer = FrameBuffer(self.size, self.buffer.policy)
         self.items.clear()

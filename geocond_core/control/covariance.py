@@ -54,6 +54,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from geocond_core.errors import InputError
 from geocond_core.learn.features import FEATURE_NAMES
 from geocond_core.geometry import matrix_to_axis_angle, quat_to_matrix
 
@@ -78,7 +79,7 @@ _LOG1P = ("parallax", "baseline", "rel_rotation", "head_corr_rot", "head_corr_tr
 gtsam_permutation = np.array([3, 4, 5, 0, 1, 2])
 
 
-class CovarianceError(ValueError):
+class CovarianceError(InputError):
     """A covariance model file or input that is wrong (the message names what)."""
 
 

@@ -22,6 +22,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from geocond_core.checks import as_float64 as _as_f64
+from geocond_core.checks import check_trailing_shape as _check_last
+from geocond_core.checks import rotation_block as _rot
+
 __all__ = [
     "invert_se3",
     "make_se3",
@@ -45,26 +49,6 @@ __all__ = [
     "project_points",
     "transform_points",
 ]
-
-
-def _check_last(name: str, a: np.ndarray, shape: tuple[int, ...]) -> None:
-    if a.ndim < len(shape) or a.shape[a.ndim - len(shape):] != shape:
-        want = "(*, " + ", ".join(map(str, shape)) + ")"
-        raise ValueError(f"{name}: expected shape {want}, got {tuple(a.shape)}")
-
-
-def _as_f64(name: str, a: object, shape: tuple[int, ...]) -> np.ndarray:
-    arr = np.asarray(a, dtype=np.float64)
-    _check_last(name, arr, shape)
-    return arr
-
-
-def _rot(name: str, a: object) -> np.ndarray:
-    """Rotation block of ``(*, 3, 3)``, ``(*, 3, 4)`` or ``(*, 4, 4)`` input."""
-    arr = np.asarray(a, dtype=np.float64)
-    if arr.ndim < 2 or arr.shape[-2:] not in ((3, 3), (3, 4), (4, 4)):
-        raise ValueError(f"{name}: expected shape (*, 3, 3) or (*, 4, 4), got {tuple(arr.shape)}")
-    return arr[..., :3, :3]
 
 
 # --------------------------------------------------------------------------- SE(3)
