@@ -20,6 +20,7 @@ from geocond_core.learn.features import FEATURE_NAMES, conditioning_features
 from geocond_core.geometry import camera_centers, rotation_error_deg
 from geocond_core.prediction import PredictionError
 from geocond_core.data.synth import render_scene
+from geocond_core.learn.teachers import orbit_variance
 
 H, W, S = 48, 64, 4
 
@@ -324,7 +325,8 @@ def test_runner_plumbing_checkpoint_preprocess_adapter_and_orbit_teacher(tmp_pat
     np.testing.assert_allclose(pred.extrinsics[:, 0, 3], 2.0 * x.mean(axis=(1, 2, 3)), rtol=1e-5)
     np.testing.assert_allclose(pred.intrinsics[:, 0, 0], 259.0 / np.tan(0.6), rtol=1e-5)
     np.testing.assert_allclose(pred.confidence, 0.5, atol=1e-6)  # depth_conf 2 -> 1 - 1/2
-    orbit = runner.orbit_variance(images, scene.K, frame_ids=[3, 1, 4, 2])
+    orbit = orbit_variance(runner, images, scene.K, [3, 1, 4, 2], num_permutations=runner.num_permutations,
+                           seed=runner.seed)
     assert orbit.extrinsics.shape == (3, S, 4, 4) and len({tuple(p) for p in orbit.permutations}) == 3
     np.testing.assert_allclose(orbit.u, 0.0, atol=1e-3)  # equivariant stand-in: no orbit variance
     np.testing.assert_allclose(orbit.extrinsics[1], orbit.extrinsics[0], atol=1e-5)  # un-permuted

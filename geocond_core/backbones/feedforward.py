@@ -507,20 +507,3 @@ class LocalCheckpointRunner:
 
     def _build_model(self):  # pragma: no cover - needs the optional package
         raise NotImplementedError
-
-    def orbit_variance(self, images: Sequence[np.ndarray], intrinsics: np.ndarray | None = None,
-                       frame_ids: Sequence[int] | np.ndarray | None = None, seed: int | None = None):
-        """Orbit-variance teacher (:func:`geocond_core.learn.teachers.orbit_variance`) over
-        ``num_permutations`` frame orders of this backbone."""
-        from geocond_core.learn.teachers import orbit_variance
-
-        imgs = validate_images(images)
-        H, W = imgs[0].shape[:2]
-        K = _dummy_intrinsics(H, W) if intrinsics is None else intrinsics
-        return orbit_variance(self, imgs, K, frame_ids, num_permutations=self.num_permutations,
-                              seed=self.seed if seed is None else int(seed))
-
-
-def _dummy_intrinsics(H: int, W: int) -> np.ndarray:
-    f = float(max(H, W))
-    return np.array([[f, 0.0, (W - 1) / 2.0], [0.0, f, (H - 1) / 2.0], [0.0, 0.0, 1.0]])

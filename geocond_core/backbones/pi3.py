@@ -160,7 +160,7 @@ class Pi3Runner(LocalCheckpointRunner):
     / ``.pt`` state dict (or a directory holding one); never downloads. Images are resized by
     :func:`preprocess_images`, ``intrinsics`` are ignored (pi3 estimates its own geometry; the
     prediction's intrinsics are in pixels of the resized grid). pi3 is permutation-equivariant:
-    its :meth:`orbit_variance` is ~0 by construction -- use the cycle teacher.
+    its orbit variance (:func:`geocond_core.learn.teachers.orbit_variance`) is ~0 by construction -- use the cycle teacher.
     """
 
     name = "pi3"

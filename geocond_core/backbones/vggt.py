@@ -287,7 +287,7 @@ class VGGTRunner(LocalCheckpointRunner):
     fp16; CPU: fp32) and converts with :func:`prediction_from_vggt` (padding masked out of
     ``valid``). The ``intrinsics`` argument is accepted for the backbone protocol and ignored:
     VGGT predicts its own, in pixels of the preprocessed grid (``Prediction.H x W``).
-    :meth:`orbit_variance` runs ``num_permutations`` frame orders for the orbit teacher.
+    ``num_permutations`` is the K it suggests to :func:`geocond_core.learn.teachers.orbit_variance`.
     """
 
     name = "vggt"

@@ -38,6 +38,7 @@ from typing import Sequence
 
 import numpy as np
 
+from geocond_core.geometry import reprojection_errors
 from geocond_core.prediction import Prediction
 
 __all__ = ["BAResult", "bundle_adjust", "bundle_adjust_tracks", "mean_reprojection_error", "refine_from_images"]
@@ -80,22 +81,15 @@ class BAResult:
 
 
 def _reprojection(E, K, keypoints, tr, ob, X) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel errors and depths ``(T, S)`` of the observed entries (inf / -1 elsewhere)."""
+    """Pixel errors and depths ``(T, S)`` of the observed entries ``ob`` of tracks ``tr`` (inf / -1 elsewhere)."""
     T_, S = tr.shape
-    err = np.full((T_, S), np.inf)
-    z = np.full((T_, S), -1.0)
+    uv = np.full((T_, S, 2), np.nan)
     for s in range(S):
         t = np.flatnonzero(ob[:, s] & (tr[:, s] >= 0))
-        if t.size == 0:
-            continue
-        Xc = X[t] @ E[s, :3, :3].T + E[s, :3, 3]
-        p = Xc @ K[s].T
-        with np.errstate(invalid="ignore", divide="ignore"):
-            uv = p[:, :2] / p[:, 2:3]
-        e = np.linalg.norm(uv - np.asarray(keypoints[s])[tr[t, s]], axis=1)
-        err[t, s] = np.where(np.isfinite(e), e, np.inf)
-        z[t, s] = np.where(np.isfinite(Xc[:, 2]), Xc[:, 2], -1.0)
-    return err, z
+        uv[t, s] = np.asarray(keypoints[s])[tr[t, s]]
+    err, z = reprojection_errors(X, uv, E, K)
+    seen = ob & (tr >= 0)
+    return np.where(seen, err, np.inf), np.where(seen, z, -1.0)
 
 
 def mean_reprojection_error(

@@ -125,10 +125,10 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     ``orbit`` column NaN.
     """
     from geocond_core.learn import teachers
-    from geocond_core.backbones.classical import ClassicalBackbone
+    from geocond_core.backbones.base import FeatureCachingBackbone
     from geocond_core.control.refine import bundle_adjust, refine_from_images
 
-    classical = isinstance(backbone, ClassicalBackbone)
+    classical = isinstance(backbone, FeatureCachingBackbone)
     orbit = None
     if int(orbit_permutations) >= 2:
         # Run 0 of the orbit ensemble is the original order: it doubles as the feed-forward pass.

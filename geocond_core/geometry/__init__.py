@@ -47,6 +47,7 @@ __all__ = [
     "pixel_grid",
     "unproject_depth",
     "project_points",
+    "reprojection_errors",
     "transform_points",
 ]
 
@@ -377,3 +378,26 @@ def project_points(X: np.ndarray, K: np.ndarray, T_cw: np.ndarray | None = None)
     p = np.einsum("...ij,...nj->...ni", K, Xc)
     uv = p[..., :2] / zs[..., None]
     return uv, z
+
+
+def reprojection_errors(X: np.ndarray, uv: np.ndarray, T_cw: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel reprojection errors and depths of world points in several views.
+
+    Args:
+        X: ``(N, 3)`` world points; uv: ``(N, S, 2)`` observed pixels (OpenCV convention);
+        T_cw: ``(S, 4, 4)`` camera-from-world; K: ``(S, 3, 3)``.
+
+    Returns:
+        ``err (N, S)``: ``|| pi(K (R X + t)) - uv ||`` in pixels, ``inf`` where not finite (a NaN
+        observation, a point at infinity); ``z (N, S)``: camera depths, ``-1`` where not finite.
+        Points behind a camera keep their (meaningless) error: callers gate on ``z > 0``.
+    """
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        Xc = np.einsum("sij,nj->nsi", T_cw[:, :3, :3], X) + T_cw[None, :, :3, 3]
+        z = Xc[..., 2]
+        p = np.einsum("sij,nsj->nsi", K, Xc)
+        proj = p[..., :2] / z[..., None]
+        err = np.linalg.norm(proj - uv, axis=-1)
+    err = np.where(np.isfinite(err), err, np.inf)
+    z = np.where(np.isfinite(z), z, -1.0)
+    return err, z

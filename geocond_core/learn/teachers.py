@@ -22,12 +22,13 @@ Conventions (binding): extrinsics camera-from-world ``(*, S, 4, 4)``; relative p
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from geocond_core.learn.features import all_pairs
 from geocond_core.geometry import relative_poses, rotation_angle_deg, rotation_error_deg, translation_angle_deg
+from geocond_core.backbones.base import Backbone, FeatureCachingBackbone
 from geocond_core.prediction import Prediction
 
 __all__ = [
@@ -42,7 +43,6 @@ __all__ = [
     "pairwise_edges_from_result",
 ]
 
-Backbone = Callable[..., Prediction]
 
 
 # --------------------------------------------------------------------------- orbit variance
@@ -58,7 +58,7 @@ class OrbitVariance:
         lost: ``(K, S)`` lost flags in original indexing.
         predictions: the K raw predictions (in permuted order).
         results: the K :class:`~geocond_core.backbones.classical.ClassicalResult` when the
-            backbone is a ``ClassicalBackbone`` (``None`` otherwise), e.g. for bundle adjustment
+            backbone is a ``FeatureCachingBackbone`` (``None`` otherwise), e.g. for bundle adjustment
             of the identity run.
     """
 
@@ -128,7 +128,7 @@ def orbit_variance(
 
     Args:
         backbone: callable ``(images, intrinsics (S, 3, 3), frame_ids) -> Prediction``. For a
-            :class:`~geocond_core.backbones.classical.ClassicalBackbone` features and matches
+            :class:`~geocond_core.backbones.base.FeatureCachingBackbone` (the classical ones) features and matches
             are computed once and reused by every permutation (they do not depend on order;
             robust estimation, reference choice and registration order do).
         images: S images; intrinsics: ``(S, 3, 3)`` or ``(3, 3)``; frame_ids: ``(S,)``.
@@ -152,12 +152,10 @@ def orbit_variance(
         raise ValueError(f"frame_ids: expected shape ({S},), got {fids.shape}")
     perms = _draw_permutations(S, int(num_permutations), int(seed), include_identity)
 
-    from geocond_core.backbones.classical import ClassicalBackbone
-
-    classical = isinstance(backbone, ClassicalBackbone)
+    classical = isinstance(backbone, FeatureCachingBackbone)
     feats = matches = None
     if classical:
-        imgs, _, _ = ClassicalBackbone.validate_inputs(images, Kmat, fids)
+        imgs, _, _ = backbone.validate_inputs(images, Kmat, fids)
         feats = backbone.extract(imgs)
         matches = {(i, j): backbone.match(feats[i], feats[j]) for i, j in all_pairs(S).tolist()}
     preds, results = [], []
@@ -335,7 +333,7 @@ def pairwise_edges(
 ) -> PairwiseEdges:
     """Estimate every edge independently, the input of :func:`cycle_residuals`.
 
-    A :class:`~geocond_core.backbones.classical.ClassicalBackbone` uses its two-view machinery
+    A :class:`~geocond_core.backbones.base.FeatureCachingBackbone` uses its two-view machinery
     (matching + USAC essential matrix) per pair, with features extracted once; any other
     backbone is run on each pair as a 2-frame tuple and ``T_ij = T_1 inv(T_0)`` is taken.
     """
@@ -355,10 +353,8 @@ def pairwise_edges(
     n_in = -np.ones(n, np.int64)
     ratio = np.full(n, np.nan)
 
-    from geocond_core.backbones.classical import ClassicalBackbone
-
-    if isinstance(backbone, ClassicalBackbone):
-        imgs, _, _ = ClassicalBackbone.validate_inputs(images, Kmat, None)
+    if isinstance(backbone, FeatureCachingBackbone):
+        imgs, _, _ = backbone.validate_inputs(images, Kmat, None)
         feats = backbone.extract(imgs) if features is None else list(features)
         for e, (i, j) in enumerate(P.tolist()):
             tv = backbone.two_view(feats[i], feats[j], Kmat[i], Kmat[j], i=i, j=j)
