@@ -13,7 +13,6 @@ The table needs the ``psi_gt`` column (tables built by this version of ``geocond
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import sys
 from pathlib import Path
@@ -87,26 +86,17 @@ def run_fit(args: argparse.Namespace) -> int:
 def run_eval(args: argparse.Namespace) -> int:
     from geocond_core.control.covariance import load_covariance_model, sidecar_path
     from geocond_core.evaluation.evaluate import covariance_consistency
-    from geocond_core.reports.evaluation import covariance_plots, covariance_report_lines
+    from geocond_core.reports.covariance import write_covariance_report
     from geocond_core.learn.head import load_checkpoint
 
     head = load_checkpoint(args.model)
     cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)
     t = _table(args.table, args.family)
     res = covariance_consistency(t, head, cov_model)
-    args.report.mkdir(parents=True, exist_ok=True)
-    paths = covariance_plots(args.report, res)
-    public = {s: {k: v for k, v in r.items() if not k.startswith("_")} for s, r in res.items()}
-    (args.report / "metrics.json").write_text(json.dumps({"covariance": public, "scales": dict(cov_model.scales),
-                                                          "model_id": head.model_id}, indent=2, sort_keys=True) + "\n")
     argv = sys.argv[sys.argv.index("eval") + 1:] if "eval" in sys.argv else []
-    lines = [f"# {args.title or f'Edge covariance: {args.table.name}'}", "",
-             "Regenerate with:", "", "```bash", "geocond covariance eval " + " ".join(shlex.quote(a) for a in argv),
-             "```", "", f"Head `{head.model_id}`; calibration scales (fitted on the val split): "
-             + ", ".join(f"{k} {v:.3g}" for k, v in cov_model.scales.items()) + ".", ""]
-    lines += covariance_report_lines(res)
-    lines += ["", "## Plots", ""] + [f"![{k}]({p.name})" for k, p in paths.items()]
-    (args.report / "report.md").write_text("\n".join(lines) + "\n")
+    write_covariance_report(args.report, res, head.model_id, dict(cov_model.scales),
+                            args.title or f"Edge covariance: {args.table.name}",
+                            "geocond covariance eval " + " ".join(shlex.quote(a) for a in argv))
     for split, r in res.items():
         a = r["all"]
         if a["n"]:
@@ -119,7 +109,8 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def run_fusion(args: argparse.Namespace) -> int:
     from geocond_core.control.covariance import load_covariance_model, sidecar_path
-    from geocond_core.experiments.fusion import SETTINGS, ate_comparison, stream_edges
+    from geocond_core.experiments.fusion import ate_comparison, stream_edges
+    from geocond_core.reports.covariance import write_fusion_report
     from geocond_core.learn.head import load_checkpoint
 
     head = load_checkpoint(args.model)
@@ -135,24 +126,9 @@ def run_fusion(args: argparse.Namespace) -> int:
     val = streams(range(args.seed + 1000, args.seed + 1000 + args.val_streams))
     test = streams(range(args.seed, args.seed + args.streams))
     res = {m: ate_comparison(test, val, robust=args.robust, mode=m) for m in ("sfm", "full")}
-    args.report.mkdir(parents=True, exist_ok=True)
-    (args.report / "metrics.json").write_text(json.dumps(res, indent=2, sort_keys=True, default=float) + "\n")
     argv = sys.argv[sys.argv.index("fusion") + 1:] if "fusion" in sys.argv else []
-    lines = [f"# Full-pose fusion on rendered {args.family} streams ({args.backbone})", "", "Regenerate with:", "",
-             "```bash", "geocond covariance fusion " + " ".join(shlex.quote(a) for a in argv), "```", "",
-             f"{args.streams} test streams of {args.frames} frames (windows of 5, stride 2, trusted edges only), "
-             f"equal-coverage scales from {args.val_streams} validation streams. ATE: RMSE of camera centres after "
-             "Umeyama Sim(3) alignment, ground-truth units.", "",
-             "| route | " + " | ".join(f"{s} median ATE" for s in SETTINGS) + " | GeoCond / best baseline |",
-             "|---|" + "---|" * (len(SETTINGS) + 1)]
-    for m, r in res.items():
-        best = min(r["median_ate"]["fixed"], r["median_ate"]["inliers"])
-        lines.append(f"| {m} ({r['robust']}) | " + " | ".join(f"{r['median_ate'][s]:.4f}" for s in SETTINGS)
-                     + f" | {r['median_ate']['geocond'] / best:.2f} |")
-    lines += ["", "Per stream (full route):", "", "| stream | edges | " + " | ".join(SETTINGS) + " |",
-              "|---|---|" + "---|" * len(SETTINGS)]
-    for row in res["full"]["streams"]:
-        lines.append(f"| {row['stream']} | {row['n_edges']} | " + " | ".join(f"{row[s]:.4f}" for s in SETTINGS) + " |")
-    (args.report / "report.md").write_text("\n".join(lines) + "\n")
+    lines = write_fusion_report(args.report, res, f"Full-pose fusion on rendered {args.family} streams ({args.backbone})",
+                                "geocond covariance fusion " + " ".join(shlex.quote(a) for a in argv),
+                                streams=args.streams, frames=args.frames, val_streams=args.val_streams)
     print("\n".join(lines[-(len(res['full']['streams']) + 4 + len(res)):]))
     return 0

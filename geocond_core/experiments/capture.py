@@ -31,7 +31,6 @@ certified in the same way, :func:`fixed_prefix_index`) and ``all`` (``max_frames
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
@@ -43,6 +42,7 @@ from geocond_core.learn.head import GeoCondModel
 from geocond_core.metrics import auc
 from geocond_core.learn.teachers import gt_pose_error
 from geocond_core.control.capture import AGGREGATES, capture_threshold, fixed_prefix_index, set_failure_score, stopping_index
+from geocond_core.experiments.scaffold import SceneSource, render_source_scene, run_jobs
 
 __all__ = ["POLICIES", "CaptureConfig", "CaptureSequence", "render_capture_sequence", "capture_sequence_passes", "score_capture_sequences", "evaluate_capture", "capture_experiment"]
 
@@ -55,16 +55,11 @@ _SEED_SALT = 7102
 
 # --------------------------------------------------------------------------- sequences
 @dataclass(frozen=True)
-class CaptureConfig:
+class CaptureConfig(SceneSource):
     """Capture sequences and evaluation settings (stored in ``metrics.json``)."""
 
-    family: str = "outdoor"
     n_sequences: int = 80
     max_frames: int = 8
-    trajectory: str = "mixed"
-    width: int = 320
-    height: int = 240
-    seed: int = 0
     acc_tau: int = 30
     slacks: tuple[float, ...] = (0.0, 0.05)
     alpha: float = 0.1
@@ -102,11 +97,7 @@ class CaptureSequence:
 
 def render_capture_sequence(config: CaptureConfig, index: int):
     """Render capture sequence ``index`` (``max_frames`` frames); returns ``(sequence, seed)``."""
-    from geocond_core.data.synth import FAMILIES, render_scene
-
-    f = FAMILIES.index(config.family) if config.family in FAMILIES else 99
-    seed = int(np.random.SeedSequence([config.seed, f, int(index), _SEED_SALT]).generate_state(1)[0] % (2**31))
-    return render_scene(config.family, config.max_frames, config.trajectory, seed, config.width, config.height), seed
+    return render_source_scene(config, config.max_frames, index, _SEED_SALT)
 
 
 def capture_sequence_passes(config: CaptureConfig, index: int, backbone: Any | None = None) -> CaptureSequence:
@@ -131,9 +122,6 @@ def capture_sequence_passes(config: CaptureConfig, index: int, backbone: Any | N
 
 
 def _passes_job(args: tuple[CaptureConfig, int]) -> CaptureSequence:
-    import cv2
-
-    cv2.setNumThreads(1)
     return capture_sequence_passes(*args)
 
 
@@ -222,16 +210,7 @@ def capture_experiment(model: GeoCondModel, calibration: Any, config: CaptureCon
     say = progress or (lambda _m: None)
     if sequences is None:
         jobs = [(config, k) for k in range(config.n_sequences)]
-        sequences = []
-        if workers > 1:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for k, sq in enumerate(pool.map(_passes_job, jobs)):
-                    sequences.append(sq)
-                    say(f"capture sequence {k + 1}/{len(jobs)}")
-        else:
-            for k, job in enumerate(jobs):
-                sequences.append(_passes_job(job))
-                say(f"capture sequence {k + 1}/{len(jobs)}")
+        sequences = list(run_jobs(_passes_job, jobs, workers, progress=say, what="capture sequence"))
     sc = score_capture_sequences(sequences, model, calibration, config.acc_tau, config.aggregate)
     results: dict[str, Any] = {}
     plugin: dict[str, Any] = {}

@@ -41,7 +41,6 @@ both frames have arrived.
 from __future__ import annotations
 
 import math
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from typing import Any, Callable, Mapping
 
@@ -51,6 +50,7 @@ from geocond_core.learn.features import all_pairs
 from geocond_core.learn.head import GeoCondModel
 from geocond_core.learn.teachers import gt_pose_error
 from geocond_core.control.frame_buffer import largest_gap, offline_min_u_selection, run_buffer
+from geocond_core.experiments.scaffold import SceneSource, render_source_scene, run_jobs
 
 __all__ = ["StreamingConfig", "streaming_experiment"]
 
@@ -68,16 +68,11 @@ _SEED_SALT = 7103
 
 # --------------------------------------------------------------------------- experiment
 @dataclass(frozen=True)
-class StreamingConfig:
+class StreamingConfig(SceneSource):
     """Streams and discard rates of the streaming experiment (stored in ``metrics.json``)."""
 
-    family: str = "outdoor"
     n_streams: int = 16
     stream_length: int = 20
-    trajectory: str = "mixed"
-    width: int = 320
-    height: int = 240
-    seed: int = 0
     discards: tuple[float, ...] = (0.5, 0.7, 0.9)
 
     def __post_init__(self) -> None:
@@ -97,17 +92,11 @@ EXPERIMENT_POLICIES = ("uniform", "reservoir", "overlap", "native", "fusion", "u
 
 def _stream_data(args: tuple[StreamingConfig, int]) -> dict[str, Any]:
     """Render stream ``index``; all 2-frame pair passes; features and matches for later passes."""
-    import cv2
-
     from geocond_core.backbones.classical import ClassicalBackbone
-    from geocond_core.data.synth import FAMILIES, render_scene
     from geocond_core.experiments.viewsets import pairwise_passes
 
-    cv2.setNumThreads(1)
     config, index = args
-    f = FAMILIES.index(config.family) if config.family in FAMILIES else 99
-    seed = int(np.random.SeedSequence([config.seed, f, int(index), _SEED_SALT]).generate_state(1)[0] % (2**31))
-    seq = render_scene(config.family, config.stream_length, config.trajectory, seed, config.width, config.height)
+    seq, seed = render_source_scene(config, config.stream_length, index, _SEED_SALT)
     bb = ClassicalBackbone()
     images = list(seq.images)
     feats = bb.extract(images)
@@ -182,15 +171,8 @@ def streaming_experiment(model: GeoCondModel, calibration: Any, config: Streamin
                 errs.setdefault((pol, d), []).append(evaluate(kept))
                 gaps.setdefault((pol, d), []).append(largest_gap(kept, M))
 
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for k, data in enumerate(pool.map(_stream_data, jobs)):
-                consume(data)
-                say(f"stream {k + 1}/{len(jobs)}")
-    else:
-        for k, job in enumerate(jobs):
-            consume(_stream_data(job))
-            say(f"stream {k + 1}/{len(jobs)}")
+    for data in run_jobs(_stream_data, jobs, workers, progress=say, what="stream"):
+        consume(data)
 
     table: dict[str, dict[str, dict[str, float]]] = {}
     for (pol, d), e in errs.items():

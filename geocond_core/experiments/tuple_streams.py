@@ -23,7 +23,6 @@ GNC-TLS.
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -35,6 +34,7 @@ from geocond_core.learn.head import GeoCondModel
 from geocond_core.metrics import ause, bootstrap_ci
 from geocond_core.evaluation.rotation_errors import coverage_summary
 from geocond_core.evaluation.run_summary import POSE_GRAPH_METHODS, backbone_flag_score, edge_errors, pose_graph_errors
+from geocond_core.experiments.scaffold import SceneSource, render_source_scene, run_jobs
 
 __all__ = ["StreamConfig", "stream_edges", "tuple_stream_experiment"]
 
@@ -43,18 +43,13 @@ FEATURE_STRIDE = 8  # the predictor node's feature_stride default
 
 
 @dataclass(frozen=True)
-class StreamConfig:
+class StreamConfig(SceneSource):
     """What the tuple-stream experiment renders and solves (stored in its ``metrics.json``)."""
 
-    family: str = "outdoor"
     n_streams: int = 12
     frames: int = 15
     tuple_size: int = 5
     stride: int = 2
-    trajectory: str = "mixed"
-    width: int = 320
-    height: int = 240
-    seed: int = 0
     backbone: str = "classical-silent"
     gnc_threshold_deg: float = 20.0
     n_boot: int = 1000
@@ -68,26 +63,14 @@ class StreamConfig:
             raise ValueError(f"stride: expected >= 1, got {self.stride}")
 
 
-def _stream_seed(config: StreamConfig, index: int) -> int:
-    from geocond_core.data.synth import FAMILIES
-
-    f = FAMILIES.index(config.family) if config.family in FAMILIES else 99
-    return int(np.random.SeedSequence([config.seed, f, int(index), _SEED_SALT]).generate_state(1)[0] % (2**31))
-
-
 def stream_edges(config: StreamConfig, index: int, model: GeoCondModel) -> dict[str, Any]:
     """Render stream ``index``, run backbone + predictor on its tuples; returns the edge arrays
     (``batch_id, frame_ids (P,2), T_ff, u, weight, decision, native, lost (P,)``) and ``gt``
     (frame id -> camera-from-world 4x4)."""
-    import cv2
-
     from geocond_core.backbones import make_backbone
     from geocond_core.control.decisions import PRUNE, REQUEST_VIEWS, DecisionPolicy, assess
-    from geocond_core.data.synth import render_scene
 
-    cv2.setNumThreads(1)
-    seed = _stream_seed(config, index)
-    seq = render_scene(config.family, config.frames, config.trajectory, seed, config.width, config.height)
+    seq, seed = render_source_scene(config, config.frames, index, _SEED_SALT)
     backbone = make_backbone(config.backbone)
     policy = DecisionPolicy(failure_threshold_deg=float((model.calibration or {}).get("tau_deg", 30.0))
                             ).for_model(model)
@@ -139,16 +122,7 @@ def tuple_stream_experiment(model: GeoCondModel, config: StreamConfig = StreamCo
             say(f"streams read from {cache}")
             return _solve(model, config, stored["streams"])
     jobs = [(config, k, model) for k in range(config.n_streams)]
-    streams = []
-    if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for k, s in enumerate(pool.map(_job, jobs)):
-                streams.append(s)
-                say(f"stream {k + 1}/{len(jobs)}")
-    else:
-        for k, job in enumerate(jobs):
-            streams.append(_job(job))
-            say(f"stream {k + 1}/{len(jobs)}")
+    streams = list(run_jobs(_job, jobs, workers, progress=say, what="stream"))
     if cache is not None:
         Path(cache).parent.mkdir(parents=True, exist_ok=True)
         with open(cache, "wb") as f:

@@ -55,7 +55,6 @@ and 10 deg is reported beside the median.
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable, Mapping, Sequence
 
@@ -67,6 +66,7 @@ from geocond_core.learn.head import GeoCondModel
 from geocond_core.metrics import auroc, bootstrap_ci, spearman
 from geocond_core.control.posegraph import random_spanning_tree, uncertainty_spanning_tree, weights_from_uncertainty
 from geocond_core.evaluation.rotation_errors import COVERAGE_DEG, fair_rotation_errors
+from geocond_core.experiments.scaffold import SceneSource, run_jobs, scene_seed
 
 __all__ = ["METHODS", "FEATURE_MODES", "PairPasses", "ViewSet", "ViewSetConfig", "pairwise_passes", "set_pass", "render_view_set", "view_set_passes", "score_view_set", "method_weights", "solve_view_set", "posegraph_experiment"]
 
@@ -189,17 +189,12 @@ def set_pass(backbone: Any, images: Sequence[np.ndarray], K: np.ndarray, *, feat
 
 # --------------------------------------------------------------------------- view sets
 @dataclass(frozen=True)
-class ViewSetConfig:
+class ViewSetConfig(SceneSource):
     """What the pose-graph experiment renders and solves (stored in its ``metrics.json``)."""
 
-    family: str = "outdoor"
     n_sets: int = 80
     n_views: int = 6
     frames_per_scene: int = 12
-    trajectory: str = "mixed"
-    width: int = 320
-    height: int = 240
-    seed: int = 0
     features: str = "pair"
     gamma: float | None = None
     gnc_threshold_deg: float = 20.0
@@ -241,19 +236,12 @@ class ViewSet:
         return int(len(self.frames))
 
 
-def _set_seed(config: ViewSetConfig, index: int) -> int:
-    from geocond_core.data.synth import FAMILIES
-
-    f = FAMILIES.index(config.family) if config.family in FAMILIES else 99
-    return int(np.random.SeedSequence([config.seed, f, int(index), _SEED_SALT]).generate_state(1)[0] % (2**31))
-
-
 def render_view_set(config: ViewSetConfig, index: int):
     """Render view set ``index``: returns ``(RenderedSequence of N frames, frame positions (N,), seed)``."""
     from geocond_core.data.synth import make_scene, render_sequence
     from geocond_core.data.synth.trajectories import make_trajectory
 
-    seed = _set_seed(config, index)
+    seed = scene_seed(config, index, _SEED_SALT)
     scene = make_scene(config.family, seed)
     traj = make_trajectory(scene, config.trajectory, config.frames_per_scene, seed)
     frames = np.sort(np.random.default_rng(seed).choice(config.frames_per_scene, config.n_views, replace=False))
@@ -286,9 +274,6 @@ def view_set_passes(config: ViewSetConfig, index: int, backbone: Any | None = No
 
 
 def _passes_job(args: tuple[ViewSetConfig, int]) -> ViewSet:
-    import cv2
-
-    cv2.setNumThreads(1)
     return view_set_passes(*args)
 
 
@@ -371,17 +356,7 @@ def posegraph_experiment(model: GeoCondModel, calibration: Any, config: ViewSetC
     say = progress or (lambda _m: None)
     if view_sets is None:
         jobs = [(config, k) for k in range(config.n_sets)]
-        if workers > 1 and len(jobs) > 1:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                view_sets = []
-                for k, vs in enumerate(pool.map(_passes_job, jobs)):
-                    view_sets.append(vs)
-                    say(f"view set {k + 1}/{len(jobs)}")
-        else:
-            view_sets = []
-            for k, job in enumerate(jobs):
-                view_sets.append(_passes_job(job))
-                say(f"view set {k + 1}/{len(jobs)}")
+        view_sets = list(run_jobs(_passes_job, jobs, workers, progress=say, what="view set"))
     scored = [score_view_set(vs, model) for vs in view_sets]
     gamma_u, slope_n = _slopes(model, calibration, config.gamma)
     per_method: dict[str, list[np.ndarray]] = {m: [] for m in METHODS}

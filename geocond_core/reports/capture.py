@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 import numpy as np
 from geocond_core.experiments.capture import POLICIES
+from geocond_core.reports.writer import public, pyplot, report_folder, report_header, save_figure, write_markdown, write_metrics
 
 
 __all__ = ["write_capture_report"]
@@ -20,16 +21,11 @@ LABELS = {"oracle": "Oracle", "geocond": "GeoCond set-u", "geocond+native": "set
 def write_capture_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Adaptive capture",
                          command: str = "") -> dict[str, Path]:
     """``report.md``, ``metrics.json`` and ``capture.png`` for :func:`capture_experiment`."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "capture": out / "capture.png"}
-    public = {k: v for k, v in result.items() if not k.startswith("_")}
-    paths["metrics"].write_text(json.dumps(public, indent=2, sort_keys=True) + "\n")
+    paths = report_folder(out_dir, "capture")
+    public = write_metrics(paths["metrics"], result)
     c = result["config"]
     slacks = list(result["results"])
-    lines = [f"# {title}", ""]
-    if command:
-        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    lines = report_header(title, command)
     lines += [f"{result['n_sequences']} capture sequences of {c['max_frames']} frames ({c['family']}, {c['trajectory']}); "
               f"model `{result['model_id']}`. Set accuracy = AUC@{c['acc_tau']} of all pairs of the set; a set matches "
               f"when its accuracy is >= (1 - slack) x the all-{c['max_frames']}-frames accuracy. Stop thresholds: "
@@ -57,12 +53,9 @@ def write_capture_report(out_dir: str | Path, result: Mapping[str, Any], title: 
     lines += ["", "Mean set accuracy by number of frames: " + ", ".join(
         f"{n}: {a:.1f}" for n, a in zip(result["frames"], result["mean_accuracy_by_frames"])), "",
         f"![capture]({paths['capture'].name})"]
-    paths["report"].write_text("\n".join(lines) + "\n")
+    write_markdown(paths["report"], lines)
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 4))
     x = np.arange(len(POLICIES))
@@ -72,7 +65,5 @@ def write_capture_report(out_dir: str | Path, result: Mapping[str, Any], title: 
     ax.set_ylabel("frames captured (mean)")
     ax.set_title("Adaptive capture")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(paths["capture"], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths["capture"])
     return paths

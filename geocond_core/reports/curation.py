@@ -9,25 +9,18 @@ from typing import Any, Mapping
 import numpy as np
 
 from geocond_core.metrics import auroc, brier, ece
+from geocond_core.reports.writer import public, pyplot, report_folder, report_header, save_figure, write_markdown, write_metrics
 
 __all__ = ["write_calibration_report", "write_curation_report"]
-
-
-def _public(d: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in d.items() if not k.startswith("_")}
 
 
 def write_calibration_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Calibration of P(e > tau)",
                              command: str = "") -> dict[str, Path]:
     """``report.md``, ``metrics.json`` and ``reliability.png`` for :func:`calibration_table`."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "reliability": out / "reliability.png"}
-    paths["metrics"].write_text(json.dumps(_public(result), indent=2, sort_keys=True) + "\n")
+    paths = report_folder(out_dir, "reliability")
+    write_metrics(paths["metrics"], result)
     tau = result["tau_deg"]
-    lines = [f"# {title}", ""]
-    if command:
-        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    lines = report_header(title, command)
     src = result["calibration"]["source"]
     lines += [f"Platt scaling of P(e > {tau:g} deg): GeoCond from {src['geocond']}; native from {src['native']}. "
               f"ECE with {result['n_bins']} equal-width bins; AUROC with a bootstrap 95% CI.", "",
@@ -39,16 +32,13 @@ def write_calibration_report(out_dir: str | Path, result: Mapping[str, Any], tit
             lines.append(f"| {name} ({', '.join(row['families'])}) | {m['n']} | {m['failure_rate']:.3f} | {s} | "
                          f"{m['ece']:.3f} | {m['brier']:.3f} | {m['auroc']:.3f}{ci} |")
     lines += ["", f"![reliability]({paths['reliability'].name})"]
-    paths["report"].write_text("\n".join(lines) + "\n")
+    write_markdown(paths["report"], lines)
     _reliability_plot(paths["reliability"], result.get("_curves", {}))
     return paths
 
 
 def _reliability_plot(path: Path, curves: Mapping[str, Any]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     n = max(len(curves), 1)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4), squeeze=False)
@@ -60,21 +50,15 @@ def _reliability_plot(path: Path, curves: Mapping[str, Any]) -> None:
         ax.set_xlabel("predicted P(e > tau)")
         ax.set_ylabel("observed failure rate")
         ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def write_curation_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Conformal pseudo-label curation",
                           command: str = "") -> dict[str, Path]:
     """``report.md``, ``metrics.json`` and ``curation.png`` for :func:`curation_experiment`."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "curation": out / "curation.png"}
-    paths["metrics"].write_text(json.dumps(_public(result), indent=2, sort_keys=True) + "\n")
-    lines = [f"# {title}", ""]
-    if command:
-        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    paths = report_folder(out_dir, "curation")
+    write_metrics(paths["metrics"], result)
+    lines = report_header(title, command)
     lines += [f"{result['n_pairs']} pairs from {result['n_groups']} scenes "
               f"({', '.join(result.get('families', []))}), {100 * result['failure_rate']:.1f}% catastrophic "
               f"(e > {result['tau_deg']:g} deg). Each of {result['n_trials']} trials fits the split-conformal threshold "
@@ -97,12 +81,9 @@ def write_curation_report(out_dir: str | Path, result: Mapping[str, Any], title:
             m = sc[s][str(a)]
             lines.append(f"| {a:g} | {s} | {m['risk_max']:.3f} | {m['exceed_rate']:.2f} |")
     lines += ["", f"![curation]({paths['curation'].name})"]
-    paths["report"].write_text("\n".join(lines) + "\n")
+    write_markdown(paths["report"], lines)
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(6, 4))
     x = np.arange(len(result["alphas"]))
@@ -112,7 +93,5 @@ def write_curation_report(out_dir: str | Path, result: Mapping[str, Any], title:
     ax.set_ylabel("yield (% of held-out pairs kept)")
     ax.set_title("Conformal curation")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(paths["curation"], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths["curation"])
     return paths

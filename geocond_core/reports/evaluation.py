@@ -11,6 +11,7 @@ import numpy as np
 from geocond_core.metrics import auc, ause, sparsification_curve, spearman
 from geocond_core.pairtable import PairTable
 from geocond_core.evaluation.evaluate import AUC_TAUS, CATASTROPHIC_DEG, COVARIANCE_TARGETS
+from geocond_core.reports.writer import public, pyplot, report_folder, report_header, save_figure, write_markdown, write_metrics
 
 __all__ = ["write_report"]
 
@@ -37,16 +38,11 @@ COMPARISON_LABELS: Mapping[str, tuple[str, int, bool]] = {
 def write_report(out_dir: str | Path, metrics: Mapping[str, Any], table: PairTable, title: str,
                  command: str = "") -> dict[str, Path]:
     """Write ``report.md``, ``metrics.json`` and PNG plots into ``out_dir``; returns the paths."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     scores = metrics.get("_scores", {})
-    paths = {"report": out_dir / "report.md", "metrics": out_dir / "metrics.json"}
-    public = {k: v for k, v in metrics.items() if not k.startswith("_")}
-    paths["metrics"].write_text(json.dumps(public, indent=2, sort_keys=True) + "\n")
+    paths = report_folder(out_dir)
+    public = write_metrics(paths["metrics"], metrics)
     paths |= _plots(out_dir, table, scores)
-    lines = [f"# {title}", ""]
-    if command:
-        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    lines = report_header(title, command)
     lines += [f"{public['n_pairs']} pairs from {public['n_scenes']} scenes ({', '.join(public['families'])}); "
               f"model `{public['model_id']}`. Median feed-forward error {public['median_err_ff']:.2f} deg, "
               f"{100 * public['catastrophic_rate']:.1f}% catastrophic (> {CATASTROPHIC_DEG:g} deg); BA helps on "
@@ -105,15 +101,12 @@ def write_report(out_dir: str | Path, metrics: Mapping[str, Any], table: PairTab
         for r in public["learning_curve"]:
             lines.append(f"| {r['n_train_scenes']} | {r['mean']:.3f} +- {r['std']:.3f} |")
     lines += ["", "## Plots", ""] + [f"![{k}]({p.name})" for k, p in paths.items() if p.suffix == ".png"]
-    paths["report"].write_text("\n".join(lines) + "\n")
+    write_markdown(paths["report"], lines)
     return paths
 
 
 def _plots(out_dir: Path, table: PairTable, scores: Mapping[str, np.ndarray]) -> dict[str, Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     e = table["err_ff"]
     fractions = np.linspace(0.0, 0.9, 46)
@@ -127,10 +120,8 @@ def _plots(out_dir: Path, table: PairTable, scores: Mapping[str, np.ndarray]) ->
     ax.set_ylabel("mean pose error of kept pairs (deg)")
     ax.set_title("Sparsification curves")
     ax.legend()
-    fig.tight_layout()
     paths["sparsification"] = out_dir / "sparsification.png"
-    fig.savefig(paths["sparsification"], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths["sparsification"])
 
     # gt_parallax is NaN where the scene folder has no depth files: plot the pairs that have it, none if none
     has_par = np.isfinite(table["gt_parallax"]) & np.isfinite(e)
@@ -151,10 +142,8 @@ def _plots(out_dir: Path, table: PairTable, scores: Mapping[str, np.ndarray]) ->
     ax.set_ylabel("feed-forward pose error (deg)")
     ax.set_title("Error vs parallax")
     ax.legend()
-    fig.tight_layout()
     paths["error_vs_parallax"] = out_dir / "error_vs_parallax.png"
-    fig.savefig(paths["error_vs_parallax"], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths["error_vs_parallax"])
     return paths
 
 
@@ -185,15 +174,11 @@ def covariance_report_lines(consistency: Mapping[str, Any], extra: Mapping[str, 
 def covariance_plots(out_dir: str | Path, consistency: Mapping[str, Any]) -> dict[str, Path]:
     """``covariance_coverage.png`` (observed vs nominal coverage per split and block) and
     ``covariance_nees.png`` (NEES histograms with the chi2 densities)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from scipy.stats import chi2
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {}
+    paths = report_folder(out_dir, "covariance_coverage", "covariance_nees")
+    paths = {k: paths[k] for k in ("covariance_coverage", "covariance_nees")}
     fig, axes = plt.subplots(1, 2, figsize=(9, 4))
     for ax, block in zip(axes, ("rotation", "direction")):
         ax.plot([0, 1], [0, 1], "k--", lw=1, label="ideal")
@@ -204,10 +189,7 @@ def covariance_plots(out_dir: str | Path, consistency: Mapping[str, Any]) -> dic
         ax.set_xlabel("nominal chi2 probability")
         ax.set_ylabel("fraction of edges inside the ellipsoid")
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths["covariance_coverage"] = out_dir / "covariance_coverage.png"
-    fig.savefig(paths["covariance_coverage"], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths["covariance_coverage"])
     fig, axes = plt.subplots(1, 2, figsize=(9, 4))
     for ax, (block, dof) in zip(axes, (("rotation", 3), ("direction", 2))):
         bins = np.logspace(-3, 3, 40)
@@ -219,8 +201,5 @@ def covariance_plots(out_dir: str | Path, consistency: Mapping[str, Any]) -> dic
         ax.set_xscale("log")
         ax.set_xlabel(f"{block} NEES")
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths["covariance_nees"] = out_dir / "covariance_nees.png"
-    fig.savefig(paths["covariance_nees"], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths["covariance_nees"])
     return paths

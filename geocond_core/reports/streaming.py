@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 import numpy as np
 from geocond_core.experiments.streaming import EXPERIMENT_POLICIES
+from geocond_core.reports.writer import public, pyplot, report_folder, report_header, save_figure, write_markdown, write_metrics
 
 
 __all__ = ["write_streaming_report"]
@@ -21,15 +22,11 @@ LABELS = {"uniform": "Uniform every k-th", "reservoir": "Reservoir random", "ove
 def write_streaming_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Streaming frame reduction",
                            command: str = "") -> dict[str, Path]:
     """``report.md``, ``metrics.json`` and ``streaming.png`` for :func:`streaming_experiment`."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "streaming": out / "streaming.png"}
-    paths["metrics"].write_text(json.dumps(dict(result), indent=2, sort_keys=True) + "\n")
+    paths = report_folder(out_dir, "streaming")
+    write_metrics(paths["metrics"], result, private=True)
     c = result["config"]
     ds = [f"{d:g}" for d in c["discards"]]
-    lines = [f"# {title}", ""]
-    if command:
-        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    lines = report_header(title, command)
     lines += [f"{result['n_streams']} streams of {c['stream_length']} frames ({c['family']}, {c['trajectory']}); model "
               f"`{result['model_id']}`. Entries: median pose error (deg) over the pairs of the kept frames' backbone "
               "pass, pooled over streams, with the mean largest uncovered gap (fraction of the stream) in parentheses.",
@@ -48,12 +45,9 @@ def write_streaming_report(out_dir: str | Path, result: Mapping[str, Any], title
         row = result["policies"][pol]
         lines.append(f"| {LABELS[pol]} | " + " | ".join(f"{row[d]['catastrophic']:.2f}" for d in ds) + " |")
     lines += ["", f"![streaming]({paths['streaming'].name})"]
-    paths["report"].write_text("\n".join(lines) + "\n")
+    write_markdown(paths["report"], lines)
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     x = np.arange(len(ds))
@@ -69,7 +63,5 @@ def write_streaming_report(out_dir: str | Path, result: Mapping[str, Any], title
         ax.set_ylabel(lab)
     axes[0].axhline(f["median_err"], color="k", ls="--", lw=1)
     axes[1].legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(paths["streaming"], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths["streaming"])
     return paths

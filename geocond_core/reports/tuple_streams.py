@@ -10,6 +10,7 @@ from typing import Any, Mapping
 from geocond_core.metrics import ause
 from geocond_core.evaluation.rotation_errors import COVERAGE_DEG, UNLOCALISED_DEG
 from geocond_core.evaluation.run_summary import POSE_GRAPH_LABELS
+from geocond_core.reports.writer import public, pyplot, report_folder, report_header, save_figure, write_markdown, write_metrics
 
 __all__ = ["write_tuple_stream_report"]
 
@@ -17,16 +18,11 @@ __all__ = ["write_tuple_stream_report"]
 def write_tuple_stream_report(out_dir: str | Path, results: Mapping[str, Mapping[str, Any]], title: str,
                               command: str = "") -> dict[str, Path]:
     """``report.md`` + ``metrics.json`` for one or more runs (``{label: result}``, e.g. per backbone)."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"report": out / "report.md", "metrics": out / "metrics.json"}
-    public = {k: {kk: vv for kk, vv in r.items() if not kk.startswith("_")} for k, r in results.items()}
-    paths["metrics"].write_text(json.dumps(public, indent=2, sort_keys=True) + "\n")
-    lines = [f"# {title}", ""]
-    if command:
-        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    paths = report_folder(out_dir)
+    public_results = write_metrics(paths["metrics"], {k: public(r) for k, r in results.items()}, private=True)
+    lines = report_header(title, command)
     cov = " / ".join(f"{t:g}" for t in COVERAGE_DEG)
-    for label, r in public.items():
+    for label, r in public_results.items():
         c, ed = r["config"], r["edges"]
         q = r["geocond_over_best_baseline"]
         lines += [f"## {label}", "",
@@ -50,5 +46,5 @@ def write_tuple_stream_report(out_dir: str | Path, results: Mapping[str, Mapping
                          + f" | {100 * v['localised']:.1f}% |")
         lines += ["", f"GeoCond-weighted / best of uniform, native-weighted, GNC-TLS (`{r['best_baseline']}`): "
                       f"{q['ratio']:.3f} [{q['low']:.3f}, {q['high']:.3f}] (target <= 0.85).", ""]
-    paths["report"].write_text("\n".join(lines) + "\n")
+    write_markdown(paths["report"], lines)
     return paths

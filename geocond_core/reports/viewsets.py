@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 import numpy as np
 from geocond_core.experiments.viewsets import METHODS
+from geocond_core.reports.writer import public, pyplot, report_folder, report_header, save_figure, write_markdown, write_metrics
 
 
 __all__ = ["write_posegraph_report"]
@@ -21,16 +22,11 @@ LABELS = {"uniform": "uniform", "native": "native-confidence weighted", "geocond
 def write_posegraph_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Pose-graph fusion",
                            command: str = "") -> dict[str, Path]:
     """``report.md``, ``metrics.json`` and ``posegraph.png`` (bar plot with 95% CIs)."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"report": out / "report.md", "metrics": out / "metrics.json", "posegraph": out / "posegraph.png"}
-    public = {k: v for k, v in result.items() if not k.startswith("_")}
-    paths["metrics"].write_text(json.dumps(public, indent=2, sort_keys=True) + "\n")
+    paths = report_folder(out_dir, "posegraph")
+    public = write_metrics(paths["metrics"], result)
     c = result["config"]
     ed = result["edges"]
-    lines = [f"# {title}", ""]
-    if command:
-        lines += ["Regenerate with:", "", "```bash", command, "```", ""]
+    lines = report_header(title, command)
     lines += [f"{result['n_sets']} view sets of N = {c['n_views']} frames ({c['family']}, {c['trajectory']} trajectories "
               f"of {c['frames_per_scene']} poses, seed {c['seed']}); per-pair head inputs: `{c['features']}` passes; "
               f"model `{result['model_id']}`. {ed['n']} edges, {100 * ed['valid_rate']:.1f}% estimated; of those "
@@ -56,12 +52,9 @@ def write_posegraph_report(out_dir: str | Path, result: Mapping[str, Any], title
         lines.append(f"| {LABELS[m]} | {r['median']:.2f} [{r['low']:.2f}, {r['high']:.2f}] | {r['mean']:.2f} | {cov} | "
                      f"{qs} |")
     lines += ["", f"![posegraph]({paths['posegraph'].name})"]
-    paths["report"].write_text("\n".join(lines) + "\n")
+    write_markdown(paths["report"], lines)
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(8, 4))
     meds = [result["methods"][m]["median"] for m in METHODS]
@@ -72,7 +65,5 @@ def write_posegraph_report(out_dir: str | Path, result: Mapping[str, Any], title
     ax.set_xticks(np.arange(len(METHODS)), [LABELS[m] for m in METHODS], rotation=30, ha="right")
     ax.set_ylabel("median global rotation error (deg)")
     ax.set_title(f"Rotation averaging, N = {c['n_views']}, {result['n_sets']} view sets ({c['family']})")
-    fig.tight_layout()
-    fig.savefig(paths["posegraph"], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths["posegraph"])
     return paths

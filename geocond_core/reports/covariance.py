@@ -1,0 +1,53 @@
+"""Reports of the covariance checks: consistency (NEES, coverage) of the learned edge covariance on a
+pair table, and the full-pose fusion ATE comparison (:mod:`geocond_core.experiments.fusion`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+from geocond_core.experiments.fusion import SETTINGS
+from geocond_core.reports.evaluation import covariance_plots, covariance_report_lines
+from geocond_core.reports.writer import public, report_folder, report_header, write_markdown, write_metrics
+
+__all__ = ["write_covariance_report", "write_fusion_report"]
+
+
+def write_covariance_report(out_dir: str | Path, res: Mapping[str, Any], model_id: str, scales: Mapping[str, float],
+                            title: str, command: str = "") -> dict[str, Path]:
+    """``report.md``, ``metrics.json`` and the NEES / coverage plots of
+    :func:`geocond_core.evaluation.evaluate.covariance_consistency` (``res``: per split)."""
+    paths = report_folder(out_dir)
+    plots = covariance_plots(out_dir, res)
+    write_metrics(paths["metrics"], {"covariance": {s: public(r) for s, r in res.items()}, "scales": dict(scales),
+                                     "model_id": model_id}, private=True)
+    lines = report_header(title, command)
+    lines += [f"Head `{model_id}`; calibration scales (fitted on the val split): "
+              + ", ".join(f"{k} {v:.3g}" for k, v in scales.items()) + ".", ""]
+    lines += covariance_report_lines(res)
+    lines += ["", "## Plots", ""] + [f"![{k}]({p.name})" for k, p in plots.items()]
+    write_markdown(paths["report"], lines)
+    return paths | plots
+
+
+def write_fusion_report(out_dir: str | Path, res: Mapping[str, Any], title: str, command: str = "", *,
+                        streams: int, frames: int, val_streams: int) -> list[str]:
+    """``report.md`` + ``metrics.json`` of the ATE comparison (``res``: per route, sfm / full); returns the lines."""
+    paths = report_folder(out_dir)
+    write_metrics(paths["metrics"], res, private=True, default=float)
+    lines = report_header(title, command)
+    lines += [f"{streams} test streams of {frames} frames (windows of 5, stride 2, trusted edges only), "
+              f"equal-coverage scales from {val_streams} validation streams. ATE: RMSE of camera centres after "
+              "Umeyama Sim(3) alignment, ground-truth units.", "",
+              "| route | " + " | ".join(f"{s} median ATE" for s in SETTINGS) + " | GeoCond / best baseline |",
+              "|---|" + "---|" * (len(SETTINGS) + 1)]
+    for m, r in res.items():
+        best = min(r["median_ate"]["fixed"], r["median_ate"]["inliers"])
+        lines.append(f"| {m} ({r['robust']}) | " + " | ".join(f"{r['median_ate'][s]:.4f}" for s in SETTINGS)
+                     + f" | {r['median_ate']['geocond'] / best:.2f} |")
+    lines += ["", "Per stream (full route):", "", "| stream | edges | " + " | ".join(SETTINGS) + " |",
+              "|---|---|" + "---|" * len(SETTINGS)]
+    for row in res["full"]["streams"]:
+        lines.append(f"| {row['stream']} | {row['n_edges']} | " + " | ".join(f"{row[s]:.4f}" for s in SETTINGS) + " |")
+    write_markdown(paths["report"], lines)
+    return lines
