@@ -4,7 +4,7 @@ SHELL := /bin/bash
 ENV := . scripts/env.sh
 PYTEST_ARGS ?=
 
-.PHONY: setup test demo bench model control real lock clean help
+.PHONY: setup test test-core demo bench model control real lock clean help
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -14,6 +14,9 @@ setup:  ## create/refresh .venv, install pins, build msg_defs (idempotent)
 
 test: setup  ## run the whole test suite
 	@$(ENV) && python -m pytest tests $(PYTEST_ARGS)
+
+test-core: setup  ## the core tests only (tests/core and the architecture check; no ROS process, no DDS)
+	@$(ENV) && python -m pytest tests/core tests/test_architecture.py $(PYTEST_ARGS)
 
 demo: setup  ## run the main job on the bundled bag
 	@$(ENV) && bash scripts/demo.sh

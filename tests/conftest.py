@@ -1,11 +1,18 @@
-"""Shared fixtures: every ROS test gets its own DDS domain on loopback."""
+"""Shared fixtures: every ROS test gets its own DDS domain on loopback (rclpy is imported only by
+the fixtures, so the core tests, ``make test-core``, run without ROS)."""
 
 from __future__ import annotations
 
 import itertools
 import os
+import sys
+from pathlib import Path
 
 import pytest
+
+# The shared test helpers (node_harness, graph_helpers, synthetic_table, ...) live next to this
+# file; the tests, in folders mirroring the package tree (core/<layer>/, ros/), import them by name.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 _domains = itertools.count(100 + (os.getpid() % 50) * 2)
 

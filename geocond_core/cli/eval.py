@@ -19,12 +19,11 @@ from importlib.metadata import entry_points
 from geocond_core.evaluation.evaluate import evaluate
 from geocond_core.reports.evaluation import write_report
 from geocond_core.executors import add_executor_arguments, executor_from_args
-from geocond_core.learn.head import load_checkpoint
+from geocond_core.learn.head import DEFAULT_MODEL, load_checkpoint
 from geocond_core.pairtable import PairTable, load_table
 
 #: Fewest pairs an evaluation ranks (AUSE and Spearman are undefined below).
 MIN_PAIRS = 2
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "geocond_real.pt"
 
 
 def register(sub: argparse._SubParsersAction) -> None:

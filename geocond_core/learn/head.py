@@ -36,6 +36,7 @@ from geocond_core.errors import GeoCondError, limits as current_limits
 from geocond_core.learn.features import FEATURE_NAMES, PSI_NAMES
 
 __all__ = [
+    "DEFAULT_MODEL",
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
     "CheckpointError",
@@ -46,6 +47,10 @@ __all__ = [
     "load_checkpoint",
     "save_checkpoint",
 ]
+
+#: The shipped default head (the one ``geocond eval`` and the predictor node load when given none):
+#: trained on real photographs and rendered scenes, chosen on validation scenes (README, "Real photos").
+DEFAULT_MODEL: Path = Path(__file__).resolve().parents[1] / "models" / "geocond_real.pt"
 
 CHECKPOINT_FORMAT = "geocond-head"
 CHECKPOINT_VERSION = 1

@@ -20,14 +20,13 @@ import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
 from node_harness import Probe, keep_edge, start_node, stop  # noqa: E402
 
 from geocond_core.learn.head import load_checkpoint, save_checkpoint  # noqa: E402
 from geocond_ros.nodes import predictor  # noqa: E402
 from geocond_ros.nodes.predictor import DEFAULT_MODEL  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 WAIT = 60.0
 
 

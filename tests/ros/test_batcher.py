@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
 from node_harness import Probe, start_node, stop  # noqa: E402
 
 from geocond_ros.nodes.batcher import BatchWindow, EvictionWindow, KeyframeSelector  # noqa: E402

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +14,6 @@ from geocond_core.metrics import auc
 from geocond_core.pairtable import PairTable
 from geocond_core.learn.train import TrainConfig, train_head
 
-sys.path.insert(0, str(Path(__file__).parent))
 from synthetic_table import synthetic_table  # noqa: E402
 
 

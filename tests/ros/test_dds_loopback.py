@@ -14,7 +14,6 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from msg_defs.msg import EdgeReliabilityArray
 
-sys.path.insert(0, str(Path(__file__).parent))
 from pubsub_peer import make_array  # noqa: E402
 
 N = 20
@@ -27,7 +26,7 @@ def test_edge_array_crosses_processes(rclpy_context):
                              QoSProfile(depth=N, reliability=ReliabilityPolicy.RELIABLE))
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
-    peer = subprocess.Popen([sys.executable, str(Path(__file__).parent / "pubsub_peer.py"), str(N)],
+    peer = subprocess.Popen([sys.executable, str(Path(__file__).parents[1] / "pubsub_peer.py"), str(N)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 40.0
     try:

@@ -30,7 +30,7 @@ from geocond_core.errors import GeoCondError, SizeLimitError
 from geocond_core.learn.head import CheckpointError, load_checkpoint, save_checkpoint
 from geocond_core.data.scene_folder import SceneFolderError, load_scene_folder, write_scene_folder
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "geocond_core" / "models" / "geocond_indoor.pt"
 NODES = ("batcher", "frontend", "predictor", "pose_graph", "bag_player", "recorder")
 

@@ -6,9 +6,7 @@ and a plain rclpy subscriber in this process written as a SLAM stack would write
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +14,6 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-sys.path.insert(0, str(Path(__file__).parent))
 from graph_helpers import BAG, NodeProcess  # noqa: E402
 
 N_BATCHES = 18  # 3 streams x 6 tuples (bags/generate.py)

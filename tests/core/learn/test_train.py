@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,6 @@ from geocond_core.learn.baselines import nll_log_variance
 from geocond_core.metrics import ause
 from geocond_core.learn.train import TrainConfig, teacher_target, train_head
 
-sys.path.insert(0, str(Path(__file__).parent))
 from synthetic_table import synthetic_table  # noqa: E402
 
 FAST = TrainConfig(max_epochs=60, patience=15)

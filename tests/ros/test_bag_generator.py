@@ -20,7 +20,7 @@ import pytest
 
 from geocond_ros.bag import BagReader
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 BAG = ROOT / "bags" / "demo"
 
 

@@ -321,7 +321,7 @@ def test_rendering_is_bit_deterministic_across_processes():
             "[h.update(np.ascontiguousarray(x).tobytes()) for x in "
             "(s.images, s.depth, s.valid, s.K, s.cam_from_world)]; print(h.hexdigest())")
     # a fresh interpreter with another BLAS kernel and thread count: same bits
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[3])
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=root,
                          env={"PATH": "", "PYTHONPATH": root, "OMP_NUM_THREADS": "1",

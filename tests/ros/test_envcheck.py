@@ -10,7 +10,7 @@ from pathlib import Path
 
 from geocond_ros.envcheck import CRITICAL_PINS, find_violations
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _lock_pins() -> dict[str, str]:

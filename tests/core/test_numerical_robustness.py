@@ -16,7 +16,7 @@ from geocond_core import geometry as g
 from geocond_core.learn.features import FEATURE_NAMES, conditioning_features, pose_encoding
 from geocond_core.learn.head import INPUT_CLIP, load_checkpoint
 from geocond_core.prediction import Prediction
-from geocond_ros.nodes.predictor import DEFAULT_MODEL
+from geocond_core.learn.head import DEFAULT_MODEL
 
 COL = {n: k for k, n in enumerate(FEATURE_NAMES)}
 H, W = 24, 32

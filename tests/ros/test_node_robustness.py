@@ -25,7 +25,6 @@ import math
 import platform
 import re
 import struct
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +32,6 @@ import pytest
 from rclpy.duration import Duration
 from rclpy.serialization import deserialize_message, serialize_message
 
-sys.path.insert(0, str(Path(__file__).parent))
 from node_harness import Probe, keep_edge, start_node, stop  # noqa: E402
 
 from geocond_core.geometry import quat_to_matrix, so3_exp  # noqa: E402
@@ -41,7 +39,7 @@ from geocond_ros.qos import output_qos  # noqa: E402
 from msg_defs.msg import (BackboneOutput, EdgeReliability, EdgeReliabilityArray, ImageBatch,  # noqa: E402
                           PoseGraphEstimate)
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BAG = ROOT / "bags" / "demo"
 WAIT = 60.0  # generous: the machine may be busy; every wait ends as soon as its condition holds
 GARBAGE = bytes(range(7, 250, 3)) * 3

@@ -1,0 +1,89 @@
+"""geocond_core.control.fusion (global-SfM route + Pose3 graph with per-tuple scales, Umeyama ATE) and the
+pose_graph node's full mode over real DDS (nav_msgs/Path and PoseArray with positions)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fusion_edges import trajectory, window_edges
+
+from geocond_core.control.fusion import fixed_sigma_covariance, fuse, world_directions
+from geocond_core.geometry.alignment import ate_sim3, umeyama_sim3
+from geocond_core.experiments.fusion import relative_length_std
+from geocond_core.geometry import camera_centers, look_at, relative_poses, so3_exp
+
+
+def test_umeyama_recovers_a_similarity():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(20, 3))
+    R = so3_exp(np.array([0.3, -0.2, 0.5]))
+    Y = 2.5 * X @ R.T + np.array([1.0, -2.0, 0.5])
+    s, R_est, t = umeyama_sim3(X, Y)
+    assert s == pytest.approx(2.5) and np.allclose(R_est, R) and np.allclose(t, [1.0, -2.0, 0.5])
+    assert ate_sim3(X, Y) < 1e-12
+    assert ate_sim3(X, Y + rng.normal(scale=0.1, size=Y.shape)) > 0.05
+    with pytest.raises(ValueError):
+        umeyama_sim3(X[:2], Y[:2])
+
+
+def test_world_directions_point_from_j_to_i():
+    T = trajectory(4)
+    pairs = np.array([[0, 1], [1, 3]])
+    Tr = relative_poses(T, pairs)
+    R_wj = np.swapaxes(T[pairs[:, 1], :3, :3], 1, 2)
+    c = camera_centers(T)
+    d = world_directions(Tr, R_wj)
+    ref = c[pairs[:, 0]] - c[pairs[:, 1]]
+    np.testing.assert_allclose(d, ref / np.linalg.norm(ref, axis=1, keepdims=True), atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["sfm", "full"])
+def test_noise_free_edges_with_per_tuple_scales_give_thetrajectory(mode):
+    T = trajectory()
+    f, Tr, tid, scales = window_edges(T, np.random.default_rng(1))
+    r = fuse(f, Tr, tid, None, fixed_sigma_covariance(len(f)), mode=mode)
+    assert r.fused.all()
+    assert ate_sim3(r.centres, camera_centers(T)[r.node_ids]) < 1e-6
+    if mode == "full":  # recovered tuple scales are the generating ones up to the global gauge
+        est = np.array([r.scales[k] for k in sorted(r.scales)])
+        ratio = est * scales
+        np.testing.assert_allclose(ratio / ratio[0], 1.0, rtol=1e-5)
+
+
+def test_covariances_downweight_noisy_edges_and_mfas_drops_a_flipped_direction():
+    rng = np.random.default_rng(2)
+    T = trajectory()
+    f, Tr, tid, _ = window_edges(T, rng, rot_noise=0.002, t_noise=0.005)
+    noisy = rng.random(len(f)) < 0.3
+    for k in np.flatnonzero(noisy):  # 30 % of the edges get a 10x larger direction error
+        n = np.linalg.norm(Tr[k, :3, 3])
+        Tr[k, :3, 3] += rng.normal(0, 0.1, 3) * n
+    cov = fixed_sigma_covariance(len(f), 0.01)
+    tn2 = np.sum(Tr[:, :3, 3] ** 2, 1)
+    cov[:, :3, :3] *= np.where(noisy, 100.0, 1.0)[:, None, None] * tn2[:, None, None]
+    gt = camera_centers(T)
+    fixed = fuse(f, Tr, tid, None, fixed_sigma_covariance(len(f), 0.01), mode="full")
+    ours = fuse(f, Tr, tid, None, cov, mode="full")
+    assert ate_sim3(ours.centres, gt[ours.node_ids]) < 0.7 * ate_sim3(fixed.centres, gt[fixed.node_ids])
+    # sign-flipped translations (a classic two-view failure): MFAS drops the one across 4 frames;
+    # the one between neighbours passes MFAS's ordering test, and GNC rejects it in the Pose3 graph
+    f2, T2, tid2, _ = window_edges(T, np.random.default_rng(3), rot_noise=0.001, t_noise=0.002)
+    assert tuple(f2[3]) == (0, 4) and tuple(f2[7]) == (2, 3)
+    T2[[3, 7], :3, 3] *= -1
+    r = fuse(f2, T2, tid2, None, fixed_sigma_covariance(len(f2)), mode="full", robust="gnc")
+    assert not r.direction_inlier[3] and r.direction_inlier.mean() > 0.8
+    assert r.gnc_weight[7] < 0.5 and np.median(r.gnc_weight[r.direction_inlier]) > 0.5
+    assert ate_sim3(r.centres, gt[r.node_ids]) < 0.1
+
+
+def test_relative_length_std_and_bad_input():
+    T = trajectory()
+    f, Tr, tid, _ = window_edges(T, np.random.default_rng(4))
+    e = {"T": Tr, "tuple_id": tid, "frame_ids": f, "decision": np.zeros(len(f), np.uint8), "gt_cam_from_world": T}
+    assert relative_length_std([e]) <= 1e-3  # exact lengths up to each tuple's scale
+    with pytest.raises(ValueError, match="frame_ids"):
+        fuse(f[:, :1], Tr, tid)
+    with pytest.raises(ValueError, match="itself"):
+        fuse(np.array([[1, 1]]), Tr[:1], tid[:1])
+    with pytest.raises(ValueError, match="mode"):
+        fuse(f, Tr, tid, mode="bogus")
