@@ -32,6 +32,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from geocond_core.control.capture import should_request_views
 from geocond_core.learn.features import FEATURE_NAMES, conditioning_features, pose_encoding
 from geocond_core.geometry import relative_poses
 from geocond_core.learn.head import GeoCondModel
@@ -141,8 +142,6 @@ def assess(pred: Prediction, model: GeoCondModel, policy: DecisionPolicy = Decis
     trusted = int(((decision == KEEP) | (decision == REFINE)).sum())
     request = trusted < min(policy.min_trusted_edges, len(pairs))
     if model.calibration:
-        from geocond_core.control.capture import should_request_views
-
         request = request or should_request_views(p_fail, policy.capture_threshold)
     return EdgeAssessment(pairs=pairs, frame_ids=pred.frame_ids[pairs], T_ff=T_ff, phi=phi, psi=psi, u=u, g=g,
                           p_fail=p_fail, weight=weight, decision=decision, request_views=request,

@@ -1,11 +1,35 @@
-"""A bounded frame buffer and its eviction policies (paper Sec. 4.6): which frames a streaming front-end keeps.
+"""A bounded frame buffer with uncertainty-driven eviction: which frames a streaming front-end keeps.
 
-:class:`FrameBuffer` holds at most ``capacity`` frame ids and, for pairs of frames it holds, the
-pairwise scores it was given (``u``, native confidence, overlap); when full, the policy picks
-the frame to evict. Policies (:func:`make_eviction_policy`): ``uncertainty`` (evict the older frame
-of the highest-u pair), ``native``, ``fusion``, ``overlap``, ``uniform`` (every k-th),
-``reservoir`` and ``fifo``. The batcher node runs them live; the experiment that compares them is
-:mod:`geocond_core.experiments.streaming`."""
+Paper supp. "Streaming frame reduction": frames arrive one at a time into a buffer of fixed
+``capacity``; when a new frame arrives into a full buffer one frame is evicted. The GeoCond
+policy evicts the frame with the highest *frame uncertainty*, the mean ``u_ij`` over its edges to
+the other buffered frames (the newest included); the newest frame itself is never evicted, so
+the stream is always represented up to its latest view.
+
+:class:`FrameBuffer` stores, besides the frame ids, the pairwise scores it was given for pairs
+of buffered frames (``u``, ``native``, ``p_geocond``, ``p_native``, ``overlap``, any name), and
+forgets them with the frame. Policies (:func:`make_eviction_policy`, names in
+:data:`POLICY_NAMES`; the ROS ``batcher`` node selects one by parameter):
+
+=================  ===========================================================================
+``uncertainty``    evict ``argmax_f mean_g u_fg`` (GeoCond; aliases ``geocond``, ``u``)
+``native``         the same with the native-confidence score (higher = less confident)
+``fusion``         the same with the mean of the two calibrated failure probabilities
+                   ``(p_geocond + p_native) / 2``
+``overlap``        evict the most redundant frame, ``argmax_f max_g overlap_fg`` (image overlap
+                   proxy, e.g. essential-matrix inliers over the smaller keypoint count)
+``uniform``        every ``k``-th frame: evict the most recent non-newest frame whose arrival
+                   index is not a multiple of ``k`` (else the oldest)
+``reservoir``      reservoir sampling (Vitter's Algorithm R, seeded): the only policy that may
+                   drop the newest frame, as its definition requires
+``fifo``           evict the oldest (sliding window)
+=================  ===========================================================================
+
+Score policies ignore edges they have no score for; a frame without any scored edge is never
+preferred for eviction, and if no frame has a score the oldest is evicted.
+
+The experiment that compares the policies is :mod:`geocond_core.experiments.streaming`.
+"""
 
 from __future__ import annotations
 

@@ -1,32 +1,5 @@
-"""Streaming frame reduction: a bounded frame buffer with uncertainty-driven eviction.
-
-Paper supp. "Streaming frame reduction": frames arrive one at a time into a buffer of fixed
-``capacity``; when a new frame arrives into a full buffer one frame is evicted. The GeoCond
-policy evicts the frame with the highest *frame uncertainty*, the mean ``u_ij`` over its edges to
-the other buffered frames (the newest included); the newest frame itself is never evicted, so
-the stream is always represented up to its latest view.
-
-:class:`FrameBuffer` stores, besides the frame ids, the pairwise scores it was given for pairs
-of buffered frames (``u``, ``native``, ``p_geocond``, ``p_native``, ``overlap``, any name), and
-forgets them with the frame. Policies (:func:`make_eviction_policy`, names in
-:data:`POLICY_NAMES`; the ROS ``batcher`` node selects one by parameter):
-
-=================  ===========================================================================
-``uncertainty``    evict ``argmax_f mean_g u_fg`` (GeoCond; aliases ``geocond``, ``u``)
-``native``         the same with the native-confidence score (higher = less confident)
-``fusion``         the same with the mean of the two calibrated failure probabilities
-                   ``(p_geocond + p_native) / 2``
-``overlap``        evict the most redundant frame, ``argmax_f max_g overlap_fg`` (image overlap
-                   proxy, e.g. essential-matrix inliers over the smaller keypoint count)
-``uniform``        every ``k``-th frame: evict the most recent non-newest frame whose arrival
-                   index is not a multiple of ``k`` (else the oldest)
-``reservoir``      reservoir sampling (Vitter's Algorithm R, seeded): the only policy that may
-                   drop the newest frame, as its definition requires
-``fifo``           evict the oldest (sliding window)
-=================  ===========================================================================
-
-Score policies ignore edges they have no score for; a frame without any scored edge is never
-preferred for eviction, and if no frame has a score the oldest is evicted.
+"""Streaming frame reduction (paper supp.): the eviction policies of
+:mod:`geocond_core.control.frame_buffer` compared on rendered streams.
 
 :func:`streaming_experiment` compares the policies (plus the offline ``min-u`` ceiling, greedy
 backward elimination with all frames known, and the full set) on rendered streams at 50/70/90%
