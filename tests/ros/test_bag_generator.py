@@ -34,10 +34,13 @@ def test_bundled_bag_content_and_size():
     assert sum(p.stat().st_size for p in BAG.iterdir()) <= 20 * 2**20
 
 
-def _generate(out: Path) -> None:
-    proc = subprocess.run([sys.executable, str(ROOT / "bags" / "generate.py"), "--out", str(out)],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
+def _generate(*outs: Path) -> None:
+    """Run the generator once per folder, all at once (it is single-threaded)."""
+    procs = [subprocess.Popen([sys.executable, str(ROOT / "bags" / "generate.py"), "--out", str(o)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for o in outs]
+    for proc in procs:
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err
 
 
 def _backbone_fields(data: bytes) -> tuple[dict, dict]:
@@ -58,10 +61,16 @@ def _backbone_fields(data: bytes) -> tuple[dict, dict]:
 
 
 @pytest.fixture(scope="module")
-def regenerated(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("regen") / "demo"  # same folder name: the MCAP file is named after it
-    _generate(out)
-    return out
+def regenerations(tmp_path_factory) -> tuple[Path, Path]:
+    """Two independent runs of the generator (same folder name: the MCAP file is named after it)."""
+    outs = (tmp_path_factory.mktemp("regen") / "demo", tmp_path_factory.mktemp("regen2") / "demo")
+    _generate(*outs)
+    return outs
+
+
+@pytest.fixture(scope="module")
+def regenerated(regenerations: tuple[Path, Path]) -> Path:
+    return regenerations[0]
 
 
 def test_regeneration_matches_the_bundled_bag(regenerated: Path):
@@ -82,7 +91,7 @@ def test_regeneration_matches_the_bundled_bag(regenerated: Path):
         np.testing.assert_allclose(fa["confidence"], fb["confidence"], rtol=0, atol=0.02)  # [0, 1]; 1.7e-3 seen
 
 
-def test_regeneration_is_bit_for_bit_on_one_machine(regenerated: Path, tmp_path: Path):
-    _generate(tmp_path / "demo")
+def test_regeneration_is_bit_for_bit_on_one_machine(regenerations: tuple[Path, Path]):
+    first, second = regenerations
     for name in ("demo.mcap", "metadata.yaml"):
-        assert (tmp_path / "demo" / name).read_bytes() == (regenerated / name).read_bytes(), name
+        assert (second / name).read_bytes() == (first / name).read_bytes(), name

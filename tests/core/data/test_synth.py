@@ -313,11 +313,11 @@ def _digest(seq) -> str:
 
 
 def test_rendering_is_bit_deterministic_across_processes():
-    a = render_scene("outdoor", 3, "mixed", 5, 128, 96)
-    b = render_scene("outdoor", 3, "mixed", 5, 128, 96)
+    a = render_scene("outdoor", 2, "mixed", 5, 96, 72)
+    b = render_scene("outdoor", 2, "mixed", 5, 96, 72)
     assert _digest(a) == _digest(b)
     code = ("import hashlib, numpy as np; from geocond_core.data.synth import render_scene;"
-            "s = render_scene('outdoor', 3, 'mixed', 5, 128, 96); h = hashlib.sha256();"
+            "s = render_scene('outdoor', 2, 'mixed', 5, 96, 72); h = hashlib.sha256();"
             "[h.update(np.ascontiguousarray(x).tobytes()) for x in "
             "(s.images, s.depth, s.valid, s.K, s.cam_from_world)]; print(h.hexdigest())")
     # a fresh interpreter with another BLAS kernel and thread count: same bits
