@@ -5,7 +5,7 @@ Reads the bag's ``ImageBatch``, ``BackboneOutput`` and ``FramePoses`` ground tru
 same ``EdgeReliabilityArray`` construction, passed through CDR so float32 rounding is identical
 too), and summarises
 the run against ground truth (:func:`geocond_core.evaluation.run_summary.summarize_run`). The live graph
-on the same bag produces equal per-edge outputs and summary (``tests/test_equivalence.py``).
+on the same bag produces equal per-edge outputs and summary (``tests/ros/test_equivalence.py``).
 """
 
 from __future__ import annotations

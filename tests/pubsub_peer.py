@@ -1,4 +1,4 @@
-"""Peer process for tests/test_dds_loopback.py: publishes N EdgeReliabilityArray messages.
+"""Peer process for tests/ros/test_dds_loopback.py: publishes N EdgeReliabilityArray messages.
 
 usage: python tests/pubsub_peer.py N   (ROS_DOMAIN_ID comes from the environment)
 Waits for a subscriber, publishes, waits until every message is acknowledged, exits 0.

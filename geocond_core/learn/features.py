@@ -35,7 +35,7 @@ Pairs involving a lost frame get the "no evidence / worst case" values of
 corrections 180 degrees); their ``native_conf`` is computed as usual (a lost frame has
 ``a = 0``). Features are always finite.
 
-Degenerate geometry (each case finite, with this meaning; ``tests/test_numerical_robustness.py``):
+Degenerate geometry (each case finite, with this meaning; ``tests/core/test_numerical_robustness.py``):
 
 * all cameras identical (same pose): parallax 0, baseline 0, rel_rotation 0, head corrections
   0 (or their iteration-to-iteration change), co-visibility = the fraction of points whose depth

@@ -3,8 +3,8 @@ message naming why); the pose_graph node SIGKILLed mid-run and restarted on its 
 every accepted edge (a torn last line included).
 
 Covered beside their twins elsewhere: truncated bags and a bag with a corrupt record through the
-player, a recorder stopped by SIGTERM (``tests/test_bag.py``), the supervisor restarting a
-SIGKILLed node (``tests/test_supervisor.py``).
+player, a recorder stopped by SIGTERM (``tests/ros/test_bag.py``), the supervisor restarting a
+SIGKILLed node (``tests/ros/test_supervisor.py``).
 """
 
 from __future__ import annotations
