@@ -1,4 +1,5 @@
-"""``geocond play`` / ``geocond record`` (bag player and recorder nodes) and ``geocond launch``.
+"""The ROS 2 commands of ``geocond``: ``play`` / ``record`` (bag player and recorder nodes),
+``launch`` (the supervised node graph) and ``demo``; each also as ``geocond ros <command>``.
 
 Registered through the ``geocond.commands`` entry-point group (``register(subparsers)``), so
 ``geocond_core.cli`` never imports ROS::
@@ -6,38 +7,76 @@ Registered through the ``geocond.commands`` entry-point group (``register(subpar
     geocond play BAG [--rate 2] [--loop] [--start-offset 1.5] [--remap /a:=/b] [--topics ...]
     geocond record OUT --topic /geocond/edges [--topic /x:pkg/msg/T] [--all]
     geocond launch [--bag B] [--config C] [--record OUT] [--no-frontend] [--rate R] [--exit-when-done]
+    geocond ros play BAG ...        # the same commands under one name
+
+Registering imports no rclpy. When a command runs, the environment's pin check runs first
+(:func:`geocond_ros.envcheck.check_at_start`), and a violated pin or a ROS 2 package that cannot
+be imported (no rclpy, no built ``msg_defs``) becomes one line ``geocond <command>: error: ...``
+(exit status 2) instead of a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+from typing import Any, Callable
 
-__all__ = ["register"]
+__all__ = ["register", "ROS_COMMANDS"]
+
+#: The subcommands this plugin adds, in ``--help`` order.
+ROS_COMMANDS: tuple[str, ...] = ("play", "record", "launch", "demo")
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``play``, ``record``, ``launch`` and ``demo`` subcommands."""
-    from geocond_ros import supervisor
+def _guarded(func: Callable[[argparse.Namespace], Any]) -> Callable[[argparse.Namespace], Any]:
+    """``func`` behind the pin check, with a missing ROS 2 package reported as one line."""
+    def run(args: argparse.Namespace) -> Any:
+        from geocond_ros.envcheck import EnvironmentMismatch, check_at_start
+
+        try:
+            check_at_start()
+        except EnvironmentMismatch as exc:
+            raise SystemExit(str(exc)) from exc
+        try:
+            return func(args)
+        except ImportError as exc:  # rclpy or a message package of the ROS 2 side is not importable
+            raise SystemExit(f"the ROS 2 side cannot be imported here: {exc} "
+                             f"(run `make setup` or source scripts/env.sh)") from exc
+
+    run.__doc__ = func.__doc__
+    return run
+
+
+def _add_commands(subparsers: argparse._SubParsersAction) -> None:
+    from geocond_ros import demo, supervisor
     from geocond_ros.nodes import bag_player, recorder
 
-    p = subparsers.add_parser(
-        "play", help="replay an MCAP rosbag2 bag into live ROS 2 topics",
-        description=bag_player.__doc__.split("\n\n")[0] if bag_player.__doc__ else None)
+    def first_paragraph(mod: Any) -> str | None:
+        return mod.__doc__.split("\n\n")[0] if mod.__doc__ else None
+
+    p = subparsers.add_parser("play", help="replay an MCAP rosbag2 bag into live ROS 2 topics",
+                              description=first_paragraph(bag_player))
     bag_player.add_arguments(p, positional_bag=True)
     p.set_defaults(func=bag_player.run)
 
-    r = subparsers.add_parser(
-        "record", help="record ROS 2 topics into a new MCAP rosbag2 bag (stop with Ctrl-C)",
-        description=recorder.__doc__.split("\n\n")[0] if recorder.__doc__ else None)
+    r = subparsers.add_parser("record", help="record ROS 2 topics into a new MCAP rosbag2 bag (stop with Ctrl-C)",
+                              description=first_paragraph(recorder))
     recorder.add_arguments(r, positional_output=True)
     r.set_defaults(func=recorder.run)
 
-    la = subparsers.add_parser(
-        "launch", help="run the node graph (live camera or --bag) as supervised processes",
-        description=supervisor.__doc__.split("\n\n")[0] if supervisor.__doc__ else None)
+    la = subparsers.add_parser("launch", help="run the node graph (live camera or --bag) as supervised processes",
+                               description=first_paragraph(supervisor))
     supervisor.add_arguments(la)
     la.set_defaults(func=supervisor.run)
 
-    from geocond_ros import demo
-
     demo.register(subparsers)
+    for name in ROS_COMMANDS:
+        parser = subparsers.choices[name]
+        parser.set_defaults(func=_guarded(parser.get_default("func")))
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``play``, ``record``, ``launch`` and ``demo`` subcommands, and ``ros`` holding them all."""
+    _add_commands(subparsers)
+    ros = subparsers.add_parser("ros", help="the ROS 2 commands (" + ", ".join(ROS_COMMANDS) + ") under one name",
+                                description="The ROS 2 commands of geocond (the same as geocond play, record, "
+                                            "launch and demo).")
+    _add_commands(ros.add_subparsers(dest="ros_command", metavar="COMMAND", required=True))

@@ -4,10 +4,12 @@ The ROS 2 wheels on PyPI exist for Jazzy (what this project is built and tested 
 newer distros; a Kilted ``ros-rclpy`` (9.x/10.x) imports fine and then fails in odd ways
 later. ``require()`` compares the installed distributions against ``CRITICAL_PINS`` (which a
 test keeps equal to ``requirements.lock``) and raises :class:`EnvironmentMismatch` naming every
-violated pin. ``geocond_ros`` runs it at import, before any rclpy import.
+violated pin. Importing ``geocond_ros`` does no work; :func:`check_at_start` runs when a node
+starts (:func:`geocond_ros.nodes.run_node` / :func:`geocond_ros.nodes.init_context`, before any
+rclpy import) and when a ROS command of ``geocond`` runs (:mod:`geocond_ros.cli`).
 
 Run ``python -m geocond_ros.envcheck`` for a report; set ``GEOCOND_SKIP_ENV_CHECK=1`` to skip
-the import-time check (at your own risk, e.g. on a source-built ROS 2 Jazzy install).
+the start-up check (at your own risk, e.g. on a source-built ROS 2 Jazzy install).
 """
 
 from __future__ import annotations
@@ -82,10 +84,17 @@ def require(pins: Mapping[str, str] = CRITICAL_PINS) -> None:
         )
 
 
-def _import_time_check() -> None:
-    """The check ``geocond_ros/__init__`` runs (skipped with GEOCOND_SKIP_ENV_CHECK=1)."""
-    if os.environ.get("GEOCOND_SKIP_ENV_CHECK") != "1":
-        require()
+def check_at_start() -> None:
+    """The check a node or a ROS command runs before it imports rclpy (skipped with
+    GEOCOND_SKIP_ENV_CHECK=1; once per process: later calls return at once)."""
+    global _checked
+    if _checked or os.environ.get("GEOCOND_SKIP_ENV_CHECK") == "1":
+        return
+    require()
+    _checked = True
+
+
+_checked = False
 
 
 def main() -> int:

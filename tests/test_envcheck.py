@@ -1,4 +1,5 @@
-"""The environment check names violated pins before anything imports rclpy."""
+"""The environment check names violated pins before anything imports rclpy: when a node starts or a
+ROS command runs, never at import."""
 
 from __future__ import annotations
 
@@ -45,15 +46,43 @@ def test_violations_are_named():
     assert "Jazzy" in problems[0]
 
 
-def test_kilted_rclpy_fails_at_import_with_clear_message(tmp_path: Path):
-    # A distribution metadata folder earlier on sys.path shadows the installed ros-rclpy 7.1.6.
+def _kilted_env(tmp_path: Path) -> dict[str, str]:
+    """A distribution metadata folder earlier on sys.path shadows the installed ros-rclpy 7.1.6."""
     info = tmp_path / "ros_rclpy-10.0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: ros-rclpy\nVersion: 10.0.1\n")
-    env = dict(os.environ, PYTHONPATH=str(tmp_path))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(ROOT)]))
     env.pop("GEOCOND_SKIP_ENV_CHECK", None)
-    proc = subprocess.run([sys.executable, "-c", "import geocond_ros"], env=env,
+    return env
+
+
+def test_import_does_no_work_under_a_kilted_rclpy(tmp_path: Path):
+    # Importing the package (and its CLI plugin) runs no check and imports no rclpy: issue 17.
+    code = ("import sys, geocond_ros, geocond_ros.cli, geocond_ros.nodes.batcher; "
+            "assert 'rclpy' not in sys.modules, 'rclpy imported'")
+    proc = subprocess.run([sys.executable, "-c", code], env=_kilted_env(tmp_path),
                           capture_output=True, text=True, timeout=60)
-    assert proc.returncode != 0
-    assert "EnvironmentMismatch" in proc.stderr
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_kilted_rclpy_fails_when_a_node_starts_with_clear_message(tmp_path: Path):
+    # The check moved from import time to node start (run_node): same message, before any rclpy import.
+    proc = subprocess.run([sys.executable, "-m", "geocond_ros.nodes.recorder", "--output", str(tmp_path / "rec"),
+                           "--topic", "/x"], env=_kilted_env(tmp_path), capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "recorder: error: GeoCond-ROS environment check failed" in proc.stderr
     assert "ros-rclpy==7.1.6 is required but 10.0.1 is installed" in proc.stderr
+    assert not (tmp_path / "rec").exists()
+
+
+def test_kilted_rclpy_fails_when_a_ros_command_runs_with_one_line(tmp_path: Path):
+    env = _kilted_env(tmp_path)
+    for argv in (["play", "bags/demo"], ["ros", "record", str(tmp_path / "rec"), "--topic", "/x"]):
+        proc = subprocess.run([sys.executable, "-m", "geocond_core.cli", *argv], env=env, cwd=ROOT,
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, (argv, proc.stderr)
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1, proc.stderr
+        assert lines[0].startswith(f"geocond {' '.join(argv[:2]) if argv[0] == 'ros' else argv[0]}: error: ")
+        assert "ros-rclpy==7.1.6 is required but 10.0.1 is installed" in lines[0]
+    assert not (tmp_path / "rec").exists()

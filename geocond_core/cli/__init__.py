@@ -69,9 +69,38 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in CORE_COMMANDS:
         importlib.import_module(f"geocond_core.cli.{name}").register(sub)
-    for ep in sorted(entry_points(group="geocond.commands"), key=lambda e: e.name):
-        ep.load()(sub)
+    load_plugins(sub)
     return parser
+
+
+def load_plugins(sub: argparse._SubParsersAction) -> dict[str, str]:
+    """Register the subcommands of every ``geocond.commands`` entry point; returns the plugins that
+    could not be loaded (entry-point name -> why, one line).
+
+    A plugin that fails to import or register (``geocond_ros`` without rclpy, a broken install)
+    does not take the core commands down: the failure is registered as a subcommand of the entry
+    point's name (``geocond ros``) that exits 2 with one line naming why (its ``--help`` and the
+    top-level ``--help`` show why too).
+    """
+    failed: dict[str, str] = {}
+    for ep in sorted(entry_points(group="geocond.commands"), key=lambda e: e.name):
+        try:
+            ep.load()(sub)
+        except Exception as exc:  # noqa: BLE001 - any broken plugin: the core CLI keeps working
+            why = f"plugin {ep.value} could not be loaded: {type(exc).__name__}: {one_line(exc)}"
+            failed[ep.name] = why
+            if ep.name not in sub.choices:
+                p = sub.add_parser(ep.name, help=f"unavailable ({why})", description=f"Unavailable: {why}.")
+                p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+                p.set_defaults(func=_unavailable(ep.name, why))
+    return failed
+
+
+def _unavailable(name: str, why: str):  # noqa: ANN202 - a command's func
+    def run(_args: argparse.Namespace) -> int:
+        raise SystemExit(f"the {name!r} commands are unavailable: {why}")
+
+    return run
 
 
 def _split_debug(argv: Sequence[str]) -> tuple[list[str], bool]:

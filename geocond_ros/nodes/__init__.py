@@ -193,7 +193,13 @@ class StopFlag:
 
 
 def init_context(name: str, ros_args: Sequence[str] | None = None) -> Any:
-    """A fresh, initialised rclpy ``Context`` (domain from ``ROS_DOMAIN_ID``), no signal handlers."""
+    """A fresh, initialised rclpy ``Context`` (domain from ``ROS_DOMAIN_ID``), no signal handlers.
+
+    Runs the environment's pin check first (:func:`geocond_ros.envcheck.check_at_start`, once per
+    process): :class:`geocond_ros.envcheck.EnvironmentMismatch` names every violated pin."""
+    from geocond_ros.envcheck import check_at_start
+
+    check_at_start()
     import rclpy
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
@@ -304,14 +310,20 @@ def run_node(name: str, node_class: type, args: argparse.Namespace, cli_params: 
              ready: Any = None) -> int:
     """The lifecycle every node process shares; returns its exit status.
 
-    Installs the :class:`StopFlag`, creates the rclpy context (``--ros-args`` of ``args``), builds
+    Runs the environment's pin check (a violated pin prints ``<name>: error: ...`` naming each
+    and exits 2, before rclpy is imported), installs the :class:`StopFlag`, creates the rclpy context (``--ros-args`` of ``args``), builds
     ``node_class(context, overrides, stop)`` — an exception in ``start_errors`` (bad parameters, a
     refused checkpoint) prints ``<name>: error: ...`` and exits 2 —, prints ``<name>: ready, ...``
     when ``ready(node)`` gives a text, runs ``node.<work>()`` and always shuts down cleanly
     (``node.close()`` if it has one, executor, node, context, signal handlers).
     """
-    import sys
+    from geocond_ros.envcheck import EnvironmentMismatch, check_at_start
 
+    try:
+        check_at_start()
+    except EnvironmentMismatch as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr, flush=True)
+        return 2
     stop = StopFlag().install()
     ctx = node = None
     try:
