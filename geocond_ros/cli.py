@@ -9,40 +9,23 @@ Registered through the ``geocond.commands`` entry-point group (``register(subpar
     geocond launch [--bag B] [--config C] [--record OUT] [--no-frontend] [--rate R] [--exit-when-done]
     geocond ros play BAG ...        # the same commands under one name
 
-Registering imports no rclpy. When a command runs, the environment's pin check runs first
-(:func:`geocond_ros.envcheck.check_at_start`), and a violated pin or a ROS 2 package that cannot
-be imported (no rclpy, no built ``msg_defs``) becomes one line ``geocond <command>: error: ...``
-(exit status 2) instead of a traceback.
+Registering imports no rclpy and checks nothing. When a command runs, the environment check
+(:func:`geocond_ros.envcheck.check_ros_start`: the pins, then whether rclpy imports) runs first,
+and a violated pin or an unimportable rclpy becomes one line and exit status 2 instead of a
+traceback: ``play`` / ``record`` through :func:`geocond_ros.nodes.run_node`
+(``bag_player: error: ...`` / ``recorder: error: ...``, like the nodes' other start-up errors),
+``launch`` and ``demo`` as ``geocond launch: error: ...`` / ``geocond demo: error: ...``.
 """
 
 from __future__ import annotations
 
 import argparse
-from typing import Any, Callable
+from typing import Any
 
 __all__ = ["register", "ROS_COMMANDS"]
 
 #: The subcommands this plugin adds, in ``--help`` order.
 ROS_COMMANDS: tuple[str, ...] = ("play", "record", "launch", "demo")
-
-
-def _guarded(func: Callable[[argparse.Namespace], Any]) -> Callable[[argparse.Namespace], Any]:
-    """``func`` behind the pin check, with a missing ROS 2 package reported as one line."""
-    def run(args: argparse.Namespace) -> Any:
-        from geocond_ros.envcheck import EnvironmentMismatch, check_at_start
-
-        try:
-            check_at_start()
-        except EnvironmentMismatch as exc:
-            raise SystemExit(str(exc)) from exc
-        try:
-            return func(args)
-        except ImportError as exc:  # rclpy or a message package of the ROS 2 side is not importable
-            raise SystemExit(f"the ROS 2 side cannot be imported here: {exc} "
-                             f"(run `make setup` or source scripts/env.sh)") from exc
-
-    run.__doc__ = func.__doc__
-    return run
 
 
 def _add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -68,9 +51,6 @@ def _add_commands(subparsers: argparse._SubParsersAction) -> None:
     la.set_defaults(func=supervisor.run)
 
     demo.register(subparsers)
-    for name in ROS_COMMANDS:
-        parser = subparsers.choices[name]
-        parser.set_defaults(func=_guarded(parser.get_default("func")))
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

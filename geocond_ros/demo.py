@@ -116,6 +116,12 @@ def prepare_out(out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from geocond_ros.envcheck import EnvironmentMismatch, check_ros_start, one_line
+
+    try:
+        check_ros_start()
+    except EnvironmentMismatch as exc:
+        raise SystemExit(one_line(exc)) from exc  # geocond's main: "geocond demo: error: ..."
     from geocond_ros.edges import edges_from_message
     from geocond_ros.offline import (BagRun, concat_edges, format_summary, ground_truth_from_bag, lost_flags_from_bag,
                                      write_run_report)

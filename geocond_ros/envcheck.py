@@ -4,9 +4,10 @@ The ROS 2 wheels on PyPI exist for Jazzy (what this project is built and tested 
 newer distros; a Kilted ``ros-rclpy`` (9.x/10.x) imports fine and then fails in odd ways
 later. ``require()`` compares the installed distributions against ``CRITICAL_PINS`` (which a
 test keeps equal to ``requirements.lock``) and raises :class:`EnvironmentMismatch` naming every
-violated pin. Importing ``geocond_ros`` does no work; :func:`check_at_start` runs when a node
-starts (:func:`geocond_ros.nodes.run_node` / :func:`geocond_ros.nodes.init_context`, before any
-rclpy import) and when a ROS command of ``geocond`` runs (:mod:`geocond_ros.cli`).
+violated pin. Importing ``geocond_ros`` does no work; :func:`check_ros_start` (the pins, then
+whether rclpy imports) runs when a node starts (:func:`geocond_ros.nodes.run_node` /
+:func:`geocond_ros.nodes.init_context`) and when a ROS command of ``geocond`` runs (``play`` /
+``record`` through ``run_node``, ``launch`` and ``demo`` first thing; see :mod:`geocond_ros.cli`).
 
 Run ``python -m geocond_ros.envcheck`` for a report; set ``GEOCOND_SKIP_ENV_CHECK=1`` to skip
 the start-up check (at your own risk, e.g. on a source-built ROS 2 Jazzy install).
@@ -95,6 +96,24 @@ def check_at_start() -> None:
 
 
 _checked = False
+
+
+def check_ros_start() -> None:
+    """What a node or a ROS command runs first: :func:`check_at_start`, then ``import rclpy``.
+
+    Raises :class:`EnvironmentMismatch` naming every violated pin, or why rclpy cannot be
+    imported (not installed, the environment not sourced)."""
+    check_at_start()
+    try:
+        import rclpy  # noqa: F401 - the import is the check
+    except ImportError as exc:
+        raise EnvironmentMismatch(f"rclpy cannot be imported here ({exc}); re-create the venv with `make setup` "
+                                  "and source scripts/env.sh") from exc
+
+
+def one_line(exc: BaseException) -> str:
+    """The check's message on one line (``<name>: error: <this>``)."""
+    return " ".join(str(exc).split())
 
 
 def main() -> int:

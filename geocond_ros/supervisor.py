@@ -688,6 +688,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"geocond launch: error: {text}", file=sys.stderr, flush=True)
         return 2
 
+    from geocond_ros.envcheck import EnvironmentMismatch, check_ros_start, one_line
+
+    try:
+        check_ros_start()
+    except EnvironmentMismatch as exc:
+        return fail(one_line(exc))
+
     config = args.config if args.config is not None else (str(DEFAULT_CONFIG) if DEFAULT_CONFIG.is_file() else None)
     if config is not None and not Path(config).is_file():
         return fail(f"--config: {config!r} is not a file")

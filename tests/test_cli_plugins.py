@@ -53,12 +53,15 @@ def test_core_help_without_rclpy(tmp_path: Path):
     assert proc.returncode == 0, proc.stderr
     assert "usage: geocond train" in proc.stdout
     assert _geocond(env, "ros", "play", "--help").returncode == 0  # registering imports no rclpy
-    for argv in (["play", str(ROOT / "bags" / "demo")], ["ros", "record", str(tmp_path / "rec"), "--topic", "/x"]):
+    cases = ((["play", str(ROOT / "bags" / "demo")], "bag_player"),
+             (["ros", "record", str(tmp_path / "rec"), "--topic", "/x"], "recorder"),
+             (["ros", "launch", "--dry-run"], "geocond launch"))
+    for argv, prefix in cases:  # the check of a starting node / ROS command, before any work
         proc = _geocond(env, *argv)
         assert proc.returncode == 2, (argv, proc.stdout, proc.stderr)
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1, proc.stderr
-        name = " ".join(argv[:2]) if argv[0] == "ros" else argv[0]
-        assert lines[0].startswith(f"geocond {name}: error: the ROS 2 side cannot be imported here: "), lines[0]
+        assert lines[0].startswith(f"{prefix}: error: rclpy cannot be imported here "), lines[0]
         assert "No module named 'rclpy' (test shim)" in lines[0]
+        assert not proc.stdout.strip(), proc.stdout
     assert not (tmp_path / "rec").exists()

@@ -77,12 +77,14 @@ def test_kilted_rclpy_fails_when_a_node_starts_with_clear_message(tmp_path: Path
 
 def test_kilted_rclpy_fails_when_a_ros_command_runs_with_one_line(tmp_path: Path):
     env = _kilted_env(tmp_path)
-    for argv in (["play", "bags/demo"], ["ros", "record", str(tmp_path / "rec"), "--topic", "/x"]):
+    cases = ((["play", "bags/demo"], "bag_player"), (["ros", "record", str(tmp_path / "rec"), "--topic", "/x"], "recorder"),
+             (["launch", "--dry-run"], "geocond launch"))
+    for argv, prefix in cases:
         proc = subprocess.run([sys.executable, "-m", "geocond_core.cli", *argv], env=env, cwd=ROOT,
                               capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2, (argv, proc.stderr)
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1, proc.stderr
-        assert lines[0].startswith(f"geocond {' '.join(argv[:2]) if argv[0] == 'ros' else argv[0]}: error: ")
+        assert lines[0].startswith(f"{prefix}: error: GeoCond-ROS environment check failed: "), lines[0]
         assert "ros-rclpy==7.1.6 is required but 10.0.1 is installed" in lines[0]
     assert not (tmp_path / "rec").exists()

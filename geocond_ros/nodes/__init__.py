@@ -1,6 +1,9 @@
 """GeoCond-ROS nodes, and the plumbing their entry points share.
 
-Every node module exposes ``main(argv=None) -> int`` (``python -m geocond_ros.nodes.<name>``):
+Every node class derives from :func:`geocond_ros.nodes.base.node_base` (parameters, stop flag,
+health, diagnostics, executor) and declares its parameters once, as a
+:class:`geocond_ros.nodes.params.Parameters` (rclpy declarations, validation and flags derive
+from it). Every node module exposes ``main(argv=None) -> int`` (``python -m geocond_ros.nodes.<name>``):
 command-line flags (argparse) become parameter overrides, ``--ros-args ...`` goes to rclpy
 (``-p name:=value``, ``--params-file config/x.yaml``, ``-r old:=new``). Precedence: explicit
 command-line flag > ``--ros-args`` / params file > the declared default.
@@ -18,9 +21,9 @@ import math
 import signal
 import sys
 import threading
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
-__all__ = ["StopFlag", "init_context", "declare", "declare_parameters", "Limit", "ParameterError",
+__all__ = ["StopFlag", "init_context", "declare", "Limit", "ParameterError",
            "overrides_from_args", "msg_class", "add_ros_args", "run_node"]
 
 from dataclasses import dataclass
@@ -195,11 +198,11 @@ class StopFlag:
 def init_context(name: str, ros_args: Sequence[str] | None = None) -> Any:
     """A fresh, initialised rclpy ``Context`` (domain from ``ROS_DOMAIN_ID``), no signal handlers.
 
-    Runs the environment's pin check first (:func:`geocond_ros.envcheck.check_at_start`, once per
-    process): :class:`geocond_ros.envcheck.EnvironmentMismatch` names every violated pin."""
-    from geocond_ros.envcheck import check_at_start
+    Runs the environment's check first (:func:`geocond_ros.envcheck.check_ros_start`, the pins once
+    per process): :class:`geocond_ros.envcheck.EnvironmentMismatch` names every violated pin."""
+    from geocond_ros.envcheck import check_ros_start
 
-    check_at_start()
+    check_ros_start()
     import rclpy
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
@@ -249,26 +252,6 @@ def declare(node: Any, name: str, default: Any, description: str, *, read_only: 
     return value
 
 
-def declare_parameters(node: Any, table: Mapping[str, tuple[Any, str]],
-                       limits: Mapping[str, Limit] | None = None) -> dict[str, Any]:
-    """Declare every parameter of ``table`` (``name -> (default, description)``), coerce what the
-    user typed to the declared type (:func:`coerce_parameter`) and check ``limits``; returns
-    ``name -> value``. Raises :class:`ParameterError` (``name: must be ..., got ...``) for the
-    first bad value, before the node does anything else. A limit's range is added to the
-    parameter's description (``ros2 param describe``)."""
-    limits = limits or {}
-    unknown = set(limits) - set(table)
-    if unknown:
-        raise KeyError(f"limits for undeclared parameters {sorted(unknown)}")
-    values = {}
-    for name, (default, description) in table.items():
-        limit = limits.get(name)
-        if limit is not None:
-            description = f"{description} Valid: {limit.describe()}."
-        values[name] = declare(node, name, default, description, limit=limit)
-    return values
-
-
 def overrides_from_args(args: argparse.Namespace, names: Mapping[str, str]) -> list[Any]:
     """``rclpy.parameter.Parameter`` overrides for the flags given (``dest -> parameter name``;
     a flag left at ``None`` or ``[]`` is not an override)."""
@@ -305,25 +288,29 @@ def add_ros_args(parser: argparse.ArgumentParser) -> None:
                              "(must come last)")
 
 
-def run_node(name: str, node_class: type, args: argparse.Namespace, cli_params: Mapping[str, str], *,
+def run_node(name: str, node_class: type | Callable[[], type], args: argparse.Namespace,
+             cli_params: Mapping[str, str], *,
              work: str = "serve", start_errors: tuple[type[BaseException], ...] = (),
              ready: Any = None) -> int:
     """The lifecycle every node process shares; returns its exit status.
 
-    Runs the environment's pin check (a violated pin prints ``<name>: error: ...`` naming each
-    and exits 2, before rclpy is imported), installs the :class:`StopFlag`, creates the rclpy context (``--ros-args`` of ``args``), builds
+    Runs the environment's check (a violated pin, or no importable rclpy, prints one line
+    ``<name>: error: ...`` naming each and exits 2, before rclpy is imported), installs the :class:`StopFlag`, creates the rclpy context (``--ros-args`` of ``args``), builds
     ``node_class(context, overrides, stop)`` — an exception in ``start_errors`` (bad parameters, a
     refused checkpoint) prints ``<name>: error: ...`` and exits 2 —, prints ``<name>: ready, ...``
-    when ``ready(node)`` gives a text, runs ``node.<work>()`` and always shuts down cleanly
+    when ``ready(node)`` gives a text (``node_class`` may be the function that builds the class:
+    it is called after the check, so nothing imports rclpy before it), runs ``node.<work>()`` and always shuts down cleanly
     (``node.close()`` if it has one, executor, node, context, signal handlers).
     """
-    from geocond_ros.envcheck import EnvironmentMismatch, check_at_start
+    from geocond_ros.envcheck import EnvironmentMismatch, check_ros_start, one_line
 
     try:
-        check_at_start()
+        check_ros_start()
     except EnvironmentMismatch as exc:
-        print(f"{name}: error: {exc}", file=sys.stderr, flush=True)
+        print(f"{name}: error: {one_line(exc)}", file=sys.stderr, flush=True)
         return 2
+    if not isinstance(node_class, type):
+        node_class = node_class()
     stop = StopFlag().install()
     ctx = node = None
     try:

@@ -40,43 +40,39 @@ import sys
 import time
 from typing import Any, Sequence
 
-from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, msg_class, run_node, StopFlag
+from geocond_ros.nodes import Limit, msg_class, run_node
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "bag_player"
 
-#: parameter -> (default, description)
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "bag": ("", "Bag to replay: a rosbag2 folder (metadata.yaml + .mcap) or one .mcap file."),
-    "topics": ([], "Topics to replay (bag names, before remapping); empty = every topic of the bag."),
-    "rate": (1.0, "Playback speed factor: 1.0 = real time, 2.0 = twice as fast, 0 = as fast as possible."),
-    "loop": (False, "Replay the bag repeatedly."),
-    "loop_count": (0, "With loop: number of passes (0 = until interrupted)."),
-    "start_offset": (0.0, "Seconds of the bag to skip, counted from its first message."),
-    "remap": ([], "Topic remappings 'bag_topic:=live_topic'."),
-    "wait_for_subscribers": (0, "Before playing, wait until every topic (or every wait_topics entry) has at "
-                                "least this many subscribers."),
-    "wait_topics": ([], "Live topic names wait_for_subscribers applies to; empty = every replayed topic."),
-    "wait_timeout": (30.0, "Seconds to wait for subscribers before giving up (exit status 2)."),
-    "settle_time": (0.3, "Seconds to wait after subscribers matched (lets both sides finish discovery)."),
-    "ack_timeout": (30.0, "Seconds to wait for acknowledgements (flow control and before exiting)."),
-    "qos_depth": (100, "KEEP_LAST depth of the reliable publishers."),
-    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
-}
-
-#: argparse dest -> parameter (flags given on the command line override the parameter)
-_CLI_TO_PARAM = {k: k for k in PARAMETERS if k != "diagnostics_period"}
-#: Valid values of every numeric parameter, checked at start-up (exit 2 naming the first bad one).
-LIMITS: dict[str, Limit] = {
-    "rate": Limit(0.0, 1e6),
-    "loop_count": Limit(0, 1_000_000_000),
-    "start_offset": Limit(0.0, 1e9),
-    "wait_for_subscribers": Limit(0, 10_000),
-    "wait_timeout": Limit(0, 86_400),
-    "settle_time": Limit(0, 86_400),
-    "ack_timeout": Limit(0, 86_400, lo_open=True),
-    "qos_depth": Limit(1, 100_000),
-    "diagnostics_period": Limit(0, 3600, lo_open=True),
-}
+#: Every parameter, declared once (rclpy declaration, start-up validation and command-line flag).
+SPEC = Parameters([
+    Param("bag", "", "Bag to replay: a rosbag2 folder (metadata.yaml + .mcap) or one .mcap file.", flag=True),
+    Param("topics", [], "Topics to replay (bag names, before remapping); empty = every topic of the bag.",
+          flag=("--topics", "--topic"), metavar="TOPIC"),
+    Param("rate", 1.0, "Playback speed factor: 1.0 = real time, 2.0 = twice as fast, 0 = as fast as possible.",
+          Limit(0.0, 1e6), flag=True),
+    Param("loop", False, "Replay the bag repeatedly.", flag=True),
+    Param("loop_count", 0, "With loop: number of passes (0 = until interrupted).", Limit(0, 1_000_000_000), flag=True),
+    Param("start_offset", 0.0, "Seconds of the bag to skip, counted from its first message.", Limit(0.0, 1e9),
+          flag=True),
+    Param("remap", [], "Topic remappings 'bag_topic:=live_topic'.", flag=True, metavar="FROM:=TO", action="append"),
+    Param("wait_for_subscribers", 0, "Before playing, wait until every topic (or every wait_topics entry) has at "
+                                     "least this many subscribers.", Limit(0, 10_000), flag=True, metavar="N"),
+    Param("wait_topics", [], "Live topic names wait_for_subscribers applies to; empty = every replayed topic.",
+          flag=True, metavar="TOPIC"),
+    Param("wait_timeout", 30.0, "Seconds to wait for subscribers before giving up (exit status 2).",
+          Limit(0, 86_400), flag=True),
+    Param("settle_time", 0.3, "Seconds to wait after subscribers matched (lets both sides finish discovery).",
+          Limit(0, 86_400), flag=True),
+    Param("ack_timeout", 30.0, "Seconds to wait for acknowledgements (flow control and before exiting).",
+          Limit(0, 86_400, lo_open=True), flag=True),
+    QOS_DEPTH(100, "KEEP_LAST depth of the reliable publishers.", flag=True),
+    DIAGNOSTICS_PERIOD,
+])
+#: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
+PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
+LIMITS: dict[str, Limit] = SPEC.limits
 
 
 def parse_remaps(items: Sequence[str]) -> dict[str, str]:
@@ -94,31 +90,24 @@ def parse_remaps(items: Sequence[str]) -> dict[str, str]:
 
 def _node_class() -> type:
     from rclpy.duration import Duration
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
 
     from geocond_ros.bag import BagError, BagReader
-    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.nodes.base import node_base
     from geocond_ros.qos import reliable_qos, rosbags_to_qos
 
-    class BagPlayer(Node):
+    class BagPlayer(node_base()):
         """The player node; :meth:`play` runs the replay and returns the exit status."""
 
-        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
-            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            self.params = declare_parameters(self, PARAMETERS, LIMITS)
-            self.stop = stop if stop is not None else StopFlag()
-            self.health = NodeHealth(self.get_fully_qualified_name(), "bag")
-            attach_diagnostics(self, self.health, float(self.params["diagnostics_period"]))
-            self.executor_ = SingleThreadedExecutor(context=context)
-            self.executor_.add_node(self)
+        NAME, PARAMETERS = NODE_NAME, SPEC
+
+        def hardware_id(self) -> str:
+            return "bag"
+
+        def configure(self) -> None:
             self.published_count = 0
             self.issues: list[Any] = []
 
         # ------------------------------------------------------------- helpers
-        def _err(self, text: str) -> None:
-            print(f"{NODE_NAME}: error: {text}", file=sys.stderr, flush=True)
-
         def _spin(self, seconds: float) -> None:
             """Serve timers for ``seconds`` (0 = one non-blocking pass)."""
             end = time.monotonic() + max(0.0, seconds)
@@ -135,35 +124,35 @@ def _node_class() -> type:
             p = self.params
             rate, depth = float(p["rate"]), int(p["qos_depth"])
             if not p["bag"]:
-                self._err("no bag given (--bag or -p bag:=...)")
+                self.error("no bag given (--bag or -p bag:=...)")
                 return 2
             if not (math.isfinite(rate) and rate >= 0):
-                self._err(f"rate: {rate} must be >= 0 (0 = as fast as possible)")
+                self.error(f"rate: {rate} must be >= 0 (0 = as fast as possible)")
                 return 2
             if depth < 1 or float(p["start_offset"]) < 0 or int(p["loop_count"]) < 0:
-                self._err("qos_depth must be >= 1, start_offset and loop_count >= 0")
+                self.error("qos_depth must be >= 1, start_offset and loop_count >= 0")
                 return 2
             try:
                 remaps = parse_remaps(p["remap"])
                 reader = BagReader(p["bag"])
                 bag_topics = reader.topics
             except (ValueError, BagError, OSError) as exc:
-                self._err(str(exc))
+                self.error(str(exc))
                 return 2
             if not bag_topics:
                 bag_path = Path(p["bag"])
                 empty = bag_path.is_file() and bag_path.stat().st_size == 0
-                self._err(f"bag {bag_path}: " + ("empty file (0 bytes), not an MCAP bag" if empty else
+                self.error(f"bag {bag_path}: " + ("empty file (0 bytes), not an MCAP bag" if empty else
                                                  "holds no topic (not a recorded MCAP bag, or an empty one)"))
                 return 2
             wanted = list(p["topics"]) or sorted(bag_topics)
             unknown = [t for t in wanted if t not in bag_topics]
             if unknown:
-                self._err(f"topics {unknown} are not in the bag (it has {sorted(bag_topics)})")
+                self.error(f"topics {unknown} are not in the bag (it has {sorted(bag_topics)})")
                 return 2
             bad_remap = [a for a in remaps if a not in bag_topics]
             if bad_remap:
-                self._err(f"remap: {bad_remap} are not topics of the bag")
+                self.error(f"remap: {bad_remap} are not topics of the bag")
                 return 2
             status = 0
             pubs: dict[str, Any] = {}
@@ -172,14 +161,14 @@ def _node_class() -> type:
                 try:
                     cls = msg_class(info.msgtype)
                 except ImportError as exc:
-                    self._err(f"topic {t}: {exc}; not replayed")
+                    self.error(f"topic {t}: {exc}; not replayed")
                     self.health.rejected(f"topic {t}: type {info.msgtype} not importable")
                     status = 1
                     continue
                 qos = rosbags_to_qos(info.offered_qos[0], depth) if info.offered_qos else reliable_qos(depth)
                 pubs[t] = self.create_publisher(cls, remaps.get(t, t), qos)
             if not pubs:
-                self._err("nothing to replay")
+                self.error("nothing to replay")
                 return 2
             n_subs = int(p["wait_for_subscribers"])
             waited = list(pubs.values())
@@ -187,7 +176,7 @@ def _node_class() -> type:
                 live = {pub.topic_name: pub for pub in pubs.values()}
                 missing = [t for t in p["wait_topics"] if t not in live]
                 if missing:
-                    self._err(f"wait_topics: {missing} are not replayed topics (live names: {sorted(live)})")
+                    self.error(f"wait_topics: {missing} are not replayed topics (live names: {sorted(live)})")
                     return 2
                 waited = [live[t] for t in p["wait_topics"]]
             if n_subs > 0:
@@ -197,7 +186,7 @@ def _node_class() -> type:
                         return self.stop.exit_code
                     if time.monotonic() > deadline:
                         missing = [pub.topic_name for pub in waited if pub.get_subscription_count() < n_subs]
-                        self._err(f"fewer than {n_subs} subscribers on {missing} after {p['wait_timeout']} s")
+                        self.error(f"fewer than {n_subs} subscribers on {missing} after {p['wait_timeout']} s")
                         return 2
                     self._spin(0.02)
                 self._spin(float(p["settle_time"]))
@@ -257,7 +246,7 @@ def _node_class() -> type:
             self.issues = first_issues or []
             acked = all([self._wait_acked(pub) for pub in pubs.values()])
             if not acked:
-                self._err(f"not every message was acknowledged within {p['ack_timeout']} s")
+                self.error(f"not every message was acknowledged within {p['ack_timeout']} s")
                 self.health.dropped(reason="final acknowledgement timeout")
                 if status == 0:
                     status = 3
@@ -273,36 +262,14 @@ def _node_class() -> type:
 
 
 def add_arguments(parser: argparse.ArgumentParser, *, positional_bag: bool = False) -> None:
-    """The player's flags (all optional overrides of the ROS parameters)."""
-    if positional_bag:
-        parser.add_argument("bag", metavar="BAG", help=PARAMETERS["bag"][1])
-    else:
-        parser.add_argument("--bag", default=None, help=PARAMETERS["bag"][1])
-    parser.add_argument("--topics", "--topic", dest="topics", nargs="+", action="extend", default=None,
-                        metavar="TOPIC", help=PARAMETERS["topics"][1])
-    parser.add_argument("--rate", type=float, default=None, help=PARAMETERS["rate"][1] + " Default 1.0.")
-    parser.add_argument("--loop", action="store_const", const=True, default=None, help=PARAMETERS["loop"][1])
-    parser.add_argument("--loop-count", dest="loop_count", type=int, default=None, help=PARAMETERS["loop_count"][1])
-    parser.add_argument("--start-offset", dest="start_offset", type=float, default=None,
-                        help=PARAMETERS["start_offset"][1])
-    parser.add_argument("--remap", action="append", default=None, metavar="FROM:=TO", help=PARAMETERS["remap"][1])
-    parser.add_argument("--wait-for-subscribers", dest="wait_for_subscribers", type=int, default=None,
-                        metavar="N", help=PARAMETERS["wait_for_subscribers"][1])
-    parser.add_argument("--wait-topics", dest="wait_topics", nargs="+", action="extend", default=None,
-                        metavar="TOPIC", help=PARAMETERS["wait_topics"][1])
-    parser.add_argument("--wait-timeout", dest="wait_timeout", type=float, default=None,
-                        help=PARAMETERS["wait_timeout"][1])
-    parser.add_argument("--settle-time", dest="settle_time", type=float, default=None,
-                        help=PARAMETERS["settle_time"][1])
-    parser.add_argument("--ack-timeout", dest="ack_timeout", type=float, default=None,
-                        help=PARAMETERS["ack_timeout"][1])
-    parser.add_argument("--qos-depth", dest="qos_depth", type=int, default=None, help=PARAMETERS["qos_depth"][1])
-    add_ros_args(parser)
+    """The player's flags (all optional overrides of the ROS parameters; ``positional_bag``: the bag is
+    the positional ``BAG``, as in ``geocond play BAG``) and ``--ros-args``."""
+    SPEC.add_arguments(parser, positional={"bag": "BAG"} if positional_bag else None)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the player with parsed ``args``; returns the exit status."""
-    return run_node(NODE_NAME, _node_class(), args, _CLI_TO_PARAM, work="play")
+    return run_node(NODE_NAME, _node_class, args, SPEC.cli, work="play")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

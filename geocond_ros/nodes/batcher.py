@@ -65,68 +65,55 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, run_node, StopFlag
+from geocond_ros.nodes import Limit, run_node, StopFlag
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "batcher"
 KEYFRAME_POLICIES = ("all", "every_k", "motion")
 CAMERA_INFO_MATCHES = ("stamp", "latest", "stamp_or_latest")
 
-#: parameter -> (default, description)
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "image_topic": ("/camera/image_raw", "Input sensor_msgs/Image topic."),
-    "camera_info_topic": ("/camera/camera_info",
-                          "Input sensor_msgs/CameraInfo topic ('' = none: batches carry no camera_info)."),
-    "batch_topic": ("/geocond/image_batch", "Output msg_defs/ImageBatch topic."),
-    "batch_size": (5, "Frames per batch S (>= 2)."),
-    "stride": (2, "Keyframes between the first frames of consecutive batches (>= 1; < batch_size overlaps)."),
-    "keyframe_policy": ("all", "Which valid frames become keyframes: all, every_k or motion."),
-    "keyframe_every": (1, "every_k: keep every k-th valid frame (the first one included)."),
-    "min_motion": (4.0, "motion: minimum mean absolute grey-level difference (0..255) between the thumbnails "
-                        "of a frame and of the last keyframe."),
-    "motion_thumbnail": (64, "motion: width in pixels of the grey thumbnails compared."),
-    "eviction_policy": ("", "'' = sliding window with stride; else a bounded buffer of batch_size frames with this "
-                            "geocond_core.streaming eviction policy (uncertainty, native, fusion, overlap, uniform, "
-                            "reservoir, fifo)."),
-    "eviction_options": ("{}", "JSON object of keyword arguments of the eviction policy (e.g. {\"k\": 3})."),
-    "edges_topic": ("/geocond/edges", "Input msg_defs/EdgeReliabilityArray topic: edge scores for eviction policies."),
-    "camera_info_match": ("stamp_or_latest", "CameraInfo for an image: stamp (exact stamp), latest, or "
-                                             "stamp_or_latest (exact when already received, else latest)."),
-    "camera_info_timeout": (0.5, "Seconds an image waits for its CameraInfo before it is dropped."),
-    "first_frame_id": (0, "Frame id of the first keyframe (ids count up from it)."),
-    "first_batch_id": (0, "Batch id of the first batch (ids count up from it)."),
-    "frame_id": ("", "header.frame_id of the batches ('' = the images' frame_id)."),
-    "input_reliable": (False, "Subscribe to the camera with reliable QoS (default best effort: matches any "
-                              "camera driver)."),
-    "input_depth": (10, "KEEP_LAST depth of the camera subscriptions."),
-    "qos_depth": (10, "KEEP_LAST depth of the reliable ImageBatch publisher."),
-    "size_reset_count": (10, "Consecutive images of one new size that restart the stream at that size "
-                             "(0 = never: other sizes are always rejected)."),
-    "stale_after": (5.0, "Seconds without input before /diagnostics warns (0 = never)."),
-    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
-}
-
-#: argparse dest -> parameter (flags given on the command line override the parameter)
-_CLI = {k: k for k in ("image_topic", "camera_info_topic", "batch_topic", "batch_size", "stride",
-                       "keyframe_policy", "keyframe_every", "min_motion", "first_frame_id", "first_batch_id",
-                       "eviction_policy")}
-#: Valid values of every numeric and enumerated parameter, checked at start-up (exit 2 naming the first bad one).
-LIMITS: dict[str, Limit] = {
-    "batch_size": Limit(2, 1000),
-    "stride": Limit(1, 1000),
-    "keyframe_policy": Limit(choices=KEYFRAME_POLICIES),
-    "keyframe_every": Limit(1, 1_000_000),
-    "min_motion": Limit(0.0, 255.0),
-    "motion_thumbnail": Limit(4, 4096),
-    "camera_info_match": Limit(choices=CAMERA_INFO_MATCHES),
-    "camera_info_timeout": Limit(0, 86_400),
-    "first_frame_id": Limit(0, None),
-    "first_batch_id": Limit(0, None),
-    "input_depth": Limit(1, 100_000),
-    "qos_depth": Limit(1, 100_000),
-    "size_reset_count": Limit(0, 1_000_000),
-    "stale_after": Limit(0, 86_400),
-    "diagnostics_period": Limit(0, 3600, lo_open=True),
-}
+#: Every parameter, declared once (rclpy declaration, start-up validation and command-line flag).
+SPEC = Parameters([
+    Param("image_topic", "/camera/image_raw", "Input sensor_msgs/Image topic.", flag=True),
+    Param("camera_info_topic", "/camera/camera_info",
+          "Input sensor_msgs/CameraInfo topic ('' = none: batches carry no camera_info).", flag=True),
+    Param("batch_topic", "/geocond/image_batch", "Output msg_defs/ImageBatch topic.", flag=True),
+    Param("batch_size", 5, "Frames per batch S (>= 2).", Limit(2, 1000), flag=("--batch-size", "-S")),
+    Param("stride", 2, "Keyframes between the first frames of consecutive batches (>= 1; < batch_size overlaps).",
+          Limit(1, 1000), flag=True),
+    Param("keyframe_policy", "all", "Which valid frames become keyframes: all, every_k or motion.",
+          Limit(choices=KEYFRAME_POLICIES), flag=True),
+    Param("keyframe_every", 1, "every_k: keep every k-th valid frame (the first one included).",
+          Limit(1, 1_000_000), flag=True),
+    Param("min_motion", 4.0, "motion: minimum mean absolute grey-level difference (0..255) between the thumbnails "
+                             "of a frame and of the last keyframe.", Limit(0.0, 255.0), flag=True),
+    Param("motion_thumbnail", 64, "motion: width in pixels of the grey thumbnails compared.", Limit(4, 4096)),
+    Param("eviction_policy", "", "'' = sliding window with stride; else a bounded buffer of batch_size frames with "
+                                 "this geocond_core.streaming eviction policy (uncertainty, native, fusion, overlap, "
+                                 "uniform, reservoir, fifo).", flag=True),
+    Param("eviction_options", "{}", "JSON object of keyword arguments of the eviction policy (e.g. {\"k\": 3})."),
+    Param("edges_topic", "/geocond/edges",
+          "Input msg_defs/EdgeReliabilityArray topic: edge scores for eviction policies."),
+    Param("camera_info_match", "stamp_or_latest", "CameraInfo for an image: stamp (exact stamp), latest, or "
+                                                  "stamp_or_latest (exact when already received, else latest).",
+          Limit(choices=CAMERA_INFO_MATCHES)),
+    Param("camera_info_timeout", 0.5, "Seconds an image waits for its CameraInfo before it is dropped.",
+          Limit(0, 86_400)),
+    Param("first_frame_id", 0, "Frame id of the first keyframe (ids count up from it).", Limit(0, None), flag=True),
+    Param("first_batch_id", 0, "Batch id of the first batch (ids count up from it).", Limit(0, None), flag=True),
+    Param("frame_id", "", "header.frame_id of the batches ('' = the images' frame_id)."),
+    Param("input_reliable", False, "Subscribe to the camera with reliable QoS (default best effort: matches any "
+                                   "camera driver)."),
+    Param("input_depth", 10, "KEEP_LAST depth of the camera subscriptions.", Limit(1, 100_000)),
+    QOS_DEPTH(10, "KEEP_LAST depth of the reliable ImageBatch publisher."),
+    Param("size_reset_count", 10, "Consecutive images of one new size that restart the stream at that size "
+                                  "(0 = never: other sizes are always rejected).", Limit(0, 1_000_000)),
+    Param("stale_after", 5.0, "Seconds without input before /diagnostics warns (0 = never).", Limit(0, 86_400)),
+    DIAGNOSTICS_PERIOD,
+])
+#: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
+PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
+LIMITS: dict[str, Limit] = SPEC.limits
 
 
 # --------------------------------------------------------------------------- ROS-free logic
@@ -284,33 +271,27 @@ class _Pending:
 
 
 def _node_class() -> type:
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
     from sensor_msgs.msg import CameraInfo, Image
 
     from geocond_ros.conversions import (COLOR_ENCODINGS, MessageError, array_to_image, camera_info_to_K,
                                          image_to_array, make_header, stamp_to_ns)
-    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.nodes.base import node_base
     from geocond_ros.qos import batch_qos, camera_input_qos, output_qos
     from msg_defs.msg import EdgeReliabilityArray, ImageBatch
 
-    class Batcher(Node):
+    class Batcher(node_base()):
         """The batcher node; construction validates the parameters (``ValueError`` names one)."""
 
-        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
-            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            p = self.params = declare_parameters(self, PARAMETERS, LIMITS)
-            self.stop = stop if stop is not None else StopFlag()
-            if p["camera_info_match"] not in CAMERA_INFO_MATCHES:
-                raise ValueError(f"camera_info_match: must be one of {CAMERA_INFO_MATCHES}, "
-                                 f"got {p['camera_info_match']!r}")
-            for name in ("camera_info_timeout", "stale_after"):
-                if not float(p[name]) >= 0:
-                    raise ValueError(f"{name}: must be >= 0, got {p[name]}")
-            if int(p["first_frame_id"]) < 0 or int(p["first_batch_id"]) < 0:
-                raise ValueError("first_frame_id and first_batch_id must be >= 0")
-            if int(p["size_reset_count"]) < 0:
-                raise ValueError(f"size_reset_count: must be >= 0, got {p['size_reset_count']}")
+        NAME, PARAMETERS = NODE_NAME, SPEC
+
+        def hardware_id(self) -> str:
+            return "camera"
+
+        def health_options(self) -> dict[str, Any]:
+            return {"stale_after_s": float(self.params["stale_after"]) or None}
+
+        def configure(self) -> None:
+            p = self.params
             if not p["image_topic"] or not p["batch_topic"]:
                 raise ValueError("image_topic and batch_topic must not be empty")
             if p["eviction_policy"]:
@@ -325,9 +306,6 @@ def _node_class() -> type:
                 self.window = BatchWindow(int(p["batch_size"]), int(p["stride"]))
             self.selector = KeyframeSelector(p["keyframe_policy"], int(p["keyframe_every"]),
                                              float(p["min_motion"]), int(p["motion_thumbnail"]))
-            stale = float(p["stale_after"])
-            self.health = NodeHealth(self.get_fully_qualified_name(), "camera", stale_after_s=stale or None)
-            attach_diagnostics(self, self.health, float(p["diagnostics_period"]))
             self.pub = self.create_publisher(ImageBatch, p["batch_topic"], batch_qos(int(p["qos_depth"])))
             in_qos = camera_input_qos(int(p["input_depth"]), reliable=bool(p["input_reliable"]))
             self.create_subscription(Image, p["image_topic"], self._on_image, in_qos)
@@ -347,8 +325,6 @@ def _node_class() -> type:
             self.size_changes = 0
             self.keyframes = 0
             self.batch_id = int(p["first_batch_id"])
-            self.executor_ = SingleThreadedExecutor(context=context)
-            self.executor_.add_node(self)
 
         # -- inputs ------------------------------------------------------------------------
         def _on_info(self, msg: Any) -> None:
@@ -488,34 +464,14 @@ def _node_class() -> type:
             self.batch_id += 1
 
         def serve(self) -> int:
-            while not self.stop:
-                self.executor_.spin_once(timeout_sec=0.1)
-            return 0
+            return self.spin_until_stopped()
 
     return Batcher
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The batcher's flags (all optional overrides of the ROS parameters)."""
-    parser.add_argument("--image-topic", dest="image_topic", default=None, help=PARAMETERS["image_topic"][1])
-    parser.add_argument("--camera-info-topic", dest="camera_info_topic", default=None,
-                        help=PARAMETERS["camera_info_topic"][1])
-    parser.add_argument("--batch-topic", dest="batch_topic", default=None, help=PARAMETERS["batch_topic"][1])
-    parser.add_argument("--batch-size", "-S", dest="batch_size", type=int, default=None,
-                        help=PARAMETERS["batch_size"][1])
-    parser.add_argument("--stride", type=int, default=None, help=PARAMETERS["stride"][1])
-    parser.add_argument("--keyframe-policy", dest="keyframe_policy", choices=KEYFRAME_POLICIES, default=None,
-                        help=PARAMETERS["keyframe_policy"][1])
-    parser.add_argument("--keyframe-every", dest="keyframe_every", type=int, default=None,
-                        help=PARAMETERS["keyframe_every"][1])
-    parser.add_argument("--min-motion", dest="min_motion", type=float, default=None, help=PARAMETERS["min_motion"][1])
-    parser.add_argument("--eviction-policy", dest="eviction_policy", default=None,
-                        help=PARAMETERS["eviction_policy"][1])
-    parser.add_argument("--first-frame-id", dest="first_frame_id", type=int, default=None,
-                        help=PARAMETERS["first_frame_id"][1])
-    parser.add_argument("--first-batch-id", dest="first_batch_id", type=int, default=None,
-                        help=PARAMETERS["first_batch_id"][1])
-    add_ros_args(parser)
+    """The batcher's flags (all optional overrides of the ROS parameters) and ``--ros-args``."""
+    SPEC.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -525,7 +481,7 @@ def run(args: argparse.Namespace) -> int:
         return (f"{p['image_topic']} -> {p['batch_topic']}, S={p['batch_size']} stride={p['stride']} "
                 f"keyframes={p['keyframe_policy']}" + (f" eviction={p['eviction_policy']}" if p["eviction_policy"] else ""))
 
-    return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(ValueError,), ready=ready)
+    return run_node(NODE_NAME, _node_class, args, SPEC.cli, start_errors=(ValueError,), ready=ready)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

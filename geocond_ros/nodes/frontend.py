@@ -41,36 +41,35 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, run_node, StopFlag
+from geocond_ros.nodes import Limit, run_node
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "frontend"
 CLASSICAL = "classical"
 
-#: parameter -> (default, description)
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "backbone": (CLASSICAL, "Backbone adapter name (geocond_core.backbones registry), e.g. classical, vggt."),
-    "weights": ("", "Local checkpoint file (or folder) of a learned backbone; validated at start-up, never a URL."),
-    "device": ("cpu", "Torch device of learned backbones (ignored by classical)."),
-    "backbone_options": ("{}", "JSON object of extra keyword arguments for the backbone constructor."),
-    "needs_intrinsics": ("auto", "Reject batches without camera_info: auto (classical: yes), true or false."),
-    "input_topic": ("/geocond/image_batch", "Input msg_defs/ImageBatch topic."),
-    "output_topic": ("/geocond/backbone_output", "Output msg_defs/BackboneOutput topic."),
-    "world_frame": ("", "header.frame_id of the outputs ('' = '<batch frame_id>_world')."),
-    "backbone_version": ("", "backbone_version written into the outputs."),
-    "qos_depth": (10, "KEEP_LAST depth of the reliable input and output."),
-    "queue_size": (4, "Batches waiting for the backbone; when full the oldest is dropped (counted)."),
-    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
-}
-
-_CLI = {k: k for k in ("backbone", "weights", "device", "backbone_options", "input_topic", "output_topic",
-                       "queue_size")}
-#: Valid values of every numeric and enumerated parameter, checked at start-up (exit 2 naming the first bad one).
-LIMITS: dict[str, Limit] = {
-    "needs_intrinsics": Limit(choices=("auto", "true", "false")),
-    "qos_depth": Limit(1, 100_000),
-    "queue_size": Limit(1, 100_000),
-    "diagnostics_period": Limit(0, 3600, lo_open=True),
-}
+#: Every parameter, declared once (rclpy declaration, start-up validation and command-line flag).
+SPEC = Parameters([
+    Param("backbone", CLASSICAL, "Backbone adapter name (geocond_core.backbones registry), e.g. classical, vggt.",
+          flag=True),
+    Param("weights", "", "Local checkpoint file (or folder) of a learned backbone; validated at start-up, never a URL.",
+          flag=True),
+    Param("device", "cpu", "Torch device of learned backbones (ignored by classical).", flag=True),
+    Param("backbone_options", "{}", "JSON object of extra keyword arguments for the backbone constructor.",
+          flag=True, metavar="JSON"),
+    Param("needs_intrinsics", "auto", "Reject batches without camera_info: auto (classical: yes), true or false.",
+          Limit(choices=("auto", "true", "false"))),
+    Param("input_topic", "/geocond/image_batch", "Input msg_defs/ImageBatch topic.", flag=True),
+    Param("output_topic", "/geocond/backbone_output", "Output msg_defs/BackboneOutput topic.", flag=True),
+    Param("world_frame", "", "header.frame_id of the outputs ('' = '<batch frame_id>_world')."),
+    Param("backbone_version", "", "backbone_version written into the outputs."),
+    QOS_DEPTH(10, "KEEP_LAST depth of the reliable input and output."),
+    Param("queue_size", 4, "Batches waiting for the backbone; when full the oldest is dropped (counted).",
+          Limit(1, 100_000), flag=True),
+    DIAGNOSTICS_PERIOD,
+])
+#: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
+PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
+LIMITS: dict[str, Limit] = SPEC.limits
 
 
 def needs_weights(backbone: str) -> bool:
@@ -145,43 +144,38 @@ def build_backbone(name: str, weights: Path | None, device: str = "cpu",
 
 
 def _node_class() -> type:
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
     from rclpy.serialization import deserialize_message
 
     from geocond_ros.conversions import (MessageError, image_batch_to_arrays, make_header,
                                          prediction_to_backbone_output)
-    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.nodes.base import node_base
     from geocond_ros.qos import batch_qos, output_qos
     from msg_defs.msg import BackboneOutput, ImageBatch
 
-    class Frontend(Node):
+    class Frontend(node_base()):
         """The front-end node; construction builds the backbone (``ValueError`` / ``FileNotFoundError``)."""
 
-        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
-            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            p = self.params = declare_parameters(self, PARAMETERS, LIMITS)
-            self.stop = stop if stop is not None else StopFlag()
-            if int(p["queue_size"]) < 1:
-                raise ValueError(f"queue_size: must be >= 1, got {p['queue_size']}")
-            if p["needs_intrinsics"] not in ("auto", "true", "false"):
-                raise ValueError(f"needs_intrinsics: must be auto, true or false, got {p['needs_intrinsics']!r}")
+        NAME, PARAMETERS = NODE_NAME, SPEC
+
+        def hardware_id(self) -> str:
+            return "cpu" if self.params["device"] == "cpu" else self.params["device"]
+
+        def configure(self) -> None:
+            p = self.params
             name = str(p["backbone"])
             weights = validated_weights_path(p["weights"], name)
             self.backbone = build_backbone(name, weights, str(p["device"]), parse_options(p["backbone_options"]))
             self.needs_K = not needs_weights(name) if p["needs_intrinsics"] == "auto" else p["needs_intrinsics"] == "true"
-            self.health = NodeHealth(self.get_fully_qualified_name(), "cpu" if p["device"] == "cpu" else p["device"])
             self.health.set_value("backbone", name)
             self.backbone_errors = 0
-            attach_diagnostics(self, self.health, float(p["diagnostics_period"]))
             self.pub = self.create_publisher(BackboneOutput, p["output_topic"], output_qos(int(p["qos_depth"])))
             self.create_subscription(ImageBatch, p["input_topic"], self._on_batch, batch_qos(int(p["qos_depth"])),
                                      raw=True)
             self.queue: deque[tuple[bytes, float]] = deque()
             self.last_batch_id: int | None = None
             self._decode = lambda data: deserialize_message(data, ImageBatch)
-            self.executor_ = SingleThreadedExecutor(context=context)
-            self.executor_.add_node(self)
+
+        def on_started(self) -> None:
             self.stop.reinstall()  # the backbone's imports (pycolmap -> glog) may have taken SIGTERM
 
         def _on_batch(self, data: bytes) -> None:
@@ -252,21 +246,13 @@ def _node_class() -> type:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The front-end's flags (all optional overrides of the ROS parameters)."""
-    parser.add_argument("--backbone", default=None, help=PARAMETERS["backbone"][1])
-    parser.add_argument("--weights", default=None, help=PARAMETERS["weights"][1])
-    parser.add_argument("--device", default=None, help=PARAMETERS["device"][1])
-    parser.add_argument("--backbone-options", dest="backbone_options", default=None, metavar="JSON",
-                        help=PARAMETERS["backbone_options"][1])
-    parser.add_argument("--input-topic", dest="input_topic", default=None, help=PARAMETERS["input_topic"][1])
-    parser.add_argument("--output-topic", dest="output_topic", default=None, help=PARAMETERS["output_topic"][1])
-    parser.add_argument("--queue-size", dest="queue_size", type=int, default=None, help=PARAMETERS["queue_size"][1])
-    add_ros_args(parser)
+    """The front-end's flags (all optional overrides of the ROS parameters) and ``--ros-args``."""
+    SPEC.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the front-end with parsed ``args`` until SIGINT / SIGTERM; returns the exit status."""
-    return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(Exception,),  # bad parameters, no backbone
+    return run_node(NODE_NAME, _node_class, args, SPEC.cli, start_errors=(Exception,),  # bad parameters, no backbone
                     ready=lambda n: f"backbone {n.params['backbone']}, {n.params['input_topic']} -> "
                                     f"{n.params['output_topic']}")
 

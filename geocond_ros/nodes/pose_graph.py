@@ -49,42 +49,40 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, run_node, StopFlag
+from geocond_ros.nodes import Limit, run_node
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "pose_graph"
 _INT64_MAX = 2**63 - 1
 
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "edges_topic": ("/geocond/edges", "Input msg_defs/EdgeReliabilityArray topic."),
-    "estimate_topic": ("/geocond/pose_graph", "Output msg_defs/PoseGraphEstimate topic."),
-    "poses_topic": ("/geocond/poses", "Output geometry_msgs/PoseArray topic (for viewers)."),
-    "solver": ("chordal_lm", "Rotation averaging solver: chordal_lm, shonan or gnc_tls."),
-    "window": (0, "Keep the newest N frames (0 = keep every frame)."),
-    "use_weights": (True, "Weight edges by exp(-gamma u) from the edge array (False = uniform)."),
-    "use_refined": (True, "Use the refined rotation of REFINE edges that were refined."),
-    "journal": ("", "Append-only JSON-lines file of accepted edges; restored at start-up ('' = off)."),
-    "frame_id": ("world", "frame_id of the published estimate."),
-    "qos_depth": (10, "KEEP_LAST depth of the publishers (reliable)."),
-    "input_depth": (100, "KEEP_LAST depth of the edge-array subscription (reliable; arrays are small, a deep "
-                         "reader queue absorbs bursts while a solve holds the interpreter)."),
-    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
-    "mode": ("rotation", "rotation: rotation averaging only (positions zero); full: rotations, MFAS-filtered "
-                         "translation recovery and a Pose3 graph with the edges' covariances and per-batch scales; "
-                         "sfm: without the Pose3 graph (geocond_core.fusion)."),
-    "fusion_robust": ("none", "full mode: none, or gnc (truncated least squares on the Pose3 graph)."),
-    "path_topic": ("/geocond/path", "Output nav_msgs/Path of the fused trajectory (full / sfm modes)."),
-}
-_CLI = {"solver": "solver", "window": "window", "journal": "journal", "mode": "mode"}
 MODES = ("rotation", "full", "sfm")
-#: Valid values of every numeric parameter, checked at start-up (exit 2 naming the first bad one).
-LIMITS: dict[str, Limit] = {
-    "window": Limit(0, 10_000_000),
-    "qos_depth": Limit(1, 100_000),
-    "input_depth": Limit(1, 100_000),
-    "diagnostics_period": Limit(0, 3600, lo_open=True),
-    "mode": Limit(choices=MODES),
-    "fusion_robust": Limit(choices=("none", "gnc")),
-}
+#: Every parameter, declared once (rclpy declaration, start-up validation and command-line flag);
+#: ``solver`` is checked against :data:`geocond_core.posegraph.SOLVERS` when the node starts.
+SPEC = Parameters([
+    Param("edges_topic", "/geocond/edges", "Input msg_defs/EdgeReliabilityArray topic."),
+    Param("estimate_topic", "/geocond/pose_graph", "Output msg_defs/PoseGraphEstimate topic."),
+    Param("poses_topic", "/geocond/poses", "Output geometry_msgs/PoseArray topic (for viewers)."),
+    Param("solver", "chordal_lm", "Rotation averaging solver: chordal_lm, shonan or gnc_tls.", flag=True),
+    Param("window", 0, "Keep the newest N frames (0 = keep every frame).", Limit(0, 10_000_000), flag=True),
+    Param("use_weights", True, "Weight edges by exp(-gamma u) from the edge array (False = uniform)."),
+    Param("use_refined", True, "Use the refined rotation of REFINE edges that were refined."),
+    Param("journal", "", "Append-only JSON-lines file of accepted edges; restored at start-up ('' = off).", flag=True),
+    Param("frame_id", "world", "frame_id of the published estimate."),
+    QOS_DEPTH(10, "KEEP_LAST depth of the publishers (reliable)."),
+    Param("input_depth", 100, "KEEP_LAST depth of the edge-array subscription (reliable; arrays are small, a deep "
+                              "reader queue absorbs bursts while a solve holds the interpreter).", Limit(1, 100_000)),
+    DIAGNOSTICS_PERIOD,
+    Param("mode", "rotation", "rotation: rotation averaging only (positions zero); full: rotations, MFAS-filtered "
+                              "translation recovery and a Pose3 graph with the edges' covariances and per-batch "
+                              "scales; sfm: without the Pose3 graph (geocond_core.fusion).",
+          Limit(choices=MODES), flag=True),
+    Param("fusion_robust", "none", "full mode: none, or gnc (truncated least squares on the Pose3 graph).",
+          Limit(choices=("none", "gnc"))),
+    Param("path_topic", "/geocond/path", "Output nav_msgs/Path of the fused trajectory (full / sfm modes)."),
+])
+#: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
+PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
+LIMITS: dict[str, Limit] = SPEC.limits
 
 
 class EdgeGraph:
@@ -155,30 +153,24 @@ class EdgeGraph:
 
 def _node_class() -> type:
     from geometry_msgs.msg import Pose, PoseArray, Quaternion
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
     from rclpy.serialization import deserialize_message
 
     from geocond_core.geometry import matrix_to_quat
     from geocond_core.posegraph import SOLVERS, average_rotations
     from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS
     from geocond_ros.conversions import MessageError, edge_frame_ids, transform_to_matrix
-    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.nodes.base import node_base
     from geocond_ros.qos import output_qos
     from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
 
-    class PoseGraphNode(Node):
-        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
-            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            p = self.params = declare_parameters(self, PARAMETERS, LIMITS)
+    class PoseGraphNode(node_base()):
+        NAME, PARAMETERS = NODE_NAME, SPEC
+
+        def configure(self) -> None:
+            p = self.params
             if p["solver"] not in SOLVERS:
                 raise ValueError(f"solver: must be one of {SOLVERS}, got {p['solver']!r}")
-            if int(p["window"]) < 0:
-                raise ValueError(f"window: must be >= 0, got {p['window']}")
-            self.stop = stop if stop is not None else StopFlag()
             self.graph = EdgeGraph(int(p["window"]))
-            self.health = NodeHealth(self.get_fully_qualified_name(), "cpu")
-            attach_diagnostics(self, self.health, float(p["diagnostics_period"]))
             qos = output_qos(int(p["qos_depth"]))
             self.pub_est = self.create_publisher(PoseGraphEstimate, p["estimate_topic"], qos)
             self.pub_poses = self.create_publisher(PoseArray, p["poses_topic"], qos)
@@ -192,8 +184,6 @@ def _node_class() -> type:
             self.journal = None
             if p["journal"]:
                 self.journal = self._open_journal(Path(p["journal"]))
-            self.executor_ = SingleThreadedExecutor(context=context)
-            self.executor_.add_node(self)
             self.last_stamp = None
             self.pending = 0  # decoded arrays not yet covered by a published estimate
             self.pending_since = 0.0  # perf_counter() at the receipt of the oldest pending array
@@ -379,8 +369,7 @@ def _node_class() -> type:
         def serve(self) -> int:
             solver = threading.Thread(target=self._solver, name="pose-graph-solver", daemon=True)
             solver.start()
-            while not self.stop:
-                self.executor_.spin_once(timeout_sec=0.1)
+            self.spin_until_stopped()
             solver.join(timeout=30.0)  # publish the estimate of what was received
             return 0
 
@@ -392,16 +381,13 @@ def _node_class() -> type:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--solver", default=None, help=PARAMETERS["solver"][1])
-    parser.add_argument("--window", type=int, default=None, help=PARAMETERS["window"][1])
-    parser.add_argument("--journal", default=None, help=PARAMETERS["journal"][1])
-    parser.add_argument("--mode", default=None, choices=MODES, help=PARAMETERS["mode"][1])
-    add_ros_args(parser)
+    """The pose-graph node's flags (all optional overrides of the ROS parameters) and ``--ros-args``."""
+    SPEC.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the pose-graph node with parsed ``args`` until SIGINT / SIGTERM; returns the exit status."""
-    return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(ValueError, OSError),
+    return run_node(NODE_NAME, _node_class, args, SPEC.cli, start_errors=(ValueError, OSError),
                     ready=lambda n: f"solver {n.params['solver']}")
 
 

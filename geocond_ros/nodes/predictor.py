@@ -42,85 +42,78 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, run_node, StopFlag
+from geocond_ros.nodes import Limit, run_node
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "predictor"
 DEFAULT_MODEL = str(Path(__file__).resolve().parents[2] / "geocond_core" / "models" / "geocond_real.pt")
 
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "model": (DEFAULT_MODEL, "GeoCond checkpoint file (.pt); validated at start-up."),
-    "covariance_model": ("", "Edge covariance model (.cov.json from `geocond covariance fit`, fitted on this "
-                             "checkpoint); empty: <model>.cov.json beside the checkpoint when present; 'none' (or "
-                             "no such file): the u-derived isotropic fallback. Validated at start-up."),
-    "image_batch_topic": ("/geocond/image_batch", "Input msg_defs/ImageBatch topic."),
-    "backbone_output_topic": ("/geocond/backbone_output", "Input msg_defs/BackboneOutput topic."),
-    "edges_topic": ("/geocond/edges", "Output msg_defs/EdgeReliabilityArray topic."),
-    "markers_topic": ("/geocond/edge_markers", "Output visualization_msgs/MarkerArray topic."),
-    "capture_topic": ("/geocond/capture_request", "Output msg_defs/CaptureRequest topic."),
-    "qos_depth": (10, "KEEP_LAST depth of inputs and outputs (reliable)."),
-    "cache_size": (16, "Batches kept while waiting for their other half (oldest dropped first)."),
-    "queue_size": (32, "Matched batches waiting for processing (oldest dropped first when full)."),
-    "match_timeout": (10.0, "Seconds a half-matched batch waits before it is dropped."),
-    "refinement": ("gated", "Bundle adjustment: off, gated (when an edge is REFINE) or always."),
-    "gate_threshold": (-1.0, "REFINE when the gate g >= this; negative: the checkpoint's threshold (chosen on its "
-                             "validation split)."),
-    "prune_probability": (0.5, "PRUNE when the calibrated failure probability >= this."),
-    "prune_uncertainty": (float("inf"), "PRUNE when u >= this (used only without calibration)."),
-    "min_parallax_deg": (1.0, "A pruned edge below this parallax becomes REQUEST_VIEWS."),
-    "min_covisibility": (0.2, "A pruned edge below this co-visibility becomes REQUEST_VIEWS."),
-    "gamma": (1.0, "Fusion weight w = exp(-gamma u)."),
-    "min_trusted_edges": (3, "Fewer trusted (KEEP/REFINE) edges in a batch -> CaptureRequest."),
-    "capture_threshold": (0.5, "CaptureRequest when the batch's mean calibrated failure probability exceeds this "
-                               "(adaptive-capture rule; a conformal threshold from `geocond control capture`)."),
-    "feature_stride": (8, "Pixel stride of the conditioning features."),
-    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
-    "retain_freed_memory": (True, "Keep freed heap memory for the next batch instead of returning it to the kernel "
-                                  "(glibc: no page faults on reused memory; the resident size stays at its peak)."),
-}
-_CLI = {"model": "model", "refinement": "refinement", "gamma": "gamma", "cache_size": "cache_size"}
 REFINEMENT_MODES = ("off", "gated", "always")
-#: Valid values of every numeric and enumerated parameter, checked at start-up (exit 2 naming the first bad one).
-LIMITS: dict[str, Limit] = {
-    "qos_depth": Limit(1, 100_000),
-    "cache_size": Limit(1, 100_000),
-    "queue_size": Limit(1, 100_000),
-    "match_timeout": Limit(0, 86_400, lo_open=True),
-    "refinement": Limit(choices=REFINEMENT_MODES),
-    "gate_threshold": Limit(None, 1.0),
-    "prune_probability": Limit(0.0, 1.0),
-    "prune_uncertainty": Limit(0.0, None, lo_open=True, finite=False),
-    "min_parallax_deg": Limit(0.0, 180.0),
-    "min_covisibility": Limit(0.0, 1.0),
-    "gamma": Limit(0.0, 1e6),
-    "min_trusted_edges": Limit(0, 1_000_000),
-    "capture_threshold": Limit(0.0, 1.0),
-    "feature_stride": Limit(1, 1024),
-    "diagnostics_period": Limit(0, 3600, lo_open=True),
-}
+#: Every parameter, declared once (rclpy declaration, start-up validation and command-line flag).
+SPEC = Parameters([
+    Param("model", DEFAULT_MODEL, "GeoCond checkpoint file (.pt); validated at start-up.", flag=True),
+    Param("covariance_model", "", "Edge covariance model (.cov.json from `geocond covariance fit`, fitted on this "
+                                  "checkpoint); empty: <model>.cov.json beside the checkpoint when present; 'none' "
+                                  "(or no such file): the u-derived isotropic fallback. Validated at start-up."),
+    Param("image_batch_topic", "/geocond/image_batch", "Input msg_defs/ImageBatch topic."),
+    Param("backbone_output_topic", "/geocond/backbone_output", "Input msg_defs/BackboneOutput topic."),
+    Param("edges_topic", "/geocond/edges", "Output msg_defs/EdgeReliabilityArray topic."),
+    Param("markers_topic", "/geocond/edge_markers", "Output visualization_msgs/MarkerArray topic."),
+    Param("capture_topic", "/geocond/capture_request", "Output msg_defs/CaptureRequest topic."),
+    QOS_DEPTH(10, "KEEP_LAST depth of inputs and outputs (reliable)."),
+    Param("cache_size", 16, "Batches kept while waiting for their other half (oldest dropped first).",
+          Limit(1, 100_000), flag=True),
+    Param("queue_size", 32, "Matched batches waiting for processing (oldest dropped first when full).",
+          Limit(1, 100_000)),
+    Param("match_timeout", 10.0, "Seconds a half-matched batch waits before it is dropped.",
+          Limit(0, 86_400, lo_open=True)),
+    Param("refinement", "gated", "Bundle adjustment: off, gated (when an edge is REFINE) or always.",
+          Limit(choices=REFINEMENT_MODES), flag=True),
+    Param("gate_threshold", -1.0, "REFINE when the gate g >= this; negative: the checkpoint's threshold (chosen on "
+                                  "its validation split).", Limit(None, 1.0)),
+    Param("prune_probability", 0.5, "PRUNE when the calibrated failure probability >= this.", Limit(0.0, 1.0)),
+    Param("prune_uncertainty", float("inf"), "PRUNE when u >= this (used only without calibration).",
+          Limit(0.0, None, lo_open=True, finite=False)),
+    Param("min_parallax_deg", 1.0, "A pruned edge below this parallax becomes REQUEST_VIEWS.", Limit(0.0, 180.0)),
+    Param("min_covisibility", 0.2, "A pruned edge below this co-visibility becomes REQUEST_VIEWS.", Limit(0.0, 1.0)),
+    Param("gamma", 1.0, "Fusion weight w = exp(-gamma u).", Limit(0.0, 1e6), flag=True),
+    Param("min_trusted_edges", 3, "Fewer trusted (KEEP/REFINE) edges in a batch -> CaptureRequest.",
+          Limit(0, 1_000_000)),
+    Param("capture_threshold", 0.5, "CaptureRequest when the batch's mean calibrated failure probability exceeds "
+                                    "this (adaptive-capture rule; a conformal threshold from `geocond control "
+                                    "capture`).", Limit(0.0, 1.0)),
+    Param("feature_stride", 8, "Pixel stride of the conditioning features.", Limit(1, 1024)),
+    DIAGNOSTICS_PERIOD,
+    Param("retain_freed_memory", True, "Keep freed heap memory for the next batch instead of returning it to the "
+                                       "kernel (glibc: no page faults on reused memory; the resident size stays at "
+                                       "its peak)."),
+])
+#: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
+PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
+LIMITS: dict[str, Limit] = SPEC.limits
 
 
 def _node_class() -> type:
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
     from visualization_msgs.msg import MarkerArray
 
     from geocond_core.head import load_checkpoint
     from geocond_core.reliability import DecisionPolicy
     from geocond_ros.conversions import make_header
-    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.nodes.base import node_base
     from geocond_ros.qos import output_qos
     from geocond_ros.typestore import decode_cdr, warm_up_decoder
     from msg_defs.msg import BackboneOutput, CaptureRequest, EdgeReliabilityArray, ImageBatch
 
-    class Predictor(Node):
+    class Predictor(node_base()):
         """The predictor node; construction validates the model (raises on a bad checkpoint)."""
 
-        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
-            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            p = self.params = declare_parameters(self, PARAMETERS, LIMITS)
-            self.stop = stop if stop is not None else StopFlag()
-            if p["refinement"] not in REFINEMENT_MODES:
-                raise ValueError(f"refinement: must be one of {REFINEMENT_MODES}, got {p['refinement']!r}")
+        NAME, PARAMETERS = NODE_NAME, SPEC
+
+        def health_options(self) -> dict[str, Any]:
+            return {"stale_after_s": None}
+
+        def configure(self) -> None:
+            p = self.params
             self.model = load_checkpoint(validated_model_path(p["model"]))
             import torch
 
@@ -132,7 +125,6 @@ def _node_class() -> type:
                 min_covisibility=float(p["min_covisibility"]), gamma=float(p["gamma"]),
                 min_trusted_edges=int(p["min_trusted_edges"]), capture_threshold=float(p["capture_threshold"]),
                 failure_threshold_deg=float((self.model.calibration or {}).get("tau_deg", 30.0))).for_model(self.model)
-            self.health = NodeHealth(self.get_fully_qualified_name(), "cpu", stale_after_s=None)
             self.model_id = self.model.model_id  # a hash of the weights (0.2 ms): once, not per batch
             self.health.set_value("model_id", self.model_id)
             from geocond_ros.edges import resolve_covariance_model
@@ -143,7 +135,6 @@ def _node_class() -> type:
                 from geocond_ros.memory import retain_freed_memory
 
                 self.health.set_value("allocator", retain_freed_memory())
-            attach_diagnostics(self, self.health, float(p["diagnostics_period"]))
             qos = output_qos(int(p["qos_depth"]))
             self.pub_edges = self.create_publisher(EdgeReliabilityArray, p["edges_topic"], qos)
             self.pub_markers = self.create_publisher(MarkerArray, p["markers_topic"], qos)
@@ -155,8 +146,6 @@ def _node_class() -> type:
             self.work: deque[tuple[Any, Any, float]] = deque()
             self.work_ready = threading.Condition()
             self.create_timer(0.5, self._expire)
-            self.executor_ = SingleThreadedExecutor(context=context)
-            self.executor_.add_node(self)
 
         # -- inputs --------------------------------------------------------------------------
         def _on_batch(self, data: bytes) -> None:
@@ -271,16 +260,13 @@ def validated_model_path(value: str) -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default=None, help=PARAMETERS["model"][1])
-    parser.add_argument("--refinement", default=None, choices=REFINEMENT_MODES, help=PARAMETERS["refinement"][1])
-    parser.add_argument("--gamma", type=float, default=None, help=PARAMETERS["gamma"][1])
-    parser.add_argument("--cache-size", dest="cache_size", type=int, default=None, help=PARAMETERS["cache_size"][1])
-    add_ros_args(parser)
+    """The predictor's flags (all optional overrides of the ROS parameters) and ``--ros-args``."""
+    SPEC.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the predictor with parsed ``args`` until SIGINT / SIGTERM; a refused model exits 2."""
-    return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(ValueError, FileNotFoundError),
+    return run_node(NODE_NAME, _node_class, args, SPEC.cli, start_errors=(ValueError, FileNotFoundError),
                     ready=lambda n: f"model {n.model_id}, refinement {n.params['refinement']}")
 
 

@@ -30,33 +30,30 @@ import sys
 import time
 from typing import Any, Sequence
 
-from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, msg_class, run_node, StopFlag
+from geocond_ros.nodes import Limit, msg_class, run_node
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "recorder"
 
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "output": ("", "New bag folder to create (must not exist)."),
-    "topics": ([], "Topics to record: 'name' (type from the graph) or 'name:pkg/msg/Type'."),
-    "all_topics": (False, "Record every topic that appears in the graph (except 'exclude')."),
-    "exclude": (["/rosout", "/parameter_events"], "Topics never recorded by all_topics."),
-    "qos_depth": (100, "KEEP_LAST depth of the subscriptions."),
-    "discovery_period": (0.2, "Seconds between looks at the ROS graph for new publishers."),
-    "flush_period": (1.0, "Seconds between flushes of the pending chunk to disk (0 = only at close)."),
-    "drain_timeout": (3.0, "Seconds at most to take queued messages after a stop signal."),
-    "compress": (False, "zstd-compress the MCAP chunks."),
-    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
-}
-
-#: argparse dest -> parameter (flags given on the command line override the parameter)
-_CLI_TO_PARAM = {k: k for k in ("output", "topics", "all_topics", "qos_depth", "flush_period", "compress")}
-#: Valid values of every numeric parameter, checked at start-up (exit 2 naming the first bad one).
-LIMITS: dict[str, Limit] = {
-    "qos_depth": Limit(1, 100_000),
-    "discovery_period": Limit(0, 3600, lo_open=True),
-    "flush_period": Limit(0, 3600),
-    "drain_timeout": Limit(0, 86_400),
-    "diagnostics_period": Limit(0, 3600, lo_open=True),
-}
+#: Every parameter, declared once (rclpy declaration, start-up validation and command-line flag).
+SPEC = Parameters([
+    Param("output", "", "New bag folder to create (must not exist).", flag=("--output", "-o")),
+    Param("topics", [], "Topics to record: 'name' (type from the graph) or 'name:pkg/msg/Type'.",
+          flag=("--topic", "--topics"), metavar="NAME[:TYPE]"),
+    Param("all_topics", False, "Record every topic that appears in the graph (except 'exclude').", flag=("--all",)),
+    Param("exclude", ["/rosout", "/parameter_events"], "Topics never recorded by all_topics."),
+    QOS_DEPTH(100, "KEEP_LAST depth of the subscriptions.", flag=True),
+    Param("discovery_period", 0.2, "Seconds between looks at the ROS graph for new publishers.",
+          Limit(0, 3600, lo_open=True)),
+    Param("flush_period", 1.0, "Seconds between flushes of the pending chunk to disk (0 = only at close).",
+          Limit(0, 3600), flag=True),
+    Param("drain_timeout", 3.0, "Seconds at most to take queued messages after a stop signal.", Limit(0, 86_400)),
+    Param("compress", False, "zstd-compress the MCAP chunks.", flag=True),
+    DIAGNOSTICS_PERIOD,
+])
+#: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
+PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
+LIMITS: dict[str, Limit] = SPEC.limits
 
 
 def parse_topic_spec(spec: str) -> tuple[str, str | None]:
@@ -70,31 +67,24 @@ def parse_topic_spec(spec: str) -> tuple[str, str | None]:
 
 
 def _node_class() -> type:
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
 
     from geocond_ros.bag import BagError, BagWriter
-    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.nodes.base import node_base
     from geocond_ros.qos import adapt_subscription_qos, qos_to_rosbags
 
-    class Recorder(Node):
+    class Recorder(node_base()):
         """The recorder node; :meth:`record` runs until stopped and returns the exit status."""
 
-        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
-            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            self.params = declare_parameters(self, PARAMETERS, LIMITS)
-            self.stop = stop if stop is not None else StopFlag()
-            self.health = NodeHealth(self.get_fully_qualified_name(), "bag")
-            attach_diagnostics(self, self.health, float(self.params["diagnostics_period"]))
-            self.executor_ = SingleThreadedExecutor(context=context)
-            self.executor_.add_node(self)
+        NAME, PARAMETERS = NODE_NAME, SPEC
+
+        def hardware_id(self) -> str:
+            return "bag"
+
+        def configure(self) -> None:
             self.writer: BagWriter | None = None
             self.subs: dict[str, Any] = {}
             self.failed: set[str] = set()
             self.wanted: dict[str, str | None] = {}
-
-        def _err(self, text: str) -> None:
-            print(f"{NODE_NAME}: error: {text}", file=sys.stderr, flush=True)
 
         def _on_message(self, topic: str, data: bytes) -> None:
             t = self.get_clock().now().nanoseconds
@@ -116,7 +106,7 @@ def _node_class() -> type:
                 self.writer.add_topic(topic, msgtype, [qos_to_rosbags(i.qos_profile) for i in infos]
                                       or [qos_to_rosbags(qos)])
             except (ImportError, BagError) as exc:
-                self._err(f"topic {topic}: {exc}; not recorded")
+                self.error(f"topic {topic}: {exc}; not recorded")
                 self.health.rejected(f"topic {topic}: {exc}")
                 self.failed.add(topic)
                 return
@@ -147,22 +137,22 @@ def _node_class() -> type:
         def record(self) -> int:
             p = self.params
             if not p["output"]:
-                self._err("no output given (--output or -p output:=...)")
+                self.error("no output given (--output or -p output:=...)")
                 return 2
             try:
                 for spec in p["topics"]:
                     name, msgtype = parse_topic_spec(spec)
                     self.wanted[name] = msgtype
             except ValueError as exc:
-                self._err(str(exc))
+                self.error(str(exc))
                 return 2
             if not self.wanted and not p["all_topics"]:
-                self._err("nothing to record: give --topic NAME[:TYPE] or --all")
+                self.error("nothing to record: give --topic NAME[:TYPE] or --all")
                 return 2
             try:
                 self.writer = BagWriter(p["output"], compress=bool(p["compress"]))
             except (BagError, OSError) as exc:
-                self._err(str(exc))
+                self.error(str(exc))
                 return 2
             t_start = time.monotonic()
             try:
@@ -190,26 +180,14 @@ def _node_class() -> type:
 
 
 def add_arguments(parser: argparse.ArgumentParser, *, positional_output: bool = False) -> None:
-    """The recorder's flags (all optional overrides of the ROS parameters)."""
-    if positional_output:
-        parser.add_argument("output", metavar="OUT", help=PARAMETERS["output"][1])
-    else:
-        parser.add_argument("--output", "-o", default=None, help=PARAMETERS["output"][1])
-    parser.add_argument("--topic", "--topics", dest="topics", nargs="+", action="extend", default=None,
-                        metavar="NAME[:TYPE]", help=PARAMETERS["topics"][1])
-    parser.add_argument("--all", dest="all_topics", action="store_const", const=True, default=None,
-                        help=PARAMETERS["all_topics"][1])
-    parser.add_argument("--qos-depth", dest="qos_depth", type=int, default=None, help=PARAMETERS["qos_depth"][1])
-    parser.add_argument("--flush-period", dest="flush_period", type=float, default=None,
-                        help=PARAMETERS["flush_period"][1])
-    parser.add_argument("--compress", action="store_const", const=True, default=None,
-                        help=PARAMETERS["compress"][1])
-    add_ros_args(parser)
+    """The recorder's flags (all optional overrides of the ROS parameters; ``positional_output``: the
+    bag folder is the positional ``OUT``, as in ``geocond record OUT``) and ``--ros-args``."""
+    SPEC.add_arguments(parser, positional={"output": "OUT"} if positional_output else None)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the recorder with parsed ``args`` until SIGINT / SIGTERM; returns the exit status."""
-    return run_node(NODE_NAME, _node_class(), args, _CLI_TO_PARAM, work="record")
+    return run_node(NODE_NAME, _node_class, args, SPEC.cli, work="record")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
