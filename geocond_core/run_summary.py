@@ -17,7 +17,8 @@ feed-forward backbone never sets them):
   edge), a frame it leaves unlocalised counts 180 deg, and the coverage within 5 / 10 deg is
   reported beside the median. The edges are fused as the ``pose_graph`` node fuses them: one
   measurement per pair, the one with the method's best score (GeoCond: lowest ``u``, the node's
-  rule), with its feed-forward rotation.
+  rule, one implementation: :func:`geocond_core.control.edge_graph.lowest_per_pair`), with its
+  feed-forward rotation.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .control.edge_graph import lowest_per_pair
 from .features import FEATURE_NAMES
 from .geometry import pose_error_deg, rotation_error_deg
 from .metrics import auc, ause
@@ -69,19 +71,6 @@ def edge_lost_flags(edges: Mapping[str, np.ndarray], lost: Mapping[int, Mapping[
         flags = lost.get(int(b), {})
         out[k] = bool(flags.get(int(i), False) or flags.get(int(j), False))
     return out
-
-
-def _best_per_pair(frame_ids: np.ndarray, score: np.ndarray) -> np.ndarray:
-    """Index of the lowest-score occurrence of every unordered pair (first one on ties), ascending;
-    occurrences with a score of +inf are never chosen."""
-    best: dict[tuple[int, int], int] = {}
-    for k, (i, j) in enumerate(frame_ids.tolist()):
-        if score[k] == np.inf:
-            continue
-        key = (min(i, j), max(i, j))
-        if key not in best or score[k] < score[best[key]]:
-            best[key] = k
-    return np.array(sorted(best.values()), np.int64)
 
 
 def _oriented(frame_ids: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -156,7 +145,7 @@ def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.
         if m not in plans:
             continue
         score, w, solver = plans[m]
-        keep = _best_per_pair(fid, score)
+        keep = lowest_per_pair(fid, score)
         wk = np.zeros(P)
         wk[keep] = w[keep]
         out[m] = fair_rotation_errors(fid, R, wk, gt_wc, nodes, solver=solver, gnc_threshold_deg=gnc_threshold_deg)
@@ -170,7 +159,7 @@ def rotation_averaging_errors(frame_ids: np.ndarray, R: np.ndarray, weights: np.
     measurement per pair (the lowest-``u`` one)."""
     fid, R = _oriented(np.asarray(frame_ids, np.int64), np.asarray(R, np.float64))
     nodes = np.unique(fid)
-    keep = _best_per_pair(fid, np.where(weights > 0, u, np.inf))
+    keep = lowest_per_pair(fid, np.where(weights > 0, u, np.inf))
     w = np.zeros(len(fid))
     w[keep] = np.asarray(weights, np.float64)[keep]
     gt_wc = np.stack([np.asarray(gt[int(n)])[:3, :3].T for n in nodes])

@@ -1,4 +1,5 @@
-"""batcher: the node in a subprocess over DDS; keyframe / window logic against brute force."""
+"""batcher: the node in a subprocess over DDS (its keyframe / window logic: tests/test_keyframes.py,
+tests/test_windows.py)."""
 
 from __future__ import annotations
 
@@ -6,75 +7,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from node_harness import Probe, start_node, stop  # noqa: E402
-
-from geocond_ros.nodes.batcher import BatchWindow, EvictionWindow, KeyframeSelector  # noqa: E402
-
-
-# --------------------------------------------------------------------------- pure logic
-@pytest.mark.parametrize("size,stride", [(2, 1), (3, 2), (5, 2), (3, 3), (2, 4)])
-def test_window_matches_brute_force(size, stride):
-    n = 23
-    w = BatchWindow(size, stride)
-    got = [b for b in (w.add(k) for k in range(n)) if b is not None]
-    expected = [list(range(s, s + size)) for s in range(0, n - size + 1, stride)]
-    assert got == expected
-    assert len(w.frames) <= size
-
-
-def test_window_reset_starts_a_new_batch_at_the_next_keyframe():
-    w = BatchWindow(3, 2)
-    assert [w.add(k) for k in range(4)] == [None, None, [0, 1, 2], None]
-    w.reset()
-    assert [w.add(k) for k in range(4, 8)] == [None, None, [4, 5, 6], None]
-
-
-@pytest.mark.parametrize("size,stride", [(2, 1), (3, 2), (5, 2), (4, 4)])
-def test_fifo_eviction_reproduces_the_window(size, stride):
-    plain, fifo = BatchWindow(size, stride), EvictionWindow(size, stride, "fifo")
-    for k in range(20):
-        assert fifo.add(k, 100 + k) == plain.add(k)
-
-
-def test_uncertainty_eviction_drops_the_frame_with_uncertain_edges():
-    w = EvictionWindow(3, 1, "uncertainty")
-    assert [w.add(f"f{k}", k) for k in range(3)] == [None, None, ["f0", "f1", "f2"]]
-    for i, j, u in ((0, 1, 5.0), (1, 2, 5.0), (0, 2, 0.1)):
-        w.observe_edge(i, j, u=u)
-    assert w.add("f3", 3) == ["f0", "f2", "f3"]  # frame 1 has the highest mean u
-    assert w.buffer.evicted == [1] and w.evicted == 1
-    with pytest.raises(ValueError, match="eviction policy"):
-        EvictionWindow(3, 1, "most_pretty")
-
-
-def test_window_and_selector_reject_bad_parameters():
-    with pytest.raises(ValueError, match="batch_size"):
-        BatchWindow(1, 1)
-    with pytest.raises(ValueError, match="stride"):
-        BatchWindow(3, 0)
-    with pytest.raises(ValueError, match="keyframe_policy"):
-        KeyframeSelector("sometimes")
-    with pytest.raises(ValueError, match="keyframe_every"):
-        KeyframeSelector("every_k", every=0)
-
-
-def test_selector_policies():
-    rng = np.random.default_rng(0)
-    a = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
-    b = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
-    every = KeyframeSelector("every_k", every=3)
-    assert [every(a) for _ in range(7)] == [True, False, False, True, False, False, True]
-    motion = KeyframeSelector("motion", min_motion=5.0, thumbnail=16)
-    near = np.clip(a.astype(int) + 2, 0, 255).astype(np.uint8)  # mean |diff| <= 2 grey levels
-    assert [motion(x) for x in (a, a, near, b, b, a)] == [True, False, False, True, False, True]
-    # the difference is taken against the last *keyframe*, not the previous frame
-    drift = KeyframeSelector("motion", min_motion=3.0, thumbnail=16)
-    flat = [np.full((48, 64, 3), v, np.uint8) for v in (100, 102, 104, 106)]
-    assert [drift(x) for x in flat] == [True, False, True, False]
-
 
 # --------------------------------------------------------------------------- the node over DDS
 def _images(n: int, seed: int, H: int = 48, W: int = 64) -> list[np.ndarray]:

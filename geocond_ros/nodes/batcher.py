@@ -65,11 +65,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import Limit, run_node, StopFlag
+from geocond_core.control.keyframes import KEYFRAME_POLICIES, KeyframeSelector
+from geocond_core.control.windows import BatchWindow, EvictionWindow
+from geocond_ros.nodes import Limit, run_node
 from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "batcher"
-KEYFRAME_POLICIES = ("all", "every_k", "motion")
 CAMERA_INFO_MATCHES = ("stamp", "latest", "stamp_or_latest")
 
 #: Every parameter, declared once (rclpy declaration, start-up validation and command-line flag).
@@ -114,152 +115,6 @@ SPEC = Parameters([
 #: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
 PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
 LIMITS: dict[str, Limit] = SPEC.limits
-
-
-# --------------------------------------------------------------------------- ROS-free logic
-def grey_thumbnail(rgb: np.ndarray, width: int) -> np.ndarray:
-    """``(H, W, 3)`` uint8 RGB -> ``(h, width)`` float32 grey thumbnail (area-averaged, 0..255)."""
-    import cv2
-
-    H, W = rgb.shape[:2]
-    w = max(1, min(int(width), W))
-    h = max(1, int(round(H * w / W)))
-    grey = rgb.astype(np.float32).mean(axis=2)
-    return cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
-
-
-class KeyframeSelector:
-    """Decides which valid frames become keyframes (see module docstring, step 3)."""
-
-    def __init__(self, policy: str = "all", every: int = 1, min_motion: float = 4.0, thumbnail: int = 64) -> None:
-        if policy not in KEYFRAME_POLICIES:
-            raise ValueError(f"keyframe_policy: must be one of {KEYFRAME_POLICIES}, got {policy!r}")
-        if int(every) < 1:
-            raise ValueError(f"keyframe_every: must be >= 1, got {every}")
-        if not (np.isfinite(min_motion) and min_motion >= 0):
-            raise ValueError(f"min_motion: must be finite and >= 0, got {min_motion}")
-        if int(thumbnail) < 4:
-            raise ValueError(f"motion_thumbnail: must be >= 4 pixels, got {thumbnail}")
-        self.policy, self.every, self.min_motion, self.thumbnail = policy, int(every), float(min_motion), int(thumbnail)
-        self.reset()
-
-    def reset(self) -> None:
-        self.n_seen = 0
-        self._last: np.ndarray | None = None
-        self.last_motion = float("nan")
-
-    def __call__(self, rgb: np.ndarray) -> bool:
-        """Whether this frame (``(H, W, 3)`` uint8 RGB) is a keyframe; updates the state."""
-        k = self.n_seen
-        self.n_seen += 1
-        if self.policy == "all":
-            return True
-        if self.policy == "every_k":
-            return k % self.every == 0
-        thumb = grey_thumbnail(rgb, self.thumbnail)
-        if self._last is None or self._last.shape != thumb.shape:
-            self._last = thumb
-            self.last_motion = float("inf")
-            return True
-        self.last_motion = float(np.abs(thumb - self._last).mean())
-        if self.last_motion >= self.min_motion:
-            self._last = thumb
-            return True
-        return False
-
-
-class BatchWindow:
-    """Groups consecutive keyframes into batches of ``size`` whose starts are ``stride`` apart.
-
-    :meth:`add` takes keyframe ``n`` (0, 1, 2, ...) and returns the items of a batch when
-    keyframe ``n`` completes one (batch ``b`` = keyframes ``b*stride .. b*stride+size-1``), else
-    ``None``. At most ``size`` items are held.
-    """
-
-    def __init__(self, size: int, stride: int) -> None:
-        if int(size) < 2:
-            raise ValueError(f"batch_size: must be >= 2, got {size}")
-        if int(stride) < 1:
-            raise ValueError(f"stride: must be >= 1, got {stride}")
-        self.size, self.stride = int(size), int(stride)
-        self.frames: deque[tuple[int, Any]] = deque()
-        self.count = 0
-        self.next_start = 0
-
-    def add(self, item: Any, frame_id: int | None = None) -> list[Any] | None:
-        """Add the next keyframe's ``item`` (``frame_id`` unused: same signature as :class:`EvictionWindow`)."""
-        idx = self.count
-        self.count += 1
-        if idx < self.next_start:
-            return None  # between batches (stride > size)
-        self.frames.append((idx, item))
-        if len(self.frames) < self.size:
-            return None
-        batch = [it for _, it in self.frames]
-        self.next_start += self.stride
-        while self.frames and self.frames[0][0] < self.next_start:
-            self.frames.popleft()
-        return batch
-
-    def reset(self) -> None:
-        """Forget the held frames; the next keyframe starts a new batch."""
-        self.frames.clear()
-        self.next_start = self.count
-
-
-class EvictionWindow:
-    """Batches from a bounded, policy-evicted frame buffer (module docstring, step 5).
-
-    ``policy`` / ``options``: :func:`geocond_core.streaming.make_eviction_policy` arguments; the
-    buffer (:class:`geocond_core.streaming.FrameBuffer`) holds ``size`` frames.
-    """
-
-    def __init__(self, size: int, stride: int, policy: str, options: dict[str, Any] | None = None) -> None:
-        from geocond_core.streaming import FrameBuffer
-
-        if int(size) < 2:
-            raise ValueError(f"batch_size: must be >= 2, got {size}")
-        if int(stride) < 1:
-            raise ValueError(f"stride: must be >= 1, got {stride}")
-        self.size, self.stride = int(size), int(stride)
-        self.buffer = FrameBuffer(self.size, policy, **(options or {}))
-        self.items: dict[int, Any] = {}
-        self._since: int | None = None  # keyframes since the last batch (None: none emitted yet)
-
-    @property
-    def evicted(self) -> int:
-        return len(self.buffer.evicted)
-
-    def add(self, item: Any, frame_id: int | None = None) -> list[Any] | None:
-        """Push keyframe ``frame_id`` (required) with ``item``; returns a batch's items or ``None``."""
-        if frame_id is None:
-            raise ValueError("frame_id: EvictionWindow needs the keyframe's id")
-        fid = int(frame_id)
-        victim = self.buffer.push(fid)
-        self.items[fid] = item
-        if victim is not None:
-            self.items.pop(victim, None)
-        if len(self.buffer) < self.size:
-            return None
-        if self._since is not None:
-            self._since += 1
-            if self._since < self.stride:
-                return None
-        self._since = 0
-        return [self.items[f] for f in self.buffer.frame_ids]
-
-    def observe_edge(self, frame_i: int, frame_j: int, **scores: float) -> None:
-        """Scores of an edge between two buffered frames (others are ignored)."""
-        if frame_i != frame_j:
-            self.buffer.observe_edge(int(frame_i), int(frame_j), **scores)
-
-    def reset(self) -> None:
-        """Forget the buffered frames (a new stream)."""
-        from geocond_core.streaming import FrameBuffer
-
-        self.buffer = FrameBuffer(self.size, self.buffer.policy)
-        self.items.clear()
-        self._since = None
 
 
 @dataclass

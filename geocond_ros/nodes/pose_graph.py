@@ -7,7 +7,8 @@ Usage::
 Subscribes to ``msg_defs/EdgeReliabilityArray``. Each edge ``(frame_i, frame_j)`` enters the graph
 with its feed-forward relative rotation (the refined one for REFINE edges that were refined) and
 weight ``w = exp(-gamma u)``; PRUNE / REQUEST_VIEWS edges are kept out. An edge seen again in a
-later batch is replaced when the new one has a lower uncertainty. ``window`` > 0 keeps the
+later batch is replaced when the new one has a lower uncertainty (the graph and this rule, the
+run summary's too: :class:`geocond_core.control.edge_graph.EdgeGraph`). ``window`` > 0 keeps the
 newest ``window`` frames only (sliding window); 0 keeps all. Once the arrays that have arrived are
 in the graph, the weighted rotation averaging of :mod:`geocond_core.posegraph` runs (``solver``:
 chordal_lm, shonan, gnc_tls) and the node publishes ``msg_defs/PoseGraphEstimate`` and a
@@ -49,11 +50,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from geocond_core.control.edge_graph import EdgeGraph  # also imported from here (benchmarks)
 from geocond_ros.nodes import Limit, run_node
 from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "pose_graph"
-_INT64_MAX = 2**63 - 1
 
 MODES = ("rotation", "full", "sfm")
 #: Every parameter, declared once (rclpy declaration, start-up validation and command-line flag);
@@ -83,72 +84,6 @@ SPEC = Parameters([
 #: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
 PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
 LIMITS: dict[str, Limit] = SPEC.limits
-
-
-class EdgeGraph:
-    """The accumulated graph: ``(i, j) -> (R_ij (3,3), weight, u, stamp order)``, ROS-free.
-
-    Keys are stored with ``i < j`` (a reversed edge is inverted on insertion).
-    """
-
-    def __init__(self, window: int = 0) -> None:
-        self.window = int(window)
-        self.edges: dict[tuple[int, int], tuple[np.ndarray, float, float]] = {}
-        self.node_order: dict[int, int] = {}
-        self._tick = 0
-
-    def add(self, i: int, j: int, R_ij: np.ndarray, weight: float, u: float, full: tuple | None = None) -> bool:
-        """Insert or improve an edge; returns whether it was accepted.
-
-        ``full``: ``(T_ij (4,4), covariance (6,6) ROS order, batch_id)`` of the edge as received
-        (``i -> j``, not inverted), kept for full-pose fusion (:meth:`full_arrays`).
-
-        Raises ``ValueError`` for a frame id outside the int64 range of core frame ids (e.g. a
-        journal line written by a version that did not check)."""
-        if not (0 <= int(i) <= _INT64_MAX and 0 <= int(j) <= _INT64_MAX):
-            raise ValueError(f"frame ids ({i}, {j}) outside the int64 range of core frame ids")
-        if i == j or not np.isfinite(R_ij).all() or not np.isfinite(weight) or weight <= 0:
-            return False
-        extra = None if full is None else (int(i), int(j), *full)
-        if i > j:
-            i, j, R_ij = j, i, R_ij.T
-        key = (int(i), int(j))
-        old = self.edges.get(key)
-        if old is not None and old[2] <= u:
-            return False
-        self.edges[key] = (np.asarray(R_ij, np.float64), float(weight), float(u), extra)
-        for n in key:
-            self._tick += 1
-            self.node_order[n] = self._tick
-        self._apply_window()
-        return True
-
-    def _apply_window(self) -> None:
-        if self.window <= 0 or len(self.node_order) <= self.window:
-            return
-        keep = set(sorted(self.node_order, key=self.node_order.get)[-self.window:])
-        self.node_order = {n: t for n, t in self.node_order.items() if n in keep}
-        self.edges = {k: v for k, v in self.edges.items() if k[0] in keep and k[1] in keep}
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(node_ids (N,), edges (P,2), R (P,3,3), weights (P,))`` in sorted node order."""
-        keys = sorted(self.edges)
-        nodes = np.array(sorted({n for k in keys for n in k}), np.int64)
-        if not keys:
-            return nodes, np.zeros((0, 2), np.int64), np.zeros((0, 3, 3)), np.zeros(0)
-        return (nodes, np.array(keys, np.int64), np.stack([self.edges[k][0] for k in keys]),
-                np.array([self.edges[k][1] for k in keys]))
-
-    def full_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Edges added with ``full``: ``(frame_ids (P,2) as received, T (P,4,4), covariance (P,6,6),
-        batch ids (P,), weights (P,))`` in sorted key order."""
-        keys = [k for k in sorted(self.edges) if self.edges[k][3] is not None]
-        ex = [self.edges[k][3] for k in keys]
-        if not keys:
-            return np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)), np.zeros(0, np.int64), np.zeros(0)
-        return (np.array([(e[0], e[1]) for e in ex], np.int64), np.stack([e[2] for e in ex]),
-                np.stack([e[3] for e in ex]), np.array([e[4] for e in ex], np.int64),
-                np.array([self.edges[k][1] for k in keys]))
 
 
 def _node_class() -> type:

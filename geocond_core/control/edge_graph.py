@@ -1,0 +1,117 @@
+"""The accumulated edge graph of a stream, and its rule: one measurement per pair, the lowest ``u``.
+
+Pairs are unordered: ``(i, j)`` and ``(j, i)`` are the same pair, stored as ``i < j`` with the
+rotation inverted (``R_ji = R_ij^T``; camera-from-world convention, ``R_ij`` maps camera-i
+coordinates to camera j). The rule (:func:`is_better`): an occurrence replaces the kept one when
+its score is strictly lower, so the first one is kept on ties; a NaN score is never chosen.
+:class:`EdgeGraph` applies it as edges arrive (the ``pose_graph`` node), :func:`lowest_per_pair`
+to a finished edge stream (:mod:`geocond_core.run_summary`); both give the same choice.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["INT64_MAX", "EdgeGraph", "is_better", "lowest_per_pair", "pair_key"]
+
+#: Largest frame id of the core (frame ids are int64 arrays).
+INT64_MAX = 2**63 - 1
+
+
+def pair_key(i: int, j: int) -> tuple[int, int]:
+    """The unordered pair ``(min, max)`` of two frame ids."""
+    i, j = int(i), int(j)
+    return (i, j) if i <= j else (j, i)
+
+
+def is_better(new: float, old: float | None) -> bool:
+    """Whether an occurrence with score ``new`` replaces the kept one of score ``old`` (``None``:
+    nothing kept yet): strictly lower wins, the first is kept on ties, NaN never wins."""
+    return new == new and (old is None or new < old)
+
+
+def lowest_per_pair(frame_ids: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """Indices (ascending) of the lowest-``score`` occurrence of every unordered pair of
+    ``frame_ids`` ``(P, 2)`` (:func:`is_better`); a score of ``+inf`` marks an occurrence that is
+    out (pruned, flagged) and never chosen, so a pair with only such occurrences has none."""
+    score = np.asarray(score, np.float64)
+    best: dict[tuple[int, int], int] = {}
+    for k, (i, j) in enumerate(np.asarray(frame_ids).tolist()):
+        s = score[k]
+        if s == np.inf:
+            continue
+        key = pair_key(i, j)
+        if is_better(s, score[best[key]] if key in best else None):
+            best[key] = k
+    return np.array(sorted(best.values()), np.int64)
+
+
+class EdgeGraph:
+    """The accumulated graph: ``(i, j) -> (R_ij (3,3), weight, u, full)`` with ``i < j``.
+
+    An edge seen again replaces the kept one when its ``u`` is lower (:func:`is_better`).
+    ``window`` > 0 keeps only the ``window`` most recently touched frames (and the edges
+    between them); 0 keeps every frame.
+    """
+
+    def __init__(self, window: int = 0) -> None:
+        self.window = int(window)
+        self.edges: dict[tuple[int, int], tuple[np.ndarray, float, float, tuple | None]] = {}
+        self.node_order: dict[int, int] = {}
+        self._tick = 0
+
+    def add(self, i: int, j: int, R_ij: np.ndarray, weight: float, u: float, full: tuple | None = None) -> bool:
+        """Insert or improve an edge; returns whether it was accepted.
+
+        Refused (``False``): a self-edge, a non-finite rotation or weight, ``weight <= 0``, and an
+        edge whose pair already holds one with ``u`` at most as high. ``full``:
+        ``(T_ij (4,4), covariance (6,6) ROS order, batch_id)`` of the edge as received (``i -> j``,
+        not inverted), kept for full-pose fusion (:meth:`full_arrays`).
+
+        Raises ``ValueError`` for a frame id outside the int64 range of core frame ids (e.g. a
+        journal line written by a version that did not check)."""
+        if not (0 <= int(i) <= INT64_MAX and 0 <= int(j) <= INT64_MAX):
+            raise ValueError(f"frame ids ({i}, {j}) outside the int64 range of core frame ids")
+        if i == j or not np.isfinite(R_ij).all() or not np.isfinite(weight) or weight <= 0:
+            return False
+        extra = None if full is None else (int(i), int(j), *full)
+        if i > j:
+            R_ij = np.asarray(R_ij).T
+        key = pair_key(i, j)
+        old = self.edges.get(key)
+        if not is_better(float(u), None if old is None else old[2]):
+            return False
+        self.edges[key] = (np.asarray(R_ij, np.float64), float(weight), float(u), extra)
+        for n in key:
+            self._tick += 1
+            self.node_order[n] = self._tick
+        self._apply_window()
+        return True
+
+    def _apply_window(self) -> None:
+        if self.window <= 0 or len(self.node_order) <= self.window:
+            return
+        keep = set(sorted(self.node_order, key=self.node_order.get)[-self.window:])
+        self.node_order = {n: t for n, t in self.node_order.items() if n in keep}
+        self.edges = {k: v for k, v in self.edges.items() if k[0] in keep and k[1] in keep}
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(node_ids (N,), edges (P,2), R (P,3,3), weights (P,))`` in sorted node order."""
+        keys = sorted(self.edges)
+        nodes = np.array(sorted({n for k in keys for n in k}), np.int64)
+        if not keys:
+            return nodes, np.zeros((0, 2), np.int64), np.zeros((0, 3, 3)), np.zeros(0)
+        return (nodes, np.array(keys, np.int64), np.stack([self.edges[k][0] for k in keys]),
+                np.array([self.edges[k][1] for k in keys]))
+
+    def full_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Edges added with ``full``: ``(frame_ids (P,2) as received, T (P,4,4), covariance (P,6,6),
+        batch ids (P,), weights (P,))`` in sorted key order."""
+        keys = [k for k in sorted(self.edges) if self.edges[k][3] is not None]
+        ex = [self.edges[k][3] for k in keys]
+        if not keys:
+            return (np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)), np.zeros(0, np.int64),
+                    np.zeros(0))
+        return (np.array([(e[0], e[1]) for e in ex], np.int64), np.stack([e[2] for e in ex]),
+                np.stack([e[3] for e in ex]), np.array([e[4] for e in ex], np.int64),
+                np.array([self.edges[k][1] for k in keys]))

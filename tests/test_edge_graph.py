@@ -1,0 +1,93 @@
+"""geocond_core.control.edge_graph: one lowest-u-per-pair rule for the live graph and the run summary."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from geocond_core.control.edge_graph import INT64_MAX, EdgeGraph, is_better, lowest_per_pair, pair_key
+from geocond_core.geometry import so3_exp
+
+
+def _stream(seed: int, n: int = 60, frames: int = 6):
+    rng = np.random.default_rng(seed)
+    fid = rng.integers(0, frames, (n, 2))
+    fid = fid[fid[:, 0] != fid[:, 1]]
+    u = rng.choice([0.1, 0.2, 0.3, 0.5], len(fid))  # few values: many ties
+    return fid, u
+
+
+def _brute(fid: np.ndarray, score: np.ndarray) -> list[int]:
+    """The first occurrence of the minimum finite score of every pair, by search."""
+    keep = []
+    for key in {tuple(sorted(p)) for p in fid.tolist()}:
+        idx = [k for k, p in enumerate(fid.tolist()) if tuple(sorted(p)) == key and score[k] < np.inf]
+        if idx:
+            keep.append(min(idx, key=lambda k: (score[k], k)))
+    return sorted(keep)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_lowest_per_pair_matches_brute_force(seed):
+    fid, u = _stream(seed)
+    score = np.where(np.random.default_rng(seed + 100).random(len(u)) < 0.2, np.inf, u)  # some out
+    assert lowest_per_pair(fid, score).tolist() == _brute(fid, score)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_live_graph_keeps_what_the_summary_keeps(seed):
+    """The pose_graph node's incremental choice == the run summary's choice on the same stream."""
+    fid, u = _stream(seed)
+    rng = np.random.default_rng(seed)
+    R = np.stack([so3_exp(rng.normal(size=3) * 0.3) for _ in range(len(fid))])
+    g = EdgeGraph()
+    for (i, j), r, uk in zip(fid.tolist(), R, u):
+        g.add(i, j, r, float(np.exp(-uk)), float(uk))
+    keep = lowest_per_pair(fid, u)
+    assert sorted(g.edges) == sorted(pair_key(*fid[k]) for k in keep)
+    for k in keep:
+        i, j = fid[k]
+        R_kept, w, u_kept, _ = g.edges[pair_key(i, j)]
+        assert u_kept == u[k] and w == pytest.approx(np.exp(-u[k]))
+        assert np.allclose(R_kept, R[k] if i < j else R[k].T)  # stored i < j, a reversed edge inverted
+
+
+def test_rule_ties_nan_and_refusals():
+    assert is_better(0.1, None) and is_better(0.1, 0.2)
+    assert not is_better(0.2, 0.2) and not is_better(0.3, 0.2)  # first one kept on ties
+    assert not is_better(float("nan"), None) and not is_better(float("nan"), 0.2)
+    g = EdgeGraph()
+    eye = np.eye(3)
+    assert g.add(1, 2, eye, 1.0, 0.5) and not g.add(2, 1, eye, 1.0, 0.5) and g.add(2, 1, eye, 1.0, 0.4)
+    assert g.edges[(1, 2)][2] == 0.4
+    assert not g.add(3, 3, eye, 1.0, 0.1)  # self edge
+    assert not g.add(3, 4, eye, 0.0, 0.1)  # pruned (weight 0)
+    assert not g.add(3, 4, np.full((3, 3), np.nan), 1.0, 0.1)
+    assert not g.add(3, 4, eye, float("inf"), 0.1)
+    with pytest.raises(ValueError, match="int64 range"):
+        g.add(0, INT64_MAX + 1, eye, 1.0, 0.1)
+
+
+def test_window_keeps_the_most_recently_touched_frames():
+    g = EdgeGraph(window=3)
+    eye = np.eye(3)
+    for i, j in ((0, 1), (1, 2), (2, 3)):
+        assert g.add(i, j, eye, 1.0, 0.1)
+    assert set(g.node_order) == {1, 2, 3} and sorted(g.edges) == [(1, 2), (2, 3)]
+    nodes, edges, R, w = g.arrays()
+    assert nodes.tolist() == [1, 2, 3] and edges.tolist() == [[1, 2], [2, 3]] and R.shape == (2, 3, 3)
+    assert w.tolist() == [1.0, 1.0]
+
+
+def test_full_arrays_keep_the_edge_as_received():
+    g = EdgeGraph()
+    T = np.eye(4)
+    T[:3, 3] = (1.0, 2.0, 3.0)
+    cov = np.eye(6) * 0.01
+    assert g.add(5, 4, T[:3, :3], 0.5, 0.2, (T, cov, 7))
+    assert g.add(1, 2, np.eye(3), 1.0, 0.1)  # no full pose: not in full_arrays
+    fids, Ts, covs, batch, w = g.full_arrays()
+    assert fids.tolist() == [[5, 4]] and np.allclose(Ts[0], T) and np.allclose(covs[0], cov)
+    assert batch.tolist() == [7] and w.tolist() == [0.5]
+    empty = EdgeGraph().full_arrays()
+    assert [a.shape for a in empty] == [(0, 2), (0, 4, 4), (0, 6, 6), (0,), (0,)]
