@@ -1,28 +1,5 @@
-"""MCAP rosbag2 bags: a fault-tolerant reader for replay and a writer for recording.
-
-Writing goes through rosbags (``Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)``,
-the rosbag2 Jazzy layout: a folder with ``metadata.yaml`` and ``<name>.mcap``), wrapped by
-:class:`BagWriter` (topics added on the fly, periodic :meth:`BagWriter.flush`).
-
-Reading for replay uses :class:`BagReader`, a small sequential MCAP parser written for damaged
-files (rosbags' ``Reader`` refuses a bag without ``metadata.yaml`` or with a broken footer):
-
-* it reads a bag folder (files from ``metadata.yaml``, else every ``*.mcap``) or one ``.mcap``;
-* messages come in file order of chunks and in log-time order inside a chunk (as rosbags'
-  ``Reader`` yields them whenever chunk time ranges do not overlap, which holds for bags
-  written in time order: rosbag2 and :class:`BagWriter` do);
-* every structural problem becomes a :class:`BagIssue` naming the file, the byte offset and the
-  index of the first affected message, and reading goes on with the next intact record: a
-  truncated file yields every complete message record, including those of a cut-off chunk
-  (uncompressed, zstd or lz4); a corrupt chunk yields the messages before the bad record and
-  reading resumes at the next chunk (found from the summary's chunk index, or by searching for
-  the next well-formed chunk header); chunk CRCs are verified when the writer set them;
-* message counts of ``metadata.yaml`` / the MCAP statistics are compared with what was read,
-  so lost messages are reported even when their bytes vanished without a trace.
-
-Payload bytes are opaque CDR: damage inside a message's payload that leaves the record
-structure intact is only detected through a chunk CRC (rosbags writes none).
-"""
+"""Fault-tolerant sequential MCAP reader of :mod:`geocond_ros.bag` (see the package docstring:
+message order, damage reported as :class:`~geocond_ros.bag.codec.BagIssue` and reading on)."""
 
 from __future__ import annotations
 
@@ -31,94 +8,13 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any, Iterable, Iterator
 
-from geocond_core.errors import GeoCondError
+from geocond_ros.bag.codec import (_CHUNK_HDR, _COMPRESSIONS, _MSG_HDR, _OPS, _U32, _U64, MCAP_MAGIC, BagError,
+                                   BagIssue, BagMessage, BagTopic, _Damage, _decompress, _parse_channel,
+                                   _parse_schema, _qos_of, _string)
 
-__all__ = [
-    "BagError",
-    "BagIssue",
-    "BagMessage",
-    "BagTopic",
-    "BagReader",
-    "BagWriter",
-    "mcap_files",
-    "read_messages",
-    "write_bag",
-    "MCAP_MAGIC",
-]
-
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-_OPS = {
-    0x01: "Header", 0x02: "Footer", 0x03: "Schema", 0x04: "Channel", 0x05: "Message", 0x06: "Chunk",
-    0x07: "MessageIndex", 0x08: "ChunkIndex", 0x09: "Attachment", 0x0A: "AttachmentIndex",
-    0x0B: "Statistics", 0x0C: "Metadata", 0x0D: "MetadataIndex", 0x0E: "SummaryOffset", 0x0F: "DataEnd",
-}
-_COMPRESSIONS = ("", "zstd", "lz4")
-_U16 = struct.Struct("<H")
-_U32 = struct.Struct("<I")
-_U64 = struct.Struct("<Q")
-_MSG_HDR = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-_CHUNK_HDR = struct.Struct("<QQQI")  # start, end, uncompressed size, crc
-
-
-class BagError(GeoCondError, RuntimeError):
-    """A bag cannot be opened, or (``strict`` reading) is damaged; the message says where."""
-
-
-@dataclass(frozen=True)
-class BagIssue:
-    """A damaged part of a bag.
-
-    Attributes:
-        file: the ``.mcap`` file (the bag folder for ``"missing"``).
-        offset: ``-1`` for ``"missing"`` (a whole-bag count check), else the byte offset in ``file``
-            of the damaged record (for damage inside a compressed chunk: the chunk record's offset;
-            ``detail`` gives the offset in the decompressed data).
-        message_index: index of the first message affected: the number of intact messages read
-            before the damage (the :attr:`BagMessage.index` the next intact message gets).
-        kind: ``"truncated"``, ``"corrupt"`` or ``"missing"`` (count mismatch).
-        detail: what is wrong.
-    """
-
-    file: str
-    offset: int
-    message_index: int
-    kind: str
-    detail: str
-
-    def __str__(self) -> str:
-        if self.offset < 0:
-            return f"{self.kind} messages in bag {self.file}: {self.detail}"
-        return (f"{self.kind} bag {self.file} at byte offset {self.offset}, first affected message index "
-                f"{self.message_index}: {self.detail}")
-
-
-@dataclass(frozen=True)
-class BagTopic:
-    """One topic of a bag: name, ``pkg/msg/Type``, offered QoS profiles (``rosbags.interfaces.Qos``)
-    and the message count the bag claims (``None`` when unknown)."""
-
-    name: str
-    msgtype: str
-    offered_qos: tuple = ()
-    message_count: int | None = None
-
-
-@dataclass(frozen=True)
-class BagMessage:
-    """One serialized message: ``index`` (0-based position among the intact messages of the bag in
-    bag order, equal to the bag position when nothing is damaged), topic, type, log time (ns), raw
-    CDR ``data``, and where it lies (``file``, byte ``offset`` of its record; of its chunk record
-    for compressed chunks)."""
-
-    index: int
-    topic: str
-    msgtype: str
-    log_time_ns: int
-    data: bytes
-    file: str
-    offset: int
+__all__ = ["BagReader", "mcap_files", "read_messages"]
 
 
 def mcap_files(path: str | Path) -> tuple[list[Path], dict | None]:
@@ -155,75 +51,6 @@ def mcap_files(path: str | Path) -> tuple[list[Path], dict | None]:
 
 
 # --------------------------------------------------------------------------- low-level parsing
-class _Damage(Exception):
-    def __init__(self, kind: str, offset: int, detail: str) -> None:
-        super().__init__(detail)
-        self.kind, self.offset, self.detail = kind, offset, detail
-
-
-def _string(buf: Any, pos: int, end: int) -> tuple[str, int]:
-    if pos + 4 > end:
-        raise ValueError("string length past the record end")
-    (n,) = _U32.unpack_from(buf, pos)
-    pos += 4
-    if pos + n > end:
-        raise ValueError(f"string of {n} bytes past the record end")
-    return bytes(buf[pos: pos + n]).decode("utf-8"), pos + n
-
-
-def _parse_schema(buf: Any, pos: int, end: int) -> tuple[int, str]:
-    (sid,) = _U16.unpack_from(buf, pos)
-    name, _ = _string(buf, pos + 2, end)
-    return sid, name
-
-
-def _parse_channel(buf: Any, pos: int, end: int) -> tuple[int, int, str, dict[str, str]]:
-    cid, sid = struct.unpack_from("<HH", buf, pos)
-    topic, p = _string(buf, pos + 4, end)
-    _enc, p = _string(buf, p, end)
-    (mlen,) = _U32.unpack_from(buf, p)
-    p += 4
-    mend = p + mlen
-    if mend > end:
-        raise ValueError("channel metadata past the record end")
-    meta = {}
-    while p < mend:
-        k, p = _string(buf, p, mend)
-        v, p = _string(buf, p, mend)
-        meta[k] = v
-    return cid, sid, topic, meta
-
-
-def _qos_of(meta: dict[str, str]) -> tuple:
-    text = meta.get("offered_qos_profiles", "")
-    if not text:
-        return ()
-    try:
-        from rosbags.rosbag2.metadata import parse_qos
-
-        return tuple(parse_qos(text))
-    except Exception:  # noqa: BLE001 - QoS text is advisory
-        return ()
-
-
-def _decompress(data: Any, compression: str, size: int | None) -> bytes:
-    if compression == "":
-        return bytes(data)
-    if compression == "zstd":
-        try:
-            from compression import zstd  # type: ignore[import-not-found]
-        except ImportError:
-            from backports import zstd  # type: ignore[no-redef]
-        if size is None:  # partial input: decompress what is there
-            return zstd.ZstdDecompressor().decompress(bytes(data))
-        return zstd.decompress(bytes(data))
-    if compression == "lz4":
-        import lz4.frame
-
-        if size is None:
-            return lz4.frame.LZ4FrameDecompressor().decompress(bytes(data))
-        return lz4.frame.decompress(bytes(data))
-    raise ValueError(f"unsupported chunk compression {compression!r}")
 
 
 @dataclass
@@ -677,88 +504,3 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None, *, stri
 
 
 # --------------------------------------------------------------------------- writer
-class BagWriter:
-    """rosbag2 MCAP writer (rosbags ``Writer``, version 9) with topics added on the fly.
-
-    ``typestore`` resolves message definitions (default: the project's, Jazzy + ``msg_defs``).
-    :meth:`flush` closes the pending chunk and flushes the file, so a process killed later loses
-    nothing written before (the file then lacks its summary and ``metadata.yaml``; :class:`BagReader`
-    still replays it). It relies on rosbags' MCAP storage internals (0.11.x) and is a no-op if
-    they change. :meth:`close` writes the summary and ``metadata.yaml``.
-    """
-
-    def __init__(self, path: str | Path, *, typestore: Any = None, compress: bool = False) -> None:
-        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
-
-        if typestore is None:
-            from geocond_ros.typestore import project_typestore
-
-            typestore = project_typestore()
-        self.path = Path(path)
-        if self.path.exists():
-            raise BagError(f"bag {self.path}: exists already (rosbags never overwrites)")
-        self._typestore = typestore
-        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
-        if compress:
-            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        self._writer.open()
-        self._conns: dict[str, Any] = {}
-        self.message_count = 0
-        self._closed = False
-
-    @property
-    def topics(self) -> dict[str, str]:
-        """Topic -> message type of the connections added so far."""
-        return {t: c.msgtype for t, c in self._conns.items()}
-
-    def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Any] = ()) -> None:
-        """Register ``topic`` with ``pkg/msg/Type``; ``offered_qos``: ``rosbags.interfaces.Qos`` list."""
-        if topic in self._conns:
-            if self._conns[topic].msgtype != msgtype:
-                raise BagError(f"topic {topic}: already recorded as {self._conns[topic].msgtype}, not {msgtype}")
-            return
-        if msgtype not in self._typestore.fielddefs:
-            raise BagError(f"topic {topic}: message type {msgtype!r} unknown to the typestore")
-        self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=self._typestore,
-                                                         offered_qos_profiles=list(offered_qos))
-
-    def write(self, topic: str, log_time_ns: int, data: bytes | memoryview) -> None:
-        """Append one serialized message (CDR) with its log time (ns)."""
-        conn = self._conns.get(topic)
-        if conn is None:
-            raise BagError(f"topic {topic}: not added (call add_topic first)")
-        self._writer.write(conn, int(log_time_ns), data)
-        self.message_count += 1
-
-    def flush(self) -> bool:
-        """Write the pending chunk to disk now; ``False`` when not supported by this rosbags."""
-        storage = getattr(self._writer, "storage", None)
-        chunk = getattr(storage, "chunk", None)
-        if storage is None or chunk is None or not hasattr(storage, "close_chunk"):
-            return False
-        if chunk.bio.tell():
-            storage.close_chunk()
-        storage.bio.flush()
-        return True
-
-    def close(self) -> None:
-        """Write the summary and ``metadata.yaml`` (idempotent)."""
-        if not self._closed:
-            self._closed = True
-            self._writer.close()
-
-    def __enter__(self) -> "BagWriter":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
-
-
-def write_bag(path: str | Path, messages: Iterable[tuple[str, str, int, bytes]], *, typestore: Any = None,
-              compress: bool = False) -> Path:
-    """Write ``(topic, msgtype, log_time_ns, cdr_bytes)`` tuples into a new bag folder ``path``."""
-    with BagWriter(path, typestore=typestore, compress=compress) as w:
-        for topic, msgtype, t, data in messages:
-            w.add_topic(topic, msgtype)
-            w.write(topic, t, data)
-    return Path(path)
