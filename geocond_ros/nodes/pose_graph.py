@@ -7,7 +7,8 @@ Usage::
 Subscribes to ``msg_defs/EdgeReliabilityArray``. Each edge ``(frame_i, frame_j)`` enters the graph
 with its feed-forward relative rotation (the refined one for REFINE edges that were refined) and
 weight ``w = exp(-gamma u)``; PRUNE / REQUEST_VIEWS edges are kept out. An edge seen again in a
-later batch is replaced when the new one has a lower uncertainty. ``window`` > 0 keeps the
+later batch is replaced when the new one has a lower uncertainty (the graph and this rule, the
+run summary's too: :class:`geocond_core.control.edge_graph.EdgeGraph`). ``window`` > 0 keeps the
 newest ``window`` frames only (sliding window); 0 keeps all. Once the arrays that have arrived are
 in the graph, the weighted rotation averaging of :mod:`geocond_core.control.posegraph` runs (``solver``:
 chordal_lm, shonan, gnc_tls) and the node publishes ``msg_defs/PoseGraphEstimate`` and a
@@ -49,136 +50,62 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import Limit, add_ros_args, declare_parameters, run_node, StopFlag
+from geocond_core.control.edge_graph import EdgeGraph  # also imported from here (benchmarks)
+from geocond_ros.nodes import Limit, run_node
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "pose_graph"
-_INT64_MAX = 2**63 - 1
 
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "edges_topic": ("/geocond/edges", "Input msg_defs/EdgeReliabilityArray topic."),
-    "estimate_topic": ("/geocond/pose_graph", "Output msg_defs/PoseGraphEstimate topic."),
-    "poses_topic": ("/geocond/poses", "Output geometry_msgs/PoseArray topic (for viewers)."),
-    "solver": ("chordal_lm", "Rotation averaging solver: chordal_lm, shonan or gnc_tls."),
-    "window": (0, "Keep the newest N frames (0 = keep every frame)."),
-    "use_weights": (True, "Weight edges by exp(-gamma u) from the edge array (False = uniform)."),
-    "use_refined": (True, "Use the refined rotation of REFINE edges that were refined."),
-    "journal": ("", "Append-only JSON-lines file of accepted edges; restored at start-up ('' = off)."),
-    "frame_id": ("world", "frame_id of the published estimate."),
-    "qos_depth": (10, "KEEP_LAST depth of the publishers (reliable)."),
-    "input_depth": (100, "KEEP_LAST depth of the edge-array subscription (reliable; arrays are small, a deep "
-                         "reader queue absorbs bursts while a solve holds the interpreter)."),
-    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
-    "mode": ("rotation", "rotation: rotation averaging only (positions zero); full: rotations, MFAS-filtered "
-                         "translation recovery and a Pose3 graph with the edges' covariances and per-batch scales; "
-                         "sfm: without the Pose3 graph (geocond_core.control.fusion)."),
-    "fusion_robust": ("none", "full mode: none, or gnc (truncated least squares on the Pose3 graph)."),
-    "path_topic": ("/geocond/path", "Output nav_msgs/Path of the fused trajectory (full / sfm modes)."),
-}
-_CLI = {"solver": "solver", "window": "window", "journal": "journal", "mode": "mode"}
 MODES = ("rotation", "full", "sfm")
-#: Valid values of every numeric parameter, checked at start-up (exit 2 naming the first bad one).
-LIMITS: dict[str, Limit] = {
-    "window": Limit(0, 10_000_000),
-    "qos_depth": Limit(1, 100_000),
-    "input_depth": Limit(1, 100_000),
-    "diagnostics_period": Limit(0, 3600, lo_open=True),
-    "mode": Limit(choices=MODES),
-    "fusion_robust": Limit(choices=("none", "gnc")),
-}
-
-
-class EdgeGraph:
-    """The accumulated graph: ``(i, j) -> (R_ij (3,3), weight, u, stamp order)``, ROS-free.
-
-    Keys are stored with ``i < j`` (a reversed edge is inverted on insertion).
-    """
-
-    def __init__(self, window: int = 0) -> None:
-        self.window = int(window)
-        self.edges: dict[tuple[int, int], tuple[np.ndarray, float, float]] = {}
-        self.node_order: dict[int, int] = {}
-        self._tick = 0
-
-    def add(self, i: int, j: int, R_ij: np.ndarray, weight: float, u: float, full: tuple | None = None) -> bool:
-        """Insert or improve an edge; returns whether it was accepted.
-
-        ``full``: ``(T_ij (4,4), covariance (6,6) ROS order, batch_id)`` of the edge as received
-        (``i -> j``, not inverted), kept for full-pose fusion (:meth:`full_arrays`).
-
-        Raises ``ValueError`` for a frame id outside the int64 range of core frame ids (e.g. a
-        journal line written by a version that did not check)."""
-        if not (0 <= int(i) <= _INT64_MAX and 0 <= int(j) <= _INT64_MAX):
-            raise ValueError(f"frame ids ({i}, {j}) outside the int64 range of core frame ids")
-        if i == j or not np.isfinite(R_ij).all() or not np.isfinite(weight) or weight <= 0:
-            return False
-        extra = None if full is None else (int(i), int(j), *full)
-        if i > j:
-            i, j, R_ij = j, i, R_ij.T
-        key = (int(i), int(j))
-        old = self.edges.get(key)
-        if old is not None and old[2] <= u:
-            return False
-        self.edges[key] = (np.asarray(R_ij, np.float64), float(weight), float(u), extra)
-        for n in key:
-            self._tick += 1
-            self.node_order[n] = self._tick
-        self._apply_window()
-        return True
-
-    def _apply_window(self) -> None:
-        if self.window <= 0 or len(self.node_order) <= self.window:
-            return
-        keep = set(sorted(self.node_order, key=self.node_order.get)[-self.window:])
-        self.node_order = {n: t for n, t in self.node_order.items() if n in keep}
-        self.edges = {k: v for k, v in self.edges.items() if k[0] in keep and k[1] in keep}
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(node_ids (N,), edges (P,2), R (P,3,3), weights (P,))`` in sorted node order."""
-        keys = sorted(self.edges)
-        nodes = np.array(sorted({n for k in keys for n in k}), np.int64)
-        if not keys:
-            return nodes, np.zeros((0, 2), np.int64), np.zeros((0, 3, 3)), np.zeros(0)
-        return (nodes, np.array(keys, np.int64), np.stack([self.edges[k][0] for k in keys]),
-                np.array([self.edges[k][1] for k in keys]))
-
-    def full_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Edges added with ``full``: ``(frame_ids (P,2) as received, T (P,4,4), covariance (P,6,6),
-        batch ids (P,), weights (P,))`` in sorted key order."""
-        keys = [k for k in sorted(self.edges) if self.edges[k][3] is not None]
-        ex = [self.edges[k][3] for k in keys]
-        if not keys:
-            return np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)), np.zeros(0, np.int64), np.zeros(0)
-        return (np.array([(e[0], e[1]) for e in ex], np.int64), np.stack([e[2] for e in ex]),
-                np.stack([e[3] for e in ex]), np.array([e[4] for e in ex], np.int64),
-                np.array([self.edges[k][1] for k in keys]))
+#: Every parameter, declared once (rclpy declaration, start-up validation and command-line flag);
+#: ``solver`` is checked against :data:`geocond_core.control.posegraph.SOLVERS` when the node starts.
+SPEC = Parameters([
+    Param("edges_topic", "/geocond/edges", "Input msg_defs/EdgeReliabilityArray topic."),
+    Param("estimate_topic", "/geocond/pose_graph", "Output msg_defs/PoseGraphEstimate topic."),
+    Param("poses_topic", "/geocond/poses", "Output geometry_msgs/PoseArray topic (for viewers)."),
+    Param("solver", "chordal_lm", "Rotation averaging solver: chordal_lm, shonan or gnc_tls.", flag=True),
+    Param("window", 0, "Keep the newest N frames (0 = keep every frame).", Limit(0, 10_000_000), flag=True),
+    Param("use_weights", True, "Weight edges by exp(-gamma u) from the edge array (False = uniform)."),
+    Param("use_refined", True, "Use the refined rotation of REFINE edges that were refined."),
+    Param("journal", "", "Append-only JSON-lines file of accepted edges; restored at start-up ('' = off).", flag=True),
+    Param("frame_id", "world", "frame_id of the published estimate."),
+    QOS_DEPTH(10, "KEEP_LAST depth of the publishers (reliable)."),
+    Param("input_depth", 100, "KEEP_LAST depth of the edge-array subscription (reliable; arrays are small, a deep "
+                              "reader queue absorbs bursts while a solve holds the interpreter).", Limit(1, 100_000)),
+    DIAGNOSTICS_PERIOD,
+    Param("mode", "rotation", "rotation: rotation averaging only (positions zero); full: rotations, MFAS-filtered "
+                              "translation recovery and a Pose3 graph with the edges' covariances and per-batch "
+                              "scales; sfm: without the Pose3 graph (geocond_core.control.fusion).",
+          Limit(choices=MODES), flag=True),
+    Param("fusion_robust", "none", "full mode: none, or gnc (truncated least squares on the Pose3 graph).",
+          Limit(choices=("none", "gnc"))),
+    Param("path_topic", "/geocond/path", "Output nav_msgs/Path of the fused trajectory (full / sfm modes)."),
+])
+#: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
+PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
+LIMITS: dict[str, Limit] = SPEC.limits
 
 
 def _node_class() -> type:
     from geometry_msgs.msg import Pose, PoseArray, Quaternion
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
     from rclpy.serialization import deserialize_message
 
     from geocond_core.geometry import matrix_to_quat
     from geocond_core.control.posegraph import SOLVERS, average_rotations
     from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS
     from geocond_ros.conversions import MessageError, edge_frame_ids, transform_to_matrix
-    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
+    from geocond_ros.nodes.base import node_base
     from geocond_ros.qos import output_qos
     from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
 
-    class PoseGraphNode(Node):
-        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
-            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            p = self.params = declare_parameters(self, PARAMETERS, LIMITS)
+    class PoseGraphNode(node_base()):
+        NAME, PARAMETERS = NODE_NAME, SPEC
+
+        def configure(self) -> None:
+            p = self.params
             if p["solver"] not in SOLVERS:
                 raise ValueError(f"solver: must be one of {SOLVERS}, got {p['solver']!r}")
-            if int(p["window"]) < 0:
-                raise ValueError(f"window: must be >= 0, got {p['window']}")
-            self.stop = stop if stop is not None else StopFlag()
             self.graph = EdgeGraph(int(p["window"]))
-            self.health = NodeHealth(self.get_fully_qualified_name(), "cpu")
-            attach_diagnostics(self, self.health, float(p["diagnostics_period"]))
             qos = output_qos(int(p["qos_depth"]))
             self.pub_est = self.create_publisher(PoseGraphEstimate, p["estimate_topic"], qos)
             self.pub_poses = self.create_publisher(PoseArray, p["poses_topic"], qos)
@@ -192,8 +119,6 @@ def _node_class() -> type:
             self.journal = None
             if p["journal"]:
                 self.journal = self._open_journal(Path(p["journal"]))
-            self.executor_ = SingleThreadedExecutor(context=context)
-            self.executor_.add_node(self)
             self.last_stamp = None
             self.pending = 0  # decoded arrays not yet covered by a published estimate
             self.pending_since = 0.0  # perf_counter() at the receipt of the oldest pending array
@@ -379,8 +304,7 @@ def _node_class() -> type:
         def serve(self) -> int:
             solver = threading.Thread(target=self._solver, name="pose-graph-solver", daemon=True)
             solver.start()
-            while not self.stop:
-                self.executor_.spin_once(timeout_sec=0.1)
+            self.spin_until_stopped()
             solver.join(timeout=30.0)  # publish the estimate of what was received
             return 0
 
@@ -392,16 +316,13 @@ def _node_class() -> type:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--solver", default=None, help=PARAMETERS["solver"][1])
-    parser.add_argument("--window", type=int, default=None, help=PARAMETERS["window"][1])
-    parser.add_argument("--journal", default=None, help=PARAMETERS["journal"][1])
-    parser.add_argument("--mode", default=None, choices=MODES, help=PARAMETERS["mode"][1])
-    add_ros_args(parser)
+    """The pose-graph node's flags (all optional overrides of the ROS parameters) and ``--ros-args``."""
+    SPEC.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the pose-graph node with parsed ``args`` until SIGINT / SIGTERM; returns the exit status."""
-    return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(ValueError, OSError),
+    return run_node(NODE_NAME, _node_class, args, SPEC.cli, start_errors=(ValueError, OSError),
                     ready=lambda n: f"solver {n.params['solver']}")
 
 
