@@ -16,6 +16,7 @@ import numpy as np
 
 from importlib.metadata import entry_points
 
+from geocond_core.errors import InputError
 from geocond_core.evaluation.evaluate import evaluate
 from geocond_core.reports.evaluation import write_report
 from geocond_core.executors import add_executor_arguments, executor_from_args
@@ -152,10 +153,18 @@ def _load_data(args: argparse.Namespace) -> PairTable:
 
 
 def run(args: argparse.Namespace) -> int:
+    unavailable = []
     for ep in entry_points(group="geocond.eval_sources"):
-        source = ep.load()
+        try:
+            source = ep.load()
+        except Exception as exc:  # e.g. geocond_ros without ROS: tables and scene folders still work
+            unavailable.append(f"{ep.value} ({type(exc).__name__}: {exc})")
+            continue
         if source.accepts(args.data):
             return int(source.run(args))
+    if unavailable and not (args.data / "meta.json").is_file() and not (args.data / "scene.json").is_file():
+        raise InputError(f"{args.data}: not a pair table or scene folder, and the evaluation sources for other data "
+                         f"could not be loaded: {'; '.join(unavailable)}")
     model = load_checkpoint(args.model)
     table = _load_data(args)
     train = load_table(args.train_table) if args.train_table else None

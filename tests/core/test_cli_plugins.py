@@ -45,6 +45,11 @@ def test_core_help_without_geocond_ros(tmp_path: Path):
         assert lines[0].startswith("geocond ros: error: the 'ros' commands are unavailable: plugin "
                                    "geocond_ros.cli:register could not be loaded: ImportError: "), lines[0]
         assert "No module named 'geocond_ros' (test shim)" in lines[0]
+    # geocond eval of a bag needs the ROS evaluation source: one line naming it, not a traceback
+    proc = _geocond(env, "eval", str(ROOT / "bags" / "demo"), "--report", str(tmp_path / "report"))
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "could not be loaded: geocond_ros.offline:EVAL_SOURCE (ImportError" in lines[0], lines
 
 
 def test_core_help_without_rclpy(tmp_path: Path):
