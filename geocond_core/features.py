@@ -67,18 +67,13 @@ itself, :meth:`geocond_core.head.GeoCondModel.inputs`). Finite but absurd featur
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
 import numpy as np
 
-from .geometry import (
-    camera_centers,
-    invert_se3,
-    matrix_to_quat,
-    pixel_grid,
-    relative_poses,
-    rotation_angle_deg,
-    rotation_error_deg,
-    translation_angle_deg,
-)
+from .geometry import camera_centers, invert_se3, matrix_to_quat, pixel_grid
 from .prediction import Prediction
 
 __all__ = [
@@ -131,8 +126,15 @@ def all_pairs(S: int) -> np.ndarray:
     """All unordered pairs ``(i, j)``, ``i < j``, of ``S`` frames in lexicographic order, ``(S(S-1)/2, 2)`` int64."""
     if int(S) != S or S < 0:
         raise ValueError(f"S: expected a non-negative integer, got {S!r}")
-    i, j = np.triu_indices(int(S), k=1)
-    return np.stack([i, j], axis=1).astype(np.int64)
+    return _all_pairs(int(S)).copy()
+
+
+@lru_cache(maxsize=64)
+def _all_pairs(S: int) -> np.ndarray:
+    i, j = np.triu_indices(S, k=1)
+    out = np.stack([i, j], axis=1).astype(np.int64)
+    out.setflags(write=False)
+    return out
 
 
 def _check_pairs(pairs: object, S: int) -> np.ndarray:
@@ -151,98 +153,66 @@ def _check_pairs(pairs: object, S: int) -> np.ndarray:
     return p
 
 
-def _masked_median(values: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Row-wise median of ``values[mask]`` for ``(R, N)`` arrays; returns (median, count), 0 if empty."""
-    v = np.where(mask, values, np.inf)
-    v.sort(axis=1)
-    n = mask.sum(axis=1)
-    lo = np.maximum((n - 1) // 2, 0)
-    hi = np.maximum(n // 2, 0)
-    rows = np.arange(v.shape[0])
-    med = 0.5 * (v[rows, lo] + v[rows, hi])
-    return np.where(n > 0, med, 0.0), n
-
-
-def _median_inplace(v: np.ndarray) -> float:
-    """Median of a non-empty 1-D float array (reordered in place): the mean of the two middle order
-    statistics, ``0.5 * (v_lo + v_hi)``, exactly as from a sorted copy; one selection, not a sort."""
+def _middle_pair(v: np.ndarray) -> tuple[float, float]:
+    """The two middle order statistics ``(v_lo, v_hi)``, ``lo = (n - 1) // 2``, ``hi = n // 2``, of a
+    non-empty 1-D float array (reordered in place; equal for odd ``n``)."""
     n = v.size
     hi = n // 2
     v.partition(hi)
-    top = v[hi]
-    return float(0.5 * (v[:hi].max() + top)) if n % 2 == 0 else float(top)
-
-
-def _affine_on_grid(A: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """``A[..., 0] u + A[..., 1] v + A[..., 2]`` at every grid pixel ``(u, v) = (cols[c], rows[r])``.
-
-    ``A (..., 3)``, ``rows (R,)``, ``cols (C,)`` -> ``(..., R * C)``, samples in row-major order.
-    Separable: a row term and a column term, then one full-size addition."""
-    row_term = A[..., 1:2] * rows + A[..., 2:3]  # (..., R)
-    col_term = A[..., 0:1] * cols  # (..., C)
-    return (row_term[..., :, None] + col_term[..., None, :]).reshape(*A.shape[:-1], rows.size * cols.size)
+    top = float(v[hi])
+    return (float(v[:hi].max()), top) if n % 2 == 0 else (top, top)
 
 
 def _parallax_covisibility(
     pred: Prediction,
     p: np.ndarray,
-    rows: np.ndarray,
-    cols: np.ndarray,
-    depth_s: np.ndarray,
-    valid_s: np.ndarray,
-    n_valid: np.ndarray,
-    Kinv: np.ndarray,
+    grid: "_Grid",
     depth_rtol: float,
     E_inv: np.ndarray,
-    rays2_s: np.ndarray,
-    depth32: np.ndarray,
-    rows32: np.ndarray,
-    cols32: np.ndarray,
+    Kinv: np.ndarray,
     dense: bool,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Parallax (deg) and co-visibility of pairs ``p (P, 2)`` from the grid samples ``(S, N)``,
-    ``N = R * C`` of the float ``rows (R,)`` x ``cols (C,)`` grid in row-major order.
+    """Parallax (deg) and co-visibility of pairs ``p (P, 2)`` from the per-frame grid samples of
+    ``grid`` (:class:`_Grid`, ``N`` samples per frame in row-major order).
 
-    ``E_inv (S, 4, 4)`` are the frames' world-from-camera transforms and ``rays2_s (S, N)`` the
-    squared lengths ``d^2 |K^-1 pix|^2`` of the sampled points (both per frame, computed once by
-    the caller). Every element-wise step is the same operation in the same order as the direct
-    formulas below, so the features do not depend on chunking or on these shortcuts; the work is
-    done in place on few full-size ``(2P, N)`` buffers, and the triangulation angles only at the
-    mutually valid samples (the median needs nothing else)."""
+    Both directions of every pair are processed together (row ``2k`` is ``i -> j`` of pair ``k``,
+    row ``2k + 1`` is ``j -> i``). Per directed pair ``a -> b`` the work that depends on the pair is
+    two small matrix products over frame a's samples (the float32 projection into b, and
+    ``X . c_b``); everything after is element-wise over all ``(2P, N)`` samples at once, the
+    triangulation angles only at the mutually valid samples. Each pair's result depends only on
+    that pair (so chunking does not change it)."""
     H, W = pred.H, pred.W
     K, E = pred.intrinsics, pred.extrinsics
     P = p.shape[0]
-    # Homogeneous pixels (u, v, 1) are applied as u * A[:, 0] + v * A[:, 1] + A[:, 2] on the
-    # separable grid (_affine_on_grid), not by multi-threaded BLAS on skinny products (slower here).
-    # ---- directed pairs a -> b: both orientations of every pair --------------------------
-    # interleaved: row 2k is i -> j of pair k, row 2k + 1 is j -> i (a pair's rows are adjacent)
+    N = grid.n
     src = p.reshape(-1)
     dst = p[:, ::-1].reshape(-1)
     T_ab = E[dst] @ E_inv[src]  # (2P, 4, 4) camera a -> camera b
     R_ab, t_ab = T_ab[:, :3, :3], T_ab[:, :3, 3]
-    # pixel of b (homogeneous, times depth): z_b [u_b, v_b, 1] = d_a * M pix + K_b t_ab
+    # pixel of b (homogeneous, times depth): z_b [u_b, v_b, 1] = M (d_a pix) + K_b t_ab
     M = K[dst] @ R_ab @ Kinv[src]  # (2P, 3, 3)
     off = np.einsum("dij,dj->di", K[dst], t_ab)  # (2P, 3)
     # The projection runs in float32: it only decides the nearest pixel (float32 resolves 3e-5 px
     # at 500 px) and the 5 % depth test; the parallax below stays float64 (it cancels). Inputs whose
     # projection could leave the float32 range (|M| * pixel * depth + |K t| > 1e30) use float64.
-    bound = (float(np.abs(M).max()) * (max(H, W) + 1.0) * 3.0 * float(depth_s.max(initial=0.0))
-             + float(np.abs(off).max()))
+    bound = (float(np.abs(M).max()) * (max(H, W) + 1.0) * 3.0 * grid.depth_max + float(np.abs(off).max()))
     f32 = bool(bound < 1e30)
     ft = np.float32 if f32 else np.float64
-    q = _affine_on_grid(M.astype(ft), rows32 if f32 else rows, cols32 if f32 else cols)  # (2P, 3, N) = M [u, v, 1]^T
-    q *= (depth32 if f32 else depth_s)[src][:, None, :]  # then in place:
-    q += off.astype(ft)[:, :, None]
+    A = np.concatenate([M, off[:, :, None]], axis=2).astype(ft)  # (2P, 3, 4): [M | K_b t_ab]
+    pix4 = grid.pixd4_32 if f32 else grid.pixd4_64  # (S, 4, N): [d u, d v, d, 1] of each frame
+    q = np.empty((2 * P, 3, N), ft)
+    for r in range(2 * P):  # one small GEMM per directed pair: no (2P, 4, N) gathered copy
+        np.matmul(A[r], pix4[src[r]], out=q[r])
     hz, u, v = q[:, 2], q[:, 0], q[:, 1]  # hz: z in camera b; u, v: times z, divided next
-    front = hz > 0.0
+    inside = hz > 0.0
     inv_z = np.reciprocal(hz)  # behind camera b (or at z = 0) the products are unused: never inside
     u *= inv_z
     v *= inv_z
-    inside = front & (u >= -0.5)
+    inside &= u >= -0.5
     inside &= u < W - 0.5
     inside &= v >= -0.5
     inside &= v < H - 0.5
-    inside &= valid_s[src]
+    inside &= grid.valid[src]
     # nearest pixel of b as a flat index into the (S, H, W) maps; inside, rint(u) lies in
     # [0, W - 1] and rint(v) in [0, H - 1]; outside the index is clipped (its lookups are unused)
     np.rint(u, out=u)
@@ -266,36 +236,95 @@ def _parallax_covisibility(
     agree &= mutual
 
     # ---- co-visibility --------------------------------------------------------------------
-    frac = agree.sum(axis=1) / np.maximum(n_valid[src], 1)
+    frac = agree.sum(axis=1) / np.maximum(grid.n_valid[src], 1)
     covis = 0.5 * (frac[0::2] + frac[1::2])
 
     # ---- parallax: angle between X - c_a and X - c_b in camera a, pooled over directions ---
-    # X = d * r (r = K_a^-1 pix), c = centre of b in camera a = -R_ab^T t_ab; only at the
-    # mutually valid samples (their median is the feature).
+    # X = d * r (r = K_a^-1 pix), c = centre of b in camera a = -R_ab^T t_ab:
+    # X . c = (d pix) . (K_a^-T c); |X x c| = sqrt(|X|^2 |c|^2 - (X . c)^2); X . (X - c) = |X|^2 - X . c.
     c_in_a = -np.einsum("dji,dj->di", R_ab, t_ab)  # (2P, 3)
-    w = np.einsum("dji,dj->di", Kinv[src], c_in_a)  # (2P, 3): r . c = pix . (K^-T c)
+    w = np.einsum("dji,dj->di", Kinv[src], c_in_a)  # (2P, 3)
     c2 = np.einsum("di,di->d", c_in_a, c_in_a)  # (2P,)
-    # the mutually valid samples, pair by pair (rows 2k, 2k + 1 pooled), by sequential masking
-    rc = depth_s[src][mutual]
-    rc *= _affine_on_grid(w, rows, cols)[mutual]  # X . c
-    x2 = rays2_s[src][mutual]  # |X|^2
+    rc_full = np.empty((2 * P, N))
+    for r in range(2 * P):
+        np.matmul(w[r], grid.pixd4_64[src[r], :3], out=rc_full[r])
+    idx = np.flatnonzero(mutual)  # the mutually valid samples, row by row (a pair's two rows adjacent)
     counts = mutual.sum(axis=1)
+    rc = rc_full.reshape(-1).take(idx)  # X . c
+    # |X|^2 of sample n of row r is rays2[src[r], n]: flat index idx + (src[r] - r) * N
+    x2 = grid.rays2.reshape(-1).take(idx + np.repeat((src - np.arange(2 * P)) * N, counts))
     sin_part = x2 * np.repeat(c2, counts)
     sin_part -= rc * rc
     np.maximum(sin_part, 0.0, out=sin_part)
-    np.sqrt(sin_part, out=sin_part)  # |X x c| = |X x (X - c)|
+    np.sqrt(sin_part, out=sin_part)  # |X x c| = |X x (X - c)| >= 0
+    sin_part += 0.0  # -0.0 -> +0.0
     np.subtract(x2, rc, out=x2)  # X . (X - c)
-    ang = np.arctan2(sin_part, x2)  # radians; the median is converted, not every sample
+    # angle = atan2(sin, cos) is decreasing in cot = cos / sin (+inf: angle 0, -inf: 180 deg; 0 / 0,
+    # X at a camera centre, counts as angle 0 like atan2(0, 0)): the median angle is the angle of
+    # the middle cot order statistics, so atan2 runs twice per pair, not once per sample
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cot = np.divide(x2, sin_part, out=x2)
+    np.fmin(cot, np.inf, out=cot)  # NaN (0 / 0) -> +inf
     ends = np.cumsum(counts.reshape(P, 2).sum(axis=1))
     med = np.zeros(P)
     start = 0
-    for k in range(P):  # the median of pair k's pooled angles (the same order statistics as a sort)
+    for k in range(P):  # pair k's pooled samples: the two middle order statistics of cot
         end = int(ends[k])
-        n = end - start
-        if n:
-            med[k] = _median_inplace(ang[start:end])
+        if end > start:
+            c_lo, c_hi = _middle_pair(cot[start:end])
+            med[k] = 0.5 * (math.atan2(1.0, c_lo) + math.atan2(1.0, c_hi))
         start = end
     return np.degrees(med), covis
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """Per-frame samples on the fixed grid, shared by every pair: ``n`` samples per frame (row-major),
+    ``valid (S, n)``, ``depth (S, n)`` float64 (0 where not valid), ``n_valid (S,)``,
+    ``pixd4_64 / pixd4_32 (S, 4, n)`` = ``[d u, d v, d, 1]`` (pixel times depth, homogeneous),
+    ``rays2 (S, n)`` = ``|X|^2 = d^2 |K^-1 [u, v, 1]|^2``, ``depth_max``."""
+
+    n: int
+    valid: np.ndarray
+    depth: np.ndarray
+    n_valid: np.ndarray
+    pixd4_64: np.ndarray
+    pixd4_32: np.ndarray
+    rays2: np.ndarray
+    depth_max: float
+
+
+def _angle_deg(M: np.ndarray) -> np.ndarray:
+    """Rotation angle in degrees of ``(*, 3, 3)`` rotations: ``atan2(|vee(M - M^T)| / 2, (tr M - 1) / 2)``
+    (as :func:`geocond_core.geometry.rotation_angle_deg`)."""
+    c = (np.trace(M, axis1=-2, axis2=-1) - 1.0) / 2.0
+    w = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], axis=-1)
+    return np.degrees(np.arctan2(np.sqrt((w * w).sum(axis=-1)) / 2.0, c))
+
+
+def _pose_features(E: np.ndarray, E0: np.ndarray | None, p: np.ndarray) -> np.ndarray:
+    """``(P, 3)``: rel_rotation, head_corr_rot, head_corr_trans (degrees) of pairs ``p`` from the last
+    (``E``) and first (``E0``, ``None`` when ``L == 1``: corrections 0) camera-head iterations
+    ``(S, 4, 4)``; both iterations in one batched pass."""
+    out = np.zeros((p.shape[0], 3))
+    G = E[None] if E0 is None else np.stack([E, E0])  # (G, S, 4, 4)
+    R, t = G[..., :3, :3], G[..., :3, 3]
+    i, j = p[:, 0], p[:, 1]
+    R_ij = R[:, j] @ np.swapaxes(R[:, i], -1, -2)  # (G, P, 3, 3): R_j R_i^T
+    out[:, 0] = _angle_deg(R_ij[0])
+    if E0 is None:
+        return out
+    out[:, 1] = _angle_deg(np.swapaxes(R_ij[1], -1, -2) @ R_ij[0])  # d_R(R_ij first, R_ij last)
+    # t_ij = t_j - R_ij t_i and t_ji = t_i - R_ij^T t_j, per iteration: (2, G, P, 3)
+    tt = np.stack([t[:, j] - np.einsum("gpab,gpb->gpa", R_ij, t[:, i]),
+                   t[:, i] - np.einsum("gpba,gpb->gpa", R_ij, t[:, j])])
+    a, b = tt[:, 1], tt[:, 0]  # first and last iteration, both directions
+    cr = np.cross(a, b)
+    ang = np.degrees(np.arctan2(np.sqrt((cr * cr).sum(axis=-1)), (a * b).sum(axis=-1)))
+    undefined = ~(a.any(axis=-1) & b.any(axis=-1))  # a zero translation has no direction: 0
+    ang[undefined] = 0.0
+    out[:, 2] = 0.5 * (ang[0] + ang[1])
+    return out
 
 
 def conditioning_features(
@@ -363,33 +392,40 @@ def _conditioning_features(
     depth_s = depth32.astype(np.float64)
     conf_s = pred.confidence[sub].reshape(S, -1).astype(np.float64)
     n_valid = valid_s.sum(axis=1)  # (S,)
+    N = depth_s.shape[1]
 
     K = pred.intrinsics
     Kinv = np.linalg.inv(K)  # (S, 3, 3)
     E = pred.extrinsics
-
-    # ---- parallax and co-visibility, in chunks of pairs bounding the working memory -------
-    rows_f, cols_f = rows.astype(np.float64), cols.astype(np.float64)
-    rows32, cols32 = rows.astype(np.float32), cols.astype(np.float32)
     E_inv = invert_se3(E)  # (S, 4, 4) world-from-camera
     dense = bool(pred.valid.all())
-    rays = _affine_on_grid(Kinv, rows_f, cols_f)  # (S, 3, N) K^-1 pix
-    rays2_s = (depth_s * depth_s) * (rays * rays).sum(axis=1)  # (S, N) |X|^2 of the samples
-    chunk = max(1, _CHUNK_ELEMENTS // (2 * depth_s.shape[1]))
+    d_grid = depth_s.reshape(S, rows.size, cols.size)
+    pixd = np.empty((S, 4, N))  # [d u, d v, d, 1]
+    pixd_grid = pixd.reshape(S, 4, rows.size, cols.size)  # a view
+    np.multiply(d_grid, cols.astype(np.float64), out=pixd_grid[:, 0])
+    np.multiply(d_grid, rows.astype(np.float64)[:, None], out=pixd_grid[:, 1])
+    pixd[:, 2] = depth_s
+    pixd[:, 3] = 1.0
+    # |X|^2 = |K^-1 (d pix)|^2 (K^-1 applied to the depth-scaled pixel: X itself)
+    X = np.matmul(Kinv, pixd[:, :3])  # (S, 3, N)
+    X *= X
+    grid = _Grid(n=N, valid=valid_s, depth=depth_s, n_valid=n_valid, pixd4_64=pixd,
+                 pixd4_32=pixd.astype(np.float32), rays2=X.sum(axis=1), depth_max=float(depth_s.max(initial=0.0)))
+
+    # ---- parallax and co-visibility, in chunks of pairs bounding the working memory -------
+    chunk = max(1, _CHUNK_ELEMENTS // (2 * N))
     for k0 in range(0, P, chunk):
         sl = slice(k0, min(P, k0 + chunk))
-        phi[sl, 0], phi[sl, 1] = _parallax_covisibility(
-            pred, p[sl], rows_f, cols_f, depth_s, valid_s, n_valid, Kinv, float(depth_rtol), E_inv, rays2_s,
-            depth32, rows32, cols32, dense,
-        )
+        phi[sl, 0], phi[sl, 1] = _parallax_covisibility(pred, p[sl], grid, float(depth_rtol), E_inv, Kinv, dense)
 
     # ---- baseline ------------------------------------------------------------------------
     lost = pred.lost
     centres = camera_centers(E)
     dist = np.linalg.norm(centres[p[:, 0]] - centres[p[:, 1]], axis=1)
-    dv = depth_s[valid_s]
+    dv = depth32[valid_s]  # float32: the same order statistics as the float64 samples, half the bytes
     if dv.size:
-        scale = _median_inplace(dv)  # = np.median(dv) (dv is a fresh copy)
+        lo, hi = _middle_pair(dv)  # = np.median(depth_s[valid_s]) (dv is a fresh copy)
+        scale = 0.5 * (lo + hi) if dv.size % 2 == 0 else hi
     else:
         ok = np.flatnonzero(~lost)
         allp = all_pairs(ok.size)
@@ -401,14 +437,7 @@ def _conditioning_features(
     phi[:, 2] = dist / scale if scale > 0 else 0.0
 
     # ---- rotation and camera-head corrections ---------------------------------------------
-    T1 = relative_poses(E, np.concatenate([p, p[:, ::-1]]))  # (2P, 4, 4): ij then ji
-    phi[:, 3] = rotation_angle_deg(T1[:P])
-    if pred.L > 1:
-        It = pred.iterations
-        T0 = relative_poses(It[0], np.concatenate([p, p[:, ::-1]]))  # (2P, 4, 4)
-        phi[:, 4] = rotation_error_deg(T0[:P], T1[:P])
-        dt = translation_angle_deg(T0[:, :3, 3], T1[:, :3, 3], undefined=0.0)
-        phi[:, 5] = 0.5 * (dt[:P] + dt[P:])
+    phi[:, 3:6] = _pose_features(E, pred.iterations[0] if pred.L > 1 else None, p)
 
     # ---- native confidence ----------------------------------------------------------------
     a = np.where(n_valid > 0, (conf_s * valid_s).sum(axis=1) / np.maximum(n_valid, 1), 0.0)

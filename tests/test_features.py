@@ -422,3 +422,29 @@ def test_chunked_evaluation_and_nan_depth_outside_valid(monkeypatch):
     D[~pred.valid] = np.nan  # "arbitrary where not valid"
     _, phi = conditioning_features(pred.replace(depth=D), stride=2)
     np.testing.assert_array_equal(phi, ref)
+
+
+@pytest.mark.parametrize("case", ["invalid_pixels", "dense", "float64_projection"])
+def test_vectorised_matches_plain_per_pair_reference(case, monkeypatch):
+    """The vectorised features (all directed pairs at once, float32 projection, median from the cot
+    order statistics) equal the plain per-pair, per-point reference to 1e-9 on a 5-frame tuple:
+    with invalid pixels, with dense depth (no validity lookup), and at a scale whose projection
+    leaves the float32 range (the float64 path); pairs in any order and orientation, one per chunk."""
+    import geocond_core.features as F
+
+    pred = room_prediction(seed=21, S=5, H=18, W=24, L=3, invalid_frac=0.0 if case == "dense" else 0.15)
+    if case == "float64_projection":  # features are scale-invariant; 1e29 pushes |M| * pixel * depth past 1e30
+        s = 1e29
+        pred = pred.replace(extrinsics=g.make_se3(pred.extrinsics[:, :3, :3], pred.extrinsics[:, :3, 3] * s),
+                            iterations=g.make_se3(pred.iterations[..., :3, :3], pred.iterations[..., :3, 3] * s),
+                            depth=np.asarray(pred.depth, np.float64) * s)
+    assert bool(pred.valid.all()) == (case == "dense")
+    pairs = np.array([[3, 1], [0, 4], [2, 0], [1, 2], [4, 3], [0, 1], [3, 2]])  # unordered, reversed
+    for stride in (1, 2):
+        ref = reference_features(pred, pairs, stride)
+        out_pairs, phi = conditioning_features(pred, pairs=pairs, stride=stride)
+        np.testing.assert_array_equal(out_pairs, pairs)
+        np.testing.assert_allclose(phi, ref, rtol=1e-9, atol=1e-9)
+        assert phi[:, COL["covisibility"]].max() > 0.2  # the scene really overlaps
+    monkeypatch.setattr(F, "_CHUNK_ELEMENTS", 1)  # one pair per chunk: the same values, bit for bit
+    np.testing.assert_array_equal(conditioning_features(pred, pairs=pairs, stride=2)[1], phi)
