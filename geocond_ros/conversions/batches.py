@@ -11,8 +11,8 @@ import numpy as np
 from geocond_core.prediction import Prediction, PredictionError, certify_depth
 
 from ._base import MessageError, _copy_header, _finite_f64, _int_id, _u8, make_header
-from .images import (_WRITABLE, COLOR_ENCODINGS, K_to_camera_info, _check_image, array_to_image, camera_info_to_K,
-                     image_to_array)
+from .images import (_WRITABLE, COLOR_ENCODINGS, K_to_camera_info, _check_image, _image_view, array_to_image,
+                     camera_info_to_K, image_to_array)
 from .poses import matrices_to_poses, poses_to_matrices
 
 
@@ -27,13 +27,16 @@ def _frame_ids(name: str, ids: Any) -> np.ndarray:
     return fid
 
 
-def image_batch_to_arrays(msg: Any, *, name: str = "ImageBatch"
+def image_batch_to_arrays(msg: Any, *, name: str = "ImageBatch", copy: bool = True
                           ) -> tuple[np.ndarray, list[np.ndarray], np.ndarray | None]:
     """``msg_defs/ImageBatch`` -> ``(frame_ids (S,) int64, [S x (H, W, 3) uint8 RGB], K (S, 3, 3) or None)``.
 
     Checks: ``S >= 2``; ``len(images) == len(frame_ids)``; ``camera_info`` empty or of length S
     (with sizes, when set, equal to the image's); unique frame ids; colour encodings only; all
-    images of one size.
+    images of one size. With ``copy=False`` the images are read-only views of the message's
+    buffers where the encoding allows (``rgb8``, ``bgr8``, ``rgba8``, ``bgra8``; ``mono8`` is
+    replicated, a copy): the same checks and values without copying the pixels (for a caller
+    that may not need them).
     """
     fid = _frame_ids(f"{name}.frame_ids", msg.frame_ids)
     S = int(fid.shape[0])
@@ -47,7 +50,11 @@ def image_batch_to_arrays(msg: Any, *, name: str = "ImageBatch"
         if str(im.encoding) not in COLOR_ENCODINGS:
             raise MessageError(f"{field}.encoding: {im.encoding!r} is not a colour encoding "
                                f"({', '.join(COLOR_ENCODINGS)})")
-        a = image_to_array(im, name=field)
+        if copy:
+            a = image_to_array(im, name=field)
+        else:
+            a = _image_view(im, field, False)
+            a.setflags(write=False)  # a view of the message: never written through
         if k and a.shape != images[0].shape:
             raise MessageError(f"{field}: image {a.shape[1]}x{a.shape[0]} does not match images[0] "
                                f"{images[0].shape[1]}x{images[0].shape[0]} (width x height)")
@@ -166,12 +173,14 @@ def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.nd
 
     Each image's bytes are copied once, straight into the stack (message buffers need not be
     4-byte aligned; big-endian data is swapped in place). With ``nonnegative``, the values must
-    be finite and ``>= 0`` (depth: 0 marks invalid): checked by the stack's min and max (NaN
-    propagates into both), and only a failure looks for the first offending frame. All images
+    be finite and ``>= 0`` (depth: 0 marks invalid): checked by each image's min and max right
+    after its copy (NaN propagates into both), and only a failure looks for the first offending
+    frame. All images
     must have the size of ``imgs[0]`` (or of ``like``, named ``depth[0]``). With ``nonnegative``
     and a ``minimum`` list, the stack's minimum is appended to it (no second pass for the caller).
     """
     out: np.ndarray | None = None if like is None else np.empty_like(like)
+    lo_hi = np.empty((2, S), np.float32)  # per-image min / max, taken while the image is in cache
     for i, im in enumerate(imgs):
         f = f"{name}.{field}[{i}]"
         if str(im.encoding) != "32FC1":
@@ -184,10 +193,12 @@ def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.nd
         out[i].view(np.uint8).reshape(H, 4 * W)[:] = _u8(im.data).reshape(H, step)[:, : 4 * W]
         if int(im.is_bigendian):
             out[i].byteswap(inplace=True)
+        if nonnegative:
+            lo_hi[0, i], lo_hi[1, i] = out[i].min(), out[i].max()
     assert out is not None
     if not nonnegative:
         return out
-    lo, hi = out.min(), out.max()
+    lo, hi = lo_hi[0].min(), lo_hi[1].max()  # NaN propagates
     if not (np.isfinite(lo) and np.isfinite(hi)):
         i = int(np.argmax(~np.isfinite(out).all(axis=(1, 2))))
         bad = ~np.isfinite(out[i])
