@@ -10,6 +10,7 @@ build the outputs. :func:`edges_from_message` reads an ``EdgeReliabilityArray`` 
 from __future__ import annotations
 
 import array
+import struct
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,7 +24,7 @@ from geocond_core.reliability import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolic
 from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
                                      edge_frame_ids, image_batch_to_arrays, transform_to_matrix)
 
-__all__ = ["BatchInputError", "BatchResult", "assess_batch", "edge_array_message", "markers_message",
+__all__ = ["BatchInputError", "BatchResult", "assess_batch", "edge_array_message", "edge_array_cdr", "markers_message",
            "edges_from_message", "edge_covariances", "resolve_covariance_model"]
 
 
@@ -60,7 +61,7 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
                  *, stride: int | None = None) -> BatchResult:
     """Assess one matched batch; raises :class:`BatchInputError` for bad input."""
     try:
-        frame_ids, images, K_batch = image_batch_to_arrays(batch)
+        frame_ids, images, K_batch = image_batch_to_arrays(batch, copy=False)  # pixels copied only to refine
         pred = backbone_output_to_prediction(output)
     except MessageError as exc:
         raise BatchInputError(str(exc)) from exc
@@ -76,7 +77,7 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
         from geocond_core.refine import refine_from_images
 
         K_img = _image_intrinsics(pred, K_batch, images[0].shape[:2])
-        ba = refine_from_images(images, K_img, frame_ids)
+        ba = refine_from_images([np.array(im, order="C") for im in images], K_img, frame_ids)
         if ba.success and ba.prediction is not None:
             placed = ~ba.prediction.lost
             refined = placed[a.pairs[:, 0]] & placed[a.pairs[:, 1]]
@@ -87,19 +88,6 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
             T_ba[:, :3, 3] *= np.where(n_ba > 0, n_ff / np.where(n_ba > 0, n_ba, 1.0), 0.0)[:, None]
             T_ref[refined] = T_ba[refined]
     return BatchResult(int(output.batch_id), pred, a, policy, T_ref, refined)
-
-
-def _transforms(T: np.ndarray) -> list[Any]:
-    """``(P, 4, 4)`` rigid transforms -> ``geometry_msgs/Transform`` list (one batched quaternion call)."""
-    from geometry_msgs.msg import Quaternion, Transform, Vector3
-
-    from geocond_core.geometry import matrix_to_quat
-
-    q = matrix_to_quat(T[:, :3, :3])
-    t = T[:, :3, 3]
-    return [Transform(translation=Vector3(x=float(a[0]), y=float(a[1]), z=float(a[2])),
-                      rotation=Quaternion(x=float(b[0]), y=float(b[1]), z=float(b[2]), w=float(b[3])))
-            for a, b in zip(t, q)]
 
 
 def resolve_covariance_model(model_path: Any, value: str = "", head_model_id: str | None = None) -> Any:
@@ -134,17 +122,41 @@ def edge_covariances(result: BatchResult, covariance_model: Any = None) -> np.nd
     return cov.reshape(len(cov), 36)
 
 
-def edge_array_message(header: Any, result: BatchResult, model_id: str, covariance_model: Any = None) -> Any:
-    """The ``msg_defs/EdgeReliabilityArray`` of a batch; ``model_id``: :attr:`GeoCondModel.model_id`
-    of the model that assessed it (a hash of the weights: compute it once per model, not per batch);
-    ``covariance_model``: see :func:`edge_covariances`."""
-    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
+def _edge_fields(result: BatchResult, covariance_model: Any = None) -> dict[str, np.ndarray]:
+    """The per-edge values of a batch's ``EdgeReliabilityArray`` as arrays over its P edges (what
+    :func:`edge_array_message` and :func:`edge_array_cdr` write): frame ids, the feed-forward and
+    refined translations ``(P, 3)`` and quaternions ``(P, 4)`` (x, y, z, w), and the covariances
+    ``(P, 36)``; raises :class:`BatchInputError` for a non-finite relative pose."""
+    from geocond_core.geometry import matrix_to_quat
 
     a = result.assessment
     if not (np.isfinite(a.T_ff).all() and np.isfinite(result.T_refined).all()):
         raise BatchInputError(f"batch {result.batch_id}: non-finite relative pose")
-    cov = edge_covariances(result, covariance_model)
-    ff, ref = _transforms(a.T_ff), _transforms(result.T_refined)
+    T = np.concatenate([a.T_ff, result.T_refined])  # one batched quaternion call for both
+    q = matrix_to_quat(T[:, :3, :3])
+    P = len(a.u)
+    return {"frame_ids": a.frame_ids, "t_ff": T[:P, :3, 3], "q_ff": q[:P], "t_ref": T[P:, :3, 3], "q_ref": q[P:],
+            "covariance": edge_covariances(result, covariance_model)}
+
+
+def edge_array_message(header: Any, result: BatchResult, model_id: str, covariance_model: Any = None) -> Any:
+    """The ``msg_defs/EdgeReliabilityArray`` of a batch; ``model_id``: :attr:`GeoCondModel.model_id`
+    of the model that assessed it (a hash of the weights: compute it once per model, not per batch);
+    ``covariance_model``: see :func:`edge_covariances`. :func:`edge_array_cdr` serialises the same
+    message directly (what the predictor publishes)."""
+    from geometry_msgs.msg import Quaternion, Transform, Vector3
+    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
+
+    a = result.assessment
+    f = _edge_fields(result, covariance_model)
+
+    def transforms(t: np.ndarray, q: np.ndarray) -> list[Any]:
+        return [Transform(translation=Vector3(x=float(x[0]), y=float(x[1]), z=float(x[2])),
+                          rotation=Quaternion(x=float(r[0]), y=float(r[1]), z=float(r[2]), w=float(r[3])))
+                for x, r in zip(t, q)]
+
+    ff, ref = transforms(f["t_ff"], f["q_ff"]), transforms(f["t_ref"], f["q_ref"])
+    cov = f["covariance"]
     phi = a.phi.astype(np.float32)
     msg = EdgeReliabilityArray(header=header, batch_id=result.batch_id, model_id=model_id,
                                feature_names=list(FEATURE_NAMES),
@@ -159,6 +171,69 @@ def edge_array_message(header: Any, result: BatchResult, model_id: str, covarian
         edge.covariance = cov[k]
         msg.edges.append(edge)
     return msg
+
+
+#: One ``EdgeReliability`` in little-endian CDR (XCDR1, as Fast DDS / rclpy write ``msg_defs``),
+#: with 7 features: every field at its aligned offset (8-byte types at multiples of 8 from the
+#: record start, which is itself 8-aligned in the payload: the record is 472 bytes, a multiple
+#: of 8, so every record of the sequence has the same layout). Padding bytes are zero.
+_EDGE_CDR = np.dtype({
+    "names": ["frame_i", "frame_j", "ff_t", "ff_q", "ref_t", "ref_q", "refined", "uncertainty", "gate",
+              "failure_probability", "weight", "decision", "n_features", "features", "covariance"],
+    "formats": ["<u8", "<u8", ("<f8", 3), ("<f8", 4), ("<f8", 3), ("<f8", 4), "u1", "<f4", "<f4",
+                "<f4", "<f4", "u1", "<u4", ("<f4", len(FEATURE_NAMES)), ("<f8", 36)],
+    "offsets": [0, 8, 16, 40, 72, 96, 128, 132, 136, 140, 144, 148, 152, 156, 184],
+    "itemsize": 472,
+})
+
+
+def _cdr_align(buf: bytearray, n: int) -> None:
+    """Zero padding to a multiple of ``n`` bytes from the payload start (after the 4-byte encapsulation)."""
+    buf += bytes(-(len(buf) - 4) % n)
+
+
+def _cdr_string(buf: bytearray, text: str) -> None:
+    data = str(text).encode("utf-8")
+    _cdr_align(buf, 4)
+    buf += struct.pack("<I", len(data) + 1)
+    buf += data
+    buf += b"\0"
+
+
+def edge_array_cdr(header: Any, result: BatchResult, model_id: str, covariance_model: Any = None) -> bytes:
+    """:func:`edge_array_message` serialised to CDR (the bytes ``rclpy.serialization.serialize_message``
+    writes for it; a publisher sends them as they are): the per-edge records are filled as one numpy
+    record array instead of building P nested rclpy messages and converting them again to publish.
+    Same values and the same :class:`BatchInputError` as :func:`edge_array_message`."""
+    a = result.assessment
+    f = _edge_fields(result, covariance_model)
+    P = len(a.u)
+    rec = np.zeros(P, _EDGE_CDR)
+    rec["frame_i"], rec["frame_j"] = a.frame_ids[:, 0], a.frame_ids[:, 1]
+    rec["ff_t"], rec["ff_q"], rec["ref_t"], rec["ref_q"] = f["t_ff"], f["q_ff"], f["t_ref"], f["q_ref"]
+    rec["refined"] = result.refined
+    rec["uncertainty"], rec["gate"] = a.u, a.g
+    rec["failure_probability"], rec["weight"] = a.p_fail, a.weight
+    rec["decision"] = a.decision
+    rec["n_features"] = len(FEATURE_NAMES)
+    rec["features"] = a.phi
+    rec["covariance"] = f["covariance"]
+    buf = bytearray(b"\x00\x01\x00\x00")  # CDR little endian, no options
+    buf += struct.pack("<iI", int(header.stamp.sec), int(header.stamp.nanosec))
+    _cdr_string(buf, header.frame_id)
+    _cdr_align(buf, 8)
+    buf += struct.pack("<Q", int(result.batch_id))
+    _cdr_string(buf, model_id)
+    _cdr_align(buf, 4)
+    buf += struct.pack("<I", len(FEATURE_NAMES))
+    for name in FEATURE_NAMES:
+        _cdr_string(buf, name)
+    _cdr_align(buf, 4)
+    buf += struct.pack("<fI", float(result.policy.failure_threshold_deg), P)
+    if P:
+        _cdr_align(buf, 8)
+        buf += rec.tobytes()
+    return bytes(buf)
 
 
 def markers_message(header: Any, result: BatchResult) -> Any:

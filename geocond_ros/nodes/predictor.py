@@ -200,7 +200,7 @@ def _node_class() -> type:
 
         # -- work ----------------------------------------------------------------------------
         def _process(self, batch: Any, output: Any, t0: float) -> None:
-            from geocond_ros.edges import BatchInputError, assess_batch, edge_array_message, markers_message
+            from geocond_ros.edges import BatchInputError, assess_batch, edge_array_cdr, markers_message
 
             try:
                 result = assess_batch(batch, output, self.model, self.policy, self.params["refinement"],
@@ -209,7 +209,9 @@ def _node_class() -> type:
                 self.health.rejected(str(exc))
                 return
             header = make_header(output.header.stamp, output.header.frame_id)
-            self.pub_edges.publish(edge_array_message(header, result, self.model_id, self.cov_model))
+            # serialised directly (edge_array_cdr: the EdgeReliabilityArray's CDR, one record array),
+            # not P nested rclpy messages converted again by publish
+            self.pub_edges.publish(edge_array_cdr(header, result, self.model_id, self.cov_model))
             # latency = what a subscriber to the edges waits for: arrival of the batch's last half
             # -> edges published (markers and capture requests follow)
             self.health.record_latency(time.perf_counter() - t0)

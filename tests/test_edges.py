@@ -1,0 +1,97 @@
+"""geocond_ros.edges: the CDR the predictor publishes is the EdgeReliabilityArray message, field by field."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from geocond_core.geometry import axis_angle_to_matrix, make_se3
+from geocond_core.head import load_checkpoint
+from geocond_core.prediction import Prediction
+from geocond_core.reliability import DecisionPolicy
+from geocond_ros.conversions import make_header, make_image_batch, prediction_to_backbone_output
+from geocond_ros.edges import BatchInputError, assess_batch, edge_array_cdr, edge_array_message
+from geocond_ros.nodes.predictor import DEFAULT_MODEL
+from geocond_ros.typestore import decode_cdr
+
+TYPE = "msg_defs/msg/EdgeReliabilityArray"
+
+
+@pytest.fixture(scope="module")
+def result():
+    """One assessed 4-frame batch (refinement off)."""
+    S, H, W = 4, 30, 40
+    rng = np.random.default_rng(3)
+    R = axis_angle_to_matrix(np.tile([0.0, 1.0, 0.0], (S, 1)), np.linspace(0, 12, S))
+    T = make_se3(R, np.stack([np.linspace(0, 0.6, S), np.zeros(S), np.zeros(S)], 1))
+    T[0] = np.eye(4)
+    K = np.array([[40.0, 0, (W - 1) / 2], [0, 40.0, (H - 1) / 2], [0, 0, 1]])
+    pred = Prediction.from_arrays(T, K, rng.uniform(2.0, 4.0, (S, H, W)).astype(np.float32),
+                                  confidence=rng.uniform(0, 1, (S, H, W)).astype(np.float32),
+                                  frame_ids=np.arange(S) + 2**40, backbone="test")
+    ib = make_image_batch(7, pred.frame_ids, [np.zeros((H, W, 3), np.uint8)] * S, K, 0)
+    bo = prediction_to_backbone_output(pred, 7, make_header(0, "world"), 0.0)
+    model = load_checkpoint(DEFAULT_MODEL)
+    return assess_batch(ib, bo, model, DecisionPolicy().for_model(model), "off", stride=2), model.model_id
+
+
+def _same(x, y, path="msg"):
+    """Recursive equality of rosbags-decoded messages (NaN equals NaN)."""
+    if dataclasses.is_dataclass(x):
+        assert type(x) is type(y), path
+        for f in dataclasses.fields(x):
+            _same(getattr(x, f.name), getattr(y, f.name), f"{path}.{f.name}")
+    elif isinstance(x, (list, tuple)):
+        assert len(x) == len(y), path
+        for k, (a, b) in enumerate(zip(x, y)):
+            _same(a, b, f"{path}[{k}]")
+    elif isinstance(x, np.ndarray):
+        assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y, equal_nan=True), path
+    elif isinstance(x, float):
+        assert x == y or (np.isnan(x) and np.isnan(y)), (path, x, y)
+    else:
+        assert x == y, (path, x, y)
+
+
+def _variants(res):
+    """The assessed batch, one with refined edges (other poses), and one without calibration (NaN)."""
+    a = res.assessment
+    refined = np.arange(len(a.u)) % 2 == 0
+    T_ref = a.T_ff.copy()
+    T_ref[refined, :3, 3] *= -0.5
+    T_ref[refined, :3, :3] = axis_angle_to_matrix(np.tile([1.0, 0.0, 0.0], (int(refined.sum()), 1)), 30.0)
+    nan_p = dataclasses.replace(a, p_fail=np.full(len(a.u), np.nan))
+    return [res, dataclasses.replace(res, T_refined=T_ref, refined=refined), dataclasses.replace(res, assessment=nan_p)]
+
+
+@pytest.mark.parametrize("frame_id", ["", "w", "world", "odom_frame_é", "x" * 13])
+def test_cdr_decodes_to_the_edge_array_message(result, frame_id):
+    """``edge_array_cdr`` decodes (with rosbags and with rclpy) to exactly the fields of
+    ``edge_array_message``, whatever the string lengths before the records (alignment)."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from msg_defs.msg import EdgeReliabilityArray
+
+    res, model_id = result
+    for k, r in enumerate(_variants(res)):
+        header = make_header(1_700_000_000_123_456_789 + k, frame_id)
+        ref = decode_cdr(bytes(serialize_message(edge_array_message(header, r, model_id + "+" * k))), TYPE)
+        data = edge_array_cdr(header, r, model_id + "+" * k)
+        assert isinstance(data, bytes) and len(data) % 4 == 0
+        _same(decode_cdr(data, TYPE), ref)
+        # rclpy reads the same bytes into the same message (what a subscriber of the topic gets)
+        _same(decode_cdr(bytes(serialize_message(deserialize_message(data, EdgeReliabilityArray))), TYPE), ref)
+    assert len(ref.edges) == 6 and ref.edges[0].frame_i == 2**40
+
+
+def test_cdr_refuses_a_non_finite_pose_like_the_message(result):
+    res, model_id = result
+    T = res.T_refined.copy()
+    T[1, 0, 3] = np.nan
+    bad = dataclasses.replace(res, T_refined=T)
+    header = make_header(0, "world")
+    for build in (edge_array_message, edge_array_cdr):
+        with pytest.raises(BatchInputError, match="non-finite relative pose"):
+            build(header, bad, model_id)
