@@ -30,6 +30,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .errors import GeoCondError, limits as current_limits
@@ -84,6 +85,27 @@ class GeoCondHead(nn.Module):
         h = self.trunk(x)
         return self.u(h).squeeze(-1), self.g(h).squeeze(-1), self.r(h)
 
+    def forward_eval(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`forward` in eval mode through the layers' functional forms: the same kernels on the
+        same parameters, so bit-identical outputs, without the per-module call overhead (about a
+        third of a 10-pair forward); ``Dropout`` is the identity in eval mode. Any other layer type
+        is called as a module (in whatever mode the head is in)."""
+        if x.shape[-1] != self.in_dim:
+            raise ValueError(f"x: expected last dimension {self.in_dim}, got {tuple(x.shape)}")
+        h = x
+        for m in self.trunk:
+            kind = type(m)
+            if kind is nn.Linear:
+                h = F.linear(h, m.weight, m.bias)
+            elif kind is nn.LayerNorm:
+                h = F.layer_norm(h, m.normalized_shape, m.weight, m.bias, m.eps)
+            elif kind is nn.GELU:
+                h = F.gelu(h, approximate=m.approximate)
+            elif kind is not nn.Dropout:
+                h = m(h)
+        return (F.linear(h, self.u.weight, self.u.bias).squeeze(-1), F.linear(h, self.g.weight, self.g.bias).squeeze(-1),
+                F.linear(h, self.r.weight, self.r.bias))
+
 
 @dataclass(frozen=True)
 class HeadOutput:
@@ -136,23 +158,27 @@ class GeoCondModel:
         z = np.minimum(np.maximum((x - self.mean) / self.std, -INPUT_CLIP), INPUT_CLIP)  # np.clip costs 3x
         return torch.from_numpy(z.astype(np.float32))
 
-    @torch.no_grad()
     def predict(self, phi: np.ndarray, psi: np.ndarray) -> HeadOutput:
         """Deterministic (eval-mode) ``u``, ``g`` and normalised residual for ``P`` pairs.
 
         Runs on one torch thread, so results are bit-identical whatever the process's thread
         setting (a multi-threaded matmul may sum in another order); for ~20k parameters threads
-        only add overhead anyway.
+        only add overhead anyway. Under ``torch.inference_mode`` through
+        :meth:`GeoCondHead.forward_eval` (bit-identical to the module forward).
         """
         if self.head.training:  # eval() walks every module (25 us of a 0.2 ms budget): only when needed
             self.head.eval()
         threads = torch.get_num_threads()
-        torch.set_num_threads(1)
+        if threads != 1:
+            torch.set_num_threads(1)
         try:
-            u, g_logit, r = self.head(self.inputs(phi, psi))
+            with torch.inference_mode():
+                u, g_logit, r = self.head.forward_eval(self.inputs(phi, psi))
+                g = torch.sigmoid(g_logit)
         finally:
-            torch.set_num_threads(threads)
-        g = torch.sigmoid(g_logit).double().numpy()
+            if threads != 1:
+                torch.set_num_threads(threads)
+        g = g.double().numpy()
         u, g_logit, r = u.double().numpy(), g_logit.numpy(), r.double().numpy()
         if not np.isfinite(u.sum() + g_logit.sum() + r.sum()):  # one cheap check: NaN / inf propagate
             raise ValueError("head: non-finite outputs for finite inputs (corrupt weights?)")

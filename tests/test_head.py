@@ -156,3 +156,32 @@ def test_other_pose_encoding_is_refused(tmp_path: Path):
     torch.save(payload, tmp_path / "psi.pt")
     with pytest.raises(CheckpointError, match="pose encoding"):
         load_checkpoint(tmp_path / "psi.pt")
+
+
+def test_eval_forward_is_the_module_forward_bit_for_bit():
+    """predict's functional eval forward equals the modules' forward in eval mode exactly, on the
+    shipped heads and a fresh one, for ordinary and saturated (clipped) inputs, any batch size."""
+    import glob
+
+    from geocond_core.head import INPUT_CLIP
+
+    models = [load_checkpoint(p) for p in sorted(glob.glob(str(Path(__file__).parents[1] / "geocond_core" / "models"
+                                                                / "*.pt")))]
+    assert len(models) >= 1
+    rng = np.random.default_rng(5)
+    for m in [*models, _model(3)]:
+        m.head.eval()
+        for n, scale in ((1, 1.0), (10, 1.0), (257, 30.0), (10, 2 * INPUT_CLIP)):
+            z = torch.from_numpy(np.clip(rng.normal(size=(n, 14)) * scale, -INPUT_CLIP, INPUT_CLIP).astype(np.float32))
+            with torch.no_grad():
+                ref = m.head(z)
+            with torch.inference_mode():
+                fast = m.head.forward_eval(z)
+            for a, b in zip(ref, fast):
+                assert a.shape == b.shape and torch.equal(a, b)
+        phi, psi = _inputs(10, seed=9)
+        out = m.predict(phi, psi)
+        with torch.no_grad():
+            u, g_logit, _ = m.head(m.inputs(phi, psi))
+        np.testing.assert_array_equal(out.uncertainty, u.double().numpy())
+        np.testing.assert_array_equal(out.gate, torch.sigmoid(g_logit).double().numpy())
