@@ -1,7 +1,9 @@
 """Benchmark of the seven conditioning features: one 5-frame tuple, all 10 pairs, 518 x 392 depth.
 
-Prints one JSON object. Target (issue 3) on the 2-core CPU: median <= 5 ms per tuple and peak
-memory <= 200 MB. The scene is a ray-cast room (inside of a box) seen by 5 cameras with a
+Prints one JSON object. Target (issue 19) on the 2-core CPU: median <= 2.5 ms per tuple (issue 3:
+5 ms) and peak memory <= 200 MB. Besides the wall-clock median the JSON gives the median CPU time
+of the calling thread (``cpu_median_ms``, ``time.thread_time``), which a loaded shared host
+inflates less than the wall clock (waiting for a core is not counted; cache contention is). The scene is a ray-cast room (inside of a box) seen by 5 cameras with a
 4-iteration camera head (as VGGT), 5 % invalid pixels; depth maps are exactly consistent, so
 co-visibility and parallax do real work.
 
@@ -34,6 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from geocond_core import geometry as g  # noqa: E402
 from geocond_core.features import DEFAULT_STRIDE, FEATURE_NAMES, conditioning_features  # noqa: E402
 from geocond_core.prediction import Prediction  # noqa: E402
+
+TARGET_MS = 2.5
+"""Median per tuple (issue 19)."""
 
 
 def room_tuple(S: int = 5, H: int = 392, W: int = 518, L: int = 4, seed: int = 0) -> Prediction:
@@ -80,16 +85,18 @@ def main() -> None:
         conditioning_features(pred, stride=args.stride)
         if old is not None:
             old(pred, stride=args.stride)
-    times, old_times = [], []
+    times, old_times, cpu, old_cpu = [], [], [], []
     load0 = os.getloadavg()[0]
     for _ in range(runs):
         if old is not None:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             _, old_phi = old(pred, stride=args.stride)
             old_times.append((time.perf_counter() - t0) * 1e3)
-        t0 = time.perf_counter()
+            old_cpu.append((time.thread_time() - c0) * 1e3)
+        t0, c0 = time.perf_counter(), time.thread_time()
         pairs, phi = conditioning_features(pred, stride=args.stride)
         times.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.thread_time() - c0) * 1e3)
     load1 = os.getloadavg()[0]
 
     tracemalloc.start()
@@ -120,8 +127,9 @@ def main() -> None:
         "median_ms": round(statistics.median(times), 3),
         "p90_ms": round(float(np.percentile(times, 90)), 3),
         "min_ms": round(min(times), 3),
-        "target_ms": 5.0,
-        "meets_time_target": statistics.median(times) <= 5.0,
+        "cpu_median_ms": round(statistics.median(cpu), 3),
+        "target_ms": TARGET_MS,
+        "meets_time_target": statistics.median(times) <= TARGET_MS,
         "tracemalloc_peak_mb_per_call": round(peak / 2**20, 2),
         "process_peak_rss_mb": round(rss_peak_mb, 1),
         "process_rss_mb": round(rss_now_mb, 1),
@@ -145,7 +153,9 @@ def main() -> None:
             "median_ms": round(statistics.median(old_times), 3),
             "p90_ms": round(float(np.percentile(old_times, 90)), 3),
             "min_ms": round(min(old_times), 3),
+            "cpu_median_ms": round(statistics.median(old_cpu), 3),
             "ratio_median": round(statistics.median(times) / statistics.median(old_times), 3),
+            "ratio_cpu_median": round(statistics.median(cpu) / statistics.median(old_cpu), 3),
             "max_abs_feature_diff": {n: float(np.abs(old_phi[:, k] - phi[:, k]).max())
                                      for k, n in enumerate(FEATURE_NAMES)},
         }
@@ -160,8 +170,10 @@ def _baseline_features(root: Path):
     path = root / "geocond_core" / "features.py"
     if not path.is_file():
         raise SystemExit(f"--baseline: {path} does not exist")
-    spec = importlib.util.spec_from_file_location("geocond_core._baseline_features", path)
+    name = "geocond_core._baseline_features"
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # (dataclasses look their module up while the class is built)
     spec.loader.exec_module(mod)
     return mod.conditioning_features
 
