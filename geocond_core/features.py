@@ -112,10 +112,10 @@ LOST_PAIR_FEATURES: dict[str, float] = {
 """Values used for pairs with a lost frame (``native_conf`` is computed normally)."""
 
 DEFAULT_STRIDE: int = 8
-"""Default pixel stride: 49 x 65 = 3185 samples per 392 x 518 frame. On the 2-core CPU a
-5-frame tuple (10 pairs) takes 2-4 ms (it varies with the CPU), and on the benchmark scene
-parallax / co-visibility stay within 0.03 deg / 0.006 of the every-pixel values
-(``benchmarks/bench_features.py``)."""
+"""Default pixel stride: 49 x 65 = 3185 samples per 392 x 518 frame. A 5-frame tuple (10 pairs)
+takes about 5-6 ms of CPU on the shared 2-core host (``benchmarks/bench_features.py``: its
+``cpu_median_ms``; the wall clock depends on the load), and on the benchmark scene parallax /
+co-visibility stay within 0.03 deg / 0.006 of the every-pixel values."""
 DEFAULT_DEPTH_RTOL: float = 0.05
 """Default relative depth tolerance of the co-visibility test."""
 _CHUNK_ELEMENTS = 1 << 21
@@ -251,8 +251,7 @@ def _parallax_covisibility(
     idx = np.flatnonzero(mutual)  # the mutually valid samples, row by row (a pair's two rows adjacent)
     counts = mutual.sum(axis=1)
     rc = rc_full.reshape(-1).take(idx)  # X . c
-    # |X|^2 of sample n of row r is rays2[src[r], n]: flat index idx + (src[r] - r) * N
-    x2 = grid.rays2.reshape(-1).take(idx + np.repeat((src - np.arange(2 * P)) * N, counts))
+    x2 = grid.rays2[src].reshape(-1).take(idx)  # |X|^2
     sin_part = x2 * np.repeat(c2, counts)
     sin_part -= rc * rc
     np.maximum(sin_part, 0.0, out=sin_part)

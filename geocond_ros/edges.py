@@ -3,8 +3,10 @@
 :func:`assess_batch` converts an ``ImageBatch`` and its ``BackboneOutput`` (rclpy messages, or
 rosbags-deserialised ones) to core objects, runs :func:`geocond_core.reliability.assess` and, by
 the refinement mode, bundle adjustment; :func:`edge_array_message` and :func:`markers_message`
-build the outputs. :func:`edges_from_message` reads an ``EdgeReliabilityArray`` back into arrays
-(for evaluation of recorded output).
+build the outputs, and :func:`edge_array_cdr` writes the edge array straight to CDR (what the
+predictor publishes: the same message, without building P nested rclpy messages).
+:func:`edges_from_message` reads an ``EdgeReliabilityArray`` back into arrays (for evaluation of
+recorded output).
 """
 
 from __future__ import annotations
