@@ -190,6 +190,9 @@ def _node_class() -> type:
                         self.health.dropped(1, f"batch {old[1].batch_id}: work queue full (queue_size), oldest dropped")
                     self.work.append((entry["batch"], entry["output"], entry["t0"]))
                     self.work_ready.notify()
+                # hand the GIL to the worker now: otherwise it waits for the executor's bookkeeping
+                # after this callback (about 0.8 ms of the batch's latency here; 0.2 ms with this)
+                time.sleep(0)
 
         def _expire(self) -> None:
             now = time.monotonic()
