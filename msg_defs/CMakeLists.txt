@@ -17,6 +17,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PoseGraphEstimate.msg"
   "msg/CaptureRequest.msg"
   "msg/FramePoses.msg"
+  "srv/AssessEdges.srv"
   DEPENDENCIES builtin_interfaces std_msgs geometry_msgs sensor_msgs
 )
 

@@ -4,7 +4,7 @@
   <name>msg_defs</name>
   <version>0.1.0</version>
   <description>GeoCond-ROS interfaces: image batches, backbone outputs, per-edge pose reliability,
-    pose-graph estimates and capture requests.</description>
+    pose-graph estimates, capture requests and the edge-assessment service.</description>
   <maintainer email="geocond@example.org">GeoCond-ROS developers</maintainer>
   <license>Apache-2.0</license>
 
@@ -15,6 +15,7 @@
   <depend>std_msgs</depend>
   <depend>geometry_msgs</depend>
   <depend>sensor_msgs</depend>
+  <depend>service_msgs</depend>
 
   <exec_depend>rosidl_default_runtime</exec_depend>
 

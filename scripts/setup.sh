@@ -46,8 +46,8 @@ if ! stamp_ok package "$H_PKG"; then
 fi
 
 # 3. msg_defs with plain cmake into the venv prefix -------------------------------------------
-H_MSG=$(hash_of msg_defs/package.xml msg_defs/CMakeLists.txt msg_defs/msg/*.msg)
-if ! stamp_ok msg_defs "$H_MSG" || ! "$PY" -c 'import msg_defs.msg' 2>/dev/null; then
+H_MSG=$(hash_of msg_defs/package.xml msg_defs/CMakeLists.txt msg_defs/msg/*.msg msg_defs/srv/*.srv)
+if ! stamp_ok msg_defs "$H_MSG" || ! "$PY" -c 'import msg_defs.msg, msg_defs.srv' 2>/dev/null; then
   say "building msg_defs"
   BUILD="$VENV/.ros_build/msg_defs"
   rm -rf "$BUILD"
