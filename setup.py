@@ -37,6 +37,7 @@ setup(
             "pose_graph = geocond_ros.nodes.pose_graph:main",
             "bag_player = geocond_ros.nodes.bag_player:main",
             "recorder = geocond_ros.nodes.recorder:main",
+            "assessor = geocond_ros.nodes.assessor:main",
         ],
         "geocond.commands": [
             "ros = geocond_ros.cli:register",

@@ -106,6 +106,32 @@ pose_graph:
     # bursts while a solve holds the interpreter).
     input_depth: 100
 
+assessor:
+  ros__parameters:
+    service_name: "/geocond/assess_edges"  # Name of the msg_defs/srv/AssessEdges service (also remappable).
+    # The frontend's backbone (same meaning as in its section):
+    backbone: "classical"
+    weights: ""
+    device: "cpu"
+    backbone_options: "{}"
+    needs_intrinsics: "auto"  # Refuse requests without camera_info: auto (classical: yes), true or false.
+    world_frame: ""  # header.frame_id of the edges ('' = '<request header.frame_id>_world').
+    backbone_version: ""
+    # The predictor's head, covariance and decision policy (same meaning as in its section):
+    # model: default = the shipped geocond_core/models/geocond_real.pt (machine path)
+    covariance_model: ""
+    refinement: "gated"  # Without images in the request nothing can be refined (the reply says so).
+    gate_threshold: -1.0
+    prune_probability: 0.5
+    prune_uncertainty: .inf
+    min_parallax_deg: 1.0
+    min_covisibility: 0.2
+    gamma: 1.0
+    min_trusted_edges: 3
+    capture_threshold: 0.5
+    feature_stride: 8
+    retain_freed_memory: true
+
 bag_player:
   ros__parameters:
     # bag: given by `geocond launch --bag B` / the bag:=B launch argument

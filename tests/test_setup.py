@@ -16,9 +16,15 @@ def test_second_setup_run_does_no_work():
     assert "environment check OK" in proc.stdout
 
 
-def test_msg_defs_stamp_covers_every_message():
+def test_msg_defs_stamp_covers_every_message_and_service():
     setup = (ROOT / "scripts/setup.sh").read_text()
-    assert "msg_defs/msg/*.msg" in setup and "msg_defs/CMakeLists.txt" in setup
+    assert "msg_defs/msg/*.msg" in setup and "msg_defs/srv/*.srv" in setup and "msg_defs/CMakeLists.txt" in setup
+    assert "import msg_defs.msg, msg_defs.srv" in setup  # a venv without the services rebuilds too
     cmake = (ROOT / "msg_defs/CMakeLists.txt").read_text()
-    for msg in sorted((ROOT / "msg_defs/msg").glob("*.msg")):
-        assert f'"msg/{msg.name}"' in cmake, f"{msg.name} is not in rosidl_generate_interfaces"
+    interfaces = sorted((ROOT / "msg_defs/msg").glob("*.msg")) + sorted((ROOT / "msg_defs/srv").glob("*.srv"))
+    assert any(p.suffix == ".srv" for p in interfaces)
+    for path in interfaces:
+        entry = f'"{path.parent.name}/{path.name}"'
+        assert entry in cmake, f"{path.name} is not in rosidl_generate_interfaces"
+    # rosidl refuses to generate services without it
+    assert "<depend>service_msgs</depend>" in (ROOT / "msg_defs/package.xml").read_text()

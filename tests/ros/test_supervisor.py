@@ -22,7 +22,7 @@ import yaml
 from geocond_ros.supervisor import DEFAULT_CONFIG, RECORD_TOPICS, NodeSpec, build_graph, ros_value
 
 ROOT = Path(__file__).resolve().parents[2]
-NODES = ("batcher", "frontend", "predictor", "pose_graph", "bag_player", "recorder")
+NODES = ("batcher", "frontend", "predictor", "pose_graph", "bag_player", "recorder", "assessor")
 
 
 # --------------------------------------------------------------------------- the graph description
