@@ -44,9 +44,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_ros.nodes import Limit, StopFlag, add_ros_args, declare_parameters, run_node
+from geocond_ros.nodes import Limit, run_node
 from geocond_ros.nodes import frontend as _frontend
 from geocond_ros.nodes import predictor as _predictor
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, Param, Parameters
 
 NODE_NAME = "assessor"
 
@@ -56,21 +57,18 @@ _PREDICTOR_PARAMS = ("model", "covariance_model", "refinement", "gate_threshold"
                      "prune_uncertainty", "min_parallax_deg", "min_covisibility", "gamma", "min_trusted_edges",
                      "capture_threshold", "feature_stride", "retain_freed_memory")
 
-#: parameter -> (default, description): the service name, then the frontend's backbone parameters and
-#: the predictor's model / policy parameters (same defaults and descriptions as in those nodes).
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "service_name": ("/geocond/assess_edges", "Name of the msg_defs/srv/AssessEdges service (also remappable)."),
-    **{k: _frontend.PARAMETERS[k] for k in _FRONTEND_PARAMS},
-    **{k: _predictor.PARAMETERS[k] for k in _PREDICTOR_PARAMS},
-    "diagnostics_period": (1.0, "Seconds between /diagnostics reports."),
-}
-_CLI = {"backbone": "backbone", "weights": "weights", "model": "model", "refinement": "refinement",
-        "service_name": "service_name"}
-#: Valid values of every numeric and enumerated parameter, checked at start-up (exit 2 naming the first bad one).
-LIMITS: dict[str, Limit] = {
-    **{k: v for k, v in _frontend.LIMITS.items() if k in PARAMETERS},
-    **{k: v for k, v in _predictor.LIMITS.items() if k in PARAMETERS},
-}
+#: Every parameter, declared once: the service name, then the frontend's backbone parameters and the
+#: predictor's model / policy parameters (the very declarations of those nodes: same defaults, limits, flags).
+SPEC = Parameters([
+    Param("service_name", "/geocond/assess_edges", "Name of the msg_defs/srv/AssessEdges service (also remappable).",
+          flag=True),
+    *(_frontend.SPEC[k] for k in _FRONTEND_PARAMS),
+    *(_predictor.SPEC[k] for k in _PREDICTOR_PARAMS),
+    DIAGNOSTICS_PERIOD,
+])
+#: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
+PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
+LIMITS: dict[str, Limit] = SPEC.limits
 
 
 def decision_policy(p: dict[str, Any], model: Any) -> Any:
@@ -122,22 +120,27 @@ def _request_names(text: str) -> str:
 def _node_class() -> type:
     from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
     from rclpy.executors import MultiThreadedExecutor
-    from rclpy.node import Node
 
     from geocond_core.control.decisions import REFINE
     from geocond_core.learn.head import load_checkpoint
     from geocond_ros.conversions import MessageError, image_batch_to_arrays, make_header, prediction_to_backbone_output
-    from geocond_ros.diagnostics import NodeHealth, attach_diagnostics
     from geocond_ros.edges import BatchInputError, assess_batch, edge_array_message, resolve_covariance_model
+    from geocond_ros.nodes.base import node_base
     from msg_defs.srv import AssessEdges
 
-    class Assessor(Node):
+    class Assessor(node_base()):
         """The assessor node; construction builds the backbone and validates the model (raises on bad ones)."""
 
-        def __init__(self, context: Any, parameter_overrides: list | None = None, stop: StopFlag | None = None) -> None:
-            super().__init__(NODE_NAME, context=context, parameter_overrides=parameter_overrides or [])
-            p = self.params = declare_parameters(self, PARAMETERS, LIMITS)
-            self.stop = stop if stop is not None else StopFlag()
+        NAME, PARAMETERS = NODE_NAME, SPEC
+
+        def hardware_id(self) -> str:
+            return "cpu" if self.params["device"] == "cpu" else self.params["device"]
+
+        def health_options(self) -> dict[str, Any]:
+            return {"stale_after_s": None}  # requests come when a SLAM stack has a loop to verify
+
+        def configure(self) -> None:
+            p = self.params
             name = str(p["backbone"])
             self.backbone = _frontend.build_backbone(name, _frontend.validated_weights_path(p["weights"], name),
                                                      str(p["device"]), _frontend.parse_options(p["backbone_options"]))
@@ -150,7 +153,6 @@ def _node_class() -> type:
             self.policy = decision_policy(p, self.model)
             self.model_id = self.model.model_id
             self.cov_model = resolve_covariance_model(p["model"], p["covariance_model"], self.model_id)
-            self.health = NodeHealth(self.get_fully_qualified_name(), "cpu" if p["device"] == "cpu" else p["device"])
             self.health.set_value("backbone", name)
             self.health.set_value("model_id", self.model_id)
             self.health.set_value("covariance", "learned" if self.cov_model is not None else "u-derived fallback")
@@ -160,10 +162,15 @@ def _node_class() -> type:
                 from geocond_ros.memory import retain_freed_memory
 
                 self.health.set_value("allocator", retain_freed_memory())
-            attach_diagnostics(self, self.health, float(p["diagnostics_period"]))  # default callback group
             self.srv = self.create_service(AssessEdges, str(p["service_name"]), self._on_request,
                                            callback_group=MutuallyExclusiveCallbackGroup())
-            self.executor_ = MultiThreadedExecutor(num_threads=2, context=context)
+
+        def on_started(self) -> None:
+            # Two threads: a request (seconds of backbone) in its own callback group, /diagnostics in the
+            # default group, so health keeps being reported during a backbone pass.
+            self.executor_.remove_node(self)
+            self.executor_.shutdown()
+            self.executor_ = MultiThreadedExecutor(num_threads=2, context=self.context)
             self.executor_.add_node(self)
             self.stop.reinstall()  # the backbone's imports (pycolmap -> glog) may have taken SIGTERM
 
@@ -261,18 +268,13 @@ class _BackboneError(RuntimeError):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The assessor's flags (all optional overrides of the ROS parameters)."""
-    for flag, dest in (("--backbone", "backbone"), ("--weights", "weights"), ("--model", "model"),
-                       ("--service-name", "service_name")):
-        parser.add_argument(flag, dest=dest, default=None, help=PARAMETERS[dest][1])
-    parser.add_argument("--refinement", default=None, choices=_predictor.REFINEMENT_MODES,
-                        help=PARAMETERS["refinement"][1])
-    add_ros_args(parser)
+    """The assessor's flags (all optional overrides of the ROS parameters) and ``--ros-args``."""
+    SPEC.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the assessor with parsed ``args`` until SIGINT / SIGTERM; bad parameters exit 2."""
-    return run_node(NODE_NAME, _node_class(), args, _CLI, start_errors=(Exception,),  # bad parameters, no backbone
+    return run_node(NODE_NAME, _node_class, args, SPEC.cli, start_errors=(Exception,),  # bad parameters, no backbone
                     ready=lambda n: f"backbone {n.params['backbone']}, model {n.model_id}, service "
                                     f"{n.srv.service_name}")
 

@@ -32,7 +32,7 @@ from geocond_core.data.scene_folder import SceneFolderError, load_scene_folder, 
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "geocond_core" / "models" / "geocond_indoor.pt"
-NODES = ("batcher", "frontend", "predictor", "pose_graph", "bag_player", "recorder")
+NODES = ("batcher", "frontend", "predictor", "pose_graph", "bag_player", "recorder", "assessor")
 
 
 # =========================================================================== nodes

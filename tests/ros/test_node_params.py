@@ -11,7 +11,7 @@ import pytest
 from geocond_ros.nodes import Limit, ParameterError
 from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, Param, Parameters
 
-NODES = ("batcher", "frontend", "predictor", "pose_graph", "bag_player", "recorder")
+NODES = ("batcher", "frontend", "predictor", "pose_graph", "bag_player", "recorder", "assessor")
 
 SPEC = Parameters([
     Param("topic", "/in", "Input topic.", flag=True),
