@@ -14,5 +14,9 @@ geocond control posegraph --model "$MODEL" --table "$TABLE" --family outdoor --w
 # the pipeline the nodes run: overlapping 5-frame tuples (stride 2), classical-silent and classical (no table needed)
 geocond control posegraph-streams --model "$MODEL" --streams 6 --frames 11 --workers 2 \
     --report reports/control_posegraph_streams
+# the silent backbone with its own head (geocond_silent.pt, `make model` step 4)
+geocond control posegraph-streams --backbone classical-silent --model geocond_core/models/geocond_silent.pt \
+    --streams 6 --frames 11 --workers 2 --report reports/control_posegraph_streams_silent_head \
+    --title "Pose graph over overlapping-tuple streams, silent head (geocond_silent)"
 geocond control capture --model "$MODEL" --table "$TABLE" --family outdoor --workers 2 --report reports/control_capture
 geocond control streaming --model "$MODEL" --table "$TABLE" --family outdoor --workers 2 --report reports/control_streaming

@@ -4,7 +4,9 @@
 #   2. geocond_indoor.pt: trained on the indoor family only, its teacher chosen on the indoor
 #      validation scenes (`--teacher auto`: one head per teacher, lowest validation AUSE kept),
 #      evaluated on held-out indoor scenes and zero-shot on object and outdoor,
-#   3. geocond_general.pt: the same on the train / validation splits of all three families.
+#   3. geocond_general.pt: the same on the train / validation splits of all three families,
+#   4. the silent backbone (classical-silent): the outdoor scenes through it, and geocond_silent.pt trained
+#      on its indoor scenes (one head per backbone).
 # Reports go to reports/<name>/ (report.md, metrics.json, PNG plots).
 # TRAIN=0 skips step 2-3's training and re-evaluates the shipped checkpoints (e.g. after a change
 # of the evaluator); the table is still built, or reused when it exists.
@@ -48,3 +50,22 @@ python scripts/build_backbone_table.py --backbone classical-silent --family outd
 geocond eval "$SILENT" --model "$MODELS/geocond_indoor.pt" --split all --family outdoor \
     --report reports/silent_zero_shot_outdoor \
     --title "Indoor head, zero-shot on outdoor, classical-silent backbone ($SILENT_SCENES scenes)"
+# the head of the silent backbone (issue 15): trained on the first indoor scenes of the same plan through
+# classical-silent (one head per backbone: `geocond train` refuses mixed backbones), teacher chosen on
+# their val split; reported on train / val / test and zero-shot on the outdoor silent table above
+SILENT_TRAIN_SCENES=${SILENT_TRAIN_SCENES:-24}
+SILENT_TRAIN=build/tables/silent-indoor-$SILENT_TRAIN_SCENES
+python scripts/build_backbone_table.py --backbone classical-silent --family indoor --scenes "$SILENT_TRAIN_SCENES" \
+    --workers 2 --out "$SILENT_TRAIN"
+if [[ "${TRAIN:-1}" != 0 ]]; then
+  geocond train "$SILENT_TRAIN" --teacher auto --seed 0 --out "$MODELS/geocond_silent.pt"
+fi
+for s in train val test; do
+  name=$s; [ $s = val ] && name=validation
+  geocond eval "$SILENT_TRAIN" --model "$MODELS/geocond_silent.pt" --split $s --boot 1000 --quiet \
+      --report "reports/silent_indoor_$name" \
+      --title "Silent head (geocond_silent), classical-silent indoor scenes, $s split"
+done
+geocond eval "$SILENT" --model "$MODELS/geocond_silent.pt" --split all --family outdoor --boot 1000 --quiet \
+    --report reports/silent_head_zero_shot_outdoor \
+    --title "Silent head (geocond_silent), zero-shot on outdoor, classical-silent backbone ($SILENT_SCENES scenes)"
