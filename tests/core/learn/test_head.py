@@ -163,11 +163,10 @@ def test_eval_forward_is_the_module_forward_bit_for_bit():
     shipped heads and a fresh one, for ordinary and saturated (clipped) inputs, any batch size."""
     import glob
 
-    from geocond_core.learn.head import INPUT_CLIP
+    from geocond_core.learn.head import DEFAULT_MODEL, INPUT_CLIP
 
-    models = [load_checkpoint(p) for p in sorted(glob.glob(str(Path(__file__).parents[1] / "geocond_core" / "models"
-                                                                / "*.pt")))]
-    assert len(models) >= 1
+    models = [load_checkpoint(p) for p in sorted(glob.glob(str(DEFAULT_MODEL.parent / "*.pt")))]
+    assert len(models) >= 4  # geocond_real, geocond_indoor, geocond_general, geocond_silent
     rng = np.random.default_rng(5)
     for m in [*models, _model(3)]:
         m.head.eval()
