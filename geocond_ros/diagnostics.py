@@ -196,6 +196,11 @@ class NodeHealth:
             self._values[str(key)] = str(value)
 
     # ------------------------------------------------------------------ reading
+    def value(self, key: str, default: str = "") -> str:
+        """The extra value ``key`` as last set (``default`` when never set)."""
+        with self._lock:
+            return self._values.get(str(key), default)
+
     @property
     def counts(self) -> dict[str, int]:
         """Cumulative counters ``received``, ``published``, ``rejected``, ``dropped``."""

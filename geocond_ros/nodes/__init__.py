@@ -288,6 +288,20 @@ def add_ros_args(parser: argparse.ArgumentParser) -> None:
                              "(must come last)")
 
 
+def _managed(ctx: Any, name: str, args: argparse.Namespace) -> bool:
+    """Whether the node is to start managed: ``--managed``, else its ``managed`` parameter as
+    ``-p`` / the params file give it (read on a short-lived node of the same name)."""
+    if getattr(args, "managed", None) is not None:
+        return bool(args.managed)
+    from rclpy.node import Node
+
+    probe = Node(name, context=ctx)
+    try:
+        return bool(declare(probe, "managed", False, "lifecycle (managed) node"))
+    finally:
+        probe.destroy_node()
+
+
 def run_node(name: str, node_class: type | Callable[[], type], args: argparse.Namespace,
              cli_params: Mapping[str, str], *,
              work: str = "serve", start_errors: tuple[type[BaseException], ...] = (),
@@ -296,7 +310,9 @@ def run_node(name: str, node_class: type | Callable[[], type], args: argparse.Na
 
     Runs the environment's check (a violated pin, or no importable rclpy, prints one line
     ``<name>: error: ...`` naming each and exits 2, before rclpy is imported), installs the :class:`StopFlag`, creates the rclpy context (``--ros-args`` of ``args``), builds
-    ``node_class(context, overrides, stop)`` — an exception in ``start_errors`` (bad parameters, a
+    ``node_class(context, overrides, stop)`` (when ``cli_params`` has ``managed`` and the node is
+    to start managed -- ``--managed`` or ``-p managed:=true`` --, ``node_class`` is the function that
+    builds the class and is called as ``node_class(managed=True)``) — an exception in ``start_errors`` (bad parameters, a
     refused checkpoint) prints ``<name>: error: ...`` and exits 2 —, prints ``<name>: ready, ...``
     when ``ready(node)`` gives a text (``node_class`` may be the function that builds the class:
     it is called after the check, so nothing imports rclpy before it), runs ``node.<work>()`` and always shuts down cleanly
@@ -309,18 +325,23 @@ def run_node(name: str, node_class: type | Callable[[], type], args: argparse.Na
     except EnvironmentMismatch as exc:
         print(f"{name}: error: {one_line(exc)}", file=sys.stderr, flush=True)
         return 2
-    if not isinstance(node_class, type):
-        node_class = node_class()
     stop = StopFlag().install()
     ctx = node = None
     try:
         ctx = init_context(name, args.ros_args)
         try:
+            if not isinstance(node_class, type):
+                node_class = node_class(managed=True) if "managed" in cli_params and _managed(ctx, name, args) \
+                    else node_class()
+                stop.reinstall()  # the class's imports may have replaced the handlers (pycolmap -> glog)
             node = node_class(ctx, overrides_from_args(args, cli_params), stop)
         except (ParameterError, *start_errors) as exc:
             print(f"{name}: error: {exc}", file=sys.stderr, flush=True)
             return 2
-        if ready is not None:
+        if getattr(node, "MANAGED", False):
+            print(f"{name}: ready, managed: unconfigured until {node.get_fully_qualified_name()}/change_state "
+                  "configures it", flush=True)
+        elif ready is not None:
             print(f"{name}: ready, {ready(node)}", flush=True)
         return int(getattr(node, work)())
     finally:

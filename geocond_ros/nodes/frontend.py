@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from geocond_ros.nodes import Limit, run_node
-from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "frontend"
 CLASSICAL = "classical"
@@ -66,6 +66,7 @@ SPEC = Parameters([
     Param("queue_size", 4, "Batches waiting for the backbone; when full the oldest is dropped (counted).",
           Limit(1, 100_000), flag=True),
     DIAGNOSTICS_PERIOD,
+    MANAGED,
 ])
 #: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
 PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
@@ -143,7 +144,8 @@ def build_backbone(name: str, weights: Path | None, device: str = "cpu",
                      f"registry; only {CLASSICAL!r})")
 
 
-def _node_class() -> type:
+def _node_class(managed: bool = False) -> type:
+    """The node class; ``managed``: a lifecycle node (:mod:`geocond_ros.nodes.base`)."""
     from rclpy.serialization import deserialize_message
 
     from geocond_ros.conversions import (MessageError, image_batch_to_arrays, make_header,
@@ -152,8 +154,9 @@ def _node_class() -> type:
     from geocond_ros.qos import batch_qos, output_qos
     from msg_defs.msg import BackboneOutput, ImageBatch
 
-    class Frontend(node_base()):
-        """The front-end node; construction builds the backbone (``ValueError`` / ``FileNotFoundError``)."""
+    class Frontend(node_base(managed)):
+        """The front-end node; configure builds the backbone (``ValueError`` / ``FileNotFoundError``): at
+        construction, or managed at the configure transition (deactivate runs the queued batches first)."""
 
         NAME, PARAMETERS = NODE_NAME, SPEC
 
@@ -171,9 +174,18 @@ def _node_class() -> type:
             self.pub = self.create_publisher(BackboneOutput, p["output_topic"], output_qos(int(p["qos_depth"])))
             self.create_subscription(ImageBatch, p["input_topic"], self._on_batch, batch_qos(int(p["qos_depth"])),
                                      raw=True)
+            self._decode = lambda data: deserialize_message(data, ImageBatch)
+
+        def prepare(self) -> None:
             self.queue: deque[tuple[bytes, float]] = deque()
             self.last_batch_id: int | None = None
-            self._decode = lambda data: deserialize_message(data, ImageBatch)
+
+        def drain(self) -> None:
+            while self.queue:  # the service call waits: its reply means every accepted batch is published
+                self._step()
+
+        def release(self) -> None:
+            self.backbone = None
 
         def on_started(self) -> None:
             self.stop.reinstall()  # the backbone's imports (pycolmap -> glog) may have taken SIGTERM
@@ -235,12 +247,16 @@ def _node_class() -> type:
             while not self.stop:
                 self.executor_.spin_once(timeout_sec=0.0 if self.queue else 0.1)
                 if self.queue and not self.stop:
-                    data, t0 = self.queue.popleft()
-                    self.health.set_value("queued", str(len(self.queue) + 1))  # waiting + this one
-                    self.process(data, t0)
-                    self.health.set_value("queued", str(len(self.queue)))
-                    self.stop.reinstall()  # lazily imported backbone code may have replaced them
+                    self._step()
             return 0
+
+        def _step(self) -> None:
+            """Process the oldest waiting batch."""
+            data, t0 = self.queue.popleft()
+            self.health.set_value("queued", str(len(self.queue) + 1))  # waiting + this one
+            self.process(data, t0)
+            self.health.set_value("queued", str(len(self.queue)))
+            self.stop.reinstall()  # lazily imported backbone code may have replaced them
 
     return Frontend
 

@@ -23,9 +23,9 @@ import argparse
 from dataclasses import dataclass
 from typing import Any, Iterable, Iterator, Mapping
 
-from geocond_ros.nodes import Limit, add_ros_args, declare
+from geocond_ros.nodes import Limit, add_ros_args, coerce_parameter, declare
 
-__all__ = ["Param", "Parameters", "DIAGNOSTICS_PERIOD", "QOS_DEPTH"]
+__all__ = ["Param", "Parameters", "DIAGNOSTICS_PERIOD", "MANAGED", "QOS_DEPTH"]
 
 
 @dataclass(frozen=True)
@@ -123,6 +123,24 @@ class Parameters:
         value that cannot be coerced to its type or is out of range, before the node does anything else."""
         return {p.name: declare(node, p.name, p.default, p.described, limit=p.limit) for p in self}
 
+    def read(self, node: Any) -> dict[str, Any]:
+        """The current values of the parameters :meth:`declare` declared on ``node`` (set since, e.g. by
+        ``ros2 param set``), coerced and range-checked as at declaration (:class:`ParameterError`)."""
+        from rclpy.exceptions import ParameterUninitializedException
+
+        out = {}
+        for p in self:
+            try:
+                value = node.get_parameter(p.name).value
+            except ParameterUninitializedException:  # a string array declared without a value
+                value = []
+            value = list(value) if isinstance(value, (list, tuple)) else ([] if value is None else value)
+            value = coerce_parameter(p.name, value, p.default, p.limit)
+            if p.limit is not None:
+                p.limit.check(p.name, value)
+            out[p.name] = value
+        return out
+
     def add_arguments(self, parser: argparse.ArgumentParser, *, positional: Mapping[str, str] | None = None,
                       ros_args: bool = True) -> None:
         """Add the flag of every parameter that has one; ``positional`` (name -> metavar) makes those
@@ -141,6 +159,14 @@ class Parameters:
 #: Parameters most nodes share.
 DIAGNOSTICS_PERIOD = Param("diagnostics_period", 1.0, "Seconds between /diagnostics reports.",
                            Limit(0, 3600, lo_open=True))
+
+
+#: Start as a lifecycle (managed) node (predictor, frontend, pose_graph; issue 18): read before the
+#: node is built (:func:`geocond_ros.nodes.run_node`), from the flag or ``-p`` / the params file.
+MANAGED = Param("managed", False, "Start as a lifecycle (managed) node: unconfigured until configured through "
+                                  "/<node>/change_state (configure loads and validates the model, activate "
+                                  "subscribes, deactivate drains, cleanup frees the model). Default: a plain node "
+                                  "that configures itself and runs at once.", flag=True)
 
 
 def QOS_DEPTH(default: int, description: str, flag: bool | tuple[str, ...] = False) -> Param:  # noqa: N802

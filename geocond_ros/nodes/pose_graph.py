@@ -52,7 +52,7 @@ import numpy as np
 
 from geocond_core.control.edge_graph import EdgeGraph  # also imported from here (benchmarks)
 from geocond_ros.nodes import Limit, run_node
-from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "pose_graph"
 
@@ -80,13 +80,15 @@ SPEC = Parameters([
     Param("fusion_robust", "none", "full mode: none, or gnc (truncated least squares on the Pose3 graph).",
           Limit(choices=("none", "gnc"))),
     Param("path_topic", "/geocond/path", "Output nav_msgs/Path of the fused trajectory (full / sfm modes)."),
+    MANAGED,
 ])
 #: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
 PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
 LIMITS: dict[str, Limit] = SPEC.limits
 
 
-def _node_class() -> type:
+def _node_class(managed: bool = False) -> type:
+    """The node class; ``managed``: a lifecycle node (:mod:`geocond_ros.nodes.base`)."""
     from geometry_msgs.msg import Pose, PoseArray, Quaternion
     from rclpy.serialization import deserialize_message
 
@@ -94,12 +96,30 @@ def _node_class() -> type:
     from geocond_core.control.posegraph import SOLVERS, average_rotations
     from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS
     from geocond_ros.conversions import MessageError, edge_frame_ids, transform_to_matrix
-    from geocond_ros.nodes.base import node_base
+    from geocond_ros.nodes.base import node_base, wait_idle
     from geocond_ros.qos import output_qos
     from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
 
-    class PoseGraphNode(node_base()):
+    class PoseGraphNode(node_base(managed)):
+        """The pose-graph node; managed, deactivate publishes the estimate of every array received
+        first, cleanup drops the graph (a journal restores it at the next configure)."""
+
         NAME, PARAMETERS = NODE_NAME, SPEC
+
+        def prepare(self) -> None:
+            self.journal = None
+            self.pending = 0  # decoded arrays not yet covered by a published estimate
+            self.solving = False  # the solver thread holds arrays it has not published yet
+            self.lock = threading.Lock()  # the graph and the pending counters: callback vs solver thread
+            self.wake = threading.Event()
+
+        def drain(self) -> None:
+            wait_idle(self.lock, lambda: not self.pending and not self.solving, 300.0, "the pose-graph solve")
+
+        def release(self) -> None:
+            if self.journal is not None:
+                self.journal.close()
+            self.journal = self.graph = None
 
         def configure(self) -> None:
             p = self.params
@@ -116,16 +136,12 @@ def _node_class() -> type:
                 self.pub_path = self.create_publisher(PathMsg, p["path_topic"], qos)
             self.create_subscription(EdgeReliabilityArray, p["edges_topic"], self._on_edges,
                                      output_qos(int(p["input_depth"])), raw=True)
-            self.journal = None
             if p["journal"]:
                 self.journal = self._open_journal(Path(p["journal"]))
             self.last_stamp = None
-            self.pending = 0  # decoded arrays not yet covered by a published estimate
             self.pending_since = 0.0  # perf_counter() at the receipt of the oldest pending array
             self.coalesced = 0
             self.health.set_value("coalesced", "0")
-            self.lock = threading.Lock()  # the graph and the pending counters: callback vs solver thread
-            self.wake = threading.Event()
 
         def _open_journal(self, path: Path):
             restored = 0
@@ -292,6 +308,7 @@ def _node_class() -> type:
                 self.wake.clear()
                 with self.lock:
                     pending = self.pending
+                    self.solving = bool(pending)
                 if not pending:
                     if self.stop:
                         return
@@ -300,6 +317,9 @@ def _node_class() -> type:
                     self._solve_and_publish()
                 except Exception as exc:  # noqa: BLE001 - a bug must not kill the node; count it
                     self.health.rejected(f"pose graph solve failed ({type(exc).__name__}: {exc})")
+                finally:
+                    with self.lock:
+                        self.solving = False
 
         def serve(self) -> int:
             solver = threading.Thread(target=self._solver, name="pose-graph-solver", daemon=True)

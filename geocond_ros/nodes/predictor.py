@@ -43,7 +43,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from geocond_ros.nodes import Limit, run_node
-from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, QOS_DEPTH, Param, Parameters
+from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "predictor"
 DEFAULT_MODEL = str(Path(__file__).resolve().parents[2] / "geocond_core" / "models" / "geocond_real.pt")
@@ -87,30 +87,38 @@ SPEC = Parameters([
     Param("retain_freed_memory", True, "Keep freed heap memory for the next batch instead of returning it to the "
                                        "kernel (glibc: no page faults on reused memory; the resident size stays at "
                                        "its peak)."),
+    MANAGED,
 ])
 #: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
 PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
 LIMITS: dict[str, Limit] = SPEC.limits
 
 
-def _node_class() -> type:
+def _node_class(managed: bool = False) -> type:
+    """The node class; ``managed``: a lifecycle node (:mod:`geocond_ros.nodes.base`)."""
     from visualization_msgs.msg import MarkerArray
 
     from geocond_core.learn.head import load_checkpoint
     from geocond_core.control.decisions import DecisionPolicy
     from geocond_ros.conversions import make_header
-    from geocond_ros.nodes.base import node_base
+    from geocond_ros.nodes.base import node_base, wait_idle
     from geocond_ros.qos import output_qos
     from geocond_ros.typestore import decode_cdr, warm_up_decoder
     from msg_defs.msg import BackboneOutput, CaptureRequest, EdgeReliabilityArray, ImageBatch
 
-    class Predictor(node_base()):
-        """The predictor node; construction validates the model (raises on a bad checkpoint)."""
+    class Predictor(node_base(managed)):
+        """The predictor node; configure validates the model (raises on a bad checkpoint): at construction,
+        or managed at the configure transition (deactivate publishes every matched batch first)."""
 
         NAME, PARAMETERS = NODE_NAME, SPEC
 
         def health_options(self) -> dict[str, Any]:
             return {"stale_after_s": None}
+
+        def prepare(self) -> None:
+            self.cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
+            self.work: deque[tuple[Any, Any, float]] = deque()
+            self.work_ready = threading.Condition()
 
         def configure(self) -> None:
             p = self.params
@@ -142,10 +150,15 @@ def _node_class() -> type:
             warm_up_decoder(ImageBatch, BackboneOutput)  # before the first message, not during it
             self.create_subscription(ImageBatch, p["image_batch_topic"], self._on_batch, qos, raw=True)
             self.create_subscription(BackboneOutput, p["backbone_output_topic"], self._on_output, qos, raw=True)
-            self.cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
-            self.work: deque[tuple[Any, Any, float]] = deque()
-            self.work_ready = threading.Condition()
             self.create_timer(0.5, self._expire)
+
+        def drain(self) -> None:
+            # idle: nothing queued and the worker's batch in hand published ("queued" counts it)
+            wait_idle(self.work_ready, lambda: not self.work and self.health.value("queued", "0") == "0", 300.0,
+                      "the matched batches")
+
+        def release(self) -> None:
+            self.model = self.policy = self.cov_model = None
 
         # -- inputs --------------------------------------------------------------------------
         def _on_batch(self, data: bytes) -> None:
