@@ -159,6 +159,7 @@ def _node_class(managed: bool = False) -> type:
 
         def release(self) -> None:
             self.model = self.policy = self.cov_model = None
+            self.health.set_value("model_id", "")
 
         # -- inputs --------------------------------------------------------------------------
         def _on_batch(self, data: bytes) -> None:
