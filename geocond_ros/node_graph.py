@@ -10,7 +10,9 @@
 * a bag with image batches only: the ``frontend`` is added; a bag of raw
   ``sensor_msgs/Image`` (+ ``CameraInfo``) topics also gets a ``batcher`` on that topic;
 * ``frontend=False`` leaves the front-end out in every mode (outputs come from elsewhere);
-* ``record=OUT`` adds a ``recorder`` of :data:`RECORD_TOPICS` into the new bag ``OUT``.
+* ``record=OUT`` adds a ``recorder`` of :data:`RECORD_TOPICS` into the new bag ``OUT``;
+* ``managed=True`` starts :data:`MANAGED_NODES` as lifecycle nodes (``--managed``): they wait
+  unconfigured until the supervisor (or ``ros2 lifecycle set``) configures and activates them.
 
 Each node runs as ``python -m geocond_ros.nodes.<name> [flags] --ros-args --params-file C
 [-p name:=value ...]`` (:meth:`NodeSpec.command`). Imports no rclpy.
@@ -25,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-__all__ = ["DEFAULT_CONFIG", "RECORD_TOPICS", "IMAGE_BATCH", "BACKBONE_OUTPUT", "NodeSpec", "build_graph",
+__all__ = ["DEFAULT_CONFIG", "RECORD_TOPICS", "MANAGED_NODES", "IMAGE_BATCH", "BACKBONE_OUTPUT", "NodeSpec", "build_graph",
            "bag_topic_types", "ros_value", "to_launch_nodes"]
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "config" / "geocond.yaml"
@@ -45,6 +47,9 @@ RECORD_TOPICS: tuple[str, ...] = (
 )
 """What ``--record`` records (``topic:type``, subscribed at the recorder's start)."""
 
+MANAGED_NODES = ("frontend", "predictor", "pose_graph")
+"""The nodes that can start as lifecycle (managed) nodes."""
+
 @dataclass(frozen=True)
 class NodeSpec:
     """One node of the graph.
@@ -58,6 +63,7 @@ class NodeSpec:
         start_after_ready: start once every other node is up (reported on /diagnostics).
         stop_last: stop after the others (the recorder drains what they sent).
         output_flag: flag in ``args`` whose value names a new output; restart N appends ``.restartN``.
+        managed: a lifecycle node (``--managed`` in ``args``): configured and activated once started.
     """
 
     name: str
@@ -68,6 +74,7 @@ class NodeSpec:
     start_after_ready: bool = False
     stop_last: bool = False
     output_flag: str | None = None
+    managed: bool = False
 
     @property
     def module(self) -> str:
@@ -131,10 +138,12 @@ def bag_topic_types(bag: str | Path) -> dict[str, str]:
 
 def build_graph(bag: str | Path | None = None, *, record: str | Path | None = None, frontend: bool = True,
                 rate: float | None = None, journal: str | Path | None = None,
-                bag_topics: Mapping[str, str] | None = None, loop: bool = False) -> list[NodeSpec]:
+                bag_topics: Mapping[str, str] | None = None, loop: bool = False,
+                managed: bool = False) -> list[NodeSpec]:
     """The node graph for a mode (see module docstring), in start order (the player last).
 
-    ``loop`` replays the bag repeatedly (the player's ``--loop``) until the graph is stopped.
+    ``loop`` replays the bag repeatedly (the player's ``--loop``) until the graph is stopped;
+    ``managed`` starts :data:`MANAGED_NODES` as lifecycle nodes.
 
     ``bag_topics`` (``{topic: type}``) skips reading the bag. ``ValueError`` when a bag has
     neither image batches nor an image topic, or several image topics.
@@ -173,6 +182,9 @@ def build_graph(bag: str | Path | None = None, *, record: str | Path | None = No
     if record is not None:
         specs.append(NodeSpec("recorder", ("--output", str(record), "--topic", *RECORD_TOPICS),
                               stop_last=True, output_flag="--output"))
+    if managed:
+        specs = [NodeSpec(s.name, (*s.args, "--managed"), s.params, managed=True) if s.name in MANAGED_NODES else s
+                 for s in specs]
     if bag is not None:
         args = ["--bag", str(bag), "--wait-for-subscribers", "1", "--wait-topics", *wait_topics]
         if rate is not None:

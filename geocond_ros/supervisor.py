@@ -2,8 +2,8 @@
 
 Usage::
 
-    geocond launch [--bag B [--loop]] [--config C] [--record OUT] [--no-frontend] [--rate R] [--exit-when-done]
-                   [--max-restarts N] [--stop-timeout S] [--log-dir DIR] [--dry-run]
+    geocond launch [--bag B [--loop]] [--config C] [--record OUT] [--no-frontend] [--managed] [--rate R]
+                   [--exit-when-done] [--max-restarts N] [--stop-timeout S] [--log-dir DIR] [--dry-run]
     python -m geocond_ros.supervisor ...            (the same)
 
 **The graph** is described once, as a list of :class:`~geocond_ros.node_graph.NodeSpec` built by
@@ -30,6 +30,12 @@ help), the bag player (one-shot: its exit 0 means "bag finished"; replaying agai
 batches), and nodes whose restarts are used up (state ``FAILED``). A restarted recorder writes a
 new bag ``OUT.restartN`` (the first one stays closed up to its last flush); ``pose_graph`` runs
 with a journal in the log folder, so a restarted one restores its accepted edges.
+
+**Managed** (``--managed``): frontend, predictor and pose_graph start as lifecycle nodes and the
+supervisor configures and activates each (``/<node>/change_state``, checked with ``get_state``:
+:class:`geocond_ros.lifecycle.LifecycleDriver`); a node is up once active. A failed transition is
+reported as ``<node>: configure failed: <reason>`` (the reason from the node's ``/diagnostics``);
+that node stays running unconfigured, is marked FAILED (exit status 1) and the graph runs on.
 
 **Start order.** Every node but the player starts at once; the player starts when each of them
 has published on ``/diagnostics`` (they are up and subscribed) or after ``ready_timeout``; it also
@@ -77,18 +83,8 @@ from typing import Any, Callable, Sequence, TextIO
 from geocond_ros.node_graph import (BACKBONE_OUTPUT, DEFAULT_CONFIG, RECORD_TOPICS, NodeSpec,  # noqa: F401 - re-exported
                                     bag_topic_types, build_graph, ros_value, to_launch_nodes)
 
-__all__ = [
-    "DEFAULT_CONFIG",
-    "RECORD_TOPICS",
-    "NodeSpec",
-    "build_graph",
-    "bag_topic_types",
-    "Supervisor",
-    "to_launch_nodes",
-    "add_arguments",
-    "run",
-    "main",
-]
+__all__ = ["DEFAULT_CONFIG", "RECORD_TOPICS", "NodeSpec", "build_graph", "bag_topic_types", "Supervisor",
+           "to_launch_nodes", "add_arguments", "run", "main"]
 
 CLEAN_EXITS = (0, 130, 143)
 """Exit statuses of a node that stopped cleanly after SIGINT / SIGTERM."""
@@ -111,6 +107,8 @@ class _Child:
     counts_since: float = 0.0
     last_report: float | None = None
     level: int = 0
+    driver: Any = None  # managed: the LifecycleDriver configuring and activating it
+    values: dict = field(default_factory=dict)  # its last /diagnostics values
 
     @property
     def running(self) -> bool:
@@ -281,8 +279,8 @@ class Supervisor:
             busy = False
         if counts != c.counts or busy:
             c.counts, c.counts_since = counts, now  # type: ignore[assignment]
-        c.last_report, c.level = now, level
-        if c.state == "starting":
+        c.last_report, c.level, c.values = now, level, values
+        if c.state == "starting" and c.driver is None:
             c.state = "up"
 
     # -- processes -------------------------------------------------------------------------
@@ -299,6 +297,12 @@ class Supervisor:
         c.started_at = time.monotonic()
         c.state = "starting" if self.monitor is not None or c.spec.oneshot else "up"
         c.counts, c.last_report, c.level, c.returncode = None, None, 0, None
+        if c.spec.managed and self.monitor is not None:
+            from geocond_ros.lifecycle import LifecycleDriver
+
+            c.values = {}
+            c.driver = LifecycleDriver(self.monitor.node, c.spec.name, timeout=max(self.ready_timeout, 1.0),
+                                       reason=lambda: c.values.get("last_transition_error", ""))
         c.reader = threading.Thread(target=self._pump, args=(c, c.proc), daemon=True, name=f"out-{c.spec.name}")
         c.reader.start()
         extra = f", restart {c.attempt}" if c.attempt else ""
@@ -336,6 +340,16 @@ class Supervisor:
                 self.emit(f"[{c.spec.name}] | {line}")
         if c.spec.oneshot and self.done_at is None:
             self.done_at = now  # the player failed: the run is over (drain what it sent)
+
+    def _drive(self, c: _Child) -> None:
+        c.driver.step()
+        if c.driver.done:
+            if c.driver.failure:
+                c.state = "FAILED"
+                self.say(f"{c.spec.name}: {c.driver.failure}; it stays {c.driver.state} (pid {c.proc.pid}), not restarted")
+            else:
+                c.state, c.driver = "up", None
+                self.say(f"{c.spec.name} configured and active (managed)")
 
     def _ready(self, now: float) -> bool:
         others = [c for c in self.children if not c.spec.start_after_ready and c.state != "FAILED"]
@@ -438,6 +452,8 @@ class Supervisor:
                     result = "signal"
                     break
                 for c in self.children:
+                    if c.driver is not None and c.state == "starting" and c.running:
+                        self._drive(c)
                     if c.proc is not None and c.state in ("starting", "up") and c.proc.poll() is not None:
                         self._on_exit(c, now)
                     elif c.state == "backoff" and now >= c.restart_at:
@@ -458,8 +474,8 @@ class Supervisor:
                 self.say(f"{signal.Signals(signum).name} received: stopping the graph")
             elif result == "done":
                 self.say("player finished and outputs drained: stopping the graph")
+            failed = [c.spec.name for c in self.children if c.state == "FAILED"]  # before: stopping marks them
             clean = self.shutdown(signum)
-            failed = [c.spec.name for c in self.children if c.state == "FAILED"]
             with self._lock:
                 if self.tty and self._status_shown:
                     self.out.write("\n")
@@ -493,6 +509,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", default=None, metavar="OUT", help="record the output topics into the new bag OUT")
     parser.add_argument("--no-frontend", dest="frontend", action="store_false",
                         help="do not run the backbone front-end (outputs come from the bag or elsewhere)")
+    parser.add_argument("--managed", action="store_true",
+                        help="start frontend, predictor and pose_graph as lifecycle nodes; configure + activate them")
     parser.add_argument("--rate", type=float, default=None, help="bag replay rate (0 = as fast as acknowledged)")
     parser.add_argument("--loop", action="store_true",
                         help="replay the bag repeatedly until the graph is stopped (soak runs)")
@@ -540,6 +558,8 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"--record: {args.record!r} exists (the recorder creates a new bag)")
     if args.bag is not None and not Path(args.bag).exists():
         return fail(f"--bag: {args.bag!r} does not exist")
+    if args.managed and not args.use_diagnostics:
+        return fail("--managed needs the /diagnostics monitor (its node drives the transitions): drop --no-diagnostics")
     if args.rate is not None and not (math.isfinite(args.rate) and args.rate >= 0):
         return fail(f"--rate: {args.rate} must be >= 0")
     if args.dry_run:
@@ -548,7 +568,7 @@ def run(args: argparse.Namespace) -> int:
         log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="geocond_launch_"))
     try:
         specs = build_graph(args.bag, record=args.record, frontend=args.frontend, rate=args.rate,
-                            journal=log_dir / "pose_graph.journal.jsonl", loop=args.loop)
+                            journal=log_dir / "pose_graph.journal.jsonl", loop=args.loop, managed=args.managed)
     except ValueError as exc:
         return fail(str(exc))
     if args.bag is not None and not args.frontend and BACKBONE_OUTPUT not in bag_topic_types(args.bag):

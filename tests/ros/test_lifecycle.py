@@ -13,12 +13,17 @@ probe's publishers and reads its outputs and ``/diagnostics``:
 * deactivate right after a burst of pairs: every pair accepted before is published before the
   deactivate reply (nothing lost), nothing afterwards (no subscription, no output);
 * reactivate works; cleanup frees the model (no publisher left, ``model_id`` empty), a second
-  configure loads it again; shutdown exits 0.
+  configure loads it again; shutdown exits 0;
+* ``geocond launch --managed`` configures and activates the nodes before the player starts and
+  reports a failed configure with the node and the reason (the node stays up, unconfigured).
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
+import re
+import time
 from pathlib import Path
 from typing import Any
 
@@ -236,3 +241,64 @@ def test_managed_pose_graph_lifecycle(rclpy_context):
         assert probe.spin_until(lambda: bool(est) and len(est[-1].frame_ids) == 4, 10.0, proc), \
             [list(e.frame_ids) for e in est]
         assert lc.transition("cleanup") and lc.state() == "unconfigured"
+
+
+# --------------------------------------------------------------------------- geocond launch --managed
+@pytest.fixture(scope="module")
+def two_pair_bag(pairs, tmp_path_factory) -> Path:
+    """The bundled bag's first two (ImageBatch, BackboneOutput) pairs as a bag of their own."""
+    from geocond_ros.bag import BagWriter
+
+    out = tmp_path_factory.mktemp("bags") / "two"
+    with BagWriter(out) as bag:
+        bag.add_topic(IB, "msg_defs/msg/ImageBatch")
+        bag.add_topic(BO, "msg_defs/msg/BackboneOutput")
+        for k, bid in enumerate(sorted(pairs)[:2]):
+            t = 1_700_000_000_000_000_000 + k * 200_000_000
+            bag.write(IB, t, pairs[bid]["batch"])
+            bag.write(BO, t + 1, pairs[bid]["output"])
+    return out
+
+
+def test_geocond_launch_managed_configures_and_activates(ros_domain, two_pair_bag, tmp_path):
+    from test_supervisor import _Run
+
+    run = _Run("--managed", "--bag", str(two_pair_bag), "--exit-when-done", "--rate", "0",
+               "--log-dir", str(tmp_path / "logs"), "--drain-quiet", "1.5")
+    rc = run.finish(timeout=120)
+    assert rc == 0, run.text
+    for name in ("predictor", "pose_graph"):
+        assert f"{name} configured and active (managed)" in run.text and f"{name} stopped (exit 0)" in run.text
+        assert re.search(rf"started {name} \(pid \d+\): .*--managed", run.text), run.text
+    assert run.text.index("configured and active") < run.text.index("started bag_player")
+    assert "bag_player finished (exit 0)" in run.text and "graph stopped (clean)" in run.text
+    log = (tmp_path / "logs" / "pose_graph.log").read_text()
+    assert "ready, managed" in log
+
+
+def test_geocond_launch_managed_reports_a_failed_configure(ros_domain, tmp_path):
+    import signal
+
+    import yaml
+
+    from geocond_ros.supervisor import DEFAULT_CONFIG
+    from test_supervisor import _Run
+
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"\x00" * 64)
+    cfg = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    cfg["predictor"]["ros__parameters"]["model"] = str(corrupt)
+    config = tmp_path / "geocond.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    run = _Run("--managed", "--no-frontend", "--config", str(config), "--log-dir", str(tmp_path / "logs"))
+    try:
+        m = run.wait_for(r"predictor: configure failed: (.*); it stays unconfigured \(pid (\d+)\)", 60)
+        assert "corrupt.pt" in m.group(1) and "not a readable GeoCond checkpoint" in m.group(1), m.group(0)
+        run.wait_for(r"pose_graph configured and active \(managed\)", 60)
+        time.sleep(1.0)
+        os.kill(int(m.group(2)), 0)  # the unconfigured predictor is still running
+    finally:
+        run.proc.send_signal(signal.SIGTERM)
+    rc = run.finish(timeout=60)
+    assert rc == 1 and "failed: ['predictor']" in run.text, run.text
+    assert "predictor stopped (exit 0)" in run.text and "pose_graph stopped (exit 0)" in run.text
