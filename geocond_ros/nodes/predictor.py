@@ -160,6 +160,9 @@ def _node_class(managed: bool = False) -> type:
         def release(self) -> None:
             self.model = self.policy = self.cov_model = None
             self.health.set_value("model_id", "")
+            for bid in list(self.cache):  # half-matched: their other half can no longer be taken
+                self.cache.pop(bid)
+                self.health.dropped(1, f"batch {bid}: cleaned up before its other half arrived")
 
         # -- inputs --------------------------------------------------------------------------
         def _on_batch(self, data: bytes) -> None:

@@ -187,10 +187,14 @@ def test_managed_predictor_lifecycle(rclpy_context, pairs, tmp_path):
         tx.send(BO, pairs[ids[4]]["output"])
         assert probe.spin_until(lambda: any(m.batch_id == ids[4] for m in edges), WAIT, proc)
 
-        # cleanup frees the model and the publishers; configure loads it again
+        # cleanup frees the model, the publishers and half-matched batches (counted); configure loads it again
+        from test_node_robustness import _renumbered
+
+        tx.send(IB, _renumbered(pairs[ids[0]]["batch"], ImageBatch, 999))
+        assert probe.spin_until(lambda: int(_diag(probe, "predictor")["received"]) == 11, WAIT, proc)
         assert lc.transition("deactivate") and lc.transition("cleanup") and lc.state() == "unconfigured"
         h = _wait_diag(probe, "predictor", "lifecycle_state", "unconfigured", proc)
-        assert h.get("model_id") == "", h
+        assert h.get("model_id") == "" and h["dropped"] == "1" and "batch 999: cleaned up" in h["last_drop"], h
         assert probe.spin_until(lambda: probe.node.count_publishers(EDGES) == 0, WAIT, proc)
         assert lc.transition("configure")
         assert _wait_diag(probe, "predictor", "lifecycle_state", "inactive", proc).get("model_id")
