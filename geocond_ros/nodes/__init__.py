@@ -21,6 +21,7 @@ import math
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 __all__ = ["StopFlag", "init_context", "declare", "Limit", "ParameterError",
@@ -290,9 +291,15 @@ def add_ros_args(parser: argparse.ArgumentParser) -> None:
 
 def _managed(ctx: Any, name: str, args: argparse.Namespace) -> bool:
     """Whether the node is to start managed: ``--managed``, else its ``managed`` parameter as
-    ``-p`` / the params file give it (read on a short-lived node of the same name)."""
+    ``-p`` / the params file give it (read on a short-lived node of the same name, only when the ROS
+    arguments or a params file mention ``managed``)."""
     if getattr(args, "managed", None) is not None:
         return bool(args.managed)
+    ros_args = list(getattr(args, "ros_args", None) or [])
+    files = [ros_args[k + 1] for k, a in enumerate(ros_args[:-1]) if a == "--params-file"]
+    mentions = [a for a in ros_args if "managed" in a] + [f for f in files if "managed" in _read_text(f)]
+    if not mentions:  # the plain start as always: no node is created to ask
+        return False
     from rclpy.node import Node
 
     probe = Node(name, context=ctx)
@@ -300,6 +307,13 @@ def _managed(ctx: Any, name: str, args: argparse.Namespace) -> bool:
         return bool(declare(probe, "managed", False, "lifecycle (managed) node"))
     finally:
         probe.destroy_node()
+
+
+def _read_text(path: str) -> str:
+    try:
+        return Path(path).read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return ""  # rcl reports an unreadable params file itself
 
 
 def run_node(name: str, node_class: type | Callable[[], type], args: argparse.Namespace,

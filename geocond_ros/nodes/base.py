@@ -41,7 +41,8 @@ creates:
 * ``deactivate``: destroys the subscriptions (nothing new is accepted), then :meth:`drain`
   finishes the work accepted before -- the batch in hand *and* the queued ones are processed
   and published (accepted work is never lost, nothing is held over to the next activate) --,
-  then deactivates the publishers.
+  then deactivates the publishers (work not finished within 300 s fails the transition: the node
+  subscribes again and stays active).
 * ``cleanup``: destroys the publishers and timers of configure and :meth:`release` frees the model
   / backbone (``gc.collect()`` after); a later configure loads it again.
 * ``shutdown`` (from any state): deactivate and cleanup as needed, then sets the stop flag: the
@@ -171,11 +172,14 @@ def _managed_mixin() -> type:
                 raise
             self._capture = False
 
+        def _subscribe(self) -> None:
+            for args, kwargs in self._owned["subscription_specs"]:
+                self._owned["subscriptions"].append(self.create_subscription(*args, **kwargs))
+
         def _activate(self, state: Any) -> None:
             self._check(super().on_activate(state), "activating the publishers")  # type: ignore[misc]
             try:
-                for args, kwargs in self._owned["subscription_specs"]:
-                    self._owned["subscriptions"].append(self.create_subscription(*args, **kwargs))
+                self._subscribe()
             except BaseException:
                 self._unsubscribe()
                 super().on_deactivate(state)  # type: ignore[misc]
@@ -185,8 +189,10 @@ def _managed_mixin() -> type:
             self._unsubscribe()  # nothing new is accepted from here on
             try:
                 self.drain()  # type: ignore[attr-defined]  # what was accepted is published
-            finally:
-                self._check(super().on_deactivate(state), "deactivating the publishers")  # type: ignore[misc]
+            except BaseException:
+                self._subscribe()  # the transition fails: the node stays active, as it was
+                raise
+            self._check(super().on_deactivate(state), "deactivating the publishers")  # type: ignore[misc]
 
         def on_configure(self, state: Any) -> Any:
             return self._transition("configure", self._configure, "inactive", "unconfigured")

@@ -81,10 +81,11 @@ class Lifecycle:
 
 
 @contextlib.contextmanager
-def _managed(context: Any, node: str, *args: str):
-    """``(process, probe, lifecycle client)`` of ``node --managed ARGS``; it must be alive at the end of
-    the block and exit 0 (no traceback) after the shutdown transition."""
-    proc = start_node(node, "--managed", *args, ros_args=("-p", "diagnostics_period:=0.1"))
+def _managed(context: Any, node: str, *args: str, flag: bool = True):
+    """``(process, probe, lifecycle client)`` of ``node --managed ARGS`` (``flag=False``: ``-p managed:=true``
+    instead); it must be alive at the end of the block and exit 0 (no traceback) after the shutdown transition."""
+    ros = ("-p", "diagnostics_period:=0.1") + (() if flag else ("-p", "managed:=true"))
+    proc = start_node(node, *(("--managed",) if flag else ()), *args, ros_args=ros)
     probe = Probe(context)
     try:
         lc = Lifecycle(probe, node, proc)
@@ -230,7 +231,7 @@ def test_managed_pose_graph_lifecycle(rclpy_context):
 
     from geocond_core.geometry import so3_exp
 
-    with _managed(rclpy_context, "pose_graph") as (proc, probe, lc):
+    with _managed(rclpy_context, "pose_graph", flag=False) as (proc, probe, lc):  # the parameter, not the flag
         probe.collect("/geocond/pose_graph", PoseGraphEstimate, output_qos(50))
         est = probe.got["/geocond/pose_graph"]
         tx = _Sender(probe, {EDGES: EdgeReliabilityArray})
