@@ -6,7 +6,7 @@ own process, and subscribes to its ``EdgeReliabilityArray`` output.
 
 * node latency: the predictor's own measurement on ``/diagnostics`` (from receiving the
   ``BackboneOutput`` that completes a batch to publishing its edges), one batch at a time —
-  target median <= 15 ms, p99 <= 30 ms; and the end-to-end round trip seen by the driver
+  target median <= 8 ms, p99 <= 15 ms (issue 19); and the end-to-end round trip seen by the driver
   (publish -> edges received, adding DDS transport of the 8 MB output both ways);
 * throughput: batches published back to back at increasing rates for a few seconds each; the
   highest rate with zero drops (every batch answered) — target >= 20 batches/s.
@@ -119,7 +119,7 @@ def main() -> None:
                           "end_to_end_p99_ms": round(float(np.percentile(lat_ms, 99)), 2),
                           "end_to_end_samples": len(lat), "extra_params": args.param,
                           "allocator": node_lat["allocator"] or "default",
-                          "target_median_ms": 15, "target_p99_ms": 30,
+                          "target_median_ms": 8, "target_p99_ms": 15,
                           "max_rate_without_drops_hz": best_rate, "target_rate_hz": 20, "rates": rates}))
     finally:
         pred_proc.terminate()

@@ -33,7 +33,7 @@ def main() -> None:
     from geocond_core.learn.head import load_checkpoint
     from geocond_core.control.decisions import DecisionPolicy, assess
     from geocond_ros.conversions import backbone_output_to_prediction, image_batch_to_arrays, make_header
-    from geocond_ros.edges import assess_batch, edge_array_message, markers_message
+    from geocond_ros.edges import assess_batch, edge_array_cdr, markers_message
     from geocond_ros.memory import retain_freed_memory
     from geocond_ros.nodes.predictor import DEFAULT_MODEL
     from geocond_ros.typestore import decode_cdr
@@ -46,7 +46,7 @@ def main() -> None:
     ib, bo = _batch(0)
     raw_ib, raw_bo = bytes(serialize_message(ib)), bytes(serialize_message(bo))
     names = ["decode_rosbags", "decode_rclpy_backbone_output", "image_batch_arrays", "conversion", "features",
-             "assess", "edge_message", "markers_message", "serialize_outputs"]
+             "assess", "edge_array_cdr", "markers_message", "serialize_markers"]
     rows = []
     for k in range(args.runs + 10):
         t = [time.perf_counter()]
@@ -65,11 +65,11 @@ def main() -> None:
         result = assess_batch(mb, mo, model, policy, "off", stride=8)  # (untimed: the stages above)
         header = make_header(mo.header.stamp, mo.header.frame_id)
         t.append(time.perf_counter())
-        edges = edge_array_message(header, result, model_id)
+        edge_array_cdr(header, result, model_id)  # the bytes the node publishes
         t.append(time.perf_counter())
         markers = markers_message(header, result)
         t.append(time.perf_counter())
-        serialize_message(edges), serialize_message(markers)
+        serialize_message(markers)
         t.append(time.perf_counter())
         d = np.diff(t)
         rows.append(np.delete(d, 6))  # drop the untimed assess_batch interval
