@@ -1,2 +1,2 @@
-"""Learning: the seven conditioning features, the GeoCond head, its training, teachers, baselines,
-calibration and the learned edge covariance (layer 4: imports geometry, schemas and backbones only)."""
+"""Learning: the seven conditioning features, the GeoCond head, its training, the teachers, the
+learned baselines and calibration (layer 4: imports geometry, the schemas and the backbone protocol)."""

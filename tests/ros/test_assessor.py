@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from node_harness import Probe, start_node, stop  # noqa: E402
+from node_harness import Probe, start_node, stop
 
 FRAME_IDS = [10, 11, 12, 13, 14]
 STAMP = 1_700_000_000_123_456_789

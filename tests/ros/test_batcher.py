@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from node_harness import Probe, start_node, stop  # noqa: E402
+from node_harness import Probe, start_node, stop
 
 # --------------------------------------------------------------------------- the node over DDS
 def _images(n: int, seed: int, H: int = 48, W: int = 64) -> list[np.ndarray]:

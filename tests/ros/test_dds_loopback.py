@@ -14,7 +14,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from msg_defs.msg import EdgeReliabilityArray
 
-from pubsub_peer import make_array  # noqa: E402
+from pubsub_peer import make_array
 
 N = 20
 

@@ -14,7 +14,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from graph_helpers import BAG, NodeProcess  # noqa: E402
+from graph_helpers import BAG, NodeProcess
 
 N_BATCHES = 18  # 3 streams x 6 tuples (bags/generate.py)
 

@@ -20,11 +20,11 @@ import numpy as np
 import pytest
 import torch
 
-from node_harness import Probe, keep_edge, start_node, stop  # noqa: E402
+from node_harness import Probe, keep_edge, start_node, stop
 
-from geocond_core.learn.head import load_checkpoint, save_checkpoint  # noqa: E402
-from geocond_ros.nodes import predictor  # noqa: E402
-from geocond_ros.nodes.predictor import DEFAULT_MODEL  # noqa: E402
+from geocond_core.learn.head import load_checkpoint, save_checkpoint
+from geocond_ros.nodes import predictor
+from geocond_ros.nodes.predictor import DEFAULT_MODEL
 
 ROOT = Path(__file__).resolve().parents[2]
 WAIT = 60.0

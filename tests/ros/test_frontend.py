@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from node_harness import Probe, start_node, stop  # noqa: E402
+from node_harness import Probe, start_node, stop
 
-from geocond_ros.nodes.frontend import parse_options, validated_weights_path  # noqa: E402
+from geocond_ros.nodes.frontend import parse_options, validated_weights_path
 
 
 @pytest.fixture(scope="module")

@@ -31,10 +31,10 @@ import pytest
 from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 
-from node_harness import Probe, keep_edge, start_node, stop  # noqa: E402
+from node_harness import Probe, keep_edge, start_node, stop
 
-from geocond_ros.qos import output_qos  # noqa: E402
-from msg_defs.msg import (BackboneOutput, EdgeReliabilityArray, ImageBatch,  # noqa: E402
+from geocond_ros.qos import output_qos
+from msg_defs.msg import (BackboneOutput, EdgeReliabilityArray, ImageBatch,
                           PoseGraphEstimate)
 
 ROOT = Path(__file__).resolve().parents[2]

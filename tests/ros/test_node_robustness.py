@@ -32,11 +32,11 @@ import pytest
 from rclpy.duration import Duration
 from rclpy.serialization import deserialize_message, serialize_message
 
-from node_harness import Probe, keep_edge, start_node, stop  # noqa: E402
+from node_harness import Probe, keep_edge, start_node, stop
 
-from geocond_core.geometry import quat_to_matrix, so3_exp  # noqa: E402
-from geocond_ros.qos import output_qos  # noqa: E402
-from msg_defs.msg import (BackboneOutput, EdgeReliability, EdgeReliabilityArray, ImageBatch,  # noqa: E402
+from geocond_core.geometry import quat_to_matrix, so3_exp
+from geocond_ros.qos import output_qos
+from msg_defs.msg import (BackboneOutput, EdgeReliability, EdgeReliabilityArray, ImageBatch,
                           PoseGraphEstimate)
 
 ROOT = Path(__file__).resolve().parents[2]

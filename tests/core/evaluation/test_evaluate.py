@@ -14,7 +14,7 @@ from geocond_core.metrics import auc
 from geocond_core.pairtable import PairTable
 from geocond_core.learn.train import TrainConfig, train_head
 
-from synthetic_table import synthetic_table  # noqa: E402
+from synthetic_table import synthetic_table
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from geocond_core.learn.baselines import nll_log_variance
 from geocond_core.metrics import ause
 from geocond_core.learn.train import TrainConfig, teacher_target, train_head
 
-from synthetic_table import synthetic_table  # noqa: E402
+from synthetic_table import synthetic_table
 
 FAST = TrainConfig(max_epochs=60, patience=15)
 
