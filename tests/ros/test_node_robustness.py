@@ -175,6 +175,7 @@ def test_predictor_rejects_bad_input_and_loses_no_valid_batch(rclpy_context, bag
 
         valid(0)
         if platform.libc_ver()[0] == "glibc":  # retain_freed_memory (default true) applied, and said so
+            probe.spin_until(lambda: "allocator" in _health(probe, name), WAIT, proc)  # the next diagnostics report
             assert _health(probe, name).get("allocator", "").startswith("glibc: mmap_threshold="), _health(probe, name)
         bad([(IB, GARBAGE)], r"^ImageBatch: undecodable CDR")
         valid(1)
