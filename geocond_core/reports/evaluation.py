@@ -41,7 +41,7 @@ def write_report(out_dir: str | Path, metrics: Mapping[str, Any], table: PairTab
     scores = metrics.get("_scores", {})
     paths = report_folder(out_dir)
     public = write_metrics(paths["metrics"], metrics)
-    paths |= _plots(out_dir, table, scores)
+    paths |= _plots(paths["report"].parent, table, scores)
     lines = report_header(title, command)
     lines += [f"{public['n_pairs']} pairs from {public['n_scenes']} scenes ({', '.join(public['families'])}); "
               f"model `{public['model_id']}`. Median feed-forward error {public['median_err_ff']:.2f} deg, "
