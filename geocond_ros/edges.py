@@ -27,7 +27,7 @@ from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS, Decisio
 from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
                                      edge_frame_ids, image_batch_to_arrays, transform_to_matrix)
 
-__all__ = ["BatchInputError", "BatchResult", "assess_batch", "edge_array_message", "edge_array_cdr", "markers_message",
+__all__ = ["BatchInputError", "BatchResult", "assess_batch", "decision_policy", "edge_array_message", "edge_array_cdr", "markers_message",
            "edges_from_message", "edge_covariances", "resolve_covariance_model"]
 
 
@@ -91,6 +91,19 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
             T_ba[:, :3, 3] *= np.where(n_ba > 0, n_ff / np.where(n_ba > 0, n_ba, 1.0), 0.0)[:, None]
             T_ref[refined] = T_ba[refined]
     return BatchResult(int(output.batch_id), pred, a, policy, T_ref, refined)
+
+
+def decision_policy(p: Any, model: GeoCondModel) -> DecisionPolicy:
+    """The predictor's :class:`~geocond_core.control.decisions.DecisionPolicy` from its parameters ``p``
+    (a negative ``gate_threshold``: the checkpoint's; the failure threshold: the calibration's tau,
+    else 30 deg), resolved for ``model``; the predictor and the assessor node both use it."""
+    return DecisionPolicy(
+        gate_threshold=float(p["gate_threshold"]) if p["gate_threshold"] >= 0 else None,
+        prune_probability=float(p["prune_probability"]), prune_uncertainty=float(p["prune_uncertainty"]),
+        min_parallax_deg=float(p["min_parallax_deg"]), min_covisibility=float(p["min_covisibility"]),
+        gamma=float(p["gamma"]), min_trusted_edges=int(p["min_trusted_edges"]),
+        capture_threshold=float(p["capture_threshold"]),
+        failure_threshold_deg=float((model.calibration or {}).get("tau_deg", 30.0))).for_model(model)
 
 
 def resolve_covariance_model(model_path: Any, value: str = "", head_model_id: str | None = None) -> Any:

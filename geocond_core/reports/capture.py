@@ -32,24 +32,9 @@ def write_capture_report(out_dir: str | Path, result: Mapping[str, Any], title: 
               f"conformal at alpha = {c['alpha']:g} (delta = {c['delta']:g}) on the {c['aggregate']} pairwise "
               f"failure probability, fitted on a random {100 * c['cal_fraction']:.0f}% of the sequences and applied "
               f"to the rest; means over {c['n_trials']} splits.", "",
-              "| policy | " + " | ".join(f"frames (slack {s}) | match rate | accuracy" for s in slacks) + " |",
-              "|---" * (1 + 3 * len(slacks)) + "|"]
-    for p in POLICIES:
-        cells = []
-        for s in slacks:
-            r = result["results"][s][p]
-            cells.append(f"{r['frames']:.2f} | {100 * r['match_rate']:.0f}% | {r['accuracy']:.1f}")
-        lines.append(f"| {LABELS[p]} | " + " | ".join(cells) + " |")
+              *_policy_table(result["results"], slacks)]
     lines += ["", "Diagnostic without a finite-sample guarantee (plug-in: calibration miss rate <= alpha, the "
-              "same splits):", "",
-              "| policy | " + " | ".join(f"frames (slack {s}) | match rate | accuracy" for s in slacks) + " |",
-              "|---" * (1 + 3 * len(slacks)) + "|"]
-    for p in POLICIES:
-        cells = []
-        for s in slacks:
-            r = result["results_plugin"][s][p]
-            cells.append(f"{r['frames']:.2f} | {100 * r['match_rate']:.0f}% | {r['accuracy']:.1f}")
-        lines.append(f"| {LABELS[p]} | " + " | ".join(cells) + " |")
+              "same splits):", "", *_policy_table(result["results_plugin"], slacks)]
     lines += ["", "Mean set accuracy by number of frames: " + ", ".join(
         f"{n}: {a:.1f}" for n, a in zip(result["frames"], result["mean_accuracy_by_frames"])), "",
         f"![capture]({paths['capture'].name})"]
@@ -67,3 +52,14 @@ def write_capture_report(out_dir: str | Path, result: Mapping[str, Any], title: 
     ax.legend()
     save_figure(fig, paths["capture"])
     return paths
+
+
+def _policy_table(results: Mapping[str, Any], slacks: list[str]) -> list[str]:
+    """Markdown rows: per policy, frames used, match rate and accuracy at each slack."""
+    lines = ["| policy | " + " | ".join(f"frames (slack {s}) | match rate | accuracy" for s in slacks) + " |",
+             "|---" * (1 + 3 * len(slacks)) + "|"]
+    for p in POLICIES:
+        cells = [f"{r['frames']:.2f} | {100 * r['match_rate']:.0f}% | {r['accuracy']:.1f}"
+                 for r in (results[s][p] for s in slacks)]
+        lines.append(f"| {LABELS[p]} | " + " | ".join(cells) + " |")
+    return lines

@@ -71,22 +71,6 @@ PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table
 LIMITS: dict[str, Limit] = SPEC.limits
 
 
-def decision_policy(p: dict[str, Any], model: Any) -> Any:
-    """The predictor's :class:`~geocond_core.control.decisions.DecisionPolicy` from parameters ``p``
-    (a negative ``gate_threshold``: the checkpoint's; the failure threshold: the calibration's tau,
-    else 30 deg), resolved for ``model``. (The predictor builds the same inline; a shared helper
-    belongs in the node base class.)"""
-    from geocond_core.control.decisions import DecisionPolicy
-
-    return DecisionPolicy(
-        gate_threshold=float(p["gate_threshold"]) if p["gate_threshold"] >= 0 else None,
-        prune_probability=float(p["prune_probability"]), prune_uncertainty=float(p["prune_uncertainty"]),
-        min_parallax_deg=float(p["min_parallax_deg"]), min_covisibility=float(p["min_covisibility"]),
-        gamma=float(p["gamma"]), min_trusted_edges=int(p["min_trusted_edges"]),
-        capture_threshold=float(p["capture_threshold"]),
-        failure_threshold_deg=float((model.calibration or {}).get("tau_deg", 30.0))).for_model(model)
-
-
 def assess_output(output: Any, model: Any, policy: Any, *, stride: int | None = None,
                   name: str = "BackboneOutput") -> Any:
     """A ``BackboneOutput`` without images -> :class:`geocond_ros.edges.BatchResult` with nothing refined.
@@ -124,7 +108,7 @@ def _node_class() -> type:
     from geocond_core.control.decisions import REFINE
     from geocond_core.learn.head import load_checkpoint
     from geocond_ros.conversions import MessageError, image_batch_to_arrays, make_header, prediction_to_backbone_output
-    from geocond_ros.edges import BatchInputError, assess_batch, edge_array_message, resolve_covariance_model
+    from geocond_ros.edges import BatchInputError, assess_batch, decision_policy, edge_array_message, resolve_covariance_model
     from geocond_ros.nodes.base import node_base
     from msg_defs.srv import AssessEdges
 

@@ -99,7 +99,7 @@ def _node_class(managed: bool = False) -> type:
     from visualization_msgs.msg import MarkerArray
 
     from geocond_core.learn.head import load_checkpoint
-    from geocond_core.control.decisions import DecisionPolicy
+    from geocond_ros.edges import decision_policy
     from geocond_ros.conversions import make_header
     from geocond_ros.nodes.base import node_base, wait_idle
     from geocond_ros.qos import output_qos
@@ -126,13 +126,7 @@ def _node_class(managed: bool = False) -> type:
             import torch
 
             torch.set_num_threads(1)  # a 20k-parameter MLP on 10 pairs: threads only add jitter
-            self.policy = DecisionPolicy(
-                gate_threshold=float(p["gate_threshold"]) if p["gate_threshold"] >= 0 else None,
-                prune_probability=float(p["prune_probability"]),
-                prune_uncertainty=float(p["prune_uncertainty"]), min_parallax_deg=float(p["min_parallax_deg"]),
-                min_covisibility=float(p["min_covisibility"]), gamma=float(p["gamma"]),
-                min_trusted_edges=int(p["min_trusted_edges"]), capture_threshold=float(p["capture_threshold"]),
-                failure_threshold_deg=float((self.model.calibration or {}).get("tau_deg", 30.0))).for_model(self.model)
+            self.policy = decision_policy(p, self.model)
             self.model_id = self.model.model_id  # a hash of the weights (0.2 ms): once, not per batch
             self.health.set_value("model_id", self.model_id)
             from geocond_ros.edges import resolve_covariance_model
