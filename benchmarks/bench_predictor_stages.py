@@ -1,7 +1,9 @@
 """Where the predictor's time goes: its per-batch stages timed in-process (no DDS, no threads).
 
-The same 5-frame 518 x 392 batch as ``bench_predictor.py`` (refinement off), through the calls
-the node makes, each timed separately (median over ``--runs`` after 10 warm-up runs):
+The same 5-frame 518 x 392 batches as ``bench_predictor.py`` (refinement off), through the calls
+the node makes, each timed separately (median over ``--runs`` after 10 warm-up runs). As in the
+node, every run starts from freshly received bytes (a new copy of one of 8 serialised batches in
+turn), so the stages read memory the way they do on a live stream, not one message hot in cache:
 decoding the raw CDR (rosbags typestore, as the node does, and rclpy's message classes for
 comparison), ImageBatch -> arrays, BackboneOutput -> ``Prediction`` (conversion and
 validation), conditioning features, the whole assessment (features + head + decisions), the
@@ -33,7 +35,7 @@ def main() -> None:
     from geocond_core.learn.head import load_checkpoint
     from geocond_core.control.decisions import DecisionPolicy, assess
     from geocond_ros.conversions import backbone_output_to_prediction, image_batch_to_arrays, make_header
-    from geocond_ros.edges import assess_batch, edge_array_cdr, markers_message
+    from geocond_ros.edges import assess_batch, edge_array_cdr, markers_message, resolve_covariance_model
     from geocond_ros.memory import retain_freed_memory
     from geocond_ros.nodes.predictor import DEFAULT_MODEL
     from geocond_ros.typestore import decode_cdr
@@ -41,14 +43,16 @@ def main() -> None:
 
     allocator = retain_freed_memory()  # as the node does by default
     torch.set_num_threads(1)
-    model, policy = load_checkpoint(DEFAULT_MODEL), DecisionPolicy()
+    model = load_checkpoint(DEFAULT_MODEL)
+    policy = DecisionPolicy().for_model(model)  # the checkpoint's gate threshold and calibration, as the node
     model_id = model.model_id
-    ib, bo = _batch(0)
-    raw_ib, raw_bo = bytes(serialize_message(ib)), bytes(serialize_message(bo))
+    cov_model = resolve_covariance_model(DEFAULT_MODEL, "", model_id)  # the covariance sidecar, as the node
+    raws = [(bytes(serialize_message(ib)), bytes(serialize_message(bo))) for ib, bo in map(_batch, range(8))]
     names = ["decode_rosbags", "decode_rclpy_backbone_output", "image_batch_arrays", "conversion", "features",
              "assess", "edge_array_cdr", "markers_message", "serialize_markers"]
     rows = []
     for k in range(args.runs + 10):
+        raw_ib, raw_bo = (bytes(memoryview(r)) for r in raws[k % len(raws)])  # a new buffer, as received
         t = [time.perf_counter()]
         mb, mo = decode_cdr(raw_ib, "msg_defs/msg/ImageBatch"), decode_cdr(raw_bo, "msg_defs/msg/BackboneOutput")
         t.append(time.perf_counter())
@@ -65,7 +69,7 @@ def main() -> None:
         result = assess_batch(mb, mo, model, policy, "off", stride=8)  # (untimed: the stages above)
         header = make_header(mo.header.stamp, mo.header.frame_id)
         t.append(time.perf_counter())
-        edge_array_cdr(header, result, model_id)  # the bytes the node publishes
+        edge_array_cdr(header, result, model_id, cov_model)  # the bytes the node publishes
         t.append(time.perf_counter())
         markers = markers_message(header, result)
         t.append(time.perf_counter())

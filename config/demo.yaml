@@ -74,7 +74,7 @@ predictor:
     edges_topic: "/geocond/edges"  # Output msg_defs/EdgeReliabilityArray topic.
     markers_topic: "/geocond/edge_markers"  # Output visualization_msgs/MarkerArray topic.
     capture_topic: "/geocond/capture_request"  # Output msg_defs/CaptureRequest topic.
-    qos_depth: 10  # KEEP_LAST depth of inputs and outputs (reliable).
+    qos_depth: 64  # demo: inputs hold the whole rate-0 replay (36 messages); a KEEP_LAST reader acknowledges on arrival, so a burst could overwrite untaken samples while BA holds the GIL.
     cache_size: 16  # Batches kept while waiting for their other half (oldest dropped first).
     queue_size: 32  # Matched batches waiting for processing (oldest dropped first when full).
     match_timeout: 10.0  # Seconds a half-matched batch waits before it is dropped.

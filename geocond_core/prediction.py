@@ -23,9 +23,11 @@ field and, where relevant, the frame (index and id). Tolerances:
 
 Arrays are copied to their canonical dtypes on construction and made read-only, so a
 ``Prediction`` is immutable; use :meth:`Prediction.replace` to derive a modified copy. An array
-that is already read-only, C-contiguous, of the canonical dtype and owns its memory (e.g. another
-``Prediction``'s field, or one a converter built and froze for this purpose) is adopted without a
-copy: it cannot change behind the record's back without someone re-enabling its write flag.
+of the canonical dtype that is already read-only and either C-contiguous and owning its memory
+(e.g. another ``Prediction``'s field, or one a converter built and froze for this purpose) or an
+aligned view straight onto a ``bytes`` object (a received message's buffer, which is immutable;
+such a view may have any strides) is adopted without a copy: it cannot change behind the record's
+back without someone re-enabling its write flag.
 A converter that has checked the depth while building such arrays (``geocond_ros.conversions``)
 records it with :func:`certify_depth`, and the depth check is not repeated for exactly those arrays.
 """
@@ -65,9 +67,14 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 
 def _adoptable(value: Any, dtype: Any) -> bool:
-    """A read-only, C-contiguous array of ``dtype`` that owns its memory: immutable already, no copy."""
-    return (isinstance(value, np.ndarray) and value.dtype == np.dtype(dtype) and value.flags.owndata
-            and value.flags.c_contiguous and not value.flags.writeable)
+    """A read-only array of ``dtype`` that nothing can change any more, adopted without a copy: one
+    that is C-contiguous and owns its memory, or an aligned view (any strides) straight onto a
+    ``bytes`` object (immutable: e.g. a received message's buffer)."""
+    if not (isinstance(value, np.ndarray) and value.dtype == np.dtype(dtype) and not value.flags.writeable):
+        return False
+    if value.flags.owndata:
+        return bool(value.flags.c_contiguous)
+    return bool(value.flags.aligned) and type(value.base) is bytes
 
 
 _CHECKED_DEPTH: "weakref.WeakValueDictionary[int, np.ndarray]" = weakref.WeakValueDictionary()
@@ -78,12 +85,13 @@ def certify_depth(depth: np.ndarray, valid: np.ndarray) -> None:
     """Record that ``depth`` is finite and ``> 0`` wherever ``valid`` is set, for a converter that
     checked it while building the arrays (one pass over the pixels instead of two).
 
-    Both must be adoptable (read-only, C-contiguous, owning their memory; ``float32`` / ``bool``,
-    see the module docstring): a :class:`Prediction` that adopts exactly these two arrays skips its
+    Both must be adoptable (read-only ``float32`` / ``bool``, C-contiguous and owning their memory
+    or views of a ``bytes`` object, see the module docstring): a :class:`Prediction` that adopts exactly these two arrays skips its
     own depth check; any other array (a copy, a different mask) is checked as usual. The record
     lives as long as the arrays (weak references)."""
     if not (_adoptable(depth, np.float32) and _adoptable(valid, np.bool_)):
-        raise PredictionError("certify_depth: depth / valid must be read-only, C-contiguous, owned float32 / bool arrays")
+        raise PredictionError("certify_depth: depth / valid must be read-only float32 / bool arrays that own their "
+                              "memory (C-contiguous) or view a bytes object")
     if depth.shape != valid.shape:
         raise PredictionError(f"certify_depth: depth {depth.shape} and valid {valid.shape} differ in shape")
     _CHECKED_DEPTH[id(depth)] = depth

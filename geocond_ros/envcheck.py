@@ -34,6 +34,7 @@ CRITICAL_PINS: Mapping[str, str] = {
     "ros-builtin-interfaces": "2.0.3",
     "ros-rosidl-generator-py": "0.22.2",
     "numpy": "2.4.6",
+    "numba": "0.68.1",
     "torch": "2.13.0+cpu",
     "opencv-python-headless": "4.10.0.84",
     "gtsam": "4.3.0",

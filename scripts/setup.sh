@@ -67,3 +67,9 @@ fi
 # shellcheck disable=SC1091
 . "$ROOT/scripts/env.sh"
 GEOCOND_SKIP_ENV_CHECK=1 python -c "import sys; from geocond_ros.envcheck import main; sys.exit(main())"
+
+# 5. the compiled features kernel (numba; cached in geocond_core/learn/__pycache__) -------------
+# compiled here once (about 20 s on first use) so that no node or test compiles it on its first batch;
+# a no-op (0.4 s) while the cache is current
+python -c "from geocond_core.learn.features import warm_up; warm_up()" \
+  || die "the features kernel failed to compile (numba); see the error above"

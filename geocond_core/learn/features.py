@@ -52,9 +52,10 @@ Degenerate geometry (each case finite, with this meaning; ``tests/core/test_nume
 * a zero translation: ``pose_encoding`` gives a zero direction, ``head_corr_trans`` counts an
   undefined direction as 0.
 
-Precision: the projection of the co-visibility test (nearest pixel, 5 % depth agreement) runs in
-float32 (3e-5 px at 500 px; it decides only which pixel a point lands on), everything else in
-float64; a projection that could leave the float32 range runs in float64 as well.
+Precision and evaluation: everything runs in float64. Parallax and co-visibility are evaluated
+by a compiled kernel (:mod:`geocond_core.learn.covisibility_kernel`, numba), one pass per directed
+pair over its samples; the rest is vectorised numpy. The kernel is compiled on its first use on a
+machine and cached (:func:`warm_up` does it ahead of time).
 
 Range: the computation squares translations, depths and pixel rays ``K^-1 x`` in float64, so
 inputs beyond about 1e150 in magnitude (or focal lengths below about 1e-150) overflow. Then
@@ -67,13 +68,12 @@ itself, :meth:`geocond_core.learn.head.GeoCondModel.inputs`). Finite but absurd 
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
 from geocond_core.geometry import camera_centers, invert_se3, matrix_to_quat, pixel_grid
+from geocond_core.learn.covisibility_kernel import middle_pair, parallax_covisibility
 from geocond_core.prediction import Prediction
 
 __all__ = [
@@ -85,6 +85,7 @@ __all__ = [
     "all_pairs",
     "conditioning_features",
     "pose_encoding",
+    "warm_up",
 ]
 
 FEATURE_NAMES: tuple[str, ...] = (
@@ -113,13 +114,10 @@ LOST_PAIR_FEATURES: dict[str, float] = {
 
 DEFAULT_STRIDE: int = 8
 """Default pixel stride: 49 x 65 = 3185 samples per 392 x 518 frame. A 5-frame tuple (10 pairs)
-takes about 5-6 ms of CPU on the shared 2-core host (``benchmarks/bench_features.py``: its
-``cpu_median_ms``; the wall clock depends on the load), and on the benchmark scene parallax /
-co-visibility stay within 0.03 deg / 0.006 of the every-pixel values."""
+takes about 1.5-2 ms on the 2-core host (``benchmarks/bench_features.py``), and on the benchmark
+scene parallax / co-visibility stay within 0.03 deg / 0.006 of the every-pixel values."""
 DEFAULT_DEPTH_RTOL: float = 0.05
 """Default relative depth tolerance of the co-visibility test."""
-_CHUNK_ELEMENTS = 1 << 21
-"""Pairs are processed in chunks of about this many (directed pair, sample) elements."""
 
 
 def all_pairs(S: int) -> np.ndarray:
@@ -151,146 +149,6 @@ def _check_pairs(pairs: object, S: int) -> np.ndarray:
         if same.any():
             raise ValueError(f"pairs: row {int(np.argmax(same))} pairs frame {int(p[same][0, 0])} with itself")
     return p
-
-
-def _middle_pair(v: np.ndarray) -> tuple[float, float]:
-    """The two middle order statistics ``(v_lo, v_hi)``, ``lo = (n - 1) // 2``, ``hi = n // 2``, of a
-    non-empty 1-D float array (reordered in place; equal for odd ``n``)."""
-    n = v.size
-    hi = n // 2
-    v.partition(hi)
-    top = float(v[hi])
-    return (float(v[:hi].max()), top) if n % 2 == 0 else (top, top)
-
-
-def _parallax_covisibility(
-    pred: Prediction,
-    p: np.ndarray,
-    grid: "_Grid",
-    depth_rtol: float,
-    E_inv: np.ndarray,
-    Kinv: np.ndarray,
-    dense: bool,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Parallax (deg) and co-visibility of pairs ``p (P, 2)`` from the per-frame grid samples of
-    ``grid`` (:class:`_Grid`, ``N`` samples per frame in row-major order).
-
-    Both directions of every pair are processed together (row ``2k`` is ``i -> j`` of pair ``k``,
-    row ``2k + 1`` is ``j -> i``). Per directed pair ``a -> b`` the work that depends on the pair is
-    two small matrix products over frame a's samples (the float32 projection into b, and
-    ``X . c_b``); everything after is element-wise over all ``(2P, N)`` samples at once, the
-    triangulation angles only at the mutually valid samples. Each pair's result depends only on
-    that pair (so chunking does not change it)."""
-    H, W = pred.H, pred.W
-    K, E = pred.intrinsics, pred.extrinsics
-    P = p.shape[0]
-    N = grid.n
-    src = p.reshape(-1)
-    dst = p[:, ::-1].reshape(-1)
-    T_ab = E[dst] @ E_inv[src]  # (2P, 4, 4) camera a -> camera b
-    R_ab, t_ab = T_ab[:, :3, :3], T_ab[:, :3, 3]
-    # pixel of b (homogeneous, times depth): z_b [u_b, v_b, 1] = M (d_a pix) + K_b t_ab
-    M = K[dst] @ R_ab @ Kinv[src]  # (2P, 3, 3)
-    off = np.einsum("dij,dj->di", K[dst], t_ab)  # (2P, 3)
-    # The projection runs in float32: it only decides the nearest pixel (float32 resolves 3e-5 px
-    # at 500 px) and the 5 % depth test; the parallax below stays float64 (it cancels). Inputs whose
-    # projection could leave the float32 range (|M| * pixel * depth + |K t| > 1e30) use float64.
-    bound = (float(np.abs(M).max()) * (max(H, W) + 1.0) * 3.0 * grid.depth_max + float(np.abs(off).max()))
-    f32 = bool(bound < 1e30)
-    ft = np.float32 if f32 else np.float64
-    A = np.concatenate([M, off[:, :, None]], axis=2).astype(ft)  # (2P, 3, 4): [M | K_b t_ab]
-    pix4 = grid.pixd4_32 if f32 else grid.pixd4_64  # (S, 4, N): [d u, d v, d, 1] of each frame
-    q = np.empty((2 * P, 3, N), ft)
-    for r in range(2 * P):  # one small GEMM per directed pair: no (2P, 4, N) gathered copy
-        np.matmul(A[r], pix4[src[r]], out=q[r])
-    hz, u, v = q[:, 2], q[:, 0], q[:, 1]  # hz: z in camera b; u, v: times z, divided next
-    inside = hz > 0.0
-    inv_z = np.reciprocal(hz)  # behind camera b (or at z = 0) the products are unused: never inside
-    u *= inv_z
-    v *= inv_z
-    inside &= u >= -0.5
-    inside &= u < W - 0.5
-    inside &= v >= -0.5
-    inside &= v < H - 0.5
-    inside &= grid.valid[src]
-    # nearest pixel of b as a flat index into the (S, H, W) maps; inside, rint(u) lies in
-    # [0, W - 1] and rint(v) in [0, H - 1]; outside the index is clipped (its lookups are unused)
-    np.rint(u, out=u)
-    np.rint(v, out=v)
-    if pred.S * H * W <= (2**24 if f32 else 2**53):  # integers are exact in the float type
-        v *= W
-        v += u
-        v += (dst * (H * W)).astype(ft)[:, None]
-        lin = v.astype(np.intp)
-    else:
-        lin = (dst[:, None] * H + v.astype(np.intp)) * W + u.astype(np.intp)
-    mutual = inside
-    if not dense:  # (every pixel valid: the lookup would be all True)
-        mutual &= pred.valid.reshape(-1).take(lin, mode="clip")
-    D_b = pred.depth.reshape(-1).take(lin, mode="clip")
-    np.subtract(hz, D_b, out=hz)
-    np.abs(hz, out=hz)
-    D_b = D_b.astype(ft, copy=False)
-    D_b *= ft(depth_rtol)
-    agree = hz <= D_b
-    agree &= mutual
-
-    # ---- co-visibility --------------------------------------------------------------------
-    frac = agree.sum(axis=1) / np.maximum(grid.n_valid[src], 1)
-    covis = 0.5 * (frac[0::2] + frac[1::2])
-
-    # ---- parallax: angle between X - c_a and X - c_b in camera a, pooled over directions ---
-    # X = d * r (r = K_a^-1 pix), c = centre of b in camera a = -R_ab^T t_ab:
-    # X . c = (d pix) . (K_a^-T c); |X x c| = sqrt(|X|^2 |c|^2 - (X . c)^2); X . (X - c) = |X|^2 - X . c.
-    c_in_a = -np.einsum("dji,dj->di", R_ab, t_ab)  # (2P, 3)
-    w = np.einsum("dji,dj->di", Kinv[src], c_in_a)  # (2P, 3)
-    c2 = np.einsum("di,di->d", c_in_a, c_in_a)  # (2P,)
-    rc_full = np.empty((2 * P, N))
-    for r in range(2 * P):
-        np.matmul(w[r], grid.pixd4_64[src[r], :3], out=rc_full[r])
-    idx = np.flatnonzero(mutual)  # the mutually valid samples, row by row (a pair's two rows adjacent)
-    counts = mutual.sum(axis=1)
-    rc = rc_full.reshape(-1).take(idx)  # X . c
-    x2 = grid.rays2[src].reshape(-1).take(idx)  # |X|^2
-    sin_part = x2 * np.repeat(c2, counts)
-    sin_part -= rc * rc
-    np.maximum(sin_part, 0.0, out=sin_part)
-    np.sqrt(sin_part, out=sin_part)  # |X x c| = |X x (X - c)| >= 0
-    sin_part += 0.0  # -0.0 -> +0.0
-    np.subtract(x2, rc, out=x2)  # X . (X - c)
-    # angle = atan2(sin, cos) is decreasing in cot = cos / sin (+inf: angle 0, -inf: 180 deg; 0 / 0,
-    # X at a camera centre, counts as angle 0 like atan2(0, 0)): the median angle is the angle of
-    # the middle cot order statistics, so atan2 runs twice per pair, not once per sample
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cot = np.divide(x2, sin_part, out=x2)
-    np.fmin(cot, np.inf, out=cot)  # NaN (0 / 0) -> +inf
-    ends = np.cumsum(counts.reshape(P, 2).sum(axis=1))
-    med = np.zeros(P)
-    start = 0
-    for k in range(P):  # pair k's pooled samples: the two middle order statistics of cot
-        end = int(ends[k])
-        if end > start:
-            c_lo, c_hi = _middle_pair(cot[start:end])
-            med[k] = 0.5 * (math.atan2(1.0, c_lo) + math.atan2(1.0, c_hi))
-        start = end
-    return np.degrees(med), covis
-
-
-@dataclass(frozen=True)
-class _Grid:
-    """Per-frame samples on the fixed grid, shared by every pair: ``n`` samples per frame (row-major),
-    ``valid (S, n)``, ``depth (S, n)`` float64 (0 where not valid), ``n_valid (S,)``,
-    ``pixd4_64 / pixd4_32 (S, 4, n)`` = ``[d u, d v, d, 1]`` (pixel times depth, homogeneous),
-    ``rays2 (S, n)`` = ``|X|^2 = d^2 |K^-1 [u, v, 1]|^2``, ``depth_max``."""
-
-    n: int
-    valid: np.ndarray
-    depth: np.ndarray
-    n_valid: np.ndarray
-    pixd4_64: np.ndarray
-    pixd4_32: np.ndarray
-    rays2: np.ndarray
-    depth_max: float
 
 
 def _angle_deg(M: np.ndarray) -> np.ndarray:
@@ -387,43 +245,24 @@ def _conditioning_features(
     # the grid is regular (pixel_grid: start, stride): strided views, not index arrays
     sub = (slice(None), slice(int(rows[0]), None, int(stride)), slice(int(cols[0]), None, int(stride)))
     valid_s = pred.valid[sub].reshape(S, -1)  # (S, N)
-    depth32 = np.where(valid_s, pred.depth[sub].reshape(S, -1), np.float32(0.0))  # (S, N) float32
-    depth_s = depth32.astype(np.float64)
-    conf_s = pred.confidence[sub].reshape(S, -1).astype(np.float64)
     n_valid = valid_s.sum(axis=1)  # (S,)
-    N = depth_s.shape[1]
-
     K = pred.intrinsics
     Kinv = np.linalg.inv(K)  # (S, 3, 3)
     E = pred.extrinsics
     E_inv = invert_se3(E)  # (S, 4, 4) world-from-camera
-    dense = bool(pred.valid.all())
-    d_grid = depth_s.reshape(S, rows.size, cols.size)
-    pixd = np.empty((S, 4, N))  # [d u, d v, d, 1]
-    pixd_grid = pixd.reshape(S, 4, rows.size, cols.size)  # a view
-    np.multiply(d_grid, cols.astype(np.float64), out=pixd_grid[:, 0])
-    np.multiply(d_grid, rows.astype(np.float64)[:, None], out=pixd_grid[:, 1])
-    pixd[:, 2] = depth_s
-    pixd[:, 3] = 1.0
-    # |X|^2 = |K^-1 (d pix)|^2 (K^-1 applied to the depth-scaled pixel: X itself)
-    X = np.matmul(Kinv, pixd[:, :3])  # (S, 3, N)
-    X *= X
-    grid = _Grid(n=N, valid=valid_s, depth=depth_s, n_valid=n_valid, pixd4_64=pixd,
-                 pixd4_32=pixd.astype(np.float32), rays2=X.sum(axis=1), depth_max=float(depth_s.max(initial=0.0)))
 
-    # ---- parallax and co-visibility, in chunks of pairs bounding the working memory -------
-    chunk = max(1, _CHUNK_ELEMENTS // (2 * N))
-    for k0 in range(0, P, chunk):
-        sl = slice(k0, min(P, k0 + chunk))
-        phi[sl, 0], phi[sl, 1] = _parallax_covisibility(pred, p[sl], grid, float(depth_rtol), E_inv, Kinv, dense)
+    # ---- parallax and co-visibility: one compiled pass over both directions of each pair ----
+    phi[:, 0], phi[:, 1] = parallax_covisibility(pred.depth, pred.valid, bool(pred.valid.all()), p,
+                                                 (int(rows[0]), int(cols[0]), int(stride), rows.size, cols.size),
+                                                 K, Kinv, E, E_inv, float(depth_rtol))
 
     # ---- baseline ------------------------------------------------------------------------
     lost = pred.lost
     centres = camera_centers(E)
     dist = np.linalg.norm(centres[p[:, 0]] - centres[p[:, 1]], axis=1)
-    dv = depth32[valid_s]  # float32: the same order statistics as the float64 samples, half the bytes
+    dv = pred.depth[sub].reshape(S, -1)[valid_s]  # a fresh copy (float32 where the depth is)
     if dv.size:
-        lo, hi = _middle_pair(dv)  # = np.median(depth_s[valid_s]) (dv is a fresh copy)
+        lo, hi = middle_pair(dv)  # = np.median of the valid sampled depths
         scale = 0.5 * (lo + hi) if dv.size % 2 == 0 else hi
     else:
         ok = np.flatnonzero(~lost)
@@ -439,6 +278,7 @@ def _conditioning_features(
     phi[:, 3:6] = _pose_features(E, pred.iterations[0] if pred.L > 1 else None, p)
 
     # ---- native confidence ----------------------------------------------------------------
+    conf_s = pred.confidence[sub].reshape(S, -1).astype(np.float64)
     a = np.where(n_valid > 0, (conf_s * valid_s).sum(axis=1) / np.maximum(n_valid, 1), 0.0)
     phi[:, 6] = -0.5 * (a[p[:, 0]] + a[p[:, 1]])
 
@@ -468,3 +308,17 @@ def pose_encoding(T_ij: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(t, axis=-1, keepdims=True)
     tu = np.where(n > 0, t / np.where(n > 0, n, 1.0), 0.0)
     return np.concatenate([q, tu], axis=-1)
+
+
+def warm_up() -> None:
+    """Compile (first use on a machine: about 20 s; cached in ``__pycache__``) or load from the cache
+    (about 0.4 s) the compiled kernel of :func:`conditioning_features`, for the arrays a
+    :class:`~geocond_core.prediction.Prediction` holds (owned C-contiguous depth, or a view of a
+    received message's buffer): a node calls it before its first message."""
+    E = np.tile(np.eye(4), (2, 1, 1))
+    E[1, 0, 3] = 0.1
+    K = np.array([[8.0, 0.0, 3.5], [0.0, 8.0, 3.5], [0.0, 0.0, 1.0]])
+    frames = np.ones((2, 80), np.float32)  # 64 values per frame and a gap: as a message's frames lie
+    strided = np.ndarray((2, 8, 8), np.float32, buffer=frames.tobytes(), strides=(320, 32, 4))
+    for depth in (np.ones((2, 8, 8), np.float32), strided):  # the two array layouts a Prediction holds
+        conditioning_features(Prediction.from_arrays(E, K, depth), stride=2)

@@ -167,38 +167,82 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _bytes_base(a: np.ndarray) -> bytes | None:
+    """The ``bytes`` object a numpy view ultimately reads (through views and a memoryview), or None."""
+    obj: Any = a
+    while isinstance(obj, np.ndarray):
+        obj = obj.base
+    if isinstance(obj, memoryview):
+        obj = obj.obj
+    return obj if type(obj) is bytes else None
+
+
+def _stack_view(imgs: Sequence[Any], S: int) -> np.ndarray | None:
+    """A read-only ``(S, H, W)`` float32 view of ``S`` ``32FC1`` images, without a copy, when they lie
+    in one received ``bytes`` buffer as the decoder leaves them: little-endian, unpadded rows
+    (``step == 4 W``), one size, 4-byte aligned and equally spaced (the image records of one
+    message, of one size and frame id, are). ``None`` otherwise: the caller copies."""
+    if len(imgs) != S or not S:
+        return None
+    H, W = int(imgs[0].height), int(imgs[0].width)
+    n = 4 * H * W
+    if H <= 0 or W <= 0:
+        return None
+    ptrs = []
+    base = None
+    for im in imgs:
+        d = im.data
+        if (str(im.encoding) != "32FC1" or int(im.is_bigendian) or int(im.step) != 4 * W or int(im.height) != H
+                or int(im.width) != W or not isinstance(d, np.ndarray) or d.dtype != np.uint8 or d.ndim != 1
+                or d.size != n or d.flags.writeable):
+            return None
+        b = _bytes_base(d)
+        if b is None or (base is not None and b is not base):
+            return None
+        base = b
+        ptrs.append(d.__array_interface__["data"][0])
+    delta = ptrs[1] - ptrs[0] if S > 1 else n
+    if ptrs[0] % 4 or delta < n or delta % 4 or any(p - ptrs[0] != k * delta for k, p in enumerate(ptrs)):
+        return None
+    start = np.frombuffer(base, np.uint8).__array_interface__["data"][0]
+    return np.ndarray((S, H, W), dtype="<f4", buffer=base, offset=ptrs[0] - start, strides=(delta, 4 * W, 4))
+
+
 def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.ndarray | None = None,
                  nonnegative: bool = False, minimum: list[float] | None = None) -> np.ndarray:
-    """``S`` ``32FC1`` images ``{name}.{field}[i]`` -> one owned, aligned ``(S, H, W)`` float32 stack.
+    """``S`` ``32FC1`` images ``{name}.{field}[i]`` -> one read-only, aligned ``(S, H, W)`` float32 stack.
 
-    Each image's bytes are copied once, straight into the stack (message buffers need not be
-    4-byte aligned; big-endian data is swapped in place). With ``nonnegative``, the values must
-    be finite and ``>= 0`` (depth: 0 marks invalid): checked by each image's min and max right
-    after its copy (NaN propagates into both), and only a failure looks for the first offending
-    frame. All images
-    must have the size of ``imgs[0]`` (or of ``like``, named ``depth[0]``). With ``nonnegative``
-    and a ``minimum`` list, the stack's minimum is appended to it (no second pass for the caller).
+    Images decoded from one received buffer (as the nodes and ``geocond eval BAG`` decode) are
+    viewed where they lie (:func:`_stack_view`: a view of the immutable ``bytes``, which the
+    ``Prediction`` adopts); otherwise each image's bytes are copied once, straight into an owned
+    stack (message buffers need not be 4-byte aligned; big-endian data is swapped in place).
+    With ``nonnegative``, the values must be finite and ``>= 0`` (depth: 0 marks invalid):
+    checked by the stack's min and max (NaN propagates into both), and only a failure looks for
+    the first offending frame. All images must have the size of ``imgs[0]`` (or of ``like``,
+    named ``depth[0]``). With ``nonnegative`` and a ``minimum`` list, the stack's minimum is
+    appended to it (no second pass for the caller).
     """
-    out: np.ndarray | None = None if like is None else np.empty_like(like)
-    lo_hi = np.empty((2, S), np.float32)  # per-image min / max, taken while the image is in cache
-    for i, im in enumerate(imgs):
-        f = f"{name}.{field}[{i}]"
-        if str(im.encoding) != "32FC1":
-            raise MessageError(f"{f}.encoding: {im.encoding!r}, expected 32FC1")
-        _, H, W, step, _ = _check_image(im, f)
-        if out is None:
-            out = np.empty((S, H, W), np.float32)
-        elif (H, W) != out.shape[1:]:
-            raise MessageError(f"{f}: 32FC1 image {W}x{H} does not match depth[0] {out.shape[2]}x{out.shape[1]}")
-        out[i].view(np.uint8).reshape(H, 4 * W)[:] = _u8(im.data).reshape(H, step)[:, : 4 * W]
-        if int(im.is_bigendian):
-            out[i].byteswap(inplace=True)
-        if nonnegative:
-            lo_hi[0, i], lo_hi[1, i] = out[i].min(), out[i].max()
-    assert out is not None
+    out = _stack_view(imgs, S)
+    if out is not None and like is not None and out.shape != like.shape:
+        out = None  # the copying path names the mismatch
+    if out is None:
+        out = np.empty((0,), np.float32) if like is None else np.empty_like(like)
+        for i, im in enumerate(imgs):
+            f = f"{name}.{field}[{i}]"
+            if str(im.encoding) != "32FC1":
+                raise MessageError(f"{f}.encoding: {im.encoding!r}, expected 32FC1")
+            _, H, W, step, _ = _check_image(im, f)
+            if out.ndim == 1:
+                out = np.empty((S, H, W), np.float32)
+            elif (H, W) != out.shape[1:]:
+                raise MessageError(f"{f}: 32FC1 image {W}x{H} does not match depth[0] {out.shape[2]}x{out.shape[1]}")
+            out[i].view(np.uint8).reshape(H, 4 * W)[:] = _u8(im.data).reshape(H, step)[:, : 4 * W]
+            if int(im.is_bigendian):
+                out[i].byteswap(inplace=True)
+    out = _frozen(out)
     if not nonnegative:
         return out
-    lo, hi = lo_hi[0].min(), lo_hi[1].max()  # NaN propagates
+    lo, hi = out.min(), out.max()  # NaN propagates
     if not (np.isfinite(lo) and np.isfinite(hi)):
         i = int(np.argmax(~np.isfinite(out).all(axis=(1, 2))))
         bad = ~np.isfinite(out[i])
@@ -211,7 +255,6 @@ def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.nd
     if minimum is not None:
         minimum.append(float(lo))
     return out
-
 
 def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> Prediction:
     """``msg_defs/BackboneOutput`` -> ``Prediction`` (``valid = depth > 0``).
@@ -275,12 +318,12 @@ def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> 
     if str(msg.backbone_version):
         backbone = f"{backbone} {msg.backbone_version}"
     try:
-        # the fresh stacks are frozen and handed over without a copy (Prediction adopts them)
+        # the stacks (frozen copies or views of the received bytes) are adopted without a copy;
         # depth is finite and >= 0 (checked above): valid = depth > 0, all True when its minimum is > 0
         valid = _frozen(np.ones(depth.shape, bool) if depth_min[0] > 0 else depth > 0)
-        certify_depth(_frozen(depth), valid)  # so the Prediction does not check the depth a second time
-        return Prediction(frame_ids=fid, extrinsics=extr, intrinsics=K, depth=_frozen(depth),
-                          confidence=_frozen(conf), valid=valid, iterations=its, lost=lost,
+        certify_depth(depth, valid)  # so the Prediction does not check the depth a second time
+        return Prediction(frame_ids=fid, extrinsics=extr, intrinsics=K, depth=depth,
+                          confidence=conf, valid=valid, iterations=its, lost=lost,
                           backbone=backbone, pair_stats=pair_stats)
     except PredictionError as exc:
         raise MessageError(f"{name}: {exc}") from exc

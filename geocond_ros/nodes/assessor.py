@@ -142,6 +142,9 @@ def _node_class() -> type:
             self.health.set_value("covariance", "learned" if self.cov_model is not None else "u-derived fallback")
             self.health.set_value("service", str(p["service_name"]))
             self.backbone_errors = 0
+            from geocond_core.learn.features import warm_up
+
+            warm_up()  # the compiled features kernel: loaded (or compiled, once per machine) now, not on the first batch
             if p["retain_freed_memory"]:
                 from geocond_ros.memory import retain_freed_memory
 

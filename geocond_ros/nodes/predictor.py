@@ -142,6 +142,9 @@ def _node_class(managed: bool = False) -> type:
             self.pub_markers = self.create_publisher(MarkerArray, p["markers_topic"], qos)
             self.pub_capture = self.create_publisher(CaptureRequest, p["capture_topic"], qos)
             warm_up_decoder(ImageBatch, BackboneOutput)  # before the first message, not during it
+            from geocond_core.learn.features import warm_up
+
+            warm_up()  # the compiled features kernel: loaded (or compiled, once per machine) now, not on the first batch
             self.create_subscription(ImageBatch, p["image_batch_topic"], self._on_batch, qos, raw=True)
             self.create_subscription(BackboneOutput, p["backbone_output_topic"], self._on_output, qos, raw=True)
             self.create_timer(0.5, self._expire)

@@ -1,7 +1,10 @@
 """The bundled bag is what its committed generator makes, and stays small.
 
-Rendered images, camera info and ground truth are numpy arithmetic and regenerate bit for bit on
-any x86-64 machine. The classical backbone's outputs go through pycolmap RANSAC and Ceres, whose
+Camera info and ground truth regenerate bit for bit on any x86-64 machine; rendered images are
+numpy arithmetic whose vectorised transcendental functions differ across CPUs in the last bit,
+which moves a pixel by one grey level where a value lies next to a rounding boundary (seen: 1-2
+of 230,400 values per 320 x 240 image, AMD EPYC against the machine that made the bag), so
+pixels are compared to within one level on at most 1e-4 of them. The classical backbone's outputs go through pycolmap RANSAC and Ceres, whose
 vectorised floating point differs across CPUs (AVX2 vs AVX-512) in the last bits; measured
 between two machines: poses up to 5e-5, depths up to 6e-4 (relative 1e-4), the [0, 1] confidence
 up to 1.7e-3 (it is a function of reprojection residuals). So backbone outputs
@@ -60,6 +63,26 @@ def _backbone_fields(data: bytes) -> tuple[dict, dict]:
     return exact, floats
 
 
+def _assert_same_image_batch(new: bytes, old: bytes) -> int:
+    """Every field equal, pixels to within one grey level on at most 1e-4 of the values; returns the batch id."""
+    from rclpy.serialization import deserialize_message
+
+    from msg_defs.msg import ImageBatch
+
+    a, b = deserialize_message(new, ImageBatch), deserialize_message(old, ImageBatch)
+    assert (a.header, a.batch_id, list(a.frame_ids), a.camera_info) == (b.header, b.batch_id, list(b.frame_ids),
+                                                                          b.camera_info)
+    assert len(a.images) == len(b.images)
+    for k, (ia, ib) in enumerate(zip(a.images, b.images)):
+        assert (ia.header, ia.height, ia.width, ia.encoding, ia.is_bigendian, ia.step) == \
+            (ib.header, ib.height, ib.width, ib.encoding, ib.is_bigendian, ib.step), f"images[{k}]"
+        d = np.abs(np.frombuffer(bytes(ia.data), np.uint8).astype(np.int16)
+                   - np.frombuffer(bytes(ib.data), np.uint8).astype(np.int16))
+        assert d.size == len(ib.data) and d.max(initial=0) <= 1 and np.count_nonzero(d) <= 1e-4 * d.size, \
+            f"batch {a.batch_id} images[{k}]: {np.count_nonzero(d)} values differ, by up to {d.max(initial=0)}"
+    return int(a.batch_id)
+
+
 @pytest.fixture(scope="module")
 def regenerations(tmp_path_factory) -> tuple[Path, Path]:
     """Two independent runs of the generator (same folder name: the MCAP file is named after it)."""
@@ -78,17 +101,28 @@ def test_regeneration_matches_the_bundled_bag(regenerated: Path):
     assert (out / "metadata.yaml").read_bytes() == (BAG / "metadata.yaml").read_bytes()
     new, old = list(BagReader(out).messages()), list(BagReader(BAG).messages())
     assert [(m.topic, m.log_time_ns) for m in new] == [(m.topic, m.log_time_ns) for m in old]
+    same_images: dict[int, bool] = {}
+    compared = 0
     for a, b in zip(new, old):
+        if a.topic == "/geocond/image_batch":
+            same_images[_assert_same_image_batch(bytes(a.data), bytes(b.data))] = bytes(a.data) == bytes(b.data)
+            continue
         if a.topic != "/geocond/backbone_output":
             assert bytes(a.data) == bytes(b.data), a.topic
             continue
         (ea, fa), (eb, fb) = _backbone_fields(bytes(a.data)), _backbone_fields(bytes(b.data))
+        structure = ("batch_id", "backbone", "frame_ids", "shape", "stamp")
+        assert {k: ea[k] for k in structure} == {k: eb[k] for k in structure}
+        if not same_images[ea["batch_id"]]:  # images one grey level apart somewhere (another CPU)
+            continue
+        compared += 1
         assert ea == eb
         np.testing.assert_allclose(fa["extrinsics"], fb["extrinsics"], rtol=0, atol=1e-3)
         np.testing.assert_allclose(fa["iterations"], fb["iterations"], rtol=0, atol=1e-3)
         np.testing.assert_allclose(fa["intrinsics"], fb["intrinsics"], rtol=1e-6, atol=0)
         np.testing.assert_allclose(fa["depth"], fb["depth"], rtol=2e-3, atol=1e-6)
         np.testing.assert_allclose(fa["confidence"], fb["confidence"], rtol=0, atol=0.02)  # [0, 1]; 1.7e-3 seen
+    assert compared >= 6, f"only {compared} of 18 batches regenerated with the bundled images"
 
 
 def test_regeneration_is_bit_for_bit_on_one_machine(regenerations: tuple[Path, Path]):

@@ -288,6 +288,36 @@ def test_backbone_output_round_trip_is_exact():
     assert back.backbone == "classical-sift 1.2" and back.pair_stats == {} and len(ver.inlier_ratio) == 0
 
 
+def test_backbone_output_frames_are_viewed_in_the_received_bytes():
+    """Decoded from received bytes (the nodes' decoder), depth and confidence are read-only views of
+    those bytes, adopted by the Prediction without a copy, with the copying path's values and the
+    same features bit for bit; frames not equally spaced in the buffer (one image with a longer
+    frame id) and a mutable buffer (bytearray) are copied."""
+    from geocond_core.learn.features import conditioning_features
+    from geocond_ros.typestore import decode_cdr
+
+    pred = _prediction()
+    msg = cv.prediction_to_backbone_output(pred, 3)
+    raw = bytes(serialize_message(msg))
+    view = cv.backbone_output_to_prediction(decode_cdr(raw, "msg_defs/msg/BackboneOutput"))
+    copy = cv.backbone_output_to_prediction(deserialize_message(raw, BackboneOutput))
+    for field in ("depth", "confidence"):
+        a, b = getattr(view, field), getattr(copy, field)
+        assert a.base is raw and not a.flags.writeable and not a.flags.c_contiguous  # frames apart in the message
+        assert b.flags.owndata and np.array_equal(a, b)
+        with pytest.raises(ValueError, match="read-only"):
+            a[0, 0, 0] = 1.0
+    np.testing.assert_array_equal(conditioning_features(view, stride=2)[1], conditioning_features(copy, stride=2)[1])
+
+    msg.depth[2].header.frame_id = "a-longer-frame-id"  # depth frames no longer equally spaced
+    raw2 = bytes(serialize_message(msg))
+    p2 = cv.backbone_output_to_prediction(decode_cdr(raw2, "msg_defs/msg/BackboneOutput"))
+    assert p2.depth.flags.owndata and p2.confidence.base is raw2
+    assert np.array_equal(p2.depth, copy.depth) and np.array_equal(p2.confidence, copy.confidence)
+    p3 = cv.backbone_output_to_prediction(decode_cdr(bytearray(raw), "msg_defs/msg/BackboneOutput"))
+    assert p3.depth.flags.owndata and p3.confidence.flags.owndata and np.array_equal(p3.depth, copy.depth)
+
+
 def test_backbone_output_validation_names_the_field():
     good = cv.prediction_to_backbone_output(_prediction(), 3)
 

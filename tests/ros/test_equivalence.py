@@ -42,7 +42,10 @@ def live_run(tmp_path_factory):
     rec_dir = tmp_path_factory.mktemp("rec") / "outputs"
     procs = []
     try:
-        pred = NodeProcess("predictor", "--refinement", "always")
+        # inputs deep enough for the whole rate-0 replay: a KEEP_LAST reader acknowledges a sample on
+        # arrival, so the player's flow control cannot keep a burst from overwriting untaken samples
+        # while the predictor's executor waits for the GIL (bundle adjustment holds it for up to 0.2 s)
+        pred = NodeProcess("predictor", "--refinement", "always", "--ros-args", "-p", "qos_depth:=64")
         graph = NodeProcess("pose_graph")
         rec = NodeProcess("recorder", "--output", str(rec_dir), "--topic",
                           "/geocond/edges:msg_defs/msg/EdgeReliabilityArray",

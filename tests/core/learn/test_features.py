@@ -411,29 +411,25 @@ def test_validation_errors():
     assert pairs.shape == (0, 2) and phi.shape == (0, 7)
 
 
-def test_chunked_evaluation_and_nan_depth_outside_valid(monkeypatch):
-    import geocond_core.learn.features as F
-
+def test_pairs_one_at_a_time_and_nan_depth_outside_valid():
     pred = room_prediction(seed=12, S=4, H=20, W=26)
-    _, ref = conditioning_features(pred, stride=2)
-    monkeypatch.setattr(F, "_CHUNK_ELEMENTS", 1)  # one pair per chunk
-    np.testing.assert_array_equal(conditioning_features(pred, stride=2)[1], ref)
+    pairs, ref = conditioning_features(pred, stride=2)
+    for k, pair in enumerate(pairs):  # each pair's features depend on that pair only, bit for bit
+        np.testing.assert_array_equal(conditioning_features(pred, pairs=pair[None], stride=2)[1], ref[k:k + 1])
     D = np.array(pred.depth)
     D[~pred.valid] = np.nan  # "arbitrary where not valid"
     _, phi = conditioning_features(pred.replace(depth=D), stride=2)
     np.testing.assert_array_equal(phi, ref)
 
 
-@pytest.mark.parametrize("case", ["invalid_pixels", "dense", "float64_projection"])
-def test_vectorised_matches_plain_per_pair_reference(case, monkeypatch):
-    """The vectorised features (all directed pairs at once, float32 projection, median from the cot
-    order statistics) equal the plain per-pair, per-point reference to 1e-9 on a 5-frame tuple:
-    with invalid pixels, with dense depth (no validity lookup), and at a scale whose projection
-    leaves the float32 range (the float64 path); pairs in any order and orientation, one per chunk."""
-    import geocond_core.learn.features as F
-
+@pytest.mark.parametrize("case", ["invalid_pixels", "dense", "huge_scale"])
+def test_compiled_kernel_matches_plain_per_pair_reference(case):
+    """The compiled features (one pass per directed pair, median from the cot order statistics)
+    equal the plain per-pair, per-point reference to 1e-9 on a 5-frame tuple: with invalid pixels,
+    with dense depth (no validity lookup), and at a scale of 1e29 (past the float32 range); pairs
+    in any order and orientation, and one at a time."""
     pred = room_prediction(seed=21, S=5, H=18, W=24, L=3, invalid_frac=0.0 if case == "dense" else 0.15)
-    if case == "float64_projection":  # features are scale-invariant; 1e29 pushes |M| * pixel * depth past 1e30
+    if case == "huge_scale":  # features are scale-invariant; 1e29 pushes |M| * pixel * depth past 1e30
         s = 1e29
         pred = pred.replace(extrinsics=g.make_se3(pred.extrinsics[:, :3, :3], pred.extrinsics[:, :3, 3] * s),
                             iterations=g.make_se3(pred.iterations[..., :3, :3], pred.iterations[..., :3, 3] * s),
@@ -446,5 +442,5 @@ def test_vectorised_matches_plain_per_pair_reference(case, monkeypatch):
         np.testing.assert_array_equal(out_pairs, pairs)
         np.testing.assert_allclose(phi, ref, rtol=1e-9, atol=1e-9)
         assert phi[:, COL["covisibility"]].max() > 0.2  # the scene really overlaps
-    monkeypatch.setattr(F, "_CHUNK_ELEMENTS", 1)  # one pair per chunk: the same values, bit for bit
-    np.testing.assert_array_equal(conditioning_features(pred, pairs=pairs, stride=2)[1], phi)
+    for k, pair in enumerate(pairs):  # one pair at a time: the same values, bit for bit
+        np.testing.assert_array_equal(conditioning_features(pred, pairs=pair[None], stride=2)[1], phi[k:k + 1])
