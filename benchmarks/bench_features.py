@@ -163,14 +163,18 @@ def main() -> None:
 
 
 def _baseline_features(root: Path):
-    """``conditioning_features`` of ``root/geocond_core/features.py``, loaded as a sibling module of
-    this tree's ``geocond_core`` (its relative imports resolve here: only the features code differs)."""
+    """``conditioning_features`` of the features module of ``root`` (``geocond_core/learn/features.py``,
+    or ``geocond_core/features.py`` before the layered layout), loaded as a sibling module of this
+    tree's package (its imports resolve here: only the features code differs)."""
     import importlib.util
 
-    path = root / "geocond_core" / "features.py"
-    if not path.is_file():
-        raise SystemExit(f"--baseline: {path} does not exist")
-    name = "geocond_core._baseline_features"
+    for rel, name in (("geocond_core/learn/features.py", "geocond_core.learn._baseline_features"),
+                      ("geocond_core/features.py", "geocond_core._baseline_features")):
+        path = root / rel
+        if path.is_file():
+            break
+    else:
+        raise SystemExit(f"--baseline: neither {root}/geocond_core/learn/features.py nor .../features.py exists")
     spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[name] = mod  # (dataclasses look their module up while the class is built)
