@@ -27,7 +27,7 @@ from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS, Decisio
 from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
                                      edge_frame_ids, image_batch_to_arrays, transform_to_matrix)
 
-__all__ = ["BatchInputError", "BatchResult", "assess_batch", "decision_policy", "edge_array_message", "edge_array_cdr", "markers_message",
+__all__ = ["BatchInputError", "BatchResult", "assess_batch", "assess_prediction", "decision_policy", "edge_array_message", "edge_array_cdr", "markers_message",
            "edges_from_message", "edge_covariances", "resolve_covariance_model"]
 
 
@@ -64,13 +64,31 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
                  *, stride: int | None = None) -> BatchResult:
     """Assess one matched batch; raises :class:`BatchInputError` for bad input."""
     try:
-        frame_ids, images, K_batch = image_batch_to_arrays(batch, copy=False)  # pixels copied only to refine
+        arrays = image_batch_to_arrays(batch, copy=False)  # pixels copied only to refine
         pred = backbone_output_to_prediction(output)
     except MessageError as exc:
         raise BatchInputError(str(exc)) from exc
+    return _assess(arrays, pred, int(output.batch_id), model, policy, refinement, stride)
+
+
+def assess_prediction(batch: Any, pred: Prediction, batch_id: int, model: GeoCondModel, policy: DecisionPolicy,
+                      refinement: str = "gated", *, stride: int | None = None) -> BatchResult:
+    """:func:`assess_batch` with the backbone's ``Prediction`` in hand (the assessor: its own pass,
+    :func:`geocond_ros.conversions.as_transmitted`, so the result equals the predictor's on the
+    published message); ``batch`` an ``ImageBatch`` (or a message with its fields)."""
+    try:
+        arrays = image_batch_to_arrays(batch, copy=False)
+    except MessageError as exc:
+        raise BatchInputError(str(exc)) from exc
+    return _assess(arrays, pred, batch_id, model, policy, refinement, stride)
+
+
+def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred: Prediction, batch_id: int,
+            model: GeoCondModel, policy: DecisionPolicy, refinement: str, stride: int | None) -> BatchResult:
+    frame_ids, images, K_batch = arrays
     if not np.array_equal(frame_ids, pred.frame_ids):
         raise BatchInputError(f"BackboneOutput.frame_ids: {pred.frame_ids.tolist()} do not match "
-                              f"ImageBatch.frame_ids {frame_ids.tolist()} of batch {int(output.batch_id)}")
+                              f"ImageBatch.frame_ids {frame_ids.tolist()} of batch {batch_id}")
     try:
         a = assess(pred, model, policy, stride=stride)
     except ValueError as exc:
@@ -90,7 +108,7 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
             n_ba = np.linalg.norm(T_ba[:, :3, 3], axis=1)
             T_ba[:, :3, 3] *= np.where(n_ba > 0, n_ff / np.where(n_ba > 0, n_ba, 1.0), 0.0)[:, None]
             T_ref[refined] = T_ba[refined]
-    return BatchResult(int(output.batch_id), pred, a, policy, T_ref, refined)
+    return BatchResult(int(batch_id), pred, a, policy, T_ref, refined)
 
 
 def decision_policy(p: Any, model: GeoCondModel) -> DecisionPolicy:

@@ -8,12 +8,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from geocond_core.geometry import matrix_to_quat
 from geocond_core.prediction import Prediction, PredictionError, certify_depth
 
 from geocond_ros.conversions._base import MessageError, _copy_header, _finite_f64, _int_id, _u8, make_header
 from geocond_ros.conversions.images import (_WRITABLE, COLOR_ENCODINGS, K_to_camera_info, _check_image, _image_view, array_to_image,
                      camera_info_to_K, image_to_array)
-from geocond_ros.conversions.poses import matrices_to_poses, poses_to_matrices
+from geocond_ros.conversions.poses import matrices_to_poses, pose_rows_to_matrices, poses_to_matrices
 
 
 # --------------------------------------------------------------------------- ImageBatch
@@ -160,6 +161,29 @@ def prediction_to_backbone_output(pred: Prediction, batch_id: int, header: Any =
         ir.frombytes(np.ascontiguousarray(pred.pair_stats["inlier_ratio"], dtype="<f4").tobytes())
         out.inlier_ratio = ir
     return out
+
+
+def as_transmitted(pred: Prediction, *, backbone_version: str = "") -> Prediction:
+    """The ``Prediction`` a subscriber reads from :func:`prediction_to_backbone_output` ``(pred)``:
+    :func:`backbone_output_to_prediction` of that message, bit for bit, without building it (the
+    assessor's answer then equals the predictor's on the published message). Poses go through their
+    quaternions, depth is 0 where not valid, ``inlier_ratio`` becomes float32, other pair stats and
+    tokens are dropped, ``backbone`` is ``"name version"`` when a version is given. (The writer's
+    pose checks always pass: a ``Prediction``'s poses are rigid at the same tolerance.)"""
+    if not isinstance(pred, Prediction):
+        raise MessageError(f"pred: expected a Prediction, got {type(pred).__name__}")
+    S = pred.S
+    M = np.concatenate([pred.extrinsics, pred.iterations.reshape(-1, 4, 4)])
+    qp = np.concatenate([matrix_to_quat(M[:, :3, :3]), M[:, :3, 3]], axis=1)  # the Pose fields, as written
+    all_T = pose_rows_to_matrices(qp)
+    stats = {}
+    if "inlier_ratio" in pred.pair_stats:
+        stats["inlier_ratio"] = np.asarray(pred.pair_stats["inlier_ratio"], dtype="<f4").astype(np.float64)
+    depth = _frozen(np.where(pred.valid, pred.depth, np.float32(0.0)).astype(np.float32))
+    backbone = f"{pred.backbone} {backbone_version}" if str(backbone_version) else pred.backbone
+    return Prediction(frame_ids=pred.frame_ids, extrinsics=all_T[:S], intrinsics=pred.intrinsics, depth=depth,
+                      confidence=pred.confidence, valid=pred.valid, iterations=all_T[S:].reshape(-1, S, 4, 4),
+                      lost=pred.lost, backbone=backbone, pair_stats=stats)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

@@ -95,6 +95,13 @@ def poses_to_matrices(poses: Sequence[Any], *, name: str = "poses") -> np.ndarra
     for k, p in enumerate(poses):
         o, t = p.orientation, p.position
         qp[k] = (o.x, o.y, o.z, o.w, t.x, t.y, t.z)
+    return pose_rows_to_matrices(qp, name=name)
+
+
+def pose_rows_to_matrices(qp: np.ndarray, *, name: str = "poses") -> np.ndarray:
+    """``(N, 7)`` rows ``(qx, qy, qz, qw, x, y, z)``, the fields of N ``geometry_msgs/Pose``, -> ``(N, 4, 4)``
+    float64: the arithmetic of :func:`poses_to_matrices` (which reads the fields into such rows)."""
+    n = qp.shape[0]
     bad = ~np.isfinite(qp).all(axis=1)
     if bad.any():
         raise MessageError(f"{name}[{int(np.argmax(bad))}]: non-finite pose {qp[int(np.argmax(bad))].tolist()}")

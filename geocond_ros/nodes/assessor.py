@@ -12,9 +12,10 @@ what the frontend + predictor chain publishes for the same tuple, computed by th
 * images: the frontend's backbone (parameters ``backbone``, ``weights``, ``device``,
   ``backbone_options``, ``needs_intrinsics``, ``world_frame``, ``backbone_version`` as in
   :mod:`geocond_ros.nodes.frontend`, built by its :func:`~geocond_ros.nodes.frontend.build_backbone`),
-  the prediction written as the ``BackboneOutput`` the frontend would publish
-  (:func:`~geocond_ros.conversions.prediction_to_backbone_output`), then the predictor's
-  :func:`geocond_ros.edges.assess_batch` (the request stands in for the ``ImageBatch``) and
+  the prediction as the predictor reads it from the ``BackboneOutput`` the frontend would publish
+  (:func:`~geocond_ros.conversions.as_transmitted`: the same arrays bit for bit, without writing
+  and re-reading the message), then the predictor's assessment
+  (:func:`geocond_ros.edges.assess_prediction`, the request standing in for the ``ImageBatch``) and
   :func:`~geocond_ros.edges.edge_array_message`, with the predictor's parameters (``model``,
   ``covariance_model``, ``refinement``, the decision policy, ``feature_stride``).
 * ``backbone_output`` (non-empty ``frame_ids``): the backbone is not run. With images as well, the
@@ -107,8 +108,9 @@ def _node_class() -> type:
 
     from geocond_core.control.decisions import REFINE
     from geocond_core.learn.head import load_checkpoint
-    from geocond_ros.conversions import MessageError, image_batch_to_arrays, make_header, prediction_to_backbone_output
-    from geocond_ros.edges import BatchInputError, assess_batch, decision_policy, edge_array_message, resolve_covariance_model
+    from geocond_ros.conversions import MessageError, as_transmitted, image_batch_to_arrays, make_header
+    from geocond_ros.edges import (BatchInputError, assess_batch, assess_prediction, decision_policy, edge_array_message,
+                                   resolve_covariance_model)
     from geocond_ros.nodes.base import node_base
     from msg_defs.srv import AssessEdges
 
@@ -162,8 +164,10 @@ def _node_class() -> type:
             self.stop.reinstall()  # the backbone's imports (pycolmap -> glog) may have taken SIGTERM
 
         # -- one request -------------------------------------------------------------------
-        def _backbone_output(self, req: Any) -> tuple[Any, float]:
-            """Run the backbone on the request's images -> (the frontend's BackboneOutput, seconds)."""
+        def _backbone_pass(self, req: Any) -> tuple[Any, Any, float]:
+            """Run the backbone on the request's images -> (the ``Prediction`` the frontend's BackboneOutput
+            carries, that message's header, seconds): :func:`~geocond_ros.conversions.as_transmitted`,
+            bit for bit what the predictor reads, without writing and re-reading the message."""
             fid, images, K = image_batch_to_arrays(req, name="request")
             if K is None and self.needs_K:
                 raise MessageError(f"request.camera_info: empty, but backbone {self.params['backbone']!r} needs "
@@ -175,11 +179,10 @@ def _node_class() -> type:
                 if list(pred.frame_ids) != list(fid):
                     raise ValueError(f"Prediction.frame_ids {pred.frame_ids.tolist()} != request {fid.tolist()}")
                 world = self.params["world_frame"] or f"{req.header.frame_id or 'camera'}_world"
-                out = prediction_to_backbone_output(pred, int(req.batch_id), make_header(req.header.stamp, world),
-                                                    t, backbone_version=str(self.params["backbone_version"]))
+                sent = as_transmitted(pred, backbone_version=str(self.params["backbone_version"]))
             except Exception as exc:  # noqa: BLE001 - a backbone failure answers the request, never stops the node
                 raise _BackboneError(f"{type(exc).__name__}: {exc}") from exc
-            return out, t
+            return sent, make_header(req.header.stamp, world), t
 
         def assess(self, req: Any) -> tuple[Any, float, str]:
             """``(EdgeReliabilityArray, backbone seconds, note)``; raises ``BatchInputError`` /
@@ -190,13 +193,18 @@ def _node_class() -> type:
                 raise MessageError("request: empty (no images and request.backbone_output.frame_ids empty); send "
                                    "S >= 2 images with frame_ids, or a backbone_output")
             t_bb, note = 0.0, ""
-            if given:
-                output = req.backbone_output
-                if len(req.frame_ids) and list(req.frame_ids) != list(output.frame_ids):
-                    raise MessageError(f"request.frame_ids: {list(req.frame_ids)} do not match "
-                                       f"request.backbone_output.frame_ids {list(output.frame_ids)}")
-            else:
-                output, t_bb = self._backbone_output(req)
+            if not given:
+                pred, header, t_bb = self._backbone_pass(req)
+                try:
+                    result = assess_prediction(req, pred, int(req.batch_id), self.model, self.policy, p["refinement"],
+                                               stride=int(p["feature_stride"]))
+                except BatchInputError as exc:
+                    raise BatchInputError(_request_names(str(exc))) from exc
+                return edge_array_message(header, result, self.model_id, self.cov_model), t_bb, note
+            output = req.backbone_output
+            if len(req.frame_ids) and list(req.frame_ids) != list(output.frame_ids):
+                raise MessageError(f"request.frame_ids: {list(req.frame_ids)} do not match "
+                                   f"request.backbone_output.frame_ids {list(output.frame_ids)}")
             if len(req.images):
                 try:
                     result = assess_batch(req, output, self.model, self.policy, p["refinement"],

@@ -318,6 +318,24 @@ def test_backbone_output_frames_are_viewed_in_the_received_bytes():
     assert p3.depth.flags.owndata and p3.confidence.flags.owndata and np.array_equal(p3.depth, copy.depth)
 
 
+def test_as_transmitted_is_the_message_round_trip_bit_for_bit():
+    """``as_transmitted(pred)`` == ``backbone_output_to_prediction(prediction_to_backbone_output(pred))``,
+    every array bit for bit (what the assessor relies on to answer as the predictor would)."""
+    rng = np.random.default_rng(11)
+    pred = _prediction(lost=[False, True, False, False])
+    pred = pred.replace(pair_stats={**pred.pair_stats, "other": rng.uniform(size=(4, 4))},
+                        tokens=rng.standard_normal((4, 6)).astype(np.float32))
+    for version in ("", "2.1"):
+        want = cv.backbone_output_to_prediction(cv.prediction_to_backbone_output(pred, 5, backbone_version=version))
+        got = cv.as_transmitted(pred, backbone_version=version)
+        for f in ("frame_ids", "extrinsics", "iterations", "intrinsics", "depth", "confidence", "valid", "lost"):
+            a, b = getattr(got, f), getattr(want, f)
+            assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), f
+        assert got.backbone == want.backbone and got.tokens is None is want.tokens
+        assert set(got.pair_stats) == set(want.pair_stats) == {"inlier_ratio"}
+        assert got.pair_stats["inlier_ratio"].tobytes() == want.pair_stats["inlier_ratio"].tobytes()
+
+
 def test_backbone_output_validation_names_the_field():
     good = cv.prediction_to_backbone_output(_prediction(), 3)
 
