@@ -11,6 +11,8 @@
   ``sensor_msgs/Image`` (+ ``CameraInfo``) topics also gets a ``batcher`` on that topic;
 * ``frontend=False`` leaves the front-end out in every mode (outputs come from elsewhere);
 * ``record=OUT`` adds a ``recorder`` of :data:`RECORD_TOPICS` into the new bag ``OUT``;
+* ``assessor=True`` adds the ``assessor`` (the ``/geocond/assess_edges`` service for loop-closure
+  verification; the frontend's backbone and the predictor's model, from the same params file);
 * ``managed=True`` starts :data:`MANAGED_NODES` as lifecycle nodes (``--managed``): they wait
   unconfigured until the supervisor (or ``ros2 lifecycle set``) configures and activates them.
 
@@ -139,11 +141,11 @@ def bag_topic_types(bag: str | Path) -> dict[str, str]:
 def build_graph(bag: str | Path | None = None, *, record: str | Path | None = None, frontend: bool = True,
                 rate: float | None = None, journal: str | Path | None = None,
                 bag_topics: Mapping[str, str] | None = None, loop: bool = False,
-                managed: bool = False) -> list[NodeSpec]:
+                managed: bool = False, assessor: bool = False) -> list[NodeSpec]:
     """The node graph for a mode (see module docstring), in start order (the player last).
 
     ``loop`` replays the bag repeatedly (the player's ``--loop``) until the graph is stopped;
-    ``managed`` starts :data:`MANAGED_NODES` as lifecycle nodes.
+    ``managed`` starts :data:`MANAGED_NODES` as lifecycle nodes; ``assessor`` adds the AssessEdges service node.
 
     ``bag_topics`` (``{topic: type}``) skips reading the bag. ``ValueError`` when a bag has
     neither image batches nor an image topic, or several image topics.
@@ -178,6 +180,8 @@ def build_graph(bag: str | Path | None = None, *, record: str | Path | None = No
     if run_frontend:
         specs.append(NodeSpec("frontend"))
     specs.append(NodeSpec("predictor"))
+    if assessor:
+        specs.append(NodeSpec("assessor"))
     specs.append(NodeSpec("pose_graph", ("--journal", str(journal)) if journal else ()))
     if record is not None:
         specs.append(NodeSpec("recorder", ("--output", str(record), "--topic", *RECORD_TOPICS),

@@ -2,7 +2,7 @@
 
 Usage::
 
-    geocond launch [--bag B [--loop]] [--config C] [--record OUT] [--no-frontend] [--managed] [--rate R]
+    geocond launch [--bag B [--loop]] [--config C] [--record OUT] [--no-frontend] [--managed] [--assessor] [--rate R]
                    [--exit-when-done] [--max-restarts N] [--stop-timeout S] [--log-dir DIR] [--dry-run]
     python -m geocond_ros.supervisor ...            (the same)
 
@@ -17,7 +17,8 @@ list into ``launch_ros`` nodes (``to_launch_nodes``) on a real ROS 2 install. Mo
 * ``--bag`` with image batches only: the ``frontend`` is added; a bag of raw
   ``sensor_msgs/Image`` (+ ``CameraInfo``) topics also gets a ``batcher`` on that topic;
 * ``--no-frontend`` leaves the front-end out in every mode (outputs come from elsewhere);
-* ``--record OUT`` adds a ``recorder`` of :data:`RECORD_TOPICS` into the new bag ``OUT``.
+* ``--record OUT`` adds a ``recorder`` of :data:`RECORD_TOPICS` into the new bag ``OUT``; ``--assessor``
+  the ``assessor`` (the ``/geocond/assess_edges`` service).
 
 Each node runs as ``python -m geocond_ros.nodes.<name> [flags] --ros-args --params-file C
 [-p name:=value ...]`` in its own process group (a terminal's Ctrl-C reaches the supervisor only,
@@ -82,7 +83,6 @@ from typing import Any, Callable, Sequence, TextIO
 
 from geocond_ros.node_graph import (BACKBONE_OUTPUT, DEFAULT_CONFIG, RECORD_TOPICS, NodeSpec,  # noqa: F401 - re-exported
                                     bag_topic_types, build_graph, ros_value, to_launch_nodes)
-
 __all__ = ["DEFAULT_CONFIG", "RECORD_TOPICS", "NodeSpec", "build_graph", "bag_topic_types", "Supervisor",
            "to_launch_nodes", "add_arguments", "run", "main"]
 
@@ -511,9 +511,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="do not run the backbone front-end (outputs come from the bag or elsewhere)")
     parser.add_argument("--managed", action="store_true",
                         help="start frontend, predictor and pose_graph as lifecycle nodes; configure + activate them")
+    parser.add_argument("--assessor", action="store_true", help="also serve /geocond/assess_edges (the assessor node)")
     parser.add_argument("--rate", type=float, default=None, help="bag replay rate (0 = as fast as acknowledged)")
-    parser.add_argument("--loop", action="store_true",
-                        help="replay the bag repeatedly until the graph is stopped (soak runs)")
+    parser.add_argument("--loop", action="store_true", help="replay the bag again and again until stopped (soaks)")
     parser.add_argument("--exit-when-done", action="store_true",
                         help="stop the graph once the bag is replayed and the outputs are drained")
     parser.add_argument("--max-restarts", type=int, default=3, help="restarts per node (default 3)")
@@ -567,8 +567,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="geocond_launch_"))
     try:
-        specs = build_graph(args.bag, record=args.record, frontend=args.frontend, rate=args.rate,
-                            journal=log_dir / "pose_graph.journal.jsonl", loop=args.loop, managed=args.managed)
+        specs = build_graph(args.bag, record=args.record, frontend=args.frontend, rate=args.rate, loop=args.loop,
+                            journal=log_dir / "pose_graph.journal.jsonl", managed=args.managed, assessor=args.assessor)
     except ValueError as exc:
         return fail(str(exc))
     if args.bag is not None and not args.frontend and BACKBONE_OUTPUT not in bag_topic_types(args.bag):

@@ -1,11 +1,12 @@
 """GeoCond graph on a live camera, for a real ROS 2 install (``launch`` / ``launch_ros`` needed).
 
     ros2 launch geocond_ros geocond.launch.py [config:=PATH] [record:=OUT] [frontend:=true|false]
-        [journal:=PATH]
+        [journal:=PATH] [assessor:=false]
 
 The nodes come from :func:`geocond_ros.supervisor.build_graph` -- the one graph description
 shared with ``geocond launch`` (which runs the same graph where ``launch`` is not installed):
-batcher -> frontend -> predictor -> pose_graph (+ recorder with ``record:=OUT``). Each node is a
+batcher -> frontend -> predictor -> pose_graph (+ recorder with ``record:=OUT``, + the
+``/geocond/assess_edges`` service node with ``assessor:=true``). Each node is a
 console script of the ``geocond_ros`` package started with the params file ``config`` (default:
 the package's ``config/geocond.yaml``); crashed nodes are respawned by launch. Remap the camera
 with the params file (``batcher.image_topic`` / ``camera_info_topic``).
@@ -30,7 +31,7 @@ def _truthy(text: str) -> bool:
 def _graph(context, *_args, **_kwargs):
     value = lambda name: LaunchConfiguration(name).perform(context)  # noqa: E731
     specs = build_graph(None, record=value("record") or None, frontend=_truthy(value("frontend")),
-                        journal=value("journal") or None)
+                        journal=value("journal") or None, assessor=_truthy(value("assessor")))
     return to_launch_nodes(specs, value("config"))
 
 
@@ -42,5 +43,6 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("frontend", default_value="true", description="run the backbone front-end"),
         DeclareLaunchArgument("journal", default_value="",
                               description="pose-graph edge journal (a respawned pose_graph restores from it)"),
+        DeclareLaunchArgument("assessor", default_value="false", description="serve /geocond/assess_edges too"),
         OpaqueFunction(function=_graph),
     ])

@@ -1,12 +1,12 @@
 """GeoCond graph replaying an MCAP bag, for a real ROS 2 install (``launch`` / ``launch_ros`` needed).
 
     ros2 launch geocond_ros geocond_bag.launch.py bag:=bags/demo [config:=PATH] [record:=OUT]
-        [rate:=1.0] [frontend:=true|false] [exit_when_done:=true] [drain:=5.0]
+        [rate:=1.0] [frontend:=true|false] [assessor:=false] [exit_when_done:=true] [drain:=5.0]
 
 The nodes come from :func:`geocond_ros.supervisor.build_graph` (shared with ``geocond launch
 --bag``), chosen from the bag's topics: precomputed ``/geocond/backbone_output`` -> predictor +
 pose_graph + bag_player; image batches only -> + frontend; raw ``sensor_msgs/Image`` -> +
-batcher. The player waits for the graph's subscriptions before replaying. With
+batcher; ``assessor:=true`` adds the ``/geocond/assess_edges`` service node. The player waits for the graph's subscriptions before replaying. With
 ``exit_when_done`` (default) the launch shuts down ``drain`` seconds after the player exits
 (``geocond launch --exit-when-done`` instead waits for the outputs to drain on /diagnostics and
 stops the recorder last).
@@ -35,7 +35,8 @@ def _graph(context, *_args, **_kwargs):
     if not value("bag"):
         raise RuntimeError("geocond_bag.launch.py: give the bag, e.g. bag:=bags/demo")
     specs = build_graph(value("bag"), record=value("record") or None, frontend=_truthy(value("frontend")),
-                        rate=float(value("rate")) if value("rate") else None, journal=value("journal") or None)
+                        rate=float(value("rate")) if value("rate") else None, journal=value("journal") or None,
+                        assessor=_truthy(value("assessor")))
     nodes = to_launch_nodes(specs, value("config"))
     actions = list(nodes)
     if _truthy(value("exit_when_done")):
@@ -58,6 +59,7 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("frontend", default_value="true",
                               description="run the front-end when the bag has no backbone outputs"),
         DeclareLaunchArgument("journal", default_value="", description="pose-graph edge journal file"),
+        DeclareLaunchArgument("assessor", default_value="false", description="serve /geocond/assess_edges too"),
         DeclareLaunchArgument("exit_when_done", default_value="true",
                               description="shut down after the player finished"),
         DeclareLaunchArgument("drain", default_value="5.0",

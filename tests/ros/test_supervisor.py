@@ -35,6 +35,7 @@ def test_graph_modes():
                            "/geocond/ground_truth": "msg_defs/msg/FramePoses"}
     assert names(build_graph()) == ["batcher", "frontend", "predictor", "pose_graph"]
     assert names(build_graph(frontend=False)) == ["batcher", "predictor", "pose_graph"]
+    assert names(build_graph(assessor=True)) == ["batcher", "frontend", "predictor", "assessor", "pose_graph"]
     g = build_graph("B", bag_topics=batches_and_outputs, record="OUT", rate=2.0)
     assert names(g) == ["predictor", "pose_graph", "recorder", "bag_player"]
     player, recorder = g[-1], g[-2]
@@ -89,6 +90,7 @@ def test_launch_files_compile_and_use_the_shared_graph():
         py_compile.compile(str(path), doraise=True)
         text = path.read_text()
         assert "build_graph(" in text and "to_launch_nodes(" in text and "generate_launch_description" in text
+        assert 'assessor=_truthy(value("assessor"))' in text and 'DeclareLaunchArgument("assessor"' in text
 
 
 # --------------------------------------------------------------------------- config/geocond.yaml in each node
@@ -248,13 +250,14 @@ def test_exit_when_done_on_a_bag_records_every_output(ros_domain, small_bag, tmp
     from geocond_ros.bag import BagReader
 
     rec = tmp_path / "rec"
-    run = _Run("--bag", str(small_bag), "--record", str(rec), "--exit-when-done", "--rate", "0",
+    run = _Run("--bag", str(small_bag), "--record", str(rec), "--exit-when-done", "--rate", "0", "--assessor",
                "--log-dir", str(tmp_path / "logs"), "--drain-quiet", "1.5")
     rc = run.finish(timeout=90)
     assert rc == 0, run.text
     assert "bag_player finished (exit 0)" in run.text and "graph stopped (clean)" in run.text
-    for name in ("predictor", "pose_graph", "recorder"):
+    for name in ("predictor", "assessor", "pose_graph", "recorder"):
         assert f"{name} stopped (exit 0)" in run.text
+    assert "service /geocond/assess_edges" in (tmp_path / "logs" / "assessor.log").read_text()
     counts: dict[str, int] = {}
     for m in BagReader(rec).messages():
         counts[m.topic] = counts.get(m.topic, 0) + 1
