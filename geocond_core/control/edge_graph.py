@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["INT64_MAX", "EdgeGraph", "is_better", "lowest_per_pair", "pair_key"]
+__all__ = ["INT64_MAX", "EdgeGraph", "is_better", "joining_edges", "lowest_per_pair", "pair_key"]
 
 #: Largest frame id of the core (frame ids are int64 arrays).
 INT64_MAX = 2**63 - 1
@@ -44,6 +44,46 @@ def lowest_per_pair(frame_ids: np.ndarray, score: np.ndarray) -> np.ndarray:
         if is_better(s, score[best[key]] if key in best else None):
             best[key] = k
     return np.array(sorted(best.values()), np.int64)
+
+
+def joining_edges(frame_ids: np.ndarray, kept: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """Indices (ascending) of the edges that join the connected components of the ``kept`` edges
+    into as few components as the whole graph has: Kruskal over the other edges in order of
+    increasing ``score`` (ties: the first), an edge taken when its frames lie in different
+    components. The taken edges form a forest between the components, so they close no cycle:
+    added to a rotation average of the kept edges they place the frames the kept edges leave
+    unconnected and do not move the others.
+
+    Args:
+        frame_ids: ``(P, 2)`` frame ids of every edge; ``kept``: indices of the kept edges;
+        score: ``(P,)`` the order in which candidates are tried (NaN / inf: never taken).
+    """
+    fid = np.asarray(frame_ids, np.int64).reshape(-1, 2)
+    parent: dict[int, int] = {}
+
+    def root(x: int) -> int:
+        parent.setdefault(x, x)
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for k in np.asarray(kept, np.int64).tolist():
+        a, b = root(int(fid[k, 0])), root(int(fid[k, 1]))
+        if a != b:
+            parent[a] = b
+    taken = []
+    sc = np.asarray(score, np.float64)
+    is_kept = np.zeros(len(fid), bool)
+    is_kept[np.asarray(kept, np.int64)] = True
+    for k in np.argsort(sc, kind="stable").tolist():
+        if is_kept[k] or not np.isfinite(sc[k]):
+            continue
+        a, b = root(int(fid[k, 0])), root(int(fid[k, 1]))
+        if a != b:
+            parent[a] = b
+            taken.append(k)
+    return np.array(sorted(taken), np.int64)
 
 
 class EdgeGraph:

@@ -27,7 +27,7 @@ from typing import Mapping
 
 import numpy as np
 
-from geocond_core.control.edge_graph import lowest_per_pair
+from geocond_core.control.edge_graph import joining_edges, lowest_per_pair
 from geocond_core.learn.features import FEATURE_NAMES
 from geocond_core.geometry import pose_error_deg, rotation_error_deg
 from geocond_core.metrics import auc, ause
@@ -39,11 +39,12 @@ __all__ = ["POSE_GRAPH_METHODS", "POSE_GRAPH_LABELS", "backbone_flag_score", "ed
            "summarize_run", "rotation_averaging_errors"]
 
 #: methods of :func:`pose_graph_comparison`, in report order (``uniform_unflagged`` needs lost flags).
-POSE_GRAPH_METHODS = ("uniform", "uniform_unflagged", "native", "gnc", "geocond", "geocond_gnc", "geocond_soft",
-                      "oracle")
+POSE_GRAPH_METHODS = ("uniform", "uniform_unflagged", "native", "gnc", "geocond", "geocond_gnc", "geocond_joined",
+                      "geocond_soft", "oracle")
 POSE_GRAPH_LABELS = {"uniform": "uniform", "uniform_unflagged": "uniform without flagged edges",
                      "native": "native-confidence weighted", "gnc": "GNC-TLS", "geocond": "GeoCond-weighted",
-                     "geocond_gnc": "GeoCond weights + GNC-TLS", "geocond_soft": "GeoCond weights, none pruned",
+                     "geocond_gnc": "GeoCond weights + GNC-TLS",
+                     "geocond_joined": "GeoCond, components joined", "geocond_soft": "GeoCond weights, none pruned",
                      "oracle": "oracle"}
 
 
@@ -109,7 +110,10 @@ def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.
     of GeoCond's non-pruned log-weights (a label-free common scale; ``c = 1`` if either is
     constant); ``gnc`` GNC-TLS with uniform weights; ``geocond`` the published weights, pruned
     edges out, the lowest-``u`` occurrence (the ``pose_graph`` node's rule); ``geocond_gnc`` those
-    weights with GNC-TLS; ``geocond_soft`` ``w = exp(-u)`` on every edge, pruned ones included
+    weights with GNC-TLS; ``geocond_joined`` the ``geocond`` edges plus, from the pruned ones, the
+    lowest-``u`` edges that join its connected components (:func:`~geocond_core.control.edge_graph.joining_edges`,
+    weight ``exp(-u)``: a forest, so the frames ``geocond`` localises keep their estimates and the
+    frames it leaves unconnected get one); ``geocond_soft`` ``w = exp(-u)`` on every edge, pruned ones included
     (weighting without the predictor's PRUNE decisions); ``oracle`` ``w = 1 / (d_R^2 + 1)`` from each edge's true rotation error,
     the lowest-error occurrence.
 
@@ -119,6 +123,7 @@ def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.
     """
     fid, R = _oriented(np.asarray(frame_ids, np.int64), np.asarray(R, np.float64))
     P = len(fid)
+    u = np.asarray(u, np.float64)
     nodes = np.unique(fid)
     gt_wc = np.stack([np.asarray(gt[int(n)])[:3, :3].T for n in nodes])
     T_gt = np.stack([gt[int(j)][:3, :3] @ gt[int(i)][:3, :3].T for i, j in fid])
@@ -142,12 +147,15 @@ def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.
         plans["uniform_unflagged"] = (np.where(flagged, np.inf, order), np.where(flagged, 0.0, 1.0), "chordal_lm")
     out: dict[str, np.ndarray] = {}
     for m in POSE_GRAPH_METHODS:
-        if m not in plans:
+        if m not in plans and m != "geocond_joined":
             continue
-        score, w, solver = plans[m]
+        score, w, solver = plans["geocond" if m == "geocond_joined" else m]
         keep = lowest_per_pair(fid, score)
         wk = np.zeros(P)
         wk[keep] = w[keep]
+        if m == "geocond_joined":
+            join = joining_edges(fid, keep, np.where(pruned, u, np.inf))
+            wk[join] = np.exp(-u[join])
         out[m] = fair_rotation_errors(fid, R, wk, gt_wc, nodes, solver=solver, gnc_threshold_deg=gnc_threshold_deg)
     return nodes, out
 

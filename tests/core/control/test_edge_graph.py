@@ -91,3 +91,16 @@ def test_full_arrays_keep_the_edge_as_received():
     assert batch.tolist() == [7] and w.tolist() == [0.5]
     empty = EdgeGraph().full_arrays()
     assert [a.shape for a in empty] == [(0, 2), (0, 4, 4), (0, 6, 6), (0,), (0,)]
+
+
+def test_joining_edges_is_the_lowest_score_forest_between_the_kept_components():
+    from geocond_core.control.edge_graph import joining_edges
+
+    fid = np.array([[0, 1], [1, 2], [3, 4], [2, 3], [0, 3], [4, 5], [1, 3], [6, 7]])
+    kept = np.array([0, 1, 2])  # components {0, 1, 2}, {3, 4}; 5, 6, 7 alone
+    score = np.array([0, 0, 0, 2.0, 1.0, 3.0, 0.5, np.inf])
+    # {0,1,2} - {3,4}: (1, 3) at 0.5 first, then (0, 3) and (2, 3) close cycles; (4, 5) joins 5; (6, 7) never (inf)
+    assert joining_edges(fid, kept, score).tolist() == [5, 6]
+    assert joining_edges(fid, np.zeros(0, np.int64), np.zeros(len(fid))).tolist() == [0, 1, 2, 3, 5, 7]
+    assert joining_edges(np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0)).tolist() == []
+

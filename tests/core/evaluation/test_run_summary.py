@@ -74,6 +74,27 @@ def test_fair_accounting_same_frames_unlocalised_at_180_and_coverage():
     assert ra["geocond"]["localised"] == 7 / 8 and ra["geocond"]["within_5"] == 7 / 8
     assert ra["geocond"]["mean"] > 180.0 / 8 - 1e-6  # the unlocalised frame is charged 180 deg
     assert ra["oracle"]["median"] < 1e-4
+    # joining the components with the lowest-u pruned edge places frame 7 and moves nothing else
+    assert ra["geocond_joined"]["localised"] == 1.0 and ra["geocond_joined"]["within_5"] == 1.0
+
+
+def test_joined_components_keep_the_estimates_of_the_localised_frames():
+    from geocond_core.evaluation.run_summary import pose_graph_errors
+
+    gt, pairs, T = _stream(4)
+    R = T[:, :3, :3].copy()
+    touching7 = (pairs == 7).any(1)
+    R[touching7] = axis_angle_to_matrix(np.array([0, 1.0, 0]), np.array(25.0)) @ R[touching7]  # bad edges to 7
+    rng = np.random.default_rng(0)
+    R[~touching7] = axis_angle_to_matrix(rng.normal(size=(int((~touching7).sum()), 3)),
+                                         rng.uniform(0, 2, int((~touching7).sum()))) @ R[~touching7]  # noise
+    u = np.where(touching7, 5.0 + np.arange(len(pairs)), 0.1)
+    weight = np.where(touching7, 0.0, np.exp(-u))
+    nodes, errs = pose_graph_errors(pairs, R, gt, u=u, weight=weight, native=np.zeros(len(pairs)))
+    seven = nodes == 7
+    assert errs["geocond"][seven] == 180.0 and errs["geocond_joined"][seven] < 60.0
+    # a forest joining the components: every other frame keeps its estimate (same alignment gauge up to noise)
+    np.testing.assert_allclose(errs["geocond_joined"][~seven], errs["geocond"][~seven], atol=0.5)
 
 
 def test_backbone_flag_baseline_and_unflagged_scores():
