@@ -112,7 +112,7 @@ def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.
     edges out, the lowest-``u`` occurrence (the ``pose_graph`` node's rule); ``geocond_gnc`` those
     weights with GNC-TLS; ``geocond_joined`` the ``geocond`` edges plus, from the pruned ones, the
     lowest-``u`` edges that join its connected components (:func:`~geocond_core.control.edge_graph.joining_edges`,
-    weight ``exp(-u)``: a forest, so the frames ``geocond`` localises keep their estimates and the
+    weight ``exp(-u)``, at least 1e-12: a forest, so the frames ``geocond`` localises keep their estimates and the
     frames it leaves unconnected get one); ``geocond_soft`` ``w = exp(-u)`` on every edge, pruned ones included
     (weighting without the predictor's PRUNE decisions); ``oracle`` ``w = 1 / (d_R^2 + 1)`` from each edge's true rotation error,
     the lowest-error occurrence.
@@ -153,9 +153,9 @@ def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.
         keep = lowest_per_pair(fid, score)
         wk = np.zeros(P)
         wk[keep] = w[keep]
-        if m == "geocond_joined":
+        if m == "geocond_joined":  # forest edges: any positive weight gives the same estimate
             join = joining_edges(fid, keep, np.where(pruned, u, np.inf))
-            wk[join] = np.exp(-u[join])
+            wk[join] = np.maximum(np.exp(-u[join]), 1e-12)
         out[m] = fair_rotation_errors(fid, R, wk, gt_wc, nodes, solver=solver, gnc_threshold_deg=gnc_threshold_deg)
     return nodes, out
 
