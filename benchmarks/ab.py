@@ -40,7 +40,8 @@ def _flat(d: dict, prefix: str = "") -> dict[str, float]:
 def _run(tree: Path, script: str, args: list[str], script_tree: Path | None = None) -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(tree)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
-    proc = subprocess.run([sys.executable, str((script_tree or tree) / "benchmarks" / script), *args], cwd=tree, env=env,
+    path = (script_tree or tree) / "benchmarks" / script
+    proc = subprocess.run([sys.executable, str(path), *args], cwd=tree, env=env,
                           capture_output=True, text=True, timeout=1800)
     if proc.returncode != 0:
         raise SystemExit(f"{tree}/benchmarks/{script} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")

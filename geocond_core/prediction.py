@@ -86,9 +86,9 @@ def certify_depth(depth: np.ndarray, valid: np.ndarray) -> None:
     checked it while building the arrays (one pass over the pixels instead of two).
 
     Both must be adoptable (read-only ``float32`` / ``bool``, C-contiguous and owning their memory
-    or views of a ``bytes`` object, see the module docstring): a :class:`Prediction` that adopts exactly these two arrays skips its
-    own depth check; any other array (a copy, a different mask) is checked as usual. The record
-    lives as long as the arrays (weak references)."""
+    or views of a ``bytes`` object, see the module docstring): a :class:`Prediction` that adopts
+    exactly these two arrays skips its own depth check; any other array (a copy, a different
+    mask) is checked as usual. The record lives as long as the arrays (weak references)."""
     if not (_adoptable(depth, np.float32) and _adoptable(valid, np.bool_)):
         raise PredictionError("certify_depth: depth / valid must be read-only float32 / bool arrays that own their "
                               "memory (C-contiguous) or view a bytes object")

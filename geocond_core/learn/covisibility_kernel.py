@@ -144,7 +144,8 @@ def parallax_covisibility(depth: np.ndarray, valid: np.ndarray, dense: bool, pai
     # depth in any layout (a received message's frames are strided views of its buffer): no copy
     cot, counts, covis = _kernel(depth, np.ascontiguousarray(valid), bool(dense),
                                  np.ascontiguousarray(pairs, dtype=np.int64), row0, col0, stride, nrows, ncols,
-                                 np.ascontiguousarray(K, dtype=np.float64), np.ascontiguousarray(Kinv, dtype=np.float64),
+                                 np.ascontiguousarray(K, dtype=np.float64),
+                                 np.ascontiguousarray(Kinv, dtype=np.float64),
                                  np.ascontiguousarray(E, dtype=np.float64),
                                  np.ascontiguousarray(E_inv, dtype=np.float64), float(depth_rtol))
     parallax = np.zeros(counts.shape[0])

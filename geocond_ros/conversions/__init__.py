@@ -30,13 +30,13 @@ from __future__ import annotations
 
 from geocond_ros.conversions._base import (MAX_IMAGE_DIM, QUAT_NORM_TOL, ROTATION_TOL, MessageError, make_header, ns_to_stamp,
                     stamp_to_ns)
-from geocond_ros.conversions.batches import (as_transmitted, backbone_output_to_prediction, image_batch_to_arrays, make_image_batch,
-                      prediction_to_backbone_output)
+from geocond_ros.conversions.batches import (as_transmitted, backbone_output_to_prediction, image_batch_to_arrays,
+                                             make_image_batch, prediction_to_backbone_output)
 from geocond_ros.conversions.edge_fields import EDGE_DECISIONS, covariance_from_uncertainty, edge_frame_ids
 from geocond_ros.conversions.images import (_ENCODINGS, COLOR_ENCODINGS, K_to_camera_info, array_to_image, camera_info_to_K,
                      image_to_array)
-from geocond_ros.conversions.poses import (matrices_to_poses, pose_rows_to_matrices, matrix_to_pose, matrix_to_transform, pose_to_matrix, poses_to_matrices,
-                    transform_to_matrix)
+from geocond_ros.conversions.poses import (matrices_to_poses, matrix_to_pose, matrix_to_transform, pose_rows_to_matrices,
+                                           pose_to_matrix, poses_to_matrices, transform_to_matrix)
 
 __all__ = [
     "EDGE_DECISIONS",

@@ -280,6 +280,7 @@ def _float_stack(name: str, field: str, imgs: Sequence[Any], S: int, like: np.nd
         minimum.append(float(lo))
     return out
 
+
 def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> Prediction:
     """``msg_defs/BackboneOutput`` -> ``Prediction`` (``valid = depth > 0``).
 
