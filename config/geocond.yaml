@@ -100,6 +100,9 @@ pose_graph:
     window: 0  # Keep the newest N frames (0 = keep every frame).
     use_weights: true  # Weight edges by exp(-gamma u) from the edge array (False = uniform).
     use_refined: true  # Use the refined rotation of REFINE edges that were refined.
+    # Keep PRUNE / REQUEST_VIEWS edges as join candidates; each solve adds the lowest-u ones that join the kept
+    # edges' components (frames only pruned edges reach get a rotation; the others do not move).
+    join_components: false
     frame_id: "world"  # frame_id of the published estimate.
     qos_depth: 10  # KEEP_LAST depth of the publishers (reliable).
     # KEEP_LAST depth of the edge-array subscription (reliable; arrays are small, a deep reader queue absorbs

@@ -91,14 +91,39 @@ class EdgeGraph:
 
     An edge seen again replaces the kept one when its ``u`` is lower (:func:`is_better`).
     ``window`` > 0 keeps only the ``window`` most recently touched frames (and the edges
-    between them); 0 keeps every frame.
+    between them); 0 keeps every frame. Pruned edges may be kept apart as join candidates
+    (:meth:`add_candidate`, the same rule per pair): ``arrays(join=True)`` adds those that join
+    the kept edges' components (:func:`joining_edges`), which places frames the kept edges leave
+    unconnected without moving the others.
     """
 
     def __init__(self, window: int = 0) -> None:
         self.window = int(window)
         self.edges: dict[tuple[int, int], tuple[np.ndarray, float, float, tuple | None]] = {}
+        self.candidates: dict[tuple[int, int], tuple[np.ndarray, float]] = {}
         self.node_order: dict[int, int] = {}
         self._tick = 0
+
+    def add_candidate(self, i: int, j: int, R_ij: np.ndarray, u: float) -> bool:
+        """Keep a pruned edge as a join candidate (lowest ``u`` per pair); returns whether it was
+        accepted. Refused: a self-edge, a non-finite rotation or ``u``, a pair whose candidate has a
+        ``u`` at most as low. Frame ids as :meth:`add`; the frames count as touched for the window."""
+        if not (0 <= int(i) <= INT64_MAX and 0 <= int(j) <= INT64_MAX):
+            raise ValueError(f"frame ids ({i}, {j}) outside the int64 range of core frame ids")
+        if i == j or not np.isfinite(R_ij).all() or not np.isfinite(u):
+            return False
+        if i > j:
+            R_ij = np.asarray(R_ij).T
+        key = pair_key(i, j)
+        old = self.candidates.get(key)
+        if not is_better(float(u), None if old is None else old[1]):
+            return False
+        self.candidates[key] = (np.asarray(R_ij, np.float64), float(u))
+        for n in key:
+            self._tick += 1
+            self.node_order[n] = self._tick
+        self._apply_window()
+        return True
 
     def add(self, i: int, j: int, R_ij: np.ndarray, weight: float, u: float, full: tuple | None = None) -> bool:
         """Insert or improve an edge; returns whether it was accepted.
@@ -134,15 +159,29 @@ class EdgeGraph:
         keep = set(sorted(self.node_order, key=self.node_order.get)[-self.window:])
         self.node_order = {n: t for n, t in self.node_order.items() if n in keep}
         self.edges = {k: v for k, v in self.edges.items() if k[0] in keep and k[1] in keep}
+        self.candidates = {k: v for k, v in self.candidates.items() if k[0] in keep and k[1] in keep}
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(node_ids (N,), edges (P,2), R (P,3,3), weights (P,))`` in sorted node order."""
+    def arrays(self, join: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(node_ids (N,), edges (P,2), R (P,3,3), weights (P,))`` in sorted node order; ``join``:
+        after the kept edges (sorted), the join candidates that join their components (lowest ``u``
+        first, :func:`joining_edges`), weight ``max(exp(-u), 1e-12)`` (forest edges: any positive
+        weight gives the same estimate)."""
         keys = sorted(self.edges)
+        R = [self.edges[k][0] for k in keys]
+        w = [self.edges[k][1] for k in keys]
+        if join and self.candidates:
+            cand = [k for k in sorted(self.candidates) if k not in self.edges]
+            fid = np.array(keys + cand, np.int64).reshape(-1, 2)
+            u = np.array([np.inf] * len(keys) + [self.candidates[k][1] for k in cand])
+            for k in joining_edges(fid, np.arange(len(keys)), u).tolist():
+                key = cand[k - len(keys)]
+                keys.append(key)
+                R.append(self.candidates[key][0])
+                w.append(max(float(np.exp(-self.candidates[key][1])), 1e-12))
         nodes = np.array(sorted({n for k in keys for n in k}), np.int64)
         if not keys:
             return nodes, np.zeros((0, 2), np.int64), np.zeros((0, 3, 3)), np.zeros(0)
-        return (nodes, np.array(keys, np.int64), np.stack([self.edges[k][0] for k in keys]),
-                np.array([self.edges[k][1] for k in keys]))
+        return nodes, np.array(keys, np.int64), np.stack(R), np.array(w)
 
     def full_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Edges added with ``full``: ``(frame_ids (P,2) as received, T (P,4,4), covariance (P,6,6),

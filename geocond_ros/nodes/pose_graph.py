@@ -33,8 +33,15 @@ translation recovery. Both publish positions in the PoseArray and the trajectory
 ``nav_msgs/Path`` on ``path_topic`` (frames in id order; the largest connected component; scale
 and origin are the gauge of the solve: first frame at the origin, the first batch's scale).
 
-With ``journal`` set, every accepted edge is appended to that file (one JSON line, flushed) and
-the graph is restored from it at start-up, so a restarted node loses no accepted edge.
+``join_components`` (rotation mode): PRUNE / REQUEST_VIEWS edges are kept apart as join
+candidates (lowest ``u`` per pair, feed-forward rotation), and each solve adds the ones that join
+the kept edges' connected components, lowest ``u`` first
+(:meth:`geocond_core.control.edge_graph.EdgeGraph.arrays`): they form a forest, so frames that
+only pruned edges reach get a rotation and the others keep theirs (the ``geocond_joined`` method
+of the pose-graph reports measures it).
+
+With ``journal`` set, every accepted edge (and join candidate) is appended to that file (one JSON
+line, flushed) and the graph is restored from it at start-up, so a restarted node loses no accepted edge.
 """
 
 from __future__ import annotations
@@ -67,6 +74,9 @@ SPEC = Parameters([
     Param("window", 0, "Keep the newest N frames (0 = keep every frame).", Limit(0, 10_000_000), flag=True),
     Param("use_weights", True, "Weight edges by exp(-gamma u) from the edge array (False = uniform)."),
     Param("use_refined", True, "Use the refined rotation of REFINE edges that were refined."),
+    Param("join_components", False, "rotation mode: keep PRUNE / REQUEST_VIEWS edges as join candidates and add, at "
+                                    "each solve, the lowest-u ones that join the kept edges' components (a forest: "
+                                    "frames the kept edges leave unconnected get a rotation, the others do not move)."),
     Param("journal", "", "Append-only JSON-lines file of accepted edges; restored at start-up ('' = off).", flag=True),
     Param("frame_id", "world", "frame_id of the published estimate."),
     QOS_DEPTH(10, "KEEP_LAST depth of the publishers (reliable)."),
@@ -153,8 +163,11 @@ def _node_class(managed: bool = False) -> type:
                         if "T" in rec and self.params["mode"] != "rotation":
                             full = (np.array(rec["T"], float).reshape(4, 4), np.array(rec["cov"], float).reshape(6, 6),
                                     int(rec["batch"]))
-                        ok = self.graph.add(int(rec["i"]), int(rec["j"]), np.array(rec["R"], float).reshape(3, 3),
-                                            float(rec["w"]), float(rec["u"]), full)
+                        R = np.array(rec["R"], float).reshape(3, 3)
+                        if rec.get("candidate"):
+                            ok = self.graph.add_candidate(int(rec["i"]), int(rec["j"]), R, float(rec["u"]))
+                        else:
+                            ok = self.graph.add(int(rec["i"]), int(rec["j"]), R, float(rec["w"]), float(rec["u"]), full)
                         restored += int(ok)
                     except (ValueError, KeyError, TypeError):
                         self.health.rejected(f"journal {path}: line {n + 1} unreadable (torn write?)")
@@ -187,8 +200,11 @@ def _node_class(managed: bool = False) -> type:
 
         def _add_edges(self, msg: Any) -> None:
             accepted = 0
+            join = self.params["join_components"] and self.params["mode"] == "rotation"
             for k, e in enumerate(msg.edges):
                 if e.decision in (PRUNE, REQUEST_VIEWS):
+                    if join:
+                        accepted += self._add_candidate(e, f"EdgeReliabilityArray.edges[{k}]")
                     continue
                 # full / sfm: the pose the covariance describes (refined whenever refined)
                 use_ref = self.params["use_refined"] and bool(e.refined) and (
@@ -225,12 +241,31 @@ def _node_class(managed: bool = False) -> type:
                 self.journal.flush()
                 os.fsync(self.journal.fileno())
 
+        def _add_candidate(self, e: Any, f: str) -> int:
+            """A pruned edge as a join candidate (feed-forward rotation); 1 when the graph took it."""
+            try:
+                i, j = edge_frame_ids(e, f)
+                u = float(e.uncertainty)
+                if not np.isfinite(u):
+                    raise MessageError(f"{f}.uncertainty: {u} is not finite")
+                T = transform_to_matrix(e.ff_j_from_i, name=f"{f}.ff_j_from_i")
+            except MessageError as exc:
+                self.health.rejected(str(exc))
+                return 0
+            if not self.graph.add_candidate(i, j, T[:3, :3], u):
+                return 0
+            if self.journal is not None:
+                self.journal.write(json.dumps({"i": i, "j": j, "u": u, "R": T[:3, :3].ravel().tolist(),
+                                               "candidate": True}) + "\n")
+            return 1
+
         def _solve_and_publish(self) -> None:
             """Solve the graph as it is now and publish; covers every pending array (solver thread)."""
             with self.lock:
                 t0, n, stamp = self.pending_since, self.pending, self.last_stamp
                 self.pending = 0
-                nodes, edges, R, w = self.graph.arrays()
+                nodes, edges, R, w = self.graph.arrays(join=bool(self.params["join_components"])
+                                                       and self.params["mode"] == "rotation")
             if n > 1:
                 self.coalesced += n - 1
                 self.health.set_value("coalesced", str(self.coalesced))

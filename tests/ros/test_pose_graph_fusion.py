@@ -60,3 +60,77 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context):
         probe.close()
         rc, out = stop(proc)
     assert rc == 0 and "Traceback" not in out, out
+
+
+@pytest.mark.parametrize("join", [False, True])
+def test_pose_graph_node_joins_components_with_pruned_edges(rclpy_context, join, tmp_path):
+    """A real pose_graph process: frames 0-3 joined by KEEP edges, frame 4 reached only by PRUNE
+    edges (one good, one 40 deg off with a higher u). Without ``join_components`` frame 4 is not
+    estimated; with it, it is placed through the lowest-u pruned edge and the other frames keep
+    their rotations; the join candidates go to the journal and a restarted node restores them."""
+    from geometry_msgs.msg import PoseArray
+
+    from geocond_ros.conversions import matrix_to_transform
+    from geocond_ros.qos import output_qos
+    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray, PoseGraphEstimate
+    from node_harness import Probe, start_node, stop
+
+    rng = np.random.default_rng(2)
+    Rw = [so3_exp(rng.normal(size=3) * 0.3) for _ in range(5)]  # camera-from-world rotations
+    T = np.tile(np.eye(4), (5, 1, 1))
+    T[:, :3, :3] = np.stack(Rw)
+    spec = [(0, 1, 0.1, EdgeReliability.KEEP), (1, 2, 0.1, EdgeReliability.KEEP), (2, 3, 0.1, EdgeReliability.KEEP),
+            (0, 2, 0.1, EdgeReliability.KEEP), (3, 4, 2.0, EdgeReliability.PRUNE), (2, 4, 3.0, EdgeReliability.PRUNE)]
+    journal = tmp_path / "pg.jsonl"
+    ros_args = ("-p", f"join_components:={'true' if join else 'false'}", "-p", "diagnostics_period:=0.2")
+    proc = start_node("pose_graph", "--journal", str(journal), ros_args=ros_args)
+    probe = Probe(rclpy_context)
+    try:
+        probe.collect("/geocond/pose_graph", PoseGraphEstimate, output_qos(10))
+        probe.collect("/geocond/poses", PoseArray, output_qos(10))
+        pub = probe.node.create_publisher(EdgeReliabilityArray, "/geocond/edges", output_qos(10))
+        assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 120, proc), "pose_graph did not subscribe"
+        edges = []
+        for i, j, u, decision in spec:
+            rel = relative_poses(T, np.array([[i, j]]))[0]
+            if (i, j) == (2, 4):
+                rel[:3, :3] = so3_exp(np.array([0.0, 0.7, 0.0])) @ rel[:3, :3]  # a 40 deg failure
+            x = EdgeReliability(frame_i=i, frame_j=j, uncertainty=u, weight=0.0 if decision == EdgeReliability.PRUNE
+                                else float(np.exp(-u)), gate=0.1, failure_probability=0.9 if u > 1 else 0.01,
+                                decision=decision, ff_j_from_i=matrix_to_transform(rel),
+                                refined_j_from_i=matrix_to_transform(rel))
+            x.features = [1.0] * 7
+            x.covariance = (np.eye(6) * 1e-4).ravel().tolist()
+            edges.append(x)
+        pub.publish(EdgeReliabilityArray(batch_id=1, model_id="test", failure_threshold_deg=30.0, edges=edges))
+        assert probe.spin_until(lambda: bool(probe.got["/geocond/pose_graph"]), 60, proc), \
+            f"no estimate; diagnostics {probe.last_diag('/pose_graph')}"
+        est = probe.got["/geocond/pose_graph"][-1]
+        ids = list(est.frame_ids)
+        assert ids == ([0, 1, 2, 3, 4] if join else [0, 1, 2, 3])
+        assert est.edges_used == (5 if join else 4)
+        q = np.array([[o.x, o.y, o.z, o.w] for o in est.world_from_camera])
+        from geocond_core.geometry import quat_to_matrix
+
+        R_wc = quat_to_matrix(q)  # world-from-camera; align the gauge on frame 0
+        align = R_wc[0] @ Rw[0]
+        for k, n in enumerate(ids):
+            err = np.degrees(np.arccos(np.clip((np.trace((align @ Rw[n].T).T @ R_wc[k]) - 1) / 2, -1, 1)))
+            assert err < 1e-3, (n, err)  # exact edges: every frame, frame 4 through the good pruned edge
+        assert proc.poll() is None, "pose_graph died"
+        lines = journal.read_text().splitlines()
+        assert len(lines) == (6 if join else 4) and sum('"candidate": true' in ln for ln in lines) == (2 if join else 0)
+        if join:  # a restart restores the candidates: the next estimate places frame 4 again
+            rc, out = stop(proc)
+            assert rc == 0, out
+            proc = start_node("pose_graph", "--journal", str(journal), ros_args=ros_args)
+            n_before = len(probe.got["/geocond/pose_graph"])
+            assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 120, proc)
+            assert probe.spin_until(lambda: probe.last_diag("/pose_graph").get("restored_edges") == "6", 60, proc)
+            pub.publish(EdgeReliabilityArray(batch_id=2, model_id="test", failure_threshold_deg=30.0, edges=edges[:1]))
+            assert probe.spin_until(lambda: len(probe.got["/geocond/pose_graph"]) > n_before, 60, proc)
+            assert list(probe.got["/geocond/pose_graph"][-1].frame_ids) == [0, 1, 2, 3, 4]
+    finally:
+        probe.close()
+        rc, out = stop(proc)
+    assert rc == 0 and "Traceback" not in out, out

@@ -104,3 +104,27 @@ def test_joining_edges_is_the_lowest_score_forest_between_the_kept_components():
     assert joining_edges(fid, np.zeros(0, np.int64), np.zeros(len(fid))).tolist() == [0, 1, 2, 3, 5, 7]
     assert joining_edges(np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0)).tolist() == []
 
+
+
+def test_join_candidates_place_unconnected_frames_without_moving_the_others():
+    g = EdgeGraph()
+    R = so3_exp(np.array([0.0, 0.1, 0.0]))
+    assert g.add(0, 1, R, 0.9, 0.1) and g.add(1, 2, R, 0.9, 0.1)
+    assert g.add_candidate(3, 2, R, 2.0)  # stored as (2, 3) with R^T
+    assert not g.add_candidate(2, 3, R, 2.5)  # the lower u stays
+    assert g.add_candidate(2, 3, R, 1.5) and g.candidates[(2, 3)][1] == 1.5
+    assert g.add_candidate(0, 2, R, 0.5)  # its pair's frames are connected already: never joins
+    assert not g.add_candidate(4, 4, R, 0.1) and not g.add_candidate(4, 5, R, float("nan"))
+    nodes, edges, _, w = g.arrays()
+    assert nodes.tolist() == [0, 1, 2] and edges.tolist() == [[0, 1], [1, 2]]
+    nodes, edges, Rs, w = g.arrays(join=True)
+    assert nodes.tolist() == [0, 1, 2, 3] and edges.tolist() == [[0, 1], [1, 2], [2, 3]]
+    assert np.allclose(Rs[2], R) and w[2] == pytest.approx(np.exp(-1.5))
+    w_small = EdgeGraph()
+    w_small.add(0, 1, R, 0.9, 0.1)
+    w_small.add_candidate(1, 2, R, 1e4)  # exp(-u) underflows: the forest edge keeps a positive weight
+    assert w_small.arrays(join=True)[3][1] == 1e-12
+    win = EdgeGraph(window=2)
+    win.add(0, 1, R, 0.9, 0.1)
+    win.add_candidate(1, 2, R, 1.0)  # touches 1 and 2: frame 0 leaves the window, with its edge
+    assert win.edges == {} and list(win.candidates) == [(1, 2)]
