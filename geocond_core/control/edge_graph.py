@@ -18,6 +18,12 @@ __all__ = ["INT64_MAX", "EdgeGraph", "is_better", "joining_edges", "lowest_per_p
 INT64_MAX = 2**63 - 1
 
 
+def _check_ids(i: int, j: int) -> None:
+    """``ValueError`` for a frame id outside the int64 range of core frame ids."""
+    if not (0 <= int(i) <= INT64_MAX and 0 <= int(j) <= INT64_MAX):
+        raise ValueError(f"frame ids ({i}, {j}) outside the int64 range of core frame ids")
+
+
 def pair_key(i: int, j: int) -> tuple[int, int]:
     """The unordered pair ``(min, max)`` of two frame ids."""
     i, j = int(i), int(j)
@@ -108,22 +114,10 @@ class EdgeGraph:
         """Keep a pruned edge as a join candidate (lowest ``u`` per pair); returns whether it was
         accepted. Refused: a self-edge, a non-finite rotation or ``u``, a pair whose candidate has a
         ``u`` at most as low. Frame ids as :meth:`add`; the frames count as touched for the window."""
-        if not (0 <= int(i) <= INT64_MAX and 0 <= int(j) <= INT64_MAX):
-            raise ValueError(f"frame ids ({i}, {j}) outside the int64 range of core frame ids")
+        _check_ids(i, j)
         if i == j or not np.isfinite(R_ij).all() or not np.isfinite(u):
             return False
-        if i > j:
-            R_ij = np.asarray(R_ij).T
-        key = pair_key(i, j)
-        old = self.candidates.get(key)
-        if not is_better(float(u), None if old is None else old[1]):
-            return False
-        self.candidates[key] = (np.asarray(R_ij, np.float64), float(u))
-        for n in key:
-            self._tick += 1
-            self.node_order[n] = self._tick
-        self._apply_window()
-        return True
+        return self._keep(self.candidates, i, j, R_ij, float(u), (float(u),), u_at=1)
 
     def add(self, i: int, j: int, R_ij: np.ndarray, weight: float, u: float, full: tuple | None = None) -> bool:
         """Insert or improve an edge; returns whether it was accepted.
@@ -135,18 +129,23 @@ class EdgeGraph:
 
         Raises ``ValueError`` for a frame id outside the int64 range of core frame ids (e.g. a
         journal line written by a version that did not check)."""
-        if not (0 <= int(i) <= INT64_MAX and 0 <= int(j) <= INT64_MAX):
-            raise ValueError(f"frame ids ({i}, {j}) outside the int64 range of core frame ids")
+        _check_ids(i, j)
         if i == j or not np.isfinite(R_ij).all() or not np.isfinite(weight) or weight <= 0:
             return False
         extra = None if full is None else (int(i), int(j), *full)
+        return self._keep(self.edges, i, j, R_ij, float(u), (float(weight), float(u), extra), u_at=2)
+
+    def _keep(self, store: dict, i: int, j: int, R_ij: np.ndarray, u: float, rest: tuple, *, u_at: int) -> bool:
+        """Put ``(R_ij as i < j, *rest)`` into ``store`` under the pair's key when ``u`` beats the kept
+        entry's (its item ``u_at``; :func:`is_better`); then the pair's frames count as touched and
+        the window applies. Returns whether it was put."""
         if i > j:
             R_ij = np.asarray(R_ij).T
         key = pair_key(i, j)
-        old = self.edges.get(key)
-        if not is_better(float(u), None if old is None else old[2]):
+        old = store.get(key)
+        if not is_better(u, None if old is None else old[u_at]):
             return False
-        self.edges[key] = (np.asarray(R_ij, np.float64), float(weight), float(u), extra)
+        store[key] = (np.asarray(R_ij, np.float64), *rest)
         for n in key:
             self._tick += 1
             self.node_order[n] = self._tick

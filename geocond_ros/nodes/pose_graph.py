@@ -110,6 +110,17 @@ def _node_class(managed: bool = False) -> type:
     from geocond_ros.qos import output_qos
     from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
 
+    def _read_edge(e: Any, f: str, field: str, weight: float | None = None) -> tuple[int, int, float, np.ndarray]:
+        """``(i, j, u, T_ij from e.<field>)`` of edge ``e`` (named ``f``); ``MessageError`` naming the field
+        for bad frame ids, a non-finite ``u``, a ``weight`` (when given) not finite and > 0, a bad pose."""
+        i, j = edge_frame_ids(e, f)
+        u = float(e.uncertainty)
+        if not np.isfinite(u):
+            raise MessageError(f"{f}.uncertainty: {u} is not finite")
+        if weight is not None and not (np.isfinite(weight) and weight > 0):
+            raise MessageError(f"{f}.weight: {weight} is not finite and > 0")
+        return i, j, u, transform_to_matrix(getattr(e, field), name=f"{f}.{field}")
+
     class PoseGraphNode(node_base(managed)):
         """The pose-graph node; managed, deactivate publishes the estimate of every array received
         first, cleanup drops the graph (a journal restores it at the next configure)."""
@@ -200,7 +211,7 @@ def _node_class(managed: bool = False) -> type:
 
         def _add_edges(self, msg: Any) -> None:
             accepted = 0
-            join = self.params["join_components"] and self.params["mode"] == "rotation"
+            join = self._joins()
             for k, e in enumerate(msg.edges):
                 if e.decision in (PRUNE, REQUEST_VIEWS):
                     if join:
@@ -211,15 +222,9 @@ def _node_class(managed: bool = False) -> type:
                     e.decision == REFINE or self.params["mode"] != "rotation")
                 field = "refined_j_from_i" if use_ref else "ff_j_from_i"
                 f = f"EdgeReliabilityArray.edges[{k}]"
-                u = float(e.uncertainty)
                 w = float(e.weight) if self.params["use_weights"] else 1.0
                 try:
-                    i, j = edge_frame_ids(e, f)
-                    if not np.isfinite(u):
-                        raise MessageError(f"{f}.uncertainty: {u} is not finite")
-                    if not (np.isfinite(w) and w > 0):
-                        raise MessageError(f"{f}.weight: {w} is not finite and > 0")
-                    T = transform_to_matrix(getattr(e, field), name=f"{f}.{field}")
+                    i, j, u, T = _read_edge(e, f, field, w)
                 except MessageError as exc:
                     self.health.rejected(str(exc))
                     continue
@@ -241,14 +246,14 @@ def _node_class(managed: bool = False) -> type:
                 self.journal.flush()
                 os.fsync(self.journal.fileno())
 
+        def _joins(self) -> bool:
+            """Whether pruned edges join components (``join_components``, rotation mode only)."""
+            return bool(self.params["join_components"]) and self.params["mode"] == "rotation"
+
         def _add_candidate(self, e: Any, f: str) -> int:
             """A pruned edge as a join candidate (feed-forward rotation); 1 when the graph took it."""
             try:
-                i, j = edge_frame_ids(e, f)
-                u = float(e.uncertainty)
-                if not np.isfinite(u):
-                    raise MessageError(f"{f}.uncertainty: {u} is not finite")
-                T = transform_to_matrix(e.ff_j_from_i, name=f"{f}.ff_j_from_i")
+                i, j, u, T = _read_edge(e, f, "ff_j_from_i")
             except MessageError as exc:
                 self.health.rejected(str(exc))
                 return 0
@@ -264,8 +269,7 @@ def _node_class(managed: bool = False) -> type:
             with self.lock:
                 t0, n, stamp = self.pending_since, self.pending, self.last_stamp
                 self.pending = 0
-                nodes, edges, R, w = self.graph.arrays(join=bool(self.params["join_components"])
-                                                       and self.params["mode"] == "rotation")
+                nodes, edges, R, w = self.graph.arrays(join=self._joins())
             if n > 1:
                 self.coalesced += n - 1
                 self.health.set_value("coalesced", str(self.coalesced))
