@@ -7,8 +7,33 @@ import numpy as np
 import pytest
 from fusion_edges import trajectory, window_edges
 
-from geocond_core.geometry import camera_centers, look_at, relative_poses, so3_exp
+from geocond_core.geometry import camera_centers, look_at, quat_to_matrix, relative_poses, so3_exp
 from geocond_core.geometry.alignment import ate_sim3
+
+
+def _edge(i: int, j: int, T_ij: np.ndarray, u: float, weight: float, decision: int, p_fail: float = 0.01):
+    """An EdgeReliability ``i -> j`` with pose ``T_ij`` (feed-forward = refined) and covariance 1e-4 I."""
+    from geocond_ros.conversions import matrix_to_transform
+    from msg_defs.msg import EdgeReliability
+
+    x = EdgeReliability(frame_i=int(i), frame_j=int(j), uncertainty=u, weight=weight, gate=0.1,
+                        failure_probability=p_fail, decision=decision, ff_j_from_i=matrix_to_transform(T_ij),
+                        refined_j_from_i=matrix_to_transform(T_ij))
+    x.features = [1.0] * 7
+    x.covariance = (np.eye(6) * 1e-4).ravel().tolist()
+    return x
+
+
+def _edges_publisher(probe, proc, outputs):
+    """Collect ``outputs`` ({topic: type}) and return a publisher of /geocond/edges the node subscribes to."""
+    from geocond_ros.qos import output_qos
+    from msg_defs.msg import EdgeReliabilityArray
+
+    for topic, kind in outputs.items():
+        probe.collect(topic, kind, output_qos(10))
+    pub = probe.node.create_publisher(EdgeReliabilityArray, "/geocond/edges", output_qos(10))
+    assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 120, proc), "pose_graph did not subscribe"
+    return pub
 
 
 def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context):
@@ -17,8 +42,6 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context):
     from geometry_msgs.msg import PoseArray
     from nav_msgs.msg import Path as PathMsg
 
-    from geocond_ros.conversions import matrix_to_transform
-    from geocond_ros.qos import output_qos
     from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
     from node_harness import Probe, start_node, stop
 
@@ -28,20 +51,9 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context):
     proc = start_node("pose_graph", "--mode", "full", ros_args=("-p", "diagnostics_period:=0.2"))
     probe = Probe(rclpy_context)
     try:
-        probe.collect("/geocond/path", PathMsg, output_qos(10))
-        probe.collect("/geocond/poses", PoseArray, output_qos(10))
-        pub = probe.node.create_publisher(EdgeReliabilityArray, "/geocond/edges", output_qos(10))
-        assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 120, proc), "pose_graph did not subscribe"
+        pub = _edges_publisher(probe, proc, {"/geocond/path": PathMsg, "/geocond/poses": PoseArray})
         for k in np.unique(tid):  # one array per tuple (batch id = tuple)
-            m = np.flatnonzero(tid == k)
-            edges = []
-            for e in m:
-                x = EdgeReliability(frame_i=int(f[e, 0]), frame_j=int(f[e, 1]), uncertainty=0.1, weight=0.9, gate=0.1,
-                                    failure_probability=0.01, decision=EdgeReliability.KEEP,
-                                    ff_j_from_i=matrix_to_transform(Tr[e]), refined_j_from_i=matrix_to_transform(Tr[e]))
-                x.features = [1.0] * 7
-                x.covariance = (np.eye(6) * 1e-4).ravel().tolist()
-                edges.append(x)
+            edges = [_edge(f[e, 0], f[e, 1], Tr[e], 0.1, 0.9, EdgeReliability.KEEP) for e in np.flatnonzero(tid == k)]
             pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
             probe.spin_for(0.2)
 
@@ -70,8 +82,6 @@ def test_pose_graph_node_joins_components_with_pruned_edges(rclpy_context, join,
     their rotations; the join candidates go to the journal and a restarted node restores them."""
     from geometry_msgs.msg import PoseArray
 
-    from geocond_ros.conversions import matrix_to_transform
-    from geocond_ros.qos import output_qos
     from msg_defs.msg import EdgeReliability, EdgeReliabilityArray, PoseGraphEstimate
     from node_harness import Probe, start_node, stop
 
@@ -86,22 +96,14 @@ def test_pose_graph_node_joins_components_with_pruned_edges(rclpy_context, join,
     proc = start_node("pose_graph", "--journal", str(journal), ros_args=ros_args)
     probe = Probe(rclpy_context)
     try:
-        probe.collect("/geocond/pose_graph", PoseGraphEstimate, output_qos(10))
-        probe.collect("/geocond/poses", PoseArray, output_qos(10))
-        pub = probe.node.create_publisher(EdgeReliabilityArray, "/geocond/edges", output_qos(10))
-        assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 120, proc), "pose_graph did not subscribe"
+        pub = _edges_publisher(probe, proc, {"/geocond/pose_graph": PoseGraphEstimate, "/geocond/poses": PoseArray})
         edges = []
         for i, j, u, decision in spec:
             rel = relative_poses(T, np.array([[i, j]]))[0]
             if (i, j) == (2, 4):
                 rel[:3, :3] = so3_exp(np.array([0.0, 0.7, 0.0])) @ rel[:3, :3]  # a 40 deg failure
-            x = EdgeReliability(frame_i=i, frame_j=j, uncertainty=u, weight=0.0 if decision == EdgeReliability.PRUNE
-                                else float(np.exp(-u)), gate=0.1, failure_probability=0.9 if u > 1 else 0.01,
-                                decision=decision, ff_j_from_i=matrix_to_transform(rel),
-                                refined_j_from_i=matrix_to_transform(rel))
-            x.features = [1.0] * 7
-            x.covariance = (np.eye(6) * 1e-4).ravel().tolist()
-            edges.append(x)
+            pruned = decision == EdgeReliability.PRUNE
+            edges.append(_edge(i, j, rel, u, 0.0 if pruned else float(np.exp(-u)), decision, 0.9 if u > 1 else 0.01))
         pub.publish(EdgeReliabilityArray(batch_id=1, model_id="test", failure_threshold_deg=30.0, edges=edges))
         assert probe.spin_until(lambda: bool(probe.got["/geocond/pose_graph"]), 60, proc), \
             f"no estimate; diagnostics {probe.last_diag('/pose_graph')}"
@@ -110,8 +112,6 @@ def test_pose_graph_node_joins_components_with_pruned_edges(rclpy_context, join,
         assert ids == ([0, 1, 2, 3, 4] if join else [0, 1, 2, 3])
         assert est.edges_used == (5 if join else 4)
         q = np.array([[o.x, o.y, o.z, o.w] for o in est.world_from_camera])
-        from geocond_core.geometry import quat_to_matrix
-
         R_wc = quat_to_matrix(q)  # world-from-camera; align the gauge on frame 0
         align = R_wc[0] @ Rw[0]
         for k, n in enumerate(ids):
