@@ -148,7 +148,7 @@ def prediction_to_backbone_output(pred: Prediction, batch_id: int, header: Any =
     intr = array.array("d")
     intr.frombytes(np.ascontiguousarray(pred.intrinsics, dtype="<f8").tobytes())
     out.intrinsics = intr
-    depth = np.where(pred.valid, pred.depth, np.float32(0.0)).astype(np.float32)
+    depth = _depth_as_sent(pred)
     out.depth = [array_to_image(depth[i], "32FC1", hdr, name=f"Prediction.depth[{i}]") for i in range(S)]
     out.confidence = [array_to_image(pred.confidence[i], "32FC1", hdr, name=f"Prediction.confidence[{i}]")
                       for i in range(S)]
@@ -161,6 +161,18 @@ def prediction_to_backbone_output(pred: Prediction, batch_id: int, header: Any =
         ir.frombytes(np.ascontiguousarray(pred.pair_stats["inlier_ratio"], dtype="<f4").tobytes())
         out.inlier_ratio = ir
     return out
+
+
+def _depth_as_sent(pred: Prediction) -> np.ndarray:
+    """The message's depth: float32, 0 where not valid."""
+    return np.where(pred.valid, pred.depth, np.float32(0.0)).astype(np.float32)
+
+
+def _backbone_label(name: Any, version: Any) -> str:
+    """``Prediction.backbone`` of a message's backbone name and version: ``"name version"`` when a
+    version is set, ``"unknown"`` for an empty name."""
+    label = str(name) or "unknown"
+    return f"{label} {version}" if str(version) else label
 
 
 def as_transmitted(pred: Prediction, *, backbone_version: str = "") -> Prediction:
@@ -179,8 +191,8 @@ def as_transmitted(pred: Prediction, *, backbone_version: str = "") -> Predictio
     stats = {}
     if "inlier_ratio" in pred.pair_stats:
         stats["inlier_ratio"] = np.asarray(pred.pair_stats["inlier_ratio"], dtype="<f4").astype(np.float64)
-    depth = _frozen(np.where(pred.valid, pred.depth, np.float32(0.0)).astype(np.float32))
-    backbone = f"{pred.backbone} {backbone_version}" if str(backbone_version) else pred.backbone
+    depth = _frozen(_depth_as_sent(pred))
+    backbone = _backbone_label(pred.backbone, backbone_version)
     return Prediction(frame_ids=pred.frame_ids, extrinsics=all_T[:S], intrinsics=pred.intrinsics, depth=depth,
                       confidence=pred.confidence, valid=pred.valid, iterations=all_T[S:].reshape(-1, S, 4, 4),
                       lost=pred.lost, backbone=backbone, pair_stats=stats)
@@ -339,9 +351,7 @@ def backbone_output_to_prediction(msg: Any, *, name: str = "BackboneOutput") -> 
         if np.isinf(ir).any():
             raise MessageError(f"{name}.inlier_ratio: infinite values (NaN marks 'not available')")
         pair_stats["inlier_ratio"] = ir
-    backbone = str(msg.backbone_name) or "unknown"
-    if str(msg.backbone_version):
-        backbone = f"{backbone} {msg.backbone_version}"
+    backbone = _backbone_label(msg.backbone_name, msg.backbone_version)
     try:
         # the stacks (frozen copies or views of the received bytes) are adopted without a copy;
         # depth is finite and >= 0 (checked above): valid = depth > 0, all True when its minimum is > 0
