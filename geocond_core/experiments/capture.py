@@ -25,7 +25,9 @@ finite-sample guarantee) showing what each score could do with unlimited calibra
 
 Policies: ``oracle`` (stop at the first matching prefix, uses ground truth), ``geocond``
 (set score of the GeoCond probabilities), ``geocond+native`` (of their mean), ``native``
-(of the Platt-scaled native-confidence probabilities), ``fixed`` (the smallest fixed ``N``
+(of the Platt-scaled native-confidence probabilities), ``backbone_flag`` (of the backbone's own
+signals as probabilities: a pair with a frame it flagged lost at the calibration split's failure rate
+of flagged pairs, others by native confidence; :class:`~geocond_core.experiments.curation.FailureCalibration`), ``fixed`` (the smallest fixed ``N``
 certified in the same way, :func:`fixed_prefix_index`) and ``all`` (``max_frames``).
 """
 
@@ -46,7 +48,9 @@ from geocond_core.experiments.scaffold import SceneSource, render_source_scene, 
 
 __all__ = ["POLICIES", "CaptureConfig", "CaptureSequence", "render_capture_sequence", "capture_sequence_passes", "score_capture_sequences", "evaluate_capture", "capture_experiment"]
 
-POLICIES = ("oracle", "geocond", "geocond+native", "native", "fixed", "all")
+POLICIES = ("oracle", "geocond", "geocond+native", "native", "backbone_flag", "fixed", "all")
+#: the policies that stop on a set score
+_SCORED = ("geocond", "geocond+native", "native", "backbone_flag")
 _SEED_SALT = 7102
 
 
@@ -84,7 +88,8 @@ class CaptureSequence:
     """Backbone passes over the prefixes ``n = 2 .. max_frames`` of one capture sequence.
 
     ``phi``/``psi``/``errors`` are lists over prefixes (prefix ``k`` has ``k + 2`` frames and
-    ``(k + 2)(k + 1) / 2`` pairs in :func:`all_pairs` order); errors in degrees (lost: 180).
+    ``(k + 2)(k + 1) / 2`` pairs in :func:`all_pairs` order); errors in degrees (lost: 180);
+    ``lost``: per prefix, ``(P,)`` bool, the backbone flagged frame i or j lost (empty: unknown, none).
     """
 
     index: int
@@ -93,6 +98,7 @@ class CaptureSequence:
     psi: list[np.ndarray]
     errors: list[np.ndarray]
     regime: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype="U1"))
+    lost: list[np.ndarray] = field(default_factory=list)
 
 
 def render_capture_sequence(config: CaptureConfig, index: int):
@@ -109,7 +115,7 @@ def capture_sequence_passes(config: CaptureConfig, index: int, backbone: Any | N
     images = list(seq.images)
     feats = backbone.extract(images)
     M = {(i, j): backbone.match(feats[i], feats[j]) for i, j in all_pairs(len(images)).tolist()}
-    phis, psis, errs = [], [], []
+    phis, psis, errs, lost = [], [], [], []
     for n in range(2, config.max_frames + 1):
         pairs = all_pairs(n)
         res = backbone.run(images[:n], seq.K[:n], np.arange(n), features=feats[:n],
@@ -118,7 +124,8 @@ def capture_sequence_passes(config: CaptureConfig, index: int, backbone: Any | N
         phis.append(phi)
         psis.append(pose_encoding(relative_poses(res.prediction.extrinsics, pairs)))
         errs.append(np.asarray(gt_pose_error(res.prediction, seq.cam_from_world[:n], pairs), np.float64))
-    return CaptureSequence(index, seed, phis, psis, errs, np.asarray(seq.regime))
+        lost.append(res.prediction.lost[pairs].any(axis=1))
+    return CaptureSequence(index, seed, phis, psis, errs, np.asarray(seq.regime), lost)
 
 
 def _passes_job(args: tuple[CaptureConfig, int]) -> CaptureSequence:
@@ -134,19 +141,21 @@ def score_capture_sequences(sequences: Sequence[CaptureSequence], model: GeoCond
                             acc_tau: int = 30, aggregate: str = "mean") -> dict[str, np.ndarray]:
     """Set scores and accuracies ``(M, L)`` of every prefix of every sequence.
 
-    Returns ``{"geocond", "geocond+native", "native"}`` set scores, ``"accuracy"`` ``A(n)``
+    Returns ``{"geocond", "geocond+native", "native", "backbone_flag"}`` set scores, ``"accuracy"`` ``A(n)``
     (percent) and ``"frames"`` ``(L,)`` = ``2 .. max_frames``.
     """
     if not sequences:
         raise ValueError("sequences: empty")
     L = len(sequences[0].errors)
-    out = {k: np.zeros((len(sequences), L)) for k in ("geocond", "geocond+native", "native", "accuracy")}
+    out = {k: np.zeros((len(sequences), L)) for k in (*_SCORED, "accuracy")}
     for m, sq in enumerate(sequences):
         if len(sq.errors) != L:
             raise ValueError("sequences: all must have the same number of prefixes")
         for k in range(L):
             u = model.predict(sq.phi[k], sq.psi[k]).uncertainty
-            p = calibration.probabilities(u, sq.phi[k][:, 6])
+            lost = sq.lost[k] if sq.lost else np.zeros(len(u), bool)
+            p = calibration.probabilities(u, sq.phi[k][:, 6], lost)
+            out["backbone_flag"][m, k] = set_failure_score(p["backbone_flag"], aggregate)
             out["geocond"][m, k] = set_failure_score(p["geocond"], aggregate)
             out["native"][m, k] = set_failure_score(p["native"], aggregate)
             out["geocond+native"][m, k] = set_failure_score(p["fusion"], aggregate)
@@ -159,7 +168,8 @@ def score_capture_sequences(sequences: Sequence[CaptureSequence], model: GeoCond
 def evaluate_capture(scores: Mapping[str, np.ndarray], *, slack: float = 0.0, alpha: float = 0.1,
                      delta: float = 0.05, n_trials: int = 20, cal_fraction: float = 0.5,
                      seed: int = 0, bound: str = "clopper-pearson") -> dict[str, dict[str, float]]:
-    """Frames used, realised match rate and accuracy of every policy of :data:`POLICIES`.
+    """Frames used, realised match rate and accuracy of every policy of :data:`POLICIES` (a set-score
+    policy only when ``scores`` has its score).
 
     ``scores`` as returned by :func:`score_capture_sequences`. Means over ``n_trials`` random
     calibration / held-out splits of the sequences. ``bound`` as in :func:`capture_threshold`
@@ -172,8 +182,10 @@ def evaluate_capture(scores: Mapping[str, np.ndarray], *, slack: float = 0.0, al
     frames = np.asarray(scores["frames"])
     matched = A >= (1.0 - slack) * A[:, -1:] - 1e-9
     rng = np.random.default_rng(seed)
+    scored = [p for p in _SCORED if p in scores]  # a score not given is not a policy here
+    policies = [p for p in POLICIES if p in scored or p not in _SCORED]
     rec: dict[str, dict[str, list[float]]] = {p: {"frames": [], "match": [], "accuracy": [], "threshold": []}
-                                               for p in POLICIES}
+                                               for p in policies}
     rows = np.arange(M)
     for _ in range(int(n_trials)):
         n_cal = min(max(int(round(cal_fraction * M)), 1), M - 1)
@@ -181,7 +193,7 @@ def evaluate_capture(scores: Mapping[str, np.ndarray], *, slack: float = 0.0, al
         cal, test = perm[:n_cal], perm[n_cal:]
         stops: dict[str, tuple[np.ndarray, float]] = {}
         stops["oracle"] = (np.argmax(matched[test], axis=1), float("nan"))
-        for p in ("geocond", "geocond+native", "native"):
+        for p in scored:
             thr = capture_threshold(scores[p][cal], matched[cal], alpha, delta, bound)
             stops[p] = (stopping_index(scores[p][test], thr), thr)
         k_fixed = fixed_prefix_index(matched[cal], alpha, delta, bound)
@@ -194,7 +206,7 @@ def evaluate_capture(scores: Mapping[str, np.ndarray], *, slack: float = 0.0, al
             rec[p]["accuracy"].append(float(A[test][r, k].mean()))
             rec[p]["threshold"].append(thr)
     out = {}
-    for p in POLICIES:
+    for p in policies:
         f = np.array(rec[p]["frames"])
         out[p] = {"frames": float(f.mean()), "frames_std": float(f.std()),
                   "match_rate": float(np.mean(rec[p]["match"])), "accuracy": float(np.mean(rec[p]["accuracy"])),
@@ -222,7 +234,7 @@ def capture_experiment(model: GeoCondModel, calibration: Any, config: CaptureCon
     A = sc["accuracy"]
     return {"config": asdict(config), "model_id": model.model_id, "n_sequences": len(sequences),
             "mean_accuracy_by_frames": A.mean(axis=0).tolist(), "frames": sc["frames"].tolist(),
-            "mean_set_score_by_frames": {p: sc[p].mean(axis=0).tolist() for p in ("geocond", "geocond+native", "native")},
+            "mean_set_score_by_frames": {p: sc[p].mean(axis=0).tolist() for p in _SCORED},
             "results": results, "results_plugin": plugin, "_scores": sc}
 
 

@@ -8,7 +8,14 @@ split, the one ``geocond train`` uses):
 * ``geocond``: the head's ``u``; the checkpoint's stored calibration ``{"a", "b", "tau_deg"}``
   is used when its ``tau_deg`` matches, otherwise it is refitted on the calibration split;
 * ``native``: the backbone's native-confidence score (``table["native"]``, higher = less
-  confident), Platt-scaled on the same split.
+  confident), Platt-scaled on the same split;
+* ``backbone_flag``: the backbone's own signals as a probability: a pair with a frame it flagged
+  lost gets the failure rate of the flagged pairs of the same split (Laplace-smoothed), any other
+  pair the native score Platt-scaled on the unflagged pairs of that split. Without any flag it is
+  ``native``.
+
+Both tables also report every score on the pairs the backbone did not flag (``unflagged``): what
+GeoCond adds where the backbone announces nothing.
 
 :func:`calibration_table` reports ECE (15 equal-width bins), Brier score and AUROC of both
 probabilities on each evaluation table (in domain and OOD; paper supp. Table "calibration").
@@ -38,35 +45,50 @@ from geocond_core.metrics import auroc, bootstrap_ci, brier, ece
 from geocond_core.pairtable import PairTable
 from geocond_core.learn.teachers import failure_labels
 
-__all__ = ["ALPHAS", "DEFAULT_TAU_DEG", "ECE_BINS", "FailureCalibration", "fit_failure_calibration", "calibration_metrics", "calibration_table", "conformal_curation", "curation_experiment"]
+__all__ = ["ALPHAS", "SCORES", "DEFAULT_TAU_DEG", "ECE_BINS", "FailureCalibration", "fit_failure_calibration", "calibration_metrics", "calibration_table", "conformal_curation", "curation_experiment"]
 
 DEFAULT_TAU_DEG = 30.0
 ALPHAS = (0.05, 0.1, 0.2)
+#: the scores both experiments compare (``backbone_flag``: the backbone's own signals)
+SCORES = ("native", "backbone_flag", "geocond")
 ECE_BINS = 15
 
 
 # --------------------------------------------------------------------------- calibration
 @dataclass(frozen=True)
 class FailureCalibration:
-    """Platt scalers mapping ``u`` and the native score to ``P(e > tau_deg)``.
+    """Platt scalers mapping ``u`` and the native score to ``P(e > tau_deg)``, and the backbone's flag.
 
-    ``source`` says where each came from (``"checkpoint"`` or ``"<split> split, n=..."``).
+    ``source`` says where each came from (``"checkpoint"`` or ``"<split> split, n=..."``);
+    ``unflagged_native`` / ``flagged_rate``: the ``backbone_flag`` probability (module docstring;
+    None / NaN when the calibration split has no flagged pair).
     """
 
     tau_deg: float
     geocond: PlattScaler
     native: PlattScaler
     source: Mapping[str, str]
+    unflagged_native: PlattScaler | None = None
+    flagged_rate: float = float("nan")
 
-    def probabilities(self, u: np.ndarray, native: np.ndarray) -> dict[str, np.ndarray]:
-        """``{"geocond", "native", "fusion"}`` failure probabilities ``(P,)``; ``fusion`` is their mean."""
+    def probabilities(self, u: np.ndarray, native: np.ndarray, lost: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """``{"geocond", "native", "fusion"}`` failure probabilities ``(P,)``; ``fusion`` is their mean;
+        with ``lost (P,)`` bool (a frame of the pair flagged lost) also ``"backbone_flag"``."""
         pg = self.geocond.predict_proba(np.asarray(u, np.float64))
         pn = self.native.predict_proba(np.asarray(native, np.float64))
-        return {"geocond": pg, "native": pn, "fusion": 0.5 * (pg + pn)}
+        out = {"geocond": pg, "native": pn, "fusion": 0.5 * (pg + pn)}
+        if lost is not None:
+            if self.unflagged_native is None:
+                out["backbone_flag"] = pn
+            else:
+                p = self.unflagged_native.predict_proba(np.asarray(native, np.float64))
+                out["backbone_flag"] = np.where(np.asarray(lost, bool), self.flagged_rate, p)
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         return {"tau_deg": self.tau_deg, "geocond": self.geocond.to_dict(), "native": self.native.to_dict(),
-                "source": dict(self.source)}
+                "unflagged_native": self.unflagged_native.to_dict() if self.unflagged_native else None,
+                "flagged_rate": self.flagged_rate, "source": dict(self.source)}
 
 
 def _fit(scores: np.ndarray, fail: np.ndarray, what: str) -> PlattScaler:
@@ -94,6 +116,15 @@ def fit_failure_calibration(model: GeoCondModel, cal_table: PairTable, tau_deg: 
     fail = failure_labels(cal["err_ff"], tau)
     source = {"native": f"{split} split of {cal_table.meta.get('name', 'table')}, n={len(cal)}"}
     native = _fit(cal["native"].astype(np.float64), fail, "native")
+    lost = np.asarray(cal["lost"], bool)
+    unflagged, rate = None, float("nan")
+    if lost.any():  # without a flag the backbone's own signal is its native score
+        try:
+            unflagged = _fit(cal["native"][~lost].astype(np.float64), fail[~lost], "native (unflagged pairs)")
+        except ValueError:  # unflagged pairs all succeed (or all fail): their probability is the native one
+            unflagged = native
+        rate = float((fail[lost].sum() + 1.0) / (lost.sum() + 2.0))
+        source["backbone_flag"] = f"{source['native']}, {int(lost.sum())} flagged"
     if ckpt and abs(float(ckpt.get("tau_deg", np.nan)) - tau) < 1e-9:
         geocond = PlattScaler.from_dict({"a": ckpt["a"], "b": ckpt["b"]})
         source["geocond"] = f"checkpoint ({ckpt.get('split', '?')} split, n={ckpt.get('n', '?')})"
@@ -101,7 +132,7 @@ def fit_failure_calibration(model: GeoCondModel, cal_table: PairTable, tau_deg: 
         u = model.predict(cal["phi"], cal["psi"]).uncertainty
         geocond = _fit(u, fail, "geocond")
         source["geocond"] = source["native"]
-    return FailureCalibration(tau, geocond, native, source)
+    return FailureCalibration(tau, geocond, native, source, unflagged, rate)
 
 
 def calibration_metrics(probs: np.ndarray, failures: np.ndarray, n_bins: int = ECE_BINS,
@@ -135,12 +166,17 @@ def calibration_table(model: GeoCondModel, cal_table: PairTable, eval_tables: Ma
         if len(t) == 0:
             raise ValueError(f"eval table {name!r} has no rows")
         u = model.predict(t["phi"], t["psi"]).uncertainty
-        probs = cal.probabilities(u, t["native"])
+        lost = np.asarray(t["lost"], bool)
+        probs = cal.probabilities(u, t["native"], lost)
         fail = failure_labels(t["err_ff"], cal.tau_deg)
-        rows[name] = {s: calibration_metrics(probs[s], fail, n_bins, n_boot) for s in ("native", "geocond")}
+        rows[name] = {s: calibration_metrics(probs[s], fail, n_bins, n_boot) for s in SCORES}
         rows[name]["n_scenes"] = len(t.scenes)
         rows[name]["families"] = sorted(set(t["family"].tolist()))
-        curves[name] = {s: _reliability(probs[s], fail, n_bins) for s in ("native", "geocond")}
+        rows[name]["n_flagged"] = int(lost.sum())
+        if lost.any() and (~lost).sum() >= 2 and 0 < fail[~lost].sum() < (~lost).sum():
+            rows[name]["unflagged"] = {s: calibration_metrics(probs[s][~lost], fail[~lost], n_bins, n_boot)
+                                       for s in ("native", "geocond")}
+        curves[name] = {s: _reliability(probs[s], fail, n_bins) for s in SCORES}
     return {"tau_deg": cal.tau_deg, "calibration": cal.to_dict(), "n_bins": n_bins, "rows": rows,
             "_curves": curves}
 
@@ -244,7 +280,8 @@ def curation_experiment(model: GeoCondModel, cal_table: PairTable, eval_table: P
                         alphas: Sequence[float] = ALPHAS, tau_deg: float | None = None, n_trials: int = 20,
                         cal_fraction: float = 0.5, delta: float = 0.05, seed: int = 0,
                         calibration: FailureCalibration | None = None) -> dict[str, Any]:
-    """Conformal curation of ``eval_table``'s pairs with native, GeoCond and oracle scores.
+    """Conformal curation of ``eval_table``'s pairs with native, backbone-flag, GeoCond and oracle scores
+    (``"unflagged"``: native, GeoCond and oracle on the pairs the backbone did not flag).
 
     Failure probabilities come from :func:`fit_failure_calibration` on ``cal_table``; the
     conformal thresholds from random scene halves of ``eval_table`` (:func:`conformal_curation`).
@@ -253,10 +290,14 @@ def curation_experiment(model: GeoCondModel, cal_table: PairTable, eval_table: P
     if len(eval_table) == 0:
         raise ValueError("eval_table has no rows")
     u = model.predict(eval_table["phi"], eval_table["psi"]).uncertainty
-    probs = cal.probabilities(u, eval_table["native"])
-    res = conformal_curation({"native": probs["native"], "geocond": probs["geocond"]}, eval_table["err_ff"],
-                             eval_table["scene"], alphas=alphas, tau_deg=cal.tau_deg, n_trials=n_trials,
-                             cal_fraction=cal_fraction, delta=delta, seed=seed)
+    lost = np.asarray(eval_table["lost"], bool)
+    probs = cal.probabilities(u, eval_table["native"], lost)
+    kw = dict(alphas=alphas, tau_deg=cal.tau_deg, n_trials=n_trials, cal_fraction=cal_fraction, delta=delta, seed=seed)
+    res = conformal_curation({s: probs[s] for s in SCORES}, eval_table["err_ff"], eval_table["scene"], **kw)
+    res["n_flagged"] = int(lost.sum())
+    if lost.any() and np.unique(eval_table["scene"][~lost]).size >= 2:
+        res["unflagged"] = conformal_curation({s: probs[s][~lost] for s in ("native", "geocond")},
+                                              eval_table["err_ff"][~lost], eval_table["scene"][~lost], **kw)
     res["calibration"] = cal.to_dict()
     res["families"] = sorted(set(eval_table["family"].tolist()))
     res["model_id"] = model.model_id

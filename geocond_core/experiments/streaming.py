@@ -8,7 +8,8 @@ error over their pairs (pooled over streams) and the largest uncovered gap, the 
 distance between consecutive kept stream positions, the stream's ends included, over
 ``stream_length - 1`` (0 = every frame kept; mean over streams). Pairwise scores come from
 2-frame passes (:func:`geocond_core.experiments.viewsets.pairwise_passes`), available online as soon as
-both frames have arrived.
+both frames have arrived. ``backbone_flag`` evicts as ``native`` does with the backbone's own ranking
+(pairs its 2-frame pass could not place first, then native confidence).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from geocond_core.evaluation.run_summary import backbone_flag_score
 from geocond_core.learn.features import all_pairs
 from geocond_core.learn.head import GeoCondModel
 from geocond_core.learn.teachers import gt_pose_error
@@ -60,7 +62,7 @@ class StreamingConfig(SceneSource):
         return max(2, int(round((1.0 - discard) * self.stream_length)))
 
 
-EXPERIMENT_POLICIES = ("uniform", "reservoir", "overlap", "native", "fusion", "uncertainty", "offline")
+EXPERIMENT_POLICIES = ("uniform", "reservoir", "overlap", "native", "backbone_flag", "fusion", "uncertainty", "offline")
 
 
 def _stream_data(args: tuple[StreamingConfig, int]) -> dict[str, Any]:
@@ -118,7 +120,9 @@ def streaming_experiment(model: GeoCondModel, calibration: Any, config: Streamin
         ps = data["passes"]
         u = model.predict(ps.phi, ps.psi).uncertainty
         p = calibration.probabilities(u, ps.native)
+        flag = backbone_flag_score(~ps.valid, ps.native)  # a pair the 2-frame pass could not place: flagged
         mats = {"u": _matrix(ps.pairs, u, M), "native": _matrix(ps.pairs, ps.native, M),
+                "backbone_flag": _matrix(ps.pairs, flag, M),
                 "p_geocond": _matrix(ps.pairs, p["geocond"], M), "p_native": _matrix(ps.pairs, p["native"], M),
                 "overlap": _matrix(ps.pairs, data["overlap"], M)}
         cache: dict[tuple[int, ...], np.ndarray] = {}
@@ -139,6 +143,8 @@ def streaming_experiment(model: GeoCondModel, calibration: Any, config: Streamin
                     kept = run_buffer(pol, cap, mats, M, k=int(math.ceil(M / cap)))
                 elif pol == "reservoir":
                     kept = run_buffer(pol, cap, mats, M, seed=int(data["seed"]))
+                elif pol == "backbone_flag":
+                    kept = run_buffer("native", cap, mats, M, key="backbone_flag")
                 else:
                     kept = run_buffer(pol, cap, mats, M)
                 errs.setdefault((pol, d), []).append(evaluate(kept))

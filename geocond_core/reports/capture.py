@@ -15,7 +15,8 @@ __all__ = ["write_capture_report"]
 
 
 LABELS = {"oracle": "Oracle", "geocond": "GeoCond set-u", "geocond+native": "set-u + native",
-          "native": "Native confidence", "fixed": "Best fixed N", "all": "Capture all"}
+          "native": "Native confidence", "backbone_flag": "Backbone flag, then native", "fixed": "Best fixed N",
+          "all": "Capture all"}
 
 
 def write_capture_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Adaptive capture",
@@ -43,10 +44,11 @@ def write_capture_report(out_dir: str | Path, result: Mapping[str, Any], title: 
     plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    x = np.arange(len(POLICIES))
+    shown = [p for p in POLICIES if p in result["results"][slacks[0]]]
+    x = np.arange(len(shown))
     for k, s in enumerate(slacks):
-        ax.bar(x + (k - 0.5) * 0.38, [result["results"][s][p]["frames"] for p in POLICIES], 0.38, label=f"slack {s}")
-    ax.set_xticks(x, [LABELS[p] for p in POLICIES], rotation=20, ha="right")
+        ax.bar(x + (k - 0.5) * 0.38, [result["results"][s][p]["frames"] for p in shown], 0.38, label=f"slack {s}")
+    ax.set_xticks(x, [LABELS[p] for p in shown], rotation=20, ha="right")
     ax.set_ylabel("frames captured (mean)")
     ax.set_title("Adaptive capture")
     ax.legend()
@@ -58,7 +60,7 @@ def _policy_table(results: Mapping[str, Any], slacks: list[str]) -> list[str]:
     """Markdown rows: per policy, frames used, match rate and accuracy at each slack."""
     lines = ["| policy | " + " | ".join(f"frames (slack {s}) | match rate | accuracy" for s in slacks) + " |",
              "|---" * (1 + 3 * len(slacks)) + "|"]
-    for p in POLICIES:
+    for p in (p for p in POLICIES if p in results[slacks[0]]):
         cells = [f"{r['frames']:.2f} | {100 * r['match_rate']:.0f}% | {r['accuracy']:.1f}"
                  for r in (results[s][p] for s in slacks)]
         lines.append(f"| {LABELS[p]} | " + " | ".join(cells) + " |")

@@ -23,14 +23,23 @@ def write_calibration_report(out_dir: str | Path, result: Mapping[str, Any], tit
     lines = report_header(title, command)
     src = result["calibration"]["source"]
     lines += [f"Platt scaling of P(e > {tau:g} deg): GeoCond from {src['geocond']}; native from {src['native']}. "
-              f"ECE with {result['n_bins']} equal-width bins; AUROC with a bootstrap 95% CI.", "",
-              "| eval set | pairs | failure rate | score | ECE | Brier | AUROC [95% CI] |", "|---|---|---|---|---|---|---|"]
+              "backbone_flag is the backbone's own signals as a probability (a pair with a frame it flagged lost: "
+              "the calibration split's failure rate of flagged pairs; others: native, Platt-scaled on the unflagged "
+              "pairs; equal to native when nothing is flagged); \"unflagged\" rows: the pairs the backbone did not "
+              f"flag. ECE with {result['n_bins']} equal-width bins; AUROC with a bootstrap 95% CI.", "",
+              "| eval set | pairs | flagged | failure rate | score | ECE | Brier | AUROC [95% CI] |",
+              "|---|---|---|---|---|---|---|---|"]
     for name, row in result["rows"].items():
-        for s in ("native", "geocond"):
-            m = row[s]
-            ci = f" [{m['auroc_low']:.2f}, {m['auroc_high']:.2f}]" if "auroc_low" in m else ""
-            lines.append(f"| {name} ({', '.join(row['families'])}) | {m['n']} | {m['failure_rate']:.3f} | {s} | "
-                         f"{m['ece']:.3f} | {m['brier']:.3f} | {m['auroc']:.3f}{ci} |")
+        label = f"{name} ({', '.join(row['families'])})"
+        sets = [(label, row, ("native", "backbone_flag", "geocond"), row.get("n_flagged", 0))]
+        if "unflagged" in row:
+            sets.append((f"{label}, unflagged", row["unflagged"], ("native", "geocond"), 0))
+        for lab, r, scores, n_flag in sets:
+            for s in (x for x in scores if x in r):
+                m = r[s]
+                ci = f" [{m['auroc_low']:.2f}, {m['auroc_high']:.2f}]" if "auroc_low" in m else ""
+                lines.append(f"| {lab} | {m['n']} | {n_flag} | {m['failure_rate']:.3f} | {s} | "
+                             f"{m['ece']:.3f} | {m['brier']:.3f} | {m['auroc']:.3f}{ci} |")
     lines += ["", f"![reliability]({paths['reliability'].name})"]
     write_markdown(paths["report"], lines)
     _reliability_plot(paths["reliability"], result.get("_curves", {}))
@@ -44,8 +53,9 @@ def _reliability_plot(path: Path, curves: Mapping[str, Any]) -> None:
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4), squeeze=False)
     for ax, (name, c) in zip(axes[0], curves.items()):
         ax.plot([0, 1], [0, 1], "k--", lw=1)
-        for s, style in (("native", "s-"), ("geocond", "o-")):
-            ax.plot(c[s]["conf"], c[s]["freq"], style, label=s)
+        for s, style in (("native", "s-"), ("backbone_flag", "^-"), ("geocond", "o-")):
+            if s in c:
+                ax.plot(c[s]["conf"], c[s]["freq"], style, label=s)
         ax.set_title(name)
         ax.set_xlabel("predicted P(e > tau)")
         ax.set_ylabel("observed failure rate")
@@ -65,19 +75,18 @@ def write_curation_report(out_dir: str | Path, result: Mapping[str, Any], title:
               f"(delta = {result['delta']:g}) on a random {100 * result['cal_fraction']:.0f}% of the scenes "
               f"(~{result['n_cal_mean']:.0f} pairs) and measures yield and realised risk on the other scenes "
               f"(~{result['n_test_mean']:.0f} pairs); means over trials.", "",
-              "| alpha | native yield | GeoCond yield | oracle yield | native risk | GeoCond risk | oracle risk | "
-              "GeoCond / native |", "|---|---|---|---|---|---|---|---|"]
+              f"{result.get('n_flagged', 0)} pairs have a frame the backbone flagged lost; backbone_flag is its own "
+              "signals as a probability (see the calibration report).", ""]
     sc = result["scores"]
-    for a in result["alphas"]:
-        k = str(a)
-        n, g, o = sc["native"][k], sc["geocond"][k], sc["oracle"][k]
-        ratio = g["yield"] / n["yield"] if n["yield"] > 0 else float("inf")
-        lines.append(f"| {a:g} | {100 * n['yield']:.1f}% | {100 * g['yield']:.1f}% | {100 * o['yield']:.1f}% | "
-                     f"{n['risk']:.3f} | {g['risk']:.3f} | {o['risk']:.3f} | {ratio:.2f}x |")
+    lines += _yield_table(result, ("native", "backbone_flag", "geocond", "oracle"))
+    if "unflagged" in result:
+        u = result["unflagged"]
+        lines += ["", f"On the {u['n_pairs']} pairs the backbone did not flag ({100 * u['failure_rate']:.1f}% catastrophic):", ""]
+        lines += _yield_table(u, ("native", "geocond", "oracle"))
     lines += ["", "Risk = catastrophic rate among kept held-out pairs (0 when none is kept); worst trial and "
               "fraction of trials above alpha:", "", "| alpha | score | max risk | P(risk > alpha) |", "|---|---|---|---|"]
     for a in result["alphas"]:
-        for s in ("native", "geocond", "oracle"):
+        for s in (x for x in ("native", "backbone_flag", "geocond", "oracle") if x in sc):
             m = sc[s][str(a)]
             lines.append(f"| {a:g} | {s} | {m['risk_max']:.3f} | {m['exceed_rate']:.2f} |")
     lines += ["", f"![curation]({paths['curation'].name})"]
@@ -87,11 +96,28 @@ def write_curation_report(out_dir: str | Path, result: Mapping[str, Any], title:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     x = np.arange(len(result["alphas"]))
-    for k, s in enumerate(("native", "geocond", "oracle")):
-        ax.bar(x + (k - 1) * 0.27, [100 * sc[s][str(a)]["yield"] for a in result["alphas"]], 0.27, label=s)
+    shown = [s for s in ("native", "backbone_flag", "geocond", "oracle") if s in sc]
+    w = 0.8 / len(shown)
+    for k, s in enumerate(shown):
+        ax.bar(x + (k - (len(shown) - 1) / 2) * w, [100 * sc[s][str(a)]["yield"] for a in result["alphas"]], w, label=s)
     ax.set_xticks(x, [f"alpha={a:g}" for a in result["alphas"]])
     ax.set_ylabel("yield (% of held-out pairs kept)")
     ax.set_title("Conformal curation")
     ax.legend()
     save_figure(fig, paths["curation"])
     return paths
+
+
+def _yield_table(result: Mapping[str, Any], scores: tuple[str, ...]) -> list[str]:
+    """Yield and risk per alpha of ``scores`` (those present), and each one's yield over native's."""
+    sc = result["scores"]
+    shown = [s for s in scores if s in sc]
+    lines = ["| alpha | " + " | ".join(f"{s} yield" for s in shown) + " | " + " | ".join(f"{s} risk" for s in shown)
+             + " | GeoCond / native |", "|---" * (2 * len(shown) + 2) + "|"]
+    for a in result["alphas"]:
+        k = str(a)
+        n, g = sc["native"][k], sc["geocond"][k]
+        ratio = g["yield"] / n["yield"] if n["yield"] > 0 else float("inf")
+        lines.append(f"| {a:g} | " + " | ".join(f"{100 * sc[s][k]['yield']:.1f}%" for s in shown) + " | "
+                     + " | ".join(f"{sc[s][k]['risk']:.3f}" for s in shown) + f" | {ratio:.2f}x |")
+    return lines

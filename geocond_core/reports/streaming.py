@@ -15,7 +15,7 @@ __all__ = ["write_streaming_report"]
 
 
 LABELS = {"uniform": "Uniform every k-th", "reservoir": "Reservoir random", "overlap": "Overlap heuristic",
-          "native": "Native confidence", "fusion": "u + native fusion", "uncertainty": "GeoCond u-eviction",
+          "native": "Native confidence", "backbone_flag": "Backbone flag, then native", "fusion": "u + native fusion", "uncertainty": "GeoCond u-eviction",
           "offline": "Offline min-u ceiling"}
 
 

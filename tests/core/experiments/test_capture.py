@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 
 from geocond_core.learn.calibration import clopper_pearson_upper
-from geocond_core.experiments.capture import POLICIES, CaptureConfig, capture_experiment, evaluate_capture
+from geocond_core.experiments.capture import (POLICIES, CaptureConfig, CaptureSequence, capture_experiment,
+                                              capture_sequence_passes, evaluate_capture, score_capture_sequences)
 from geocond_core.reports.capture import write_capture_report
 from geocond_core.control.capture import capture_threshold, fixed_prefix_index, set_failure_score, should_request_views, stopping_index
 from geocond_core.experiments.curation import fit_failure_calibration
 from geocond_core.learn.train import TrainConfig, train_head
+from geocond_core.pairtable import PairTable
 from synthetic_table import synthetic_table
 
 
@@ -117,7 +119,7 @@ def _synthetic_scores(seed: int = 0, M: int = 200, L: int = 7):
     informative = np.clip(1.0 - good + 0.05 * rng.normal(size=(M, L)), 0, 1)
     noise = rng.random((M, L))
     return {"accuracy": acc, "frames": k + 2, "geocond": informative, "geocond+native": informative,
-            "native": noise}
+            "native": noise, "backbone_flag": noise}
 
 
 def test_evaluate_capture_orders_policies():
@@ -135,6 +137,14 @@ def test_evaluate_capture_orders_policies():
     assert r["native"]["frames"] > r["geocond"]["frames"] + 1.0
     assert r["native"]["match_rate"] >= 0.9
     assert r["fixed"]["frames"] == 8  # P(match at prefix k) = (k + 1) / 7 < 0.9 before the last
+    assert r["backbone_flag"] == r["native"]  # the same score: the same stops
+
+
+def test_evaluate_capture_leaves_out_a_policy_without_its_score():
+    sc = _synthetic_scores()
+    del sc["backbone_flag"]
+    r = evaluate_capture(sc, alpha=0.1, n_trials=4)
+    assert set(r) == set(POLICIES) - {"backbone_flag"}
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -179,3 +189,16 @@ def test_capture_experiment_runs_end_to_end(tmp_path):
     paths = write_capture_report(tmp_path, res)
     assert "Best fixed N" in paths["report"].read_text() and paths["capture"].stat().st_size > 0
     assert json.loads(paths["metrics"].read_text())["n_sequences"] == 3
+    # the backbone's flags reach its policy: flag every pair of the first prefixes of sequence 0
+    seqs = [CaptureSequence(s.index, s.seed, s.phi, s.psi, s.errors, s.regime, [np.zeros(len(e), bool) for e in s.errors])
+            for s in (capture_sequence_passes(cfg, k) for k in range(2))]
+    flagged = CaptureSequence(0, 0, seqs[0].phi, seqs[0].psi, seqs[0].errors, seqs[0].regime,
+                              [np.ones(len(e), bool) for e in seqs[0].errors])
+    lost = (table["err_ff"] > 10.0) & (np.arange(len(table)) % 2 == 0)  # a backbone flagging half its failures
+    cal = fit_failure_calibration(model, PairTable({**table.columns, "lost": lost}, table.meta), tau_deg=10.0)
+    base = score_capture_sequences(seqs, model, cal)
+    flag = score_capture_sequences([flagged, seqs[1]], model, cal)
+    assert cal.flagged_rate > 0.9 and not np.allclose(base["backbone_flag"], base["native"])  # unflagged: own Platt
+    np.testing.assert_allclose(flag["backbone_flag"][0], cal.flagged_rate)  # every pair flagged
+    np.testing.assert_array_equal(flag["backbone_flag"][1], base["backbone_flag"][1])
+    np.testing.assert_array_equal(flag["geocond"], base["geocond"])

@@ -12,6 +12,7 @@ from geocond_core.experiments.curation import calibration_metrics, calibration_t
 from geocond_core.reports.curation import write_calibration_report, write_curation_report
 from geocond_core.experiments.curation import _scene_split
 from geocond_core.learn.train import TrainConfig, train_head
+from geocond_core.pairtable import PairTable
 from synthetic_table import synthetic_table
 
 
@@ -172,4 +173,36 @@ def test_calibration_table_and_curation_reports(table, model, tmp_path):
         assert cur["scores"]["geocond"][a]["yield"] >= cur["scores"]["native"][a]["yield"]
     paths = write_curation_report(tmp_path / "cur", cur)
     assert "GeoCond / native" in paths["report"].read_text() and paths["curation"].stat().st_size > 0
-    assert set(json.loads(paths["metrics"].read_text())["scores"]) == {"native", "geocond", "oracle"}
+    assert set(json.loads(paths["metrics"].read_text())["scores"]) == {"native", "backbone_flag", "geocond", "oracle"}
+    # nothing is flagged on the synthetic table: the backbone's signals are its native score
+    np.testing.assert_array_equal(cal.probabilities(np.zeros(3), np.array([0.1, 0.5, 0.9]), np.zeros(3, bool))
+                                  ["backbone_flag"], cal.native.predict_proba(np.array([0.1, 0.5, 0.9])))
+    assert "unflagged" not in res["rows"]["in-domain"] and "unflagged" not in cur
+
+
+def _flag_failures(t, rate: float, seed: int):
+    """``t`` with ``lost`` set on a random ``rate`` of its catastrophic (> 10 deg) pairs."""
+    rng = np.random.default_rng(seed)
+    lost = (t["err_ff"] > 10.0) & (rng.random(len(t)) < rate)
+    return PairTable({**t.columns, "lost": lost}, t.meta)
+
+
+def test_backbone_flag_baseline_and_the_unflagged_pairs(table, model, tmp_path):
+    """A backbone that flags half of its failures: its own signal beats native confidence, and both
+    tables report the unflagged pairs apart (where GeoCond still separates what the flag missed)."""
+    flagged = _flag_failures(table, 0.5, 0)
+    cal = fit_failure_calibration(model, flagged, tau_deg=10.0)
+    assert cal.unflagged_native is not None and cal.flagged_rate > 0.9  # flagged pairs all fail (smoothed)
+    test = flagged.split("test")
+    res = calibration_table(model, flagged, {"in-domain": test}, calibration=cal, n_boot=0)
+    row = res["rows"]["in-domain"]
+    assert row["n_flagged"] == int(test["lost"].sum()) > 0
+    assert row["backbone_flag"]["auroc"] > row["native"]["auroc"] + 0.1
+    un = row["unflagged"]
+    assert un["geocond"]["n"] == len(test) - row["n_flagged"] and un["geocond"]["auroc"] > 0.8
+    text = write_calibration_report(tmp_path / "cal", res)["report"].read_text()
+    assert "| in-domain (indoor), unflagged |" in text and "backbone_flag" in text
+    cur = curation_experiment(model, flagged, test, n_trials=4, calibration=cal)
+    assert cur["n_flagged"] == row["n_flagged"] and set(cur["unflagged"]["scores"]) == {"native", "geocond", "oracle"}
+    assert cur["unflagged"]["n_pairs"] == len(test) - row["n_flagged"]
+    assert "did not flag" in write_curation_report(tmp_path / "cur", cur)["report"].read_text()

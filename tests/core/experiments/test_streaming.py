@@ -177,12 +177,14 @@ def test_streaming_experiment_runs_end_to_end(tmp_path):
     cal = fit_failure_calibration(model, table, tau_deg=10.0)
     cfg = StreamingConfig(family="indoor", n_streams=1, stream_length=6, width=160, height=120, discards=(0.5,))
     res = streaming_experiment(model, cal, cfg)
-    assert set(res["policies"]) == {"uniform", "reservoir", "overlap", "native", "fusion", "uncertainty", "offline"}
+    assert set(res["policies"]) == {"uniform", "reservoir", "overlap", "native", "backbone_flag", "fusion",
+                                    "uncertainty", "offline"}
     for pol, row in res["policies"].items():
         r = row["0.5"]
         assert r["kept"] == 3 and r["n_pairs"] == 3  # one 3-frame pass: 3 pairs
         assert 0 <= r["median_err"] <= 180 and 0 < r["gap"] <= 1
     assert res["full"]["n_pairs"] == 15
     paths = write_streaming_report(tmp_path, res)
-    assert "GeoCond u-eviction" in paths["report"].read_text() and paths["streaming"].stat().st_size > 0
+    text = paths["report"].read_text()
+    assert "GeoCond u-eviction" in text and "Backbone flag, then native" in text and paths["streaming"].stat().st_size > 0
     assert json.loads(paths["metrics"].read_text())["n_streams"] == 1
