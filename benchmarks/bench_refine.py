@@ -7,7 +7,10 @@ per tuple (untimed) and :func:`geocond_core.control.refine.bundle_adjust` is tim
 (median per tuple; median / p90 / max over tuples). Problem sizes and the reprojection error
 before / after are reported alongside.
 
-Usage: ``python benchmarks/bench_refine.py [--runs 3] [--seeds 2]``
+``--covariance`` times it with bundle adjustment's relative-pose covariances (what the predictor
+asks for when its covariance model has ``ba_scales``).
+
+Usage: ``python benchmarks/bench_refine.py [--runs 3] [--seeds 2] [--covariance]``
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--covariance", action="store_true", help="also estimate the relative-pose covariances")
     args = ap.parse_args()
     bb = ClassicalBackbone()
     results = []
@@ -48,7 +52,7 @@ def main() -> None:
         ts, ba = [], None
         for _ in range(args.runs):
             t = time.perf_counter()
-            ba = bundle_adjust(res)
+            ba = bundle_adjust(res, covariance=args.covariance)
             ts.append(time.perf_counter() - t)
         ms = statistics.median(ts) * 1e3
         times.append(ms)
@@ -63,6 +67,7 @@ def main() -> None:
         "frames": 5,
         "tuples": len(results),
         "runs_per_tuple": args.runs,
+        "covariance": bool(args.covariance),
         "median_ms": round(statistics.median(times), 1),
         "p90_ms": round(float(np.percentile(times, 90)), 1),
         "max_ms": round(max(times), 1),

@@ -42,6 +42,10 @@ a column is loaded only when every shard holds it):
 =====================  ========  ===========================================================
 psi_gt                 (P, 7)    pose encoding of the ground-truth ``T_ij`` (the covariance
                                  model's target, :mod:`geocond_core.control.covariance`)
+ba_var                 (P, 5)    bundle adjustment's own variances of ``psi_ba`` for unit pixel
+                                 noise (``rx, ry, rz, b1, b2``, rad^2,
+                                 :func:`geocond_core.control.ba_covariance.ba_variances`; NaN
+                                 where BA placed no pose)
 =====================  ========  ===========================================================
 """
 
@@ -89,6 +93,7 @@ COLUMNS: Mapping[str, tuple[tuple[int, ...], str]] = {
 #: optional columns, same layout as :data:`COLUMNS`: validated when present, never required
 OPTIONAL_COLUMNS: Mapping[str, tuple[tuple[int, ...], str]] = {
     "psi_gt": ((7,), "f8"),
+    "ba_var": ((5,), "f8"),
 }
 
 

@@ -28,7 +28,7 @@ from geocond_ros.conversions import (MessageError, backbone_output_to_prediction
                                      edge_frame_ids, image_batch_to_arrays, transform_to_matrix)
 
 __all__ = ["BatchInputError", "BatchResult", "assess_batch", "assess_prediction", "decision_policy", "edge_array_message", "edge_array_cdr", "markers_message",
-           "edges_from_message", "edge_covariances", "resolve_covariance_model"]
+           "edges_from_message", "edge_covariances", "resolve_covariance_model", "uses_ba_covariance"]
 
 
 class BatchInputError(InputError):
@@ -38,7 +38,9 @@ class BatchInputError(InputError):
 @dataclass(frozen=True, eq=False)
 class BatchResult:
     """``assessment`` of ``prediction``; ``T_refined (P,4,4)`` and ``refined (P,)``: the bundle-adjusted
-    relative pose of each edge whose two frames BA placed (elsewhere the feed-forward pose, False)."""
+    relative pose of each edge whose two frames BA placed (elsewhere the feed-forward pose, False);
+    ``ba_var (P, 5)``: BA's own unit-noise variances of the refined poses
+    (:func:`geocond_core.control.ba_covariance.pair_ba_variances`; NaN elsewhere or when not asked for)."""
 
     batch_id: int
     prediction: Prediction
@@ -46,6 +48,7 @@ class BatchResult:
     policy: DecisionPolicy
     T_refined: np.ndarray
     refined: np.ndarray
+    ba_var: np.ndarray | None = None
 
 
 def _image_intrinsics(pred: Prediction, K_batch: np.ndarray | None, image_hw: tuple[int, int]) -> np.ndarray:
@@ -61,18 +64,19 @@ def _image_intrinsics(pred: Prediction, K_batch: np.ndarray | None, image_hw: tu
 
 
 def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionPolicy, refinement: str = "gated",
-                 *, stride: int | None = None) -> BatchResult:
-    """Assess one matched batch; raises :class:`BatchInputError` for bad input."""
+                 *, stride: int | None = None, ba_covariance: bool = False) -> BatchResult:
+    """Assess one matched batch; raises :class:`BatchInputError` for bad input. ``ba_covariance``: also
+    estimate bundle adjustment's covariance of the refined poses (:func:`uses_ba_covariance`)."""
     try:
         arrays = image_batch_to_arrays(batch, copy=False)  # pixels copied only to refine
         pred = backbone_output_to_prediction(output)
     except MessageError as exc:
         raise BatchInputError(str(exc)) from exc
-    return _assess(arrays, pred, int(output.batch_id), model, policy, refinement, stride)
+    return _assess(arrays, pred, int(output.batch_id), model, policy, refinement, stride, ba_covariance)
 
 
 def assess_prediction(batch: Any, pred: Prediction, batch_id: int, model: GeoCondModel, policy: DecisionPolicy,
-                      refinement: str = "gated", *, stride: int | None = None) -> BatchResult:
+                      refinement: str = "gated", *, stride: int | None = None, ba_covariance: bool = False) -> BatchResult:
     """:func:`assess_batch` with the backbone's ``Prediction`` in hand (the assessor: its own pass,
     :func:`geocond_ros.conversions.as_transmitted`, so the result equals the predictor's on the
     published message); ``batch`` an ``ImageBatch`` (or a message with its fields)."""
@@ -80,11 +84,18 @@ def assess_prediction(batch: Any, pred: Prediction, batch_id: int, model: GeoCon
         arrays = image_batch_to_arrays(batch, copy=False)
     except MessageError as exc:
         raise BatchInputError(str(exc)) from exc
-    return _assess(arrays, pred, batch_id, model, policy, refinement, stride)
+    return _assess(arrays, pred, batch_id, model, policy, refinement, stride, ba_covariance)
+
+
+def uses_ba_covariance(covariance_model: Any) -> bool:
+    """Whether ``covariance_model`` publishes bundle adjustment's own covariance for refined edges
+    (it has ``ba_scales``): then the predictor asks BA for it."""
+    return getattr(covariance_model, "ba_scales", None) is not None
 
 
 def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred: Prediction, batch_id: int,
-            model: GeoCondModel, policy: DecisionPolicy, refinement: str, stride: int | None) -> BatchResult:
+            model: GeoCondModel, policy: DecisionPolicy, refinement: str, stride: int | None,
+            ba_covariance: bool = False) -> BatchResult:
     frame_ids, images, K_batch = arrays
     if not np.array_equal(frame_ids, pred.frame_ids):
         raise BatchInputError(f"BackboneOutput.frame_ids: {pred.frame_ids.tolist()} do not match "
@@ -94,21 +105,25 @@ def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred
     except ValueError as exc:
         raise BatchInputError(f"BackboneOutput: {exc}") from exc
     T_ref, refined = a.T_ff.copy(), np.zeros(len(a.u), bool)
+    ba_var = np.full((len(a.u), 5), np.nan)
     if refinement == "always" or (refinement == "gated" and (a.decision == REFINE).any()):
+        from geocond_core.control.ba_covariance import pair_ba_variances
         from geocond_core.control.refine import refine_from_images
 
         K_img = _image_intrinsics(pred, K_batch, images[0].shape[:2])
-        ba = refine_from_images([np.array(im, order="C") for im in images], K_img, frame_ids)
+        ba = refine_from_images([np.array(im, order="C") for im in images], K_img, frame_ids, covariance=ba_covariance)
         if ba.success and ba.prediction is not None:
             placed = ~ba.prediction.lost
             refined = placed[a.pairs[:, 0]] & placed[a.pairs[:, 1]]
             T_ba = relative_poses(ba.extrinsics, a.pairs)
+            if ba_covariance:  # scale-free (rotation, direction): BA's own poses
+                ba_var = np.where(refined[:, None], pair_ba_variances(ba.relative_covariance, a.pairs, T_ba), np.nan)
             # rescale to the feed-forward translation length: only directions are comparable
             n_ff = np.linalg.norm(a.T_ff[:, :3, 3], axis=1)
             n_ba = np.linalg.norm(T_ba[:, :3, 3], axis=1)
             T_ba[:, :3, 3] *= np.where(n_ba > 0, n_ff / np.where(n_ba > 0, n_ba, 1.0), 0.0)[:, None]
             T_ref[refined] = T_ba[refined]
-    return BatchResult(int(batch_id), pred, a, policy, T_ref, refined)
+    return BatchResult(int(batch_id), pred, a, policy, T_ref, refined, ba_var)
 
 
 def decision_policy(p: Any, model: GeoCondModel) -> DecisionPolicy:
@@ -145,14 +160,15 @@ def edge_covariances(result: BatchResult, covariance_model: Any = None) -> np.nd
     """``(P, 36)`` row-major covariances of the recommended poses (refined when refined), ROS order.
 
     With a :class:`~geocond_core.control.covariance.CovarianceModel`: its calibrated covariance of
-    ``T_true = T_est Exp(xi)``; without one: the u-derived isotropic fallback
+    ``T_true = T_est Exp(xi)`` (bundle adjustment's own for the refined edges that have ``ba_var``,
+    when the model has ``ba_scales``); without one: the u-derived isotropic fallback
     (:func:`~geocond_ros.conversions.covariance_from_uncertainty`).
     """
     a = result.assessment
     T_rec = np.where(result.refined[:, None, None], result.T_refined, a.T_ff)
     if covariance_model is None:
         return covariance_from_uncertainty(a.u, np.linalg.norm(T_rec[:, :3, 3], axis=1))
-    cov = covariance_model.covariance(a.phi, a.u, a.g, result.refined.astype(np.float64), T_rec)
+    cov = covariance_model.covariance(a.phi, a.u, a.g, result.refined.astype(np.float64), T_rec, ba=result.ba_var)
     return cov.reshape(len(cov), 36)
 
 

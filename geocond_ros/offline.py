@@ -123,14 +123,15 @@ def evaluate_bag(bag: str | Path, model: GeoCondModel, policy: DecisionPolicy = 
     from rclpy.serialization import deserialize_message, serialize_message
 
     from geocond_ros.conversions import make_header, pose_to_matrix
-    from geocond_ros.edges import assess_batch, edge_array_message, edges_from_message
+    from geocond_ros.edges import assess_batch, edge_array_message, edges_from_message, uses_ba_covariance
     from msg_defs.msg import EdgeReliabilityArray
 
     parts, gt, lost, model_id = [], {}, {}, model.model_id
     for entry in read_bag_batches(bag):
         lost[int(entry["output"].batch_id)] = {int(f): bool(x) for f, x in zip(entry["output"].frame_ids,
                                                                                entry["output"].lost)}
-        result = assess_batch(entry["batch"], entry["output"], model, policy, refinement, stride=stride)
+        result = assess_batch(entry["batch"], entry["output"], model, policy, refinement, stride=stride,
+                              ba_covariance=uses_ba_covariance(covariance_model))
         header = entry["output"].header
         msg = edge_array_message(make_header(header.stamp, header.frame_id), result, model_id, covariance_model)
         # through CDR, as a subscriber receives it (float32 fields rounded the same way)

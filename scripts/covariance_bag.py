@@ -4,8 +4,10 @@
     python scripts/covariance_bag.py bags/demo/demo.mcap --model geocond_core/models/geocond_general.pt
 
 Runs the predictor's computation over the bag (geocond_ros.offline.evaluate_bag: the same
-messages, through CDR) twice: with the learned covariance model beside the checkpoint and with
-the u-derived fallback, and prints, for the trusted edges (KEEP / REFINE), the rotation and
+messages, through CDR): with the covariance model beside the checkpoint ("covariance model":
+bundle adjustment's own covariance for refined edges when the file has BA scales, else the learned
+one), with its learned part alone ("learned only", when it has BA scales) and with the u-derived
+fallback, and prints, for the trusted edges (KEEP / REFINE), the rotation and
 translation-direction NEES median and 95 % coverage of the recommended pose (refined when refined)
 as JSON. The covariance is read back from the messages.
 """
@@ -45,12 +47,18 @@ def main(argv=None) -> int:
     ap.add_argument("--refinement", default="gated", choices=["off", "gated", "always"])
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
+    from dataclasses import replace
+
     head = load_checkpoint(args.model)
+    model = resolve_covariance_model(args.model, "", head.model_id)
+    if model is None:
+        raise SystemExit(f"no covariance model beside {args.model}")
+    settings = [("covariance model", model)]
+    if model.ba_scales is not None:
+        settings.append(("learned only", replace(model, ba_scales=None)))
+    settings.append(("u-derived fallback", None))
     res = {}
-    for name, value in (("learned", ""), ("u-derived fallback", "none")):
-        cov = resolve_covariance_model(args.model, value, head.model_id)
-        if name == "learned" and cov is None:
-            raise SystemExit(f"no covariance model beside {args.model}")
+    for name, cov in settings:
         run = evaluate_bag(args.bag, head, refinement=args.refinement, covariance_model=cov)
         c = bag_consistency(run)
         res[name] = {"n": c["n"], **{b: {k: c[b][k] for k in ("nees_median", "coverage95")}

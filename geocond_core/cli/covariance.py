@@ -3,9 +3,12 @@
 * ``fit TABLE --model CKPT``: trains :class:`geocond_core.control.covariance.CovarianceModel` on the
   table's train split (the head's ``u, g`` as inputs), early-stops and calibrates it on the val
   split, writes ``--out`` (default: beside the checkpoint, ``X.pt`` -> ``X.cov.json``, where the
-  predictor finds it).
+  predictor finds it). When the table has the ``ba_var`` column it also calibrates bundle
+  adjustment's own covariance of the refined edges (``ba_scales``); ``--ba-only`` does only that,
+  on the existing model file (its learned part unchanged).
 * ``eval TABLE --model CKPT --report DIR``: NEES and ellipsoid coverage per split and family
-  (:func:`geocond_core.evaluation.evaluate.covariance_consistency`), ``report.md``, ``metrics.json`` and plots.
+  (:func:`geocond_core.evaluation.evaluate.covariance_consistency`), ``report.md``, ``metrics.json`` and plots;
+  with ``ba_scales`` also the learned part alone on the same edges.
 
 The table needs the ``psi_gt`` column (tables built by this version of ``geocond dataset build``).
 """
@@ -31,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--out", type=Path, default=None, help="output file (default: <model>.cov.json)")
     f.add_argument("--seed", type=int, default=0, help="seed of the fit")
     f.add_argument("--hidden", type=int, default=16, help="hidden width of the covariance model")
+    f.add_argument("--ba-only", action="store_true",
+                   help="only calibrate the BA covariance of refined edges (needs the ba_var column) on the "
+                        "val split, into the existing model file (default: <model>.cov.json)")
     f.set_defaults(func=run_fit)
     e = cmd.add_parser("eval", help="NEES / coverage per split")
     e.add_argument("table", type=Path)
@@ -72,14 +78,28 @@ def run_fit(args: argparse.Namespace) -> int:
     from geocond_core.control.covariance import fit_covariance_model, save_covariance_model, sidecar_path
     from geocond_core.learn.head import load_checkpoint
 
+    from dataclasses import replace
+
+    from geocond_core.control.covariance import fit_ba_scales, load_covariance_model, table_errors
+
     head = load_checkpoint(args.model)
     t = _table(args.table, args.family)
-    model = fit_covariance_model(t.split("train"), t.split("val"), head, seed=args.seed, hidden=args.hidden)
     argv = sys.argv[sys.argv.index("fit") + 1:] if "fit" in sys.argv else []
-    model.data["command"] = "geocond covariance fit " + " ".join(shlex.quote(a) for a in argv)  # type: ignore[index]
-    out = save_covariance_model(model, args.out or sidecar_path(args.model))
-    print(f"covariance model {out}: calibration scales {model.scales}, {model.data['train_pairs']} training pairs, "
-          f"{model.data['val_trusted']} trusted validation pairs")
+    command = "geocond covariance fit " + " ".join(shlex.quote(a) for a in argv)
+    out = args.out or sidecar_path(args.model)
+    if args.ba_only:
+        if "ba_var" not in t.columns:
+            raise SystemExit(f"geocond covariance fit --ba-only: {args.table} has no ba_var column (rebuild it)")
+        old = load_covariance_model(out, head.model_id)
+        val = t.split("val")
+        model = replace(old, ba_scales=fit_ba_scales(table_errors(val, head), ~np.asarray(val["lost"], bool)),
+                        data={**old.data, "ba_command": command})
+    else:
+        model = fit_covariance_model(t.split("train"), t.split("val"), head, seed=args.seed, hidden=args.hidden)
+        model.data["command"] = command  # type: ignore[index]
+    save_covariance_model(model, out)
+    print(f"covariance model {out}: calibration scales {model.scales}, BA scales {model.ba_scales}, "
+          f"{model.data.get('train_pairs')} training pairs, {model.data.get('val_trusted')} trusted validation pairs")
     return 0
 
 
@@ -92,11 +112,15 @@ def run_eval(args: argparse.Namespace) -> int:
     head = load_checkpoint(args.model)
     cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)
     t = _table(args.table, args.family)
+    from dataclasses import replace
+
     res = covariance_consistency(t, head, cov_model)
+    learned = covariance_consistency(t, head, replace(cov_model, ba_scales=None)) if cov_model.ba_scales else None
     argv = sys.argv[sys.argv.index("eval") + 1:] if "eval" in sys.argv else []
     write_covariance_report(args.report, res, head.model_id, dict(cov_model.scales),
                             args.title or f"Edge covariance: {args.table.name}",
-                            "geocond covariance eval " + " ".join(shlex.quote(a) for a in argv))
+                            "geocond covariance eval " + " ".join(shlex.quote(a) for a in argv), cov_model.ba_scales,
+                            learned_only=learned)
     for split, r in res.items():
         a = r["all"]
         if a["n"]:

@@ -35,8 +35,15 @@ tanh MLP trained with the Gaussian negative log-likelihood of the error vector
 with ``refined = 0`` and bundle-adjusted pose with ``refined = 1``), early-stopped on the
 validation NLL. The parallax, baseline and rotation features enter as ``log1p``, so the
 direction variance can grow as parallax falls. Calibration: one scale per block
-(rotation, direction) so that the median NEES of the validation split's trusted edges
-(KEEP / REFINE) equals the chi2 median (3 dof: 2.366, 2 dof: 1.386).
+(rotation, direction) from the validation split's trusted edges (KEEP / REFINE),
+:func:`calibration_scale`.
+
+Refined edges: bundle adjustment's own covariance of the refined pose
+(:attr:`geocond_core.control.refine.BAResult.relative_covariance`, unit pixel noise) in the five
+variances above (:func:`geocond_core.control.ba_covariance.ba_variances`), times one pixel variance per block
+(:attr:`CovarianceModel.ba_scales`, :func:`fit_ba_scales` on the validation split's trusted refined
+edges, the same rule), replaces the learned variances where the model has ``ba_scales`` and the
+edge has them (tables: the ``ba_var`` column).
 
 Serialisation: its own versioned JSON file (:func:`save_covariance_model`,
 :func:`load_covariance_model`), by default beside the head's checkpoint
@@ -60,7 +67,7 @@ from geocond_core.geometry import matrix_to_axis_angle, quat_to_matrix
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError", "CovarianceModel",
            "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
-           "nees", "coverage", "table_errors", "fit_covariance_model", "save_covariance_model",
+           "nees", "coverage", "fit_ba_scales", "table_errors", "fit_covariance_model", "save_covariance_model",
            "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "consistency", "covariance_nees",
            "consistency_from_nees", "LEVELS"]
 
@@ -213,7 +220,10 @@ class CovarianceModel:
 
     ``mean``/``std (10,)`` input standardisation, ``W1 (H, 10)``, ``b1 (H,)``, ``W2 (5, H)``,
     ``b2 (5,)``, ``scales``: calibration factor per block, ``scale_std``: relative length std,
-    ``head_model_id``: the head whose outputs it reads; ``data``: provenance and metrics.
+    ``head_model_id``: the head whose outputs it reads; ``data``: provenance and metrics;
+    ``ba_scales``: per block, the factor (pixel variance) on bundle adjustment's own unit-noise
+    variances (:func:`geocond_core.control.ba_covariance.ba_variances`), used for refined edges that
+    have them (None: the MLP for all).
     """
 
     mean: np.ndarray
@@ -228,6 +238,7 @@ class CovarianceModel:
     data: Mapping[str, Any] = field(default_factory=dict)
     min_log_var: float = math.log(1e-10)
     max_log_var: float = math.log(10.0)
+    ba_scales: Mapping[str, float] | None = None
 
     def raw_log_variances(self, x: np.ndarray) -> np.ndarray:
         """Uncalibrated log-variances ``(P, 5)`` of raw inputs ``x (P, 10)``."""
@@ -236,18 +247,43 @@ class CovarianceModel:
         return np.clip(h @ self.W2.T + self.b2, self.min_log_var, self.max_log_var)
 
     def variances(self, phi: np.ndarray, u: np.ndarray, g: np.ndarray, refined: np.ndarray,
-                  calibrated: bool = True) -> np.ndarray:
-        """Variances ``(P, 5)`` [rad^2]: ``rx, ry, rz`` (camera-i axes), direction ``b1, b2``."""
-        var = np.exp(self.raw_log_variances(model_inputs(phi, u, g, refined)))
+                  calibrated: bool = True, ba: np.ndarray | None = None) -> np.ndarray:
+        """Variances ``(P, 5)`` [rad^2]: ``rx, ry, rz`` (camera-i axes), direction ``b1, b2``.
+
+        ``ba (P, 5)``: bundle adjustment's unit-noise variances of the refined poses (NaN rows
+        elsewhere); with :attr:`ba_scales` (and ``calibrated``) the refined rows that have them get
+        ``ba * ba_scales`` instead of the MLP's.
+        """
+        return self.input_variances(model_inputs(phi, u, g, refined), calibrated, ba)
+
+    def input_variances(self, x: np.ndarray, calibrated: bool = True, ba: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`variances` of raw inputs ``x (P, 10)`` (:func:`model_inputs`; the last column is ``refined``)."""
+        var = np.exp(self.raw_log_variances(x))
         if calibrated:
             for block, cols in BLOCKS.items():
                 var[:, list(cols)] *= float(self.scales[block])
+            use = self.uses_ba(ba, x[:, -1])
+            if use.any():
+                b = np.asarray(ba, np.float64)
+                for block, cols in BLOCKS.items():
+                    var[np.ix_(use, list(cols))] = b[np.ix_(use, list(cols))] * float(self.ba_scales[block])
         return var
 
+    def uses_ba(self, ba: np.ndarray | None, refined: np.ndarray) -> np.ndarray:
+        """``(P,)`` bool: the rows whose variances come from bundle adjustment (see :meth:`variances`)."""
+        P = len(np.atleast_1d(refined))
+        if ba is None or self.ba_scales is None:
+            return np.zeros(P, bool)
+        b = np.asarray(ba, np.float64)
+        if b.shape != (P, 5):
+            raise CovarianceError(f"ba: expected ({P}, 5) variances, got {b.shape}")
+        return (np.asarray(refined) > 0.5) & np.isfinite(b).all(1) & (b > 0).all(1)
+
     def covariance(self, phi: np.ndarray, u: np.ndarray, g: np.ndarray, refined: np.ndarray,
-                   T_est: np.ndarray) -> np.ndarray:
-        """Calibrated 6x6 covariances ``(P, 6, 6)``, ROS order, of the recommended poses ``T_est (P,4,4)``."""
-        return assemble_covariance(self.variances(phi, u, g, refined), T_est, self.scale_std)
+                   T_est: np.ndarray, ba: np.ndarray | None = None) -> np.ndarray:
+        """Calibrated 6x6 covariances ``(P, 6, 6)``, ROS order, of the recommended poses ``T_est (P,4,4)``
+        (``ba``: see :meth:`variances`)."""
+        return assemble_covariance(self.variances(phi, u, g, refined, ba=ba), T_est, self.scale_std)
 
     def check_head(self, head_model_id: str) -> None:
         """Raise :class:`CovarianceError` when this model was trained on another head's outputs."""
@@ -269,7 +305,8 @@ def save_covariance_model(model: CovarianceModel, path: str | Path) -> Path:
                "output_names": list(OUTPUT_NAMES), "mean": model.mean.tolist(), "std": model.std.tolist(),
                "W1": model.W1.tolist(), "b1": model.b1.tolist(), "W2": model.W2.tolist(), "b2": model.b2.tolist(),
                "scales": dict(model.scales), "scale_std": model.scale_std, "head_model_id": model.head_model_id,
-               "min_log_var": model.min_log_var, "max_log_var": model.max_log_var, "data": dict(model.data)}
+               "min_log_var": model.min_log_var, "max_log_var": model.max_log_var, "data": dict(model.data),
+               "ba_scales": dict(model.ba_scales) if model.ba_scales is not None else None}
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(payload, indent=1) + "\n")
     tmp.replace(path)
@@ -297,6 +334,7 @@ def load_covariance_model(path: str | Path, head_model_id: str | None = None) ->
         arr = {k: np.asarray(d[k], np.float64) for k in ("mean", "std", "W1", "b1", "W2", "b2")}
         scales = {b: float(d["scales"][b]) for b in BLOCKS}
         scale_std = float(d["scale_std"])
+        ba_scales = None if d.get("ba_scales") is None else {b: float(d["ba_scales"][b]) for b in BLOCKS}
     except (KeyError, TypeError, ValueError) as exc:
         raise CovarianceError(f"{path}: missing or malformed field ({type(exc).__name__}: {exc})") from exc
     n_in, H = len(INPUT_NAMES), len(arr["b1"])
@@ -310,9 +348,11 @@ def load_covariance_model(path: str | Path, head_model_id: str | None = None) ->
         raise CovarianceError(f"{path}: std must be > 0")
     if not all(math.isfinite(s) and s > 0 for s in scales.values()) or not (math.isfinite(scale_std) and scale_std > 0):
         raise CovarianceError(f"{path}: scales {scales} and scale_std {scale_std} must be finite and > 0")
+    if ba_scales is not None and not all(math.isfinite(s) and s > 0 for s in ba_scales.values()):
+        raise CovarianceError(f"{path}: ba_scales {ba_scales} must be finite and > 0")
     model = CovarianceModel(scales=scales, scale_std=scale_std, head_model_id=str(d.get("head_model_id", "")),
                             data=dict(d.get("data", {})), min_log_var=float(d.get("min_log_var", math.log(1e-10))),
-                            max_log_var=float(d.get("max_log_var", math.log(10.0))), **arr)
+                            max_log_var=float(d.get("max_log_var", math.log(10.0))), ba_scales=ba_scales, **arr)
     if head_model_id is not None:
         model.check_head(head_model_id)
     return model
@@ -325,7 +365,8 @@ def table_errors(table: Any, head: Any, policy: Any = None) -> dict[str, np.ndar
     Returns ``x_ff``/``x_ba (P, 10)`` inputs (``refined`` 0 / 1), ``e_ff``/``e_ba (P, 5)`` errors
     (``phi`` then ``delta``, rad) of the feed-forward and bundle-adjusted poses, ``decision (P,)``,
     ``trusted (P,)`` (KEEP / REFINE), ``recommended_ba (P,)`` (REFINE: the BA pose is the one
-    recommended), ``u``, ``g``.
+    recommended), ``u``, ``g``, and ``ba_var (P, 5)``: the table's ``ba_var`` column (NaN when it
+    has none).
     """
     from geocond_core.control.decisions import KEEP, REFINE, DecisionPolicy, decide
 
@@ -342,7 +383,8 @@ def table_errors(table: Any, head: Any, policy: Any = None) -> dict[str, np.ndar
     return {"x_ff": model_inputs(table["phi"], u, g, 0.0), "x_ba": model_inputs(table["phi"], u, g, 1.0),
             "e_ff": np.column_stack([phi_ff, d_ff]), "e_ba": np.column_stack([phi_ba, d_ba]),
             "decision": decision, "trusted": (decision == KEEP) | (decision == REFINE),
-            "recommended_ba": decision == REFINE, "u": u, "g": g}
+            "recommended_ba": decision == REFINE, "u": u, "g": g,
+            "ba_var": np.asarray(table["ba_var"], np.float64) if "ba_var" in table.columns else np.full((len(u), 5), np.nan)}
 
 
 def _recommended(te: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -412,12 +454,31 @@ def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, s
     raw = np.exp(model.raw_log_variances(xr[t]))
     scales = {block: calibration_scale(nees(er[t][:, list(cols)], raw[:, list(cols)]), len(cols))
               for block, cols in BLOCKS.items()}
+    ba_scales = fit_ba_scales(va, keep_va) if np.isfinite(va["ba_var"]).all(1).any() else None
     data = {"train_pairs": int(keep_tr.sum()), "val_pairs": int(keep_va.sum()), "val_trusted": int(t.sum()),
             "train_scenes": sorted(set(train["scene"].tolist())), "val_scenes": sorted(set(val["scene"].tolist())),
             "epochs": epoch + 1, "val_nll": best, "hidden": hidden, "seed": seed, "rows": rows,
             "table": str(train.meta.get("name", "")), "families": sorted(set(train["family"].tolist()))}
+    if ba_scales is not None:
+        data["val_ba"] = int(_ba_rows(va, keep_va).sum())
     return CovarianceModel(mean=mean, std=std, W1=W1, b1=b1, W2=W2, b2=b2, scales=scales, scale_std=scale_std,
-                           head_model_id=head.model_id, data=data)
+                           head_model_id=head.model_id, data=data, ba_scales=ba_scales)
+
+
+def _ba_rows(te: Mapping[str, np.ndarray], keep: np.ndarray) -> np.ndarray:
+    b = te["ba_var"]
+    return keep & te["trusted"] & te["recommended_ba"] & np.isfinite(b).all(1) & (b > 0).all(1)
+
+
+def fit_ba_scales(val: Mapping[str, np.ndarray], keep: np.ndarray | None = None) -> dict[str, float]:
+    """Per block, the factor on bundle adjustment's unit-noise variances (``ba_var``) of the trusted,
+    refined rows of :func:`table_errors` ``val`` (and ``keep``), by :func:`calibration_scale`: the
+    pixel variance those variances need, with the same 50 % / 95 % rule as the learned model's."""
+    rows = _ba_rows(val, np.ones(len(val["u"]), bool) if keep is None else np.asarray(keep, bool))
+    if rows.sum() < 5:
+        raise CovarianceError(f"too few refined trusted validation pairs with BA variances ({int(rows.sum())})")
+    e, b = val["e_ba"][rows], val["ba_var"][rows]
+    return {block: calibration_scale(nees(e[:, list(cols)], b[:, list(cols)]), len(cols)) for block, cols in BLOCKS.items()}
 
 
 #: the NEES median interval the calibration keeps (chi2(3) median 2.37 and chi2(2) median 1.39 lie inside)
@@ -445,8 +506,15 @@ def calibration_scale(raw_nees: np.ndarray, dof: int) -> float:
 LEVELS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
 
 
+#: gross error per block [deg] for the gating figures of :func:`consistency`
+GATE_FAILURE_DEG: Mapping[str, float] = {"rotation": 2.0, "direction": 10.0}
+
+
 def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[float] = LEVELS) -> dict[str, Any]:
-    """NEES median and ellipsoid coverage per block of errors / variances ``(P, 5)`` (rad, rad^2)."""
+    """NEES median and ellipsoid coverage per block of errors / variances ``(P, 5)`` (rad, rad^2), and
+    Mahalanobis gating at the 95 % ellipsoid: ``gate_rejected`` the fraction of the edges off by more
+    than :data:`GATE_FAILURE_DEG` that fall outside it (NaN without any), ``gate_accepted`` that of
+    the others inside it."""
     out: dict[str, Any] = {"n": int(len(errors))}
     for block, cols in BLOCKS.items():
         c = list(cols)
@@ -459,6 +527,12 @@ def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[floa
                       "error_deg_p95": float(np.quantile(ang, 0.95)) if len(ang) else float("nan"),
                       "coverage95": float(cov[list(levels).index(0.95)]) if 0.95 in levels else float("nan"),
                       "curve": {"levels": list(levels), "coverage": cov.tolist()}}
+        from scipy.stats import chi2
+
+        inside, bad = v <= chi2.ppf(0.95, len(c)), ang > GATE_FAILURE_DEG[block]
+        out[block] |= {"gate_failure_deg": GATE_FAILURE_DEG[block], "n_gross": int(bad.sum()),
+                       "gate_rejected": float(np.mean(~inside[bad])) if bad.any() else float("nan"),
+                       "gate_accepted": float(np.mean(inside[~bad])) if (~bad).any() else float("nan")}
     return out
 
 

@@ -78,6 +78,7 @@ class BAResult:
     message: str = ""
     num_removed_points: int = 0
     prediction: Prediction | None = None
+    relative_covariance: np.ndarray | None = None
 
 
 def _reprojection(E, K, keypoints, tr, ob, X) -> tuple[np.ndarray, np.ndarray]:
@@ -135,6 +136,7 @@ def bundle_adjust_tracks(
     max_passes: int = 3,
     function_tolerance: float = 1e-6,
     num_threads: int = 1,
+    covariance: bool = False,
 ) -> BAResult:
     """Bundle-adjust poses and points given tracks (backbone-agnostic core of :func:`bundle_adjust`).
 
@@ -157,6 +159,8 @@ def bundle_adjust_tracks(
         function_tolerance: Ceres relative cost-decrease tolerance (the free scale direction
             keeps the gradient criterion from triggering).
         num_threads: Ceres threads.
+        covariance: also estimate the relative-pose covariances of the solution
+            (:attr:`BAResult.relative_covariance`, see :func:`_relative_covariances`).
     """
     import pycolmap
 
@@ -281,6 +285,10 @@ def bundle_adjust_tracks(
         E2, X2, K2 = _read()
     before = mean_reprojection_error(E, K, keypoints, tr, use, X)
     after = mean_reprojection_error(E2, K2, keypoints, tr, use, X2)
+    rel_cov = None
+    if covariance:  # the problem at the solution, built anew (not solved)
+        rel_cov = _relative_covariances(pycolmap, rec, pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec),
+                                        frames, S, fixed_frame)
 
     # remove the scale drift of the free gauge direction: scale about the world origin so the
     # median depth of the points seen by the fixed frame is what it was before BA.
@@ -291,10 +299,49 @@ def bundle_adjust_tracks(
         k = float(np.median(z_a) / np.median(z_b))
         E2[frames, :3, 3] /= k
         X2 = X2 / k
+        if rel_cov is not None:  # translations scaled by 1 / k
+            rel_cov[..., 3:, :] /= k
+            rel_cov[..., :, 3:] /= k
     E2[~reg] = E[~reg]
     E2[:, 3] = (0.0, 0.0, 0.0, 1.0)
     return BAResult(E2, X2, K2, before, after, int(use.sum()), int(use.any(1).sum()), int(reg.sum()),
-                    time.perf_counter() - t0, True, "", num_removed_points=removed)
+                    time.perf_counter() - t0, True, "", num_removed_points=removed, relative_covariance=rel_cov)
+
+
+def _relative_covariances(pycolmap, rec, adjuster, frames: np.ndarray, S: int, fixed_frame: int) -> np.ndarray | None:
+    """``(S, S, 6, 6)`` covariance of each ``j_from_i`` of the solution (NaN where unavailable; None when
+    the estimation fails) for unit pixel noise, tangent ``(d, dt)`` ordered rotation first:
+    ``R_est = Exp(d) R_true`` (``d`` a rotation vector [rad], camera-j axes), ``t_est = t_true + dt``
+    (camera-j axes, the units of the reconstruction).
+
+    ``pycolmap.estimate_ba_covariance`` (Schur complement, points eliminated; the free scale
+    direction is damped, so only its radial part along ``t`` is huge) gives the rotation in Ceres'
+    quaternion tangent, half the rotation vector: the rotation rows / columns are doubled here
+    (checked by Monte Carlo in ``tests/core/control/test_refine.py``).
+    """
+    opts = pycolmap.BACovarianceOptions()
+    opts.params = pycolmap.BACovarianceOptionsParams.POSES
+    est = pycolmap.estimate_ba_covariance(opts, rec, adjuster)
+    if est is None:
+        return None
+    zero = np.zeros((6, 6))
+
+    def cross(a: int, b: int) -> np.ndarray | None:  # frames a, b; the fixed frame has none
+        if fixed_frame in (a, b):
+            return zero
+        c = est.get_cam_cov_from_world(a + 1) if a == b else est.get_cam_cross_cov_from_world(a + 1, b + 1)
+        return None if c is None else np.asarray(c, np.float64)
+
+    out = np.full((S, S, 6, 6), np.nan)
+    for i in map(int, frames):
+        for j in map(int, frames):
+            blocks = [cross(i, i), cross(i, j), cross(j, i), cross(j, j)]
+            if i == j or any(c is None or c.shape != (6, 6) for c in blocks):
+                continue
+            out[i, j] = pycolmap.get_covariance_for_relative_rigid3d(
+                rec.image(i + 1).cam_from_world(), rec.image(j + 1).cam_from_world(), np.block([blocks[:2], blocks[2:]]))
+    half = np.array([2.0, 2.0, 2.0, 1.0, 1.0, 1.0])  # quaternion tangent -> rotation vector
+    return out * half[:, None] * half[None, :]
 
 
 def bundle_adjust(result, **kwargs) -> BAResult:

@@ -447,10 +447,10 @@ def covariance_consistency(table: PairTable, model: GeoCondModel, covariance_mod
         te = cov.table_errors(t, model, policy)
         x, e = cov._recommended(te)
         keep = te["trusted"]
-        var = np.exp(covariance_model.raw_log_variances(x))
-        for block, cols in cov.BLOCKS.items():
-            var[:, list(cols)] *= float(covariance_model.scales[block])
-        res = {"all": cov.consistency(e[keep], var[keep]) | {"n_pairs": int(len(t)), "n_scenes": len(t.scenes)}}
+        var = covariance_model.input_variances(x, ba=te["ba_var"])
+        use_ba = covariance_model.uses_ba(te["ba_var"], x[:, -1])
+        res = {"all": cov.consistency(e[keep], var[keep]) | {"n_pairs": int(len(t)), "n_scenes": len(t.scenes),
+                                                              "n_ba": int((keep & use_ba).sum())}}
         for fam in sorted(set(t["family"].tolist())):
             m = keep & (t["family"] == fam)
             res[fam] = cov.consistency(e[m], var[m])

@@ -14,17 +14,30 @@ __all__ = ["write_covariance_report", "write_fusion_report"]
 
 
 def write_covariance_report(out_dir: str | Path, res: Mapping[str, Any], model_id: str, scales: Mapping[str, float],
-                            title: str, command: str = "") -> dict[str, Path]:
+                            title: str, command: str = "", ba_scales: Mapping[str, float] | None = None,
+                            learned_only: Mapping[str, Any] | None = None) -> dict[str, Path]:
     """``report.md``, ``metrics.json`` and the NEES / coverage plots of
-    :func:`geocond_core.evaluation.evaluate.covariance_consistency` (``res``: per split)."""
+    :func:`geocond_core.evaluation.evaluate.covariance_consistency` (``res``: per split; ``learned_only``:
+    the same for the model without ``ba_scales``, a second table)."""
     paths = report_folder(out_dir)
     plots = covariance_plots(out_dir, res)
     write_metrics(paths["metrics"], {"covariance": {s: public(r) for s, r in res.items()}, "scales": dict(scales),
-                                     "model_id": model_id}, private=True)
+                                     "ba_scales": dict(ba_scales) if ba_scales else None, "model_id": model_id,
+                                     "learned_only": {s: public(r) for s, r in (learned_only or {}).items()} or None},
+                  private=True)
     lines = report_header(title, command)
     lines += [f"Head `{model_id}`; calibration scales (fitted on the val split): "
-              + ", ".join(f"{k} {v:.3g}" for k, v in scales.items()) + ".", ""]
+              + ", ".join(f"{k} {v:.3g}" for k, v in scales.items()) + "."]
+    if ba_scales:
+        lines += ["Refined edges with bundle adjustment's own covariance (unit-noise Schur-complement estimate, "
+                  "times the val split's scales " + ", ".join(f"{k} {v:.3g}" for k, v in ba_scales.items())
+                  + " px^2): " + ", ".join(f"{s} {r['all'].get('n_ba', 0)} of {r['all']['n']}" for s, r in res.items())
+                  + " trusted edges; the others use the learned model."]
+    lines += [""]
     lines += covariance_report_lines(res)
+    if learned_only:
+        lines += ["", "### The learned part alone (no BA covariance), the same edges", ""]
+        lines += covariance_report_lines(learned_only, heading=False)
     lines += ["", "## Plots", ""] + [f"![{k}]({p.name})" for k, p in plots.items()]
     write_markdown(paths["report"], lines)
     return paths | plots

@@ -147,19 +147,25 @@ def _plots(out_dir: Path, table: PairTable, scores: Mapping[str, np.ndarray]) ->
     return paths
 
 
-def covariance_report_lines(consistency: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> list[str]:
-    """Markdown section of :func:`covariance_consistency` (``extra``: more ``{name: block metrics}`` rows)."""
+def covariance_report_lines(consistency: Mapping[str, Any], extra: Mapping[str, Any] | None = None,
+                            heading: bool = True) -> list[str]:
+    """Markdown section of :func:`covariance_consistency` (``extra``: more ``{name: block metrics}`` rows;
+    ``heading=False``: the table alone)."""
     rows = [(f"{split} / {grp}", r) for split, res in consistency.items() for grp, r in res.items()
             if not grp.startswith("_")]
     rows += list((extra or {}).items())
     lo, hi = COVARIANCE_TARGETS["nees_median"]
     clo, chi = COVARIANCE_TARGETS["coverage95"]
-    lines = ["## Edge covariance consistency (trusted edges: KEEP / REFINE)", "",
-             f"NEES of the recommended pose's error under the calibrated covariance; targets: median in [{lo}, {hi}] "
-             f"(chi2(3) median 2.37, chi2(2) median 1.39), 95 % ellipsoid coverage in [{clo}, {chi}].", "",
+    head = ["## Edge covariance consistency (trusted edges: KEEP / REFINE)", "",
+            f"NEES of the recommended pose's error under the calibrated covariance; targets: median in [{lo}, {hi}] "
+            f"(chi2(3) median 2.37, chi2(2) median 1.39), 95 % ellipsoid coverage in [{clo}, {chi}].", "",
+            "Gating: of the edges off by more than 2 deg in rotation (10 deg in direction), the fraction outside "
+            "the 95 % ellipsoid (rejected by a Mahalanobis gate), and of the others the fraction inside.", ""]
+    lines = (head if heading else []) + [
              "| rows | n | rotation NEES median | rotation 95 % coverage | direction NEES median | direction 95 % coverage "
-             "| rotation error p50 / p95 (deg) | direction error p50 / p95 (deg) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| rotation error p50 / p95 (deg) | direction error p50 / p95 (deg) | rotation gate: gross / rejected / "
+             "others accepted | direction gate: gross / rejected / others accepted |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows:
         if not r.get("n"):
             continue
@@ -167,7 +173,9 @@ def covariance_report_lines(consistency: Mapping[str, Any], extra: Mapping[str, 
         lines.append(f"| {name} | {r['n']} | {ro['nees_median']:.2f} | {ro['coverage95']:.3f} | "
                      f"{di['nees_median']:.2f} | {di['coverage95']:.3f} | "
                      f"{ro.get('error_deg_p50', float('nan')):.2f} / {ro.get('error_deg_p95', float('nan')):.2f} | "
-                     f"{di.get('error_deg_p50', float('nan')):.2f} / {di.get('error_deg_p95', float('nan')):.2f} |")
+                     f"{di.get('error_deg_p50', float('nan')):.2f} / {di.get('error_deg_p95', float('nan')):.2f} | "
+                     + " | ".join(f"{b.get('n_gross', 0)} / {b.get('gate_rejected', float('nan')):.2f} / "
+                                  f"{b.get('gate_accepted', float('nan')):.3f}" for b in (ro, di)) + " |")
     return lines
 
 

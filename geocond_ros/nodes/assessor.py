@@ -110,7 +110,7 @@ def _node_class() -> type:
     from geocond_core.learn.head import load_checkpoint
     from geocond_ros.conversions import MessageError, as_transmitted, image_batch_to_arrays, make_header
     from geocond_ros.edges import (BatchInputError, assess_batch, assess_prediction, decision_policy, edge_array_message,
-                                   resolve_covariance_model)
+                                   resolve_covariance_model, uses_ba_covariance)
     from geocond_ros.nodes.base import node_base
     from msg_defs.srv import AssessEdges
 
@@ -197,7 +197,8 @@ def _node_class() -> type:
                 pred, header, t_bb = self._backbone_pass(req)
                 try:
                     result = assess_prediction(req, pred, int(req.batch_id), self.model, self.policy, p["refinement"],
-                                               stride=int(p["feature_stride"]))
+                                               stride=int(p["feature_stride"]),
+                                               ba_covariance=uses_ba_covariance(self.cov_model))
                 except BatchInputError as exc:
                     raise BatchInputError(_request_names(str(exc))) from exc
                 return edge_array_message(header, result, self.model_id, self.cov_model), t_bb, note
@@ -208,7 +209,7 @@ def _node_class() -> type:
             if len(req.images):
                 try:
                     result = assess_batch(req, output, self.model, self.policy, p["refinement"],
-                                          stride=int(p["feature_stride"]))
+                                          stride=int(p["feature_stride"]), ba_covariance=uses_ba_covariance(self.cov_model))
                 except BatchInputError as exc:
                     raise BatchInputError(_request_names(str(exc))) from exc
             else:

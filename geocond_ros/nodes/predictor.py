@@ -206,11 +206,12 @@ def _node_class(managed: bool = False) -> type:
 
         # -- work ----------------------------------------------------------------------------
         def _process(self, batch: Any, output: Any, t0: float) -> None:
-            from geocond_ros.edges import BatchInputError, assess_batch, edge_array_cdr, markers_message
+            from geocond_ros.edges import BatchInputError, assess_batch, edge_array_cdr, markers_message, uses_ba_covariance
 
             try:
                 result = assess_batch(batch, output, self.model, self.policy, self.params["refinement"],
-                                      stride=int(self.params["feature_stride"]))
+                                      stride=int(self.params["feature_stride"]),
+                                      ba_covariance=uses_ba_covariance(self.cov_model))
             except BatchInputError as exc:
                 self.health.rejected(str(exc))
                 return

@@ -34,6 +34,8 @@ float32[] features
 # translation units^2, phi in rad^2). gtsam's Pose3 tangent is (phi, rho): permute rows and columns
 # with [3, 4, 5, 0, 1, 2] before building a noise model. Translation scale is the batch's: the
 # learned part of the translation block is its 2-dof direction (tangent to the unit sphere at
-# t / |t|); along t it carries the relative length variance scale_std^2 |t|^2. Learned and
-# calibrated on validation scenes (geocond_core.covariance; docs/conventions.md "Edge covariance").
+# t / |t|); along t it carries the relative length variance scale_std^2 |t|^2. Refined edges: bundle
+# adjustment's own covariance of the refined pose where the covariance model has BA scales; others
+# learned; both calibrated on validation scenes (geocond_core.control.covariance; docs/conventions.md
+# "Edge covariance").
 float64[36] covariance

@@ -37,13 +37,13 @@ def _predictor_edges(context, batch, output, refinement="gated"):
     from rclpy.parameter import Parameter
 
     from geocond_ros.conversions import make_header
-    from geocond_ros.edges import assess_batch, edge_array_message
+    from geocond_ros.edges import assess_batch, edge_array_message, uses_ba_covariance
     from geocond_ros.nodes import predictor
 
     node = predictor._node_class()(context, [Parameter("retain_freed_memory", value=False)])
     try:
         result = assess_batch(batch, output, node.model, node.policy, refinement,
-                              stride=int(node.params["feature_stride"]))
+                              stride=int(node.params["feature_stride"]), ba_covariance=uses_ba_covariance(node.cov_model))
         header = make_header(output.header.stamp, output.header.frame_id)
         return edge_array_message(header, result, node.model_id, node.cov_model)
     finally:

@@ -95,3 +95,33 @@ def test_cdr_refuses_a_non_finite_pose_like_the_message(result):
     for build in (edge_array_message, edge_array_cdr):
         with pytest.raises(BatchInputError, match="non-finite relative pose"):
             build(header, bad, model_id)
+
+
+def test_refined_edges_carry_bundle_adjustments_own_covariance():
+    """refinement "always" with ba_covariance: the refined edges get BA's unit-noise variances, and a
+    covariance model with ba_scales publishes them (times the scales) for those edges, the learned
+    covariance for the others; without ba_covariance nothing changes."""
+    from geocond_core.backbones.classical import ClassicalBackbone
+    from geocond_core.control.covariance import load_covariance_model, sidecar_path
+    from geocond_core.data.synth import render_scene
+    from geocond_ros.edges import edge_covariances, uses_ba_covariance
+
+    seq = render_scene("indoor", 4, "mixed", 11, 160, 120)
+    pred = ClassicalBackbone()(list(seq.images), seq.K, np.arange(4) + 10)
+    ib = make_image_batch(3, pred.frame_ids, list(seq.images), seq.K, 0)
+    bo = prediction_to_backbone_output(pred, 3, make_header(0, "world"), 0.0)
+    model = load_checkpoint(DEFAULT_MODEL)
+    cov_model = load_covariance_model(sidecar_path(DEFAULT_MODEL), model.model_id)
+    assert uses_ba_covariance(cov_model) and not uses_ba_covariance(None)
+    policy = DecisionPolicy().for_model(model)
+    plain = assess_batch(ib, bo, model, policy, "always", stride=2)
+    res = assess_batch(ib, bo, model, policy, "always", stride=2, ba_covariance=True)
+    assert np.isnan(plain.ba_var).all() and np.array_equal(plain.T_refined, res.T_refined)
+    has = np.isfinite(res.ba_var).all(1)
+    assert has.any() and not (has & ~res.refined).any() and (res.ba_var[has] > 0).all()
+    C = edge_covariances(res, cov_model).reshape(-1, 6, 6)
+    C0 = edge_covariances(plain, cov_model).reshape(-1, 6, 6)
+    np.testing.assert_allclose(np.diagonal(C[has][:, 3:, 3:], axis1=1, axis2=2),
+                               res.ba_var[has, :3] * cov_model.ba_scales["rotation"], rtol=1e-12)
+    np.testing.assert_array_equal(C[~has], C0[~has])
+    assert not np.allclose(C[has], C0[has])

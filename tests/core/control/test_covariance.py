@@ -209,3 +209,43 @@ def test_table_without_psi_gt_loads_and_is_refused_by_the_model(tmp_path, head):
     np.testing.assert_array_equal(full["psi_gt"], t["psi_gt"])
     with pytest.raises(ValueError, match="psi_gt"):
         PairTable(dict(t.columns, psi_gt=np.zeros((len(t), 3))), {})
+
+
+# --------------------------------------------------------------------------- bundle adjustment's own covariance
+def test_model_uses_ba_variances_for_refined_edges_and_keeps_them_on_disk(fitted, head, tmp_path):
+    from dataclasses import replace
+
+    t, m = fitted
+    val = t.split("val")
+    te = C.table_errors(val, head)
+    P = len(val)
+    rng = np.random.default_rng(2)
+    # BA's unit-noise variances, and errors drawn from 4 x them: the fitted pixel variance is about 4
+    ba = np.exp(rng.uniform(np.log(1e-8), np.log(1e-4), (P, 5)))
+    err = rng.normal(size=(P, 5)) * np.sqrt(4.0 * ba)
+    te = dict(te, ba_var=ba, e_ba=err, trusted=np.ones(P, bool), recommended_ba=np.ones(P, bool))
+    scales = C.fit_ba_scales(te)
+    for s in scales.values():
+        assert 3.0 < s < 5.5
+    mb = replace(m, ba_scales=scales)
+    refined = (np.arange(P) % 2).astype(float)
+    ba_some = ba.copy()
+    ba_some[::4] = np.nan  # refined rows without BA variances fall back to the learned model
+    args = (val["phi"], te["u"], te["g"], refined)
+    v = mb.variances(*args, ba=ba_some)
+    use = mb.uses_ba(ba_some, refined)
+    assert use.sum() == np.sum((refined > 0.5) & np.isfinite(ba_some).all(1)) > 0
+    np.testing.assert_allclose(v[use, :3], ba_some[use, :3] * scales["rotation"])
+    np.testing.assert_allclose(v[use, 3:], ba_some[use, 3:] * scales["direction"])
+    np.testing.assert_array_equal(v[~use], m.variances(*args)[~use])
+    np.testing.assert_array_equal(m.variances(*args, ba=ba_some), m.variances(*args))  # no ba_scales: no BA
+    path = C.save_covariance_model(mb, tmp_path / "b.cov.json")
+    mb2 = C.load_covariance_model(path, head.model_id)
+    assert mb2.ba_scales == scales
+    np.testing.assert_allclose(mb2.variances(*args, ba=ba_some), v, rtol=1e-12)
+    d = json.loads(path.read_text())
+    (tmp_path / "bad.json").write_text(json.dumps(dict(d, ba_scales={"rotation": 0.0, "direction": 1.0})))
+    with pytest.raises(C.CovarianceError, match="ba_scales"):
+        C.load_covariance_model(tmp_path / "bad.json")
+    with pytest.raises(C.CovarianceError, match="ba: expected"):
+        mb.variances(*args, ba=ba[:3])

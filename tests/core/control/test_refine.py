@@ -66,6 +66,36 @@ def test_noisy_tracks_reduce_pose_error_and_reach_noise_floor():
     assert np.median(gt_pose_error(ba.extrinsics, E)) < 0.3 * np.median(gt_pose_error(E0, E))
 
 
+def test_relative_covariance_matches_monte_carlo():
+    """BA's covariance of each relative pose (unit pixel noise, times sigma^2) against 80 noise draws of the
+    same tracks: the rotation NEES (3 dof) and the direction NEES (2 dof, tangent basis at the estimate,
+    :func:`~geocond_core.control.ba_covariance.ba_variances`' block) have the chi2 medians 2.37 and 1.39, for pairs with and without the gauge
+    frame; the rotation rows are in rotation-vector units (Ceres' quaternion tangent is half of it)."""
+    from geocond_core.control.covariance import error_vectors, tangent_basis
+
+    sigma, S = 0.5, 3
+    E, K, kp0, tr, ob, X = _synthetic(S=S, n=200)
+    rng = np.random.default_rng(7)
+    nees = {(0, 2): ([], []), (1, 2): ([], [])}
+    for _ in range(80):
+        kp = [k + rng.normal(0, sigma, k.shape) for k in kp0]
+        ba = bundle_adjust_tracks(E, K, kp, tr, ob, X, (H, W), loss="trivial", covariance=True)
+        assert ba.success and ba.relative_covariance.shape == (S, S, 6, 6)
+        for (i, j), (rot, dirn) in nees.items():
+            T_est = ba.extrinsics[j] @ np.linalg.inv(ba.extrinsics[i])
+            T_true = E[j] @ np.linalg.inv(E[i])
+            C = ba.relative_covariance[i, j] * sigma**2
+            d = -T_est[:3, :3] @ error_vectors(T_est[None], T_true[None])[0][0]  # R_est = Exp(d) R_true
+            rot.append(d @ np.linalg.solve(C[:3, :3], d))
+            t = T_est[:3, 3]
+            B = tangent_basis(t)
+            delta = error_vectors(T_est[None], T_true[None])[1][0]
+            dirn.append(delta @ np.linalg.solve(B.T @ C[3:, 3:] @ B / (t @ t), delta))
+    for rot, dirn in nees.values():
+        assert 1.6 < np.median(rot) < 3.3 and 0.8 < np.median(dirn) < 2.2
+    assert np.isnan(ba.relative_covariance[np.arange(S), np.arange(S)]).all()  # no pose relative to itself
+
+
 def test_mean_reprojection_error_closed_form():
     E, K, kp, tr, ob, X = _synthetic(S=3, n=50)
     assert mean_reprojection_error(E, K, kp, tr, ob, X) < 1e-9
