@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -75,12 +76,9 @@ def _table(path: Path, families: list[str] | None):
 
 
 def run_fit(args: argparse.Namespace) -> int:
-    from geocond_core.control.covariance import fit_covariance_model, save_covariance_model, sidecar_path
+    from geocond_core.control.covariance import (fit_ba_scales, fit_covariance_model, load_covariance_model,
+                                                 save_covariance_model, sidecar_path, table_errors)
     from geocond_core.learn.head import load_checkpoint
-
-    from dataclasses import replace
-
-    from geocond_core.control.covariance import fit_ba_scales, load_covariance_model, table_errors
 
     head = load_checkpoint(args.model)
     t = _table(args.table, args.family)
@@ -112,8 +110,6 @@ def run_eval(args: argparse.Namespace) -> int:
     head = load_checkpoint(args.model)
     cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)
     t = _table(args.table, args.family)
-    from dataclasses import replace
-
     res = covariance_consistency(t, head, cov_model)
     learned = covariance_consistency(t, head, replace(cov_model, ba_scales=None)) if cov_model.ba_scales else None
     argv = sys.argv[sys.argv.index("eval") + 1:] if "eval" in sys.argv else []
