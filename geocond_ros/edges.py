@@ -20,7 +20,6 @@ import numpy as np
 
 from geocond_core.errors import InputError
 from geocond_core.learn.features import FEATURE_NAMES
-from geocond_core.geometry import relative_poses
 from geocond_core.learn.head import GeoCondModel
 from geocond_core.prediction import Prediction
 from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
@@ -107,22 +106,11 @@ def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred
     T_ref, refined = a.T_ff.copy(), np.zeros(len(a.u), bool)
     ba_var = np.full((len(a.u), 5), np.nan)
     if refinement == "always" or (refinement == "gated" and (a.decision == REFINE).any()):
-        from geocond_core.control.ba_covariance import pair_ba_variances
-        from geocond_core.control.refine import refine_from_images
+        from geocond_core.control.refine import refine_edges
 
         K_img = _image_intrinsics(pred, K_batch, images[0].shape[:2])
-        ba = refine_from_images([np.array(im, order="C") for im in images], K_img, frame_ids, covariance=ba_covariance)
-        if ba.success and ba.prediction is not None:
-            placed = ~ba.prediction.lost
-            refined = placed[a.pairs[:, 0]] & placed[a.pairs[:, 1]]
-            T_ba = relative_poses(ba.extrinsics, a.pairs)
-            if ba_covariance:  # scale-free (rotation, direction): BA's own poses
-                ba_var = np.where(refined[:, None], pair_ba_variances(ba.relative_covariance, a.pairs, T_ba), np.nan)
-            # rescale to the feed-forward translation length: only directions are comparable
-            n_ff = np.linalg.norm(a.T_ff[:, :3, 3], axis=1)
-            n_ba = np.linalg.norm(T_ba[:, :3, 3], axis=1)
-            T_ba[:, :3, 3] *= np.where(n_ba > 0, n_ff / np.where(n_ba > 0, n_ba, 1.0), 0.0)[:, None]
-            T_ref[refined] = T_ba[refined]
+        T_ref, refined, ba_var = refine_edges([np.array(im, order="C") for im in images], K_img, frame_ids, a.pairs,
+                                              a.T_ff, covariance=ba_covariance)
     return BatchResult(int(batch_id), pred, a, policy, T_ref, refined, ba_var)
 
 

@@ -59,6 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--frames", type=int, default=16, help="frames per stream")
     u.add_argument("--seed", type=int, default=500, help="seed of the first test stream")
     u.add_argument("--robust", default="gnc", choices=["none", "gnc"], help="robust Pose3 graph (gnc) or none")
+    u.add_argument("--refine", action="store_true", help="refine the tuples with a REFINE edge as the predictor does "
+                                                         "(fused poses: the refined ones; their covariance BA's own "
+                                                         "where the covariance file has ba_scales)")
     u.add_argument("--report", type=Path, required=True, help="output folder")
     u.set_defaults(func=run_fusion)
     p.set_defaults(func=lambda args: p.print_help() or 0)
@@ -139,7 +142,8 @@ def run_fusion(args: argparse.Namespace) -> int:
     def streams(seeds: range) -> list:
         out = []
         for s in seeds:
-            out.append(stream_edges(args.family, s, head, cov_model, n_frames=args.frames, backbone=args.backbone))
+            out.append(stream_edges(args.family, s, head, cov_model, n_frames=args.frames, backbone=args.backbone,
+                                    refine=args.refine))
             print(f"stream seed {s}: {len(out[-1]['u'])} edges", file=sys.stderr, flush=True)
         return out
 

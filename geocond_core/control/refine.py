@@ -41,7 +41,8 @@ import numpy as np
 from geocond_core.geometry import reprojection_errors
 from geocond_core.prediction import Prediction
 
-__all__ = ["BAResult", "bundle_adjust", "bundle_adjust_tracks", "mean_reprojection_error", "refine_from_images"]
+__all__ = ["BAResult", "bundle_adjust", "bundle_adjust_tracks", "mean_reprojection_error", "refine_from_images",
+           "refine_edges"]
 
 _LOSSES = ("trivial", "huber", "cauchy", "soft_l1")
 
@@ -377,3 +378,37 @@ def refine_from_images(images: Sequence[np.ndarray], intrinsics: np.ndarray, fra
     backbone = backbone or ClassicalBackbone()
     result = backbone.run(list(images), intrinsics, frame_ids)
     return bundle_adjust(result, **kwargs)
+
+
+def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids: Sequence[int] | np.ndarray,
+                 pairs: np.ndarray, T_ff: np.ndarray, *, covariance: bool = False,
+                 backbone=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The REFINE action on one tuple's edges: :func:`refine_from_images`, then each edge's pose.
+
+    ``pairs (P, 2)`` indices into the tuple, ``T_ff (P, 4, 4)`` their feed-forward ``j_from_i``.
+    Returns ``T_refined (P, 4, 4)``: the bundle-adjusted relative pose of every edge whose two frames
+    BA placed, rescaled to the feed-forward translation length (only directions are comparable), the
+    feed-forward pose elsewhere; ``refined (P,)`` bool; ``ba_var (P, 5)``: with ``covariance``, BA's
+    unit-noise variances of the refined poses
+    (:func:`geocond_core.control.ba_covariance.pair_ba_variances`), NaN elsewhere.
+    """
+    pairs = np.asarray(pairs, np.int64)
+    T_ref = np.array(T_ff, np.float64)
+    refined = np.zeros(len(pairs), bool)
+    ba_var = np.full((len(pairs), 5), np.nan)
+    ba = refine_from_images(images, intrinsics, frame_ids, backbone=backbone, covariance=covariance)
+    if not (ba.success and ba.prediction is not None):
+        return T_ref, refined, ba_var
+    from geocond_core.control.ba_covariance import pair_ba_variances
+    from geocond_core.geometry import relative_poses
+
+    placed = ~ba.prediction.lost
+    refined = placed[pairs[:, 0]] & placed[pairs[:, 1]]
+    T_ba = relative_poses(ba.extrinsics, pairs)
+    if covariance:  # scale-free (rotation, direction): BA's own poses
+        ba_var = np.where(refined[:, None], pair_ba_variances(ba.relative_covariance, pairs, T_ba), np.nan)
+    n_ff = np.linalg.norm(T_ref[:, :3, 3], axis=1)
+    n_ba = np.linalg.norm(T_ba[:, :3, 3], axis=1)
+    T_ba[:, :3, 3] *= np.where(n_ba > 0, n_ff / np.where(n_ba > 0, n_ba, 1.0), 0.0)[:, None]
+    T_ref[refined] = T_ba[refined]
+    return T_ref, refined, ba_var

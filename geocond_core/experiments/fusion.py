@@ -21,13 +21,19 @@ SETTINGS = ("fixed", "inliers", "geocond")
 
 def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_frames: int = 16, window: int = 5,
                  stride: int = 2, trajectory: str = "mixed", backbone: str = "classical-silent",
-                 policy: Any = None) -> dict[str, np.ndarray]:
+                 policy: Any = None, refine: bool = False) -> dict[str, np.ndarray]:
     """Render one stream, run ``backbone`` on overlapping windows, assess every pair with ``head``.
 
-    Returns per edge ``frame_ids (P,2)``, ``T (P,4,4)`` (feed-forward, tuple units), ``tuple_id``,
-    ``u``, ``weight``, ``decision``, ``num_inliers``, ``cov_geocond (P,6,6)``, and ``gt_cam_from_world
-    (n_frames,4,4)``. No refinement (the recommended pose is the feed-forward one, ``refined = 0``).
+    Returns per edge ``frame_ids (P,2)``, ``T (P,4,4)`` (the recommended pose, tuple units), ``tuple_id``,
+    ``u``, ``weight``, ``decision``, ``num_inliers``, ``refined``, ``cov_geocond (P,6,6)``, and
+    ``gt_cam_from_world (n_frames,4,4)``. Without ``refine`` the recommended pose is the feed-forward
+    one; with it a tuple with a REFINE edge is refined as the predictor refines it
+    (:func:`geocond_core.control.refine.refine_edges`, the refined edges' covariance bundle adjustment's
+    own where the covariance model has ``ba_scales``).
     """
+    from geocond_core.control.decisions import REFINE
+    from geocond_core.control.refine import refine_edges
+
     from geocond_core.backbones import make_backbone
     from geocond_core.control.decisions import DecisionPolicy, assess
     from geocond_core.data.synth import render_scene
@@ -41,11 +47,16 @@ def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_
         a = assess(pred, head, policy or DecisionPolicy())
         ni = pred.pair_stats.get("num_inliers")
         n_inl = ni[a.pairs[:, 0], a.pairs[:, 1]] if ni is not None else np.full(len(a.u), np.nan)
-        var = covariance_model.variances(a.phi, a.u, a.g, np.zeros(len(a.u)))
-        cov = covariance_model.covariance(a.phi, a.u, a.g, np.zeros(len(a.u)), a.T_ff)
-        parts.append({"var_geocond": var, "frame_ids": a.frame_ids.astype(np.int64), "T": a.T_ff, "tuple_id": np.full(len(a.u), k),
+        T, refined, ba_var = a.T_ff, np.zeros(len(a.u), bool), None
+        if refine and (a.decision == REFINE).any():
+            T, refined, ba_var = refine_edges(list(seq.images[ids]), seq.K[ids], ids, a.pairs, a.T_ff,
+                                              covariance=covariance_model.ba_scales is not None)
+        flag = refined.astype(np.float64)
+        var = covariance_model.variances(a.phi, a.u, a.g, flag, ba=ba_var)
+        cov = covariance_model.covariance(a.phi, a.u, a.g, flag, T, ba=ba_var)
+        parts.append({"var_geocond": var, "frame_ids": a.frame_ids.astype(np.int64), "T": T, "tuple_id": np.full(len(a.u), k),
                       "u": a.u, "weight": a.weight, "decision": a.decision, "num_inliers": n_inl.astype(np.float64),
-                      "cov_geocond": cov, "phi": a.phi})
+                      "cov_geocond": cov, "phi": a.phi, "refined": refined})
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     out["gt_cam_from_world"] = seq.cam_from_world
     return out

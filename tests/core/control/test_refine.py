@@ -183,3 +183,23 @@ def test_ba_keeps_lost_frames_lost(tuples):
     assert ba.success and ba.num_frames == 4
     np.testing.assert_array_equal(ba.extrinsics[4], np.eye(4))
     assert ba.prediction.lost[4]
+
+
+def test_refine_edges_keeps_feed_forward_lengths_and_marks_what_ba_placed(tuples):
+    from geocond_core.control.refine import refine_edges
+    from geocond_core.geometry import relative_poses
+    from geocond_core.learn.features import all_pairs
+
+    seq, res = tuples[0]
+    pred = res.prediction
+    pairs = all_pairs(len(seq.images))
+    T_ff = relative_poses(pred.extrinsics, pairs)
+    T, refined, var = refine_edges(list(seq.images), seq.K, np.arange(len(seq.images)), pairs, T_ff, covariance=True)
+    assert refined.any() and T.shape == T_ff.shape
+    np.testing.assert_allclose(np.linalg.norm(T[:, :3, 3], axis=1), np.linalg.norm(T_ff[:, :3, 3], axis=1), rtol=1e-9)
+    np.testing.assert_array_equal(T[~refined], T_ff[~refined])
+    assert np.isfinite(var[refined]).all() and np.isnan(var[~refined]).all()
+    T2, refined2, var2 = refine_edges(list(seq.images), seq.K, np.arange(len(seq.images)), pairs, T_ff)
+    np.testing.assert_array_equal(T2, T)
+    np.testing.assert_array_equal(refined2, refined)
+    assert np.isnan(var2).all()
