@@ -31,11 +31,9 @@ def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_
     (:func:`geocond_core.control.refine.refine_edges`, the refined edges' covariance bundle adjustment's
     own where the covariance model has ``ba_scales``).
     """
-    from geocond_core.control.decisions import REFINE
-    from geocond_core.control.refine import refine_edges
-
     from geocond_core.backbones import make_backbone
-    from geocond_core.control.decisions import DecisionPolicy, assess
+    from geocond_core.control.decisions import REFINE, DecisionPolicy, assess
+    from geocond_core.control.refine import refine_edges
     from geocond_core.data.synth import render_scene
 
     seq = render_scene(family, n_frames, trajectory, seed)
