@@ -1,4 +1,4 @@
-"""geocond_core.experiments.fusion: the edges of a rendered stream, fused as the predictor publishes them."""
+"""geocond_core.experiments.fusion (named apart from tests/core/control/test_fusion.py: pytest imports test modules by basename): the edges of a rendered stream, fused as the predictor publishes them."""
 
 from __future__ import annotations
 
