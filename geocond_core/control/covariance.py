@@ -452,8 +452,7 @@ def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, s
     if t.sum() < 5:
         raise CovarianceError(f"too few trusted validation pairs to calibrate ({int(t.sum())})")
     raw = np.exp(model.raw_log_variances(xr[t]))
-    scales = {block: calibration_scale(nees(er[t][:, list(cols)], raw[:, list(cols)]), len(cols))
-              for block, cols in BLOCKS.items()}
+    scales = _block_scales(er[t], raw)
     ba_scales = fit_ba_scales(va, keep_va) if np.isfinite(va["ba_var"]).all(1).any() else None
     data = {"train_pairs": int(keep_tr.sum()), "val_pairs": int(keep_va.sum()), "val_trusted": int(t.sum()),
             "train_scenes": sorted(set(train["scene"].tolist())), "val_scenes": sorted(set(val["scene"].tolist())),
@@ -477,8 +476,13 @@ def fit_ba_scales(val: Mapping[str, np.ndarray], keep: np.ndarray | None = None)
     rows = _ba_rows(val, np.ones(len(val["u"]), bool) if keep is None else np.asarray(keep, bool))
     if rows.sum() < 5:
         raise CovarianceError(f"too few refined trusted validation pairs with BA variances ({int(rows.sum())})")
-    e, b = val["e_ba"][rows], val["ba_var"][rows]
-    return {block: calibration_scale(nees(e[:, list(cols)], b[:, list(cols)]), len(cols)) for block, cols in BLOCKS.items()}
+    return _block_scales(val["e_ba"][rows], val["ba_var"][rows])
+
+
+def _block_scales(errors: np.ndarray, variances: np.ndarray) -> dict[str, float]:
+    """:func:`calibration_scale` of each block of errors / raw variances ``(P, 5)``."""
+    return {block: calibration_scale(nees(errors[:, list(cols)], variances[:, list(cols)]), len(cols))
+            for block, cols in BLOCKS.items()}
 
 
 #: the NEES median interval the calibration keeps (chi2(3) median 2.37 and chi2(2) median 1.39 lie inside)

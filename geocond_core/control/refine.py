@@ -38,7 +38,7 @@ from typing import Sequence
 
 import numpy as np
 
-from geocond_core.geometry import reprojection_errors
+from geocond_core.geometry import relative_poses, reprojection_errors
 from geocond_core.prediction import Prediction
 
 __all__ = ["BAResult", "bundle_adjust", "bundle_adjust_tracks", "mean_reprojection_error", "refine_from_images",
@@ -400,7 +400,6 @@ def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids
     if not (ba.success and ba.prediction is not None):
         return T_ref, refined, ba_var
     from geocond_core.control.ba_covariance import pair_ba_variances
-    from geocond_core.geometry import relative_poses
 
     placed = ~ba.prediction.lost
     refined = placed[pairs[:, 0]] & placed[pairs[:, 1]]

@@ -150,7 +150,7 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
         refine_from_images(list(images), K, frame_ids, covariance=True)
     T_ba = relative_poses(ba.extrinsics, pairs) if ba.success else T_ff
     err_ba = pose_error_deg(T_ba, T_gt)
-    ba_var = pair_ba_variances(ba.relative_covariance if ba.success else None, pairs, T_ba)
+    ba_var = pair_ba_variances(ba.relative_covariance, pairs, T_ba)  # None when BA failed
     if classical or cycle:
         edges = (teachers.pairwise_edges_from_result(result, pairs) if classical
                  else teachers.pairwise_edges(backbone, list(images), K, pairs))

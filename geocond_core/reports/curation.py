@@ -13,6 +13,9 @@ from geocond_core.reports.writer import public, pyplot, report_folder, report_he
 
 __all__ = ["write_calibration_report", "write_curation_report"]
 
+#: the curation scores in report order (those present are shown)
+_CURATION_SCORES = ("native", "backbone_flag", "geocond", "oracle")
+
 
 def write_calibration_report(out_dir: str | Path, result: Mapping[str, Any], title: str = "Calibration of P(e > tau)",
                              command: str = "") -> dict[str, Path]:
@@ -78,7 +81,7 @@ def write_curation_report(out_dir: str | Path, result: Mapping[str, Any], title:
               f"{result.get('n_flagged', 0)} pairs have a frame the backbone flagged lost; backbone_flag is its own "
               "signals as a probability (see the calibration report).", ""]
     sc = result["scores"]
-    lines += _yield_table(result, ("native", "backbone_flag", "geocond", "oracle"))
+    lines += _yield_table(result, _CURATION_SCORES)
     if "unflagged" in result:
         u = result["unflagged"]
         lines += ["", f"On the {u['n_pairs']} pairs the backbone did not flag ({100 * u['failure_rate']:.1f}% catastrophic):", ""]
@@ -86,7 +89,7 @@ def write_curation_report(out_dir: str | Path, result: Mapping[str, Any], title:
     lines += ["", "Risk = catastrophic rate among kept held-out pairs (0 when none is kept); worst trial and "
               "fraction of trials above alpha:", "", "| alpha | score | max risk | P(risk > alpha) |", "|---|---|---|---|"]
     for a in result["alphas"]:
-        for s in (x for x in ("native", "backbone_flag", "geocond", "oracle") if x in sc):
+        for s in (x for x in _CURATION_SCORES if x in sc):
             m = sc[s][str(a)]
             lines.append(f"| {a:g} | {s} | {m['risk_max']:.3f} | {m['exceed_rate']:.2f} |")
     lines += ["", f"![curation]({paths['curation'].name})"]
@@ -96,7 +99,7 @@ def write_curation_report(out_dir: str | Path, result: Mapping[str, Any], title:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     x = np.arange(len(result["alphas"]))
-    shown = [s for s in ("native", "backbone_flag", "geocond", "oracle") if s in sc]
+    shown = [s for s in _CURATION_SCORES if s in sc]
     w = 0.8 / len(shown)
     for k, s in enumerate(shown):
         ax.bar(x + (k - (len(shown) - 1) / 2) * w, [100 * sc[s][str(a)]["yield"] for a in result["alphas"]], w, label=s)
