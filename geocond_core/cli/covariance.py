@@ -52,7 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--model", type=Path, required=True, help="head checkpoint")
     u.add_argument("--covariance", type=Path, default=None, help="covariance model (default: <model>.cov.json)")
     u.add_argument("--family", default="outdoor", help="rendered scene family of the streams")
-    u.add_argument("--backbone", default="classical-silent", help="registered backbone of the streams")
+    u.add_argument("--backbone", default=None,
+                   help="registered backbone of the streams (default: classical-silent; classical for scene folders)")
     u.add_argument("--streams", type=int, default=6, help="test streams (seeds SEED .. SEED+N-1)")
     u.add_argument("--val-streams", type=int, default=3, help="validation streams for the equal-coverage scales "
                                                               "(seeds SEED+1000 ..)")
@@ -62,6 +63,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--refine", action="store_true", help="refine the tuples with a REFINE edge as the predictor does "
                                                          "(fused poses: the refined ones; their covariance BA's own "
                                                          "where the covariance file has ba_scales)")
+    u.add_argument("--val-folder", type=Path, action="append", default=[],
+                   help="a scene folder (real photos in file order) as a validation stream instead of rendered "
+                        "ones (repeatable; with --test-folder)")
+    u.add_argument("--test-folder", type=Path, action="append", default=[],
+                   help="a scene folder as a test stream (repeatable; with --val-folder)")
     u.add_argument("--report", type=Path, required=True, help="output folder")
     u.set_defaults(func=run_fusion)
     p.set_defaults(func=lambda args: p.print_help() or 0)
@@ -132,27 +138,44 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def run_fusion(args: argparse.Namespace) -> int:
     from geocond_core.control.covariance import load_covariance_model, sidecar_path
-    from geocond_core.experiments.fusion import ate_comparison, stream_edges
+    from geocond_core.experiments.fusion import ate_comparison, folder_edges, stream_edges
     from geocond_core.reports.covariance import write_fusion_report
     from geocond_core.learn.head import load_checkpoint
 
+    if bool(args.val_folder) != bool(args.test_folder):
+        raise SystemExit("geocond covariance fusion: --val-folder and --test-folder go together")
+    folders = bool(args.test_folder)
+    backbone = args.backbone or ("classical" if folders else "classical-silent")
     head = load_checkpoint(args.model)
     cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)
 
-    def streams(seeds: range) -> list:
+    def streams(sources: list) -> list:
         out = []
-        for s in seeds:
-            out.append(stream_edges(args.family, s, head, cov_model, n_frames=args.frames, backbone=args.backbone,
-                                    refine=args.refine))
-            print(f"stream seed {s}: {len(out[-1]['u'])} edges", file=sys.stderr, flush=True)
+        for src in sources:
+            if folders:
+                out.append(folder_edges(src, head, cov_model, backbone=backbone, refine=args.refine))
+            else:
+                out.append(stream_edges(args.family, src, head, cov_model, n_frames=args.frames, backbone=backbone,
+                                        refine=args.refine))
+            print(f"stream {src}: {len(out[-1]['u'])} edges", file=sys.stderr, flush=True)
         return out
 
-    val = streams(range(args.seed + 1000, args.seed + 1000 + args.val_streams))
-    test = streams(range(args.seed, args.seed + args.streams))
+    if folders:
+        val_src, test_src = list(args.val_folder), list(args.test_folder)
+        title = f"Full-pose fusion on real scenes ({backbone}): " + ", ".join(p.name for p in test_src)
+        frames = "all"
+    else:
+        val_src = list(range(args.seed + 1000, args.seed + 1000 + args.val_streams))
+        test_src = list(range(args.seed, args.seed + args.streams))
+        title, frames = f"Full-pose fusion on rendered {args.family} streams ({backbone})", args.frames
+    val, test = streams(val_src), streams(test_src)
     res = {m: ate_comparison(test, val, robust=args.robust, mode=m) for m in ("sfm", "full")}
+    for r in res.values():
+        for row, src in zip(r["streams"], test_src):
+            row["name"] = src.name if folders else f"seed {src}"
     argv = sys.argv[sys.argv.index("fusion") + 1:] if "fusion" in sys.argv else []
-    lines = write_fusion_report(args.report, res, f"Full-pose fusion on rendered {args.family} streams ({args.backbone})",
-                                "geocond covariance fusion " + " ".join(shlex.quote(a) for a in argv),
-                                streams=args.streams, frames=args.frames, val_streams=args.val_streams)
-    print("\n".join(lines[-(len(res['full']['streams']) + 4 + len(res)):]))
+    lines = write_fusion_report(args.report, res, title,
+                                "geocond covariance fusion " + " ".join(shlex.quote(str(a)) for a in argv),
+                                streams=len(test_src), frames=frames, val_streams=len(val_src))
+    print("\n".join(lines[-(len(res['full']['streams']) + 6 + len(res)):]))
     return 0

@@ -1,4 +1,4 @@
-"""The full-pose fusion experiment (issue 18): rendered streams through backbone + head, fused with
+"""The full-pose fusion experiment (issue 18): rendered streams or real scenes through backbone + head, fused with
 one fixed sigma, inlier-count sigmas and GeoCond covariances, compared by ATE after Sim(3)
 alignment at equal coverage. The fusion itself is :mod:`geocond_core.control.fusion`."""
 
@@ -10,9 +10,9 @@ import numpy as np
 
 from geocond_core.control.fusion import fixed_sigma_covariance, fuse, inlier_count_covariance
 from geocond_core.geometry import camera_centers
-from geocond_core.geometry.alignment import ate_sim3
+from geocond_core.geometry.alignment import align_sim3, ate_sim3
 
-__all__ = ["SETTINGS", "stream_edges", "setting_covariances", "coverage_scale", "ate_comparison"]
+__all__ = ["SETTINGS", "stream_edges", "folder_edges", "frames_edges", "setting_covariances", "coverage_scale", "ate_comparison"]
 
 
 #: the edge covariance settings compared by :func:`ate_comparison`
@@ -22,32 +22,57 @@ SETTINGS = ("fixed", "inliers", "geocond")
 def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_frames: int = 16, window: int = 5,
                  stride: int = 2, trajectory: str = "mixed", backbone: str = "classical-silent",
                  policy: Any = None, refine: bool = False) -> dict[str, np.ndarray]:
-    """Render one stream, run ``backbone`` on overlapping windows, assess every pair with ``head``.
+    """:func:`frames_edges` of one rendered stream (``render_scene(family, n_frames, trajectory, seed)``)."""
+    from geocond_core.data.synth import render_scene
 
-    Returns per edge ``frame_ids (P,2)``, ``T (P,4,4)`` (the recommended pose, tuple units), ``tuple_id``,
-    ``u``, ``weight``, ``decision``, ``num_inliers``, ``refined``, ``cov_geocond (P,6,6)``, and
-    ``gt_cam_from_world (n_frames,4,4)``. Without ``refine`` the recommended pose is the feed-forward
-    one; with it a tuple with a REFINE edge is refined as the predictor refines it
-    (:func:`geocond_core.control.refine.refine_edges`, the refined edges' covariance bundle adjustment's
-    own where the covariance model has ``ba_scales``).
+    seq = render_scene(family, n_frames, trajectory, seed)
+    return frames_edges(seq.images, seq.K, seq.cam_from_world, head, covariance_model, window=window, stride=stride,
+                        backbone=backbone, policy=policy, refine=refine)
+
+
+def folder_edges(path: Any, head: Any, covariance_model: Any, *, window: int = 5, stride: int = 2,
+                 backbone: str = "classical", policy: Any = None, refine: bool = False) -> dict[str, np.ndarray]:
+    """:func:`frames_edges` of a scene folder's frames in file order (a real scene: its photos as a stream)."""
+    from geocond_core.data.scene_folder import load_scene_folder
+
+    f = load_scene_folder(path)
+    ids = f.ids
+    if len(ids) < window:
+        raise ValueError(f"{path}: {len(ids)} frames, fewer than the window {window}")
+    images = np.stack([f.image(i) for i in ids])
+    return frames_edges(images, f.intrinsics(ids), f.poses(ids), head, covariance_model, window=window,
+                        stride=stride, backbone=backbone, policy=policy, refine=refine)
+
+
+def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, head: Any, covariance_model: Any, *,
+                 window: int = 5, stride: int = 2, backbone: str = "classical-silent", policy: Any = None,
+                 refine: bool = False) -> dict[str, np.ndarray]:
+    """Run ``backbone`` on overlapping windows of one stream, assess every pair with ``head``.
+
+    ``images (N, H, W, 3)`` uint8, ``K (N, 3, 3)``, ground-truth ``cam_from_world (N, 4, 4)``; windows of
+    ``window`` consecutive frames every ``stride`` frames. Returns per edge ``frame_ids (P,2)`` (indices
+    into the stream), ``T (P,4,4)`` (the recommended pose, tuple units), ``tuple_id``, ``u``, ``weight``,
+    ``decision``, ``num_inliers``, ``refined``, ``cov_geocond (P,6,6)``, and ``gt_cam_from_world
+    (N,4,4)``. Without ``refine`` the recommended pose is the feed-forward one; with it a tuple with a
+    REFINE edge is refined as the predictor refines it (:func:`geocond_core.control.refine.refine_edges`,
+    the refined edges' covariance bundle adjustment's own where the covariance model has ``ba_scales``).
     """
     from geocond_core.backbones import make_backbone
     from geocond_core.control.decisions import REFINE, DecisionPolicy, assess
     from geocond_core.control.refine import refine_edges
-    from geocond_core.data.synth import render_scene
 
-    seq = render_scene(family, n_frames, trajectory, seed)
+    n_frames = len(images)
     bb = make_backbone(backbone)
     parts = []
     for k, s0 in enumerate(range(0, n_frames - window + 1, stride)):
         ids = np.arange(s0, s0 + window)
-        pred = bb(list(seq.images[ids]), seq.K[ids], ids)
+        pred = bb(list(images[ids]), K[ids], ids)
         a = assess(pred, head, policy or DecisionPolicy())
         ni = pred.pair_stats.get("num_inliers")
         n_inl = ni[a.pairs[:, 0], a.pairs[:, 1]] if ni is not None else np.full(len(a.u), np.nan)
         T, refined, ba_var = a.T_ff, np.zeros(len(a.u), bool), None
         if refine and (a.decision == REFINE).any():
-            T, refined, ba_var = refine_edges(list(seq.images[ids]), seq.K[ids], ids, a.pairs, a.T_ff,
+            T, refined, ba_var = refine_edges(list(images[ids]), K[ids], ids, a.pairs, a.T_ff,
                                               covariance=covariance_model.ba_scales is not None)
         flag = refined.astype(np.float64)
         var = covariance_model.variances(a.phi, a.u, a.g, flag, ba=ba_var)
@@ -56,7 +81,7 @@ def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_
                       "u": a.u, "weight": a.weight, "decision": a.decision, "num_inliers": n_inl.astype(np.float64),
                       "cov_geocond": cov, "phi": a.phi, "refined": refined})
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    out["gt_cam_from_world"] = seq.cam_from_world
+    out["gt_cam_from_world"] = np.asarray(cam_from_world, np.float64)
     return out
 
 
@@ -127,16 +152,18 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
                    robust: str = "gnc", mode: str = "full", trusted_only: bool = True) -> dict[str, Any]:
     """ATE (Sim(3)-aligned RMSE of camera centres, gt units) per stream and setting, every setting's
     covariances scaled to equal coverage on ``val`` (:func:`coverage_scale`); the same edges (KEEP /
-    REFINE when ``trusted_only``) for every setting."""
+    REFINE when ``trusted_only``) for every setting. ``"_trajectories"`` (one per stream): ``gt (N, 3)``
+    camera centres and, per setting, its fused centres aligned onto them (NaN rows: frames not fused)."""
     from geocond_core.control.decisions import KEEP, REFINE
 
     scales = {s: coverage_scale(val, s) for s in SETTINGS}
     scale_std = relative_length_std(val)
-    rows = []
+    rows, trajectories = [], []
     for k, e in enumerate(test):
         m = ((e["decision"] == KEEP) | (e["decision"] == REFINE)) if trusted_only else np.ones(len(e["u"]), bool)
         gt_c = camera_centers(e["gt_cam_from_world"])
         row: dict[str, Any] = {"stream": k, "n_edges": int(m.sum())}
+        traj = {"gt": gt_c}
         for s in SETTINGS:
             cov, w = setting_covariances(e, s, scale_std)
             try:
@@ -145,10 +172,14 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
                 ids = r.node_ids[r.fused]
                 row[s] = ate_sim3(r.centres[r.fused], gt_c[ids]) if len(ids) >= 3 else float("nan")
                 row[f"{s}_nodes"] = int(len(ids))
+                if len(ids) >= 3:
+                    traj[s] = np.full_like(gt_c, np.nan)
+                    traj[s][ids] = align_sim3(r.centres[r.fused], gt_c[ids])
             except (ValueError, RuntimeError) as exc:
                 row[s], row[f"{s}_nodes"], row[f"{s}_error"] = float("nan"), 0, str(exc)
         rows.append(row)
+        trajectories.append(traj)
     med = {s: float(np.nanmedian([r[s] for r in rows])) for s in SETTINGS}
     mean = {s: float(np.nanmean([r[s] for r in rows])) for s in SETTINGS}
     return {"streams": rows, "median_ate": med, "mean_ate": mean, "coverage_scales": scales, "robust": robust,
-            "mode": mode, "geocond_scale_std": scale_std}
+            "mode": mode, "geocond_scale_std": scale_std, "_trajectories": trajectories}

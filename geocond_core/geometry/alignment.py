@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 
-__all__ = ["umeyama_sim3", "ate_sim3"]
+__all__ = ["umeyama_sim3", "align_sim3", "ate_sim3"]
 
 
 def umeyama_sim3(X: np.ndarray, Y: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -30,8 +30,13 @@ def umeyama_sim3(X: np.ndarray, Y: np.ndarray) -> tuple[float, np.ndarray, np.nd
     return s, R, t
 
 
+def align_sim3(centres_est: np.ndarray, centres_gt: np.ndarray) -> np.ndarray:
+    """``centres_est (N, 3)`` mapped onto ``centres_gt (N, 3)`` by their Umeyama similarity (gt frame and units)."""
+    s, R, t = umeyama_sim3(centres_est, centres_gt)
+    return s * np.asarray(centres_est, np.float64) @ R.T + t
+
+
 def ate_sim3(centres_est: np.ndarray, centres_gt: np.ndarray) -> float:
     """RMSE of camera centres after the Umeyama Sim(3) alignment of ``centres_est`` onto ``centres_gt``."""
-    s, R, t = umeyama_sim3(centres_est, centres_gt)
-    aligned = s * centres_est @ R.T + t
-    return float(np.sqrt(np.mean(np.sum((aligned - centres_gt) ** 2, 1))))
+    aligned = align_sim3(centres_est, centres_gt)
+    return float(np.sqrt(np.mean(np.sum((aligned - np.asarray(centres_gt, np.float64)) ** 2, 1))))

@@ -8,7 +8,8 @@ from typing import Any, Mapping
 
 from geocond_core.experiments.fusion import SETTINGS
 from geocond_core.reports.evaluation import covariance_plots, covariance_report_lines
-from geocond_core.reports.writer import public, report_folder, report_header, write_markdown, write_metrics
+from geocond_core.reports.writer import (public, pyplot, report_folder, report_header, save_figure, write_markdown,
+                                         write_metrics)
 
 __all__ = ["write_covariance_report", "write_fusion_report"]
 
@@ -44,10 +45,12 @@ def write_covariance_report(out_dir: str | Path, res: Mapping[str, Any], model_i
 
 
 def write_fusion_report(out_dir: str | Path, res: Mapping[str, Any], title: str, command: str = "", *,
-                        streams: int, frames: int, val_streams: int) -> list[str]:
-    """``report.md`` + ``metrics.json`` of the ATE comparison (``res``: per route, sfm / full); returns the lines."""
-    paths = report_folder(out_dir)
-    write_metrics(paths["metrics"], res, private=True, default=float)
+                        streams: int, frames: int | str, val_streams: int) -> list[str]:
+    """``report.md``, ``metrics.json`` and ``fusion_trajectories.png`` (the full route's fused trajectories
+    of every test stream, aligned onto ground truth) of the ATE comparison (``res``: per route, sfm /
+    full); returns the lines."""
+    paths = report_folder(out_dir, "fusion_trajectories")
+    write_metrics(paths["metrics"], {m: public(r) for m, r in res.items()}, private=True, default=float)
     lines = report_header(title, command)
     lines += [f"{streams} test streams of {frames} frames (windows of 5, stride 2, trusted edges only), "
               f"equal-coverage scales from {val_streams} validation streams. ATE: RMSE of camera centres after "
@@ -61,6 +64,40 @@ def write_fusion_report(out_dir: str | Path, res: Mapping[str, Any], title: str,
     lines += ["", "Per stream (full route):", "", "| stream | edges | " + " | ".join(SETTINGS) + " |",
               "|---|---|" + "---|" * len(SETTINGS)]
     for row in res["full"]["streams"]:
-        lines.append(f"| {row['stream']} | {row['n_edges']} | " + " | ".join(f"{row[s]:.4f}" for s in SETTINGS) + " |")
+        lines.append(f"| {row.get('name', row['stream'])} | {row['n_edges']} | " + " | ".join(f"{row[s]:.4f}" for s in SETTINGS) + " |")
+    if res["full"].get("_trajectories"):
+        trajectory_figure(paths["fusion_trajectories"], res["full"])
+        lines += ["", "![fused trajectories](fusion_trajectories.png)"]
     write_markdown(paths["report"], lines)
     return lines
+
+
+#: colours of the ATE comparison's settings in the trajectory figure
+_COLOURS = {"fixed": "tab:orange", "inliers": "tab:green", "geocond": "tab:blue"}
+
+
+def trajectory_figure(path: Path, route: Mapping[str, Any]) -> None:
+    """One panel per test stream: ground-truth camera centres and each setting's fused centres after the
+    Sim(3) alignment, seen along the ground truth's least principal axis (its two main axes drawn)."""
+    import numpy as np
+
+    plt = pyplot()
+    trajs, rows = route["_trajectories"], route["streams"]
+    cols = min(3, len(trajs))
+    nrows = -(-len(trajs) // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(3.6 * cols, 3.3 * nrows), squeeze=False)
+    for ax in axes.ravel()[len(trajs):]:
+        ax.axis("off")
+    for ax, traj, row in zip(axes.ravel(), trajs, rows):
+        gt = traj["gt"]
+        mean = gt.mean(0)
+        axes2 = np.linalg.svd(gt - mean, full_matrices=False)[2][:2]
+        ax.plot(*((gt - mean) @ axes2.T).T, "k-o", ms=3, lw=1.5, label="ground truth")
+        for s in SETTINGS:
+            if s in traj:
+                ax.plot(*((traj[s] - mean) @ axes2.T).T, "-", marker=".", color=_COLOURS[s], lw=1,
+                        label=f"{s} (ATE {row[s]:.3g})")
+        ax.set_title(str(row.get("name", f"stream {row['stream']}")), fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(fontsize=6)
+    save_figure(fig, path)

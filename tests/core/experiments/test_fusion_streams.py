@@ -1,11 +1,16 @@
-"""geocond_core.experiments.fusion (named apart from tests/core/control/test_fusion.py: pytest imports test modules by basename): the edges of a rendered stream, fused as the predictor publishes them."""
+"""geocond_core.experiments.fusion and the fusion CLI on scene folders (named apart from tests/core/control/test_fusion.py: pytest imports test modules by basename): the edges of a rendered stream, fused as the predictor publishes them."""
 
 from __future__ import annotations
 
-import numpy as np
+import json
 
+import numpy as np
+import pytest
+
+from geocond_core.cli import main
 from geocond_core.control.covariance import load_covariance_model, sidecar_path
-from geocond_core.experiments.fusion import stream_edges
+from geocond_core.data.synth.render import render_scene_to_folder
+from geocond_core.experiments.fusion import SETTINGS, folder_edges, stream_edges
 from geocond_core.learn.head import load_checkpoint
 
 MODEL = "geocond_core/models/geocond_general.pt"
@@ -27,3 +32,46 @@ def test_stream_edges_refine_as_the_predictor_does():
     np.testing.assert_array_equal(ref["cov_geocond"][~r & (ff["decision"] == ref["decision"])][:, 3:, 3:],
                                   ff["cov_geocond"][~r][:, 3:, 3:])
     assert not np.allclose(ref["var_geocond"][r], ff["var_geocond"][r])
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    """Two rendered 7-frame outdoor streams written as scene folders (val, test)."""
+    root = tmp_path_factory.mktemp("streams")
+    for name, seed in (("val", 1502), ("test", 502)):
+        render_scene_to_folder(root / name, "outdoor", 7, "mixed", seed)
+    return root
+
+
+def test_folder_edges_are_the_stream_of_the_folders_frames(folders):
+    """A scene folder's frames in file order are the stream: the folder the renderer wrote gives the
+    rendered stream's edges (same windows, decisions, poses, ground truth)."""
+    head = load_checkpoint(MODEL)
+    cov = load_covariance_model(sidecar_path(MODEL), head.model_id)
+    a = folder_edges(folders / "test", head, cov, backbone="classical-silent")
+    b = stream_edges("outdoor", 502, head, cov, n_frames=7)
+    for key in ("frame_ids", "tuple_id", "decision"):
+        np.testing.assert_array_equal(a[key], b[key])
+    for key in ("T", "u", "gt_cam_from_world"):
+        np.testing.assert_allclose(a[key], b[key], atol=1e-6)
+    with pytest.raises(ValueError, match="fewer than the window"):
+        folder_edges(folders / "test", head, cov, window=8)
+
+
+def test_fusion_cli_on_scene_folders_writes_the_report_and_the_trajectory_figure(folders, tmp_path, capsys):
+    out = tmp_path / "report"
+    assert main(["covariance", "fusion", "--model", MODEL, "--backbone", "classical-silent",
+                 "--val-folder", str(folders / "val"), "--test-folder", str(folders / "test"),
+                 "--report", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    row = metrics["full"]["streams"][0]
+    assert row["name"] == "test" and set(SETTINGS) <= set(row)
+    assert all(np.isfinite(row[s]) and row[f"{s}_nodes"] >= 3 for s in SETTINGS)
+    assert "_trajectories" not in metrics["full"]
+    assert (out / "fusion_trajectories.png").stat().st_size > 1000
+    report = (out / "report.md").read_text()
+    assert "real scenes" in report and "| test |" in report and "fusion_trajectories.png" in report
+    capsys.readouterr()
+    assert main(["covariance", "fusion", "--model", MODEL, "--val-folder", str(folders / "val"),
+                 "--report", str(tmp_path / "other")]) == 2
+    assert "--val-folder and --test-folder go together" in capsys.readouterr().err
