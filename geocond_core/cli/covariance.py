@@ -1,4 +1,4 @@
-"""``geocond covariance fit|eval``: learn, calibrate and check the per-edge 6x6 covariance.
+"""``geocond covariance fit|eval|fusion``: learn, calibrate and check the per-edge 6x6 covariance.
 
 * ``fit TABLE --model CKPT``: trains :class:`geocond_core.control.covariance.CovarianceModel` on the
   table's train split (the head's ``u, g`` as inputs), early-stops and calibrates it on the val
@@ -9,6 +9,10 @@
 * ``eval TABLE --model CKPT --report DIR``: NEES and ellipsoid coverage per split and family
   (:func:`geocond_core.evaluation.evaluate.covariance_consistency`), ``report.md``, ``metrics.json`` and plots;
   with ``ba_scales`` also the learned part alone on the same edges.
+* ``fusion --model CKPT --report DIR``: ATE of full-pose fusion with one fixed sigma, inlier-count sigmas
+  and GeoCond covariances at equal coverage (:mod:`geocond_core.experiments.fusion`) on rendered streams,
+  or on scene folders (real photos in file order) with ``--val-folder`` / ``--test-folder``;
+  ``report.md``, ``metrics.json`` and the fused trajectories' figure.
 
 The table needs the ``psi_gt`` column (tables built by this version of ``geocond dataset build``).
 """
@@ -27,7 +31,7 @@ import numpy as np
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("covariance", help="learn / calibrate / check the per-edge 6x6 covariance",
                        description=__doc__.split("\n\n")[0])
-    cmd = p.add_subparsers(dest="covariance_command", metavar="{fit,eval}")
+    cmd = p.add_subparsers(dest="covariance_command", metavar="{fit,eval,fusion}")
     f = cmd.add_parser("fit", help="train on the train split, calibrate on the val split")
     f.add_argument("table", type=Path)
     f.add_argument("--model", type=Path, required=True, help="head checkpoint whose u, g the model reads")
@@ -163,7 +167,7 @@ def run_fusion(args: argparse.Namespace) -> int:
     if folders:
         val_src, test_src = list(args.val_folder), list(args.test_folder)
         title = f"Full-pose fusion on real scenes ({backbone}): " + ", ".join(p.name for p in test_src)
-        frames = "all"
+        frames = "all their"
     else:
         val_src = list(range(args.seed + 1000, args.seed + 1000 + args.val_streams))
         test_src = list(range(args.seed, args.seed + args.streams))

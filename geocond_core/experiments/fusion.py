@@ -12,7 +12,7 @@ from geocond_core.control.fusion import fixed_sigma_covariance, fuse, inlier_cou
 from geocond_core.geometry import camera_centers
 from geocond_core.geometry.alignment import align_sim3, ate_sim3
 
-__all__ = ["SETTINGS", "stream_edges", "folder_edges", "frames_edges", "setting_covariances", "coverage_scale", "ate_comparison"]
+__all__ = ["SETTINGS", "stream_edges", "folder_edges", "frames_edges", "window_starts", "setting_covariances", "coverage_scale", "ate_comparison"]
 
 
 #: the edge covariance settings compared by :func:`ate_comparison`
@@ -50,7 +50,8 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
     """Run ``backbone`` on overlapping windows of one stream, assess every pair with ``head``.
 
     ``images (N, H, W, 3)`` uint8, ``K (N, 3, 3)``, ground-truth ``cam_from_world (N, 4, 4)``; windows of
-    ``window`` consecutive frames every ``stride`` frames. Returns per edge ``frame_ids (P,2)`` (indices
+    ``window`` consecutive frames every ``stride`` frames, and one more ending at the last frame where
+    the stride does not reach it. Returns per edge ``frame_ids (P,2)`` (indices
     into the stream), ``T (P,4,4)`` (the recommended pose, tuple units), ``tuple_id``, ``u``, ``weight``,
     ``decision``, ``num_inliers``, ``refined``, ``cov_geocond (P,6,6)``, and ``gt_cam_from_world
     (N,4,4)``. Without ``refine`` the recommended pose is the feed-forward one; with it a tuple with a
@@ -64,7 +65,7 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
     n_frames = len(images)
     bb = make_backbone(backbone)
     parts = []
-    for k, s0 in enumerate(range(0, n_frames - window + 1, stride)):
+    for k, s0 in enumerate(window_starts(n_frames, window, stride)):
         ids = np.arange(s0, s0 + window)
         pred = bb(list(images[ids]), K[ids], ids)
         a = assess(pred, head, policy or DecisionPolicy())
@@ -85,10 +86,24 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
     return out
 
 
+def window_starts(n_frames: int, window: int, stride: int) -> list[int]:
+    """First frames of the windows of ``window`` consecutive frames every ``stride`` frames over a stream of
+    ``n_frames``, plus one ending at the last frame where the stride does not reach it (every frame in one)."""
+    if not 1 <= window <= n_frames or stride < 1:
+        raise ValueError(f"need 1 <= window <= n_frames and stride >= 1, got {window}, {n_frames}, {stride}")
+    starts = list(range(0, n_frames - window + 1, stride))
+    return starts if starts[-1] == n_frames - window else starts + [n_frames - window]
+
+
 def relative_length_std(edge_sets: list[dict[str, np.ndarray]]) -> float:
-    """Robust std (1.4826 MAD) of the relative translation-length error of trusted edges once each tuple's
-    scale is fitted to ground truth (least squares): the along-``t`` ``scale_std`` a consumer that
-    estimates the tuple scales can use (measured on validation streams)."""
+    """Std of the relative translation-length error of trusted edges once each tuple's scale is fitted to
+    ground truth (least squares), fitted as the covariance blocks' scales are (the chi2(1) curve at its
+    50 % and 95 % points, geometric mean; the median interval of
+    :func:`geocond_core.control.covariance.calibration_scale` is for 3 / 2 dof and not applied): the
+    along-``t`` ``scale_std`` a consumer that estimates the tuple scales can use (measured on validation
+    streams)."""
+    from scipy.stats import chi2
+
     from geocond_core.control.decisions import KEEP, REFINE
 
     r = []
@@ -102,8 +117,12 @@ def relative_length_std(edge_sets: list[dict[str, np.ndarray]]) -> float:
             ng = np.linalg.norm(g[mk], axis=1)
             ok = ng > 0
             r.append((lam * np.linalg.norm(t[mk], axis=1)[ok] - ng[ok]) / ng[ok])
-    r = np.concatenate(r) if r else np.zeros(1)
-    return float(max(1.4826 * np.median(np.abs(r - np.median(r))), 1e-3))
+    r = np.concatenate(r) if r else np.zeros(0)
+    if not len(r) or not np.any(r):
+        return 1e-3
+    c50 = np.median(r**2) / chi2.ppf(0.5, 1)
+    c95 = np.quantile(r**2, 0.95) / chi2.ppf(0.95, 1)
+    return float(max((c50 * c95) ** 0.25, 1e-3))
 
 
 def setting_covariances(edges: dict[str, np.ndarray], setting: str,

@@ -8,7 +8,7 @@ import pytest
 from fusion_edges import trajectory, window_edges
 
 from geocond_core.control.fusion import fixed_sigma_covariance, fuse, world_directions
-from geocond_core.geometry.alignment import ate_sim3, umeyama_sim3
+from geocond_core.geometry.alignment import align_sim3, ate_sim3, umeyama_sim3
 from geocond_core.experiments.fusion import relative_length_std
 from geocond_core.geometry import camera_centers, look_at, relative_poses, so3_exp
 
@@ -21,6 +21,9 @@ def test_umeyama_recovers_a_similarity():
     s, R_est, t = umeyama_sim3(X, Y)
     assert s == pytest.approx(2.5) and np.allclose(R_est, R) and np.allclose(t, [1.0, -2.0, 0.5])
     assert ate_sim3(X, Y) < 1e-12
+    np.testing.assert_allclose(align_sim3(X, Y), Y, atol=1e-12)
+    noisy = Y + rng.normal(scale=0.1, size=Y.shape)
+    assert ate_sim3(X, noisy) == pytest.approx(np.sqrt(np.mean(np.sum((align_sim3(X, noisy) - noisy) ** 2, 1))))
     assert ate_sim3(X, Y + rng.normal(scale=0.1, size=Y.shape)) > 0.05
     with pytest.raises(ValueError):
         umeyama_sim3(X[:2], Y[:2])

@@ -10,7 +10,7 @@ import pytest
 from geocond_core.cli import main
 from geocond_core.control.covariance import load_covariance_model, sidecar_path
 from geocond_core.data.synth.render import render_scene_to_folder
-from geocond_core.experiments.fusion import SETTINGS, folder_edges, stream_edges
+from geocond_core.experiments.fusion import SETTINGS, folder_edges, stream_edges, window_starts
 from geocond_core.learn.head import load_checkpoint
 
 MODEL = "geocond_core/models/geocond_general.pt"
@@ -32,6 +32,14 @@ def test_stream_edges_refine_as_the_predictor_does():
     np.testing.assert_array_equal(ref["cov_geocond"][~r & (ff["decision"] == ref["decision"])][:, 3:, 3:],
                                   ff["cov_geocond"][~r][:, 3:, 3:])
     assert not np.allclose(ref["var_geocond"][r], ff["var_geocond"][r])
+
+
+def test_window_starts_cover_every_frame():
+    assert window_starts(16, 5, 2) == [0, 2, 4, 6, 8, 10, 11]
+    assert window_starts(7, 5, 2) == [0, 2]
+    assert window_starts(5, 5, 2) == [0]
+    with pytest.raises(ValueError, match="window"):
+        window_starts(4, 5, 2)
 
 
 @pytest.fixture(scope="module")
