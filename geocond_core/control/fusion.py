@@ -17,7 +17,8 @@ Route (:func:`fuse`):
    drawn from the measurements with ``seed``; an edge whose mean outlier weight reaches
    ``mfas_threshold`` is dropped; Wilson & Snavely, ECCV 2014).
 4. **Translation recovery** (``gtsam.TranslationRecovery``, Unit3 factors with isotropic
-   ``sigma_dir`` per edge) -> camera centres up to a global similarity.
+   ``sigma_dir`` per edge, started from the linear cross-product solution :func:`linear_centres`)
+   -> camera centres up to a global similarity.
 5. **Pose3 refinement with the published covariances**: one ``BetweenFactorPose3(j, i, T_k')``
    per inlier edge on world-from-camera poses (its error is exactly ``xi`` in gtsam's
    ``(phi, rho)`` order), ``T_k'`` = ``T_k`` with its translation times the tuple's scale
@@ -42,7 +43,7 @@ import numpy as np
 from geocond_core.control.covariance import to_gtsam_order
 from geocond_core.geometry import camera_centers
 
-__all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "recover_centres", "tuple_scales", "fixed_sigma_covariance", "inlier_count_covariance"]
+__all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres", "recover_centres", "tuple_scales", "fixed_sigma_covariance", "inlier_count_covariance"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,13 +118,61 @@ def mfas_inliers(keys: np.ndarray, directions: np.ndarray, n_projections: int = 
     return np.array([total.get((int(a), int(b)), 0.0) < threshold for a, b in keys])
 
 
+def linear_centres(keys: np.ndarray, directions: np.ndarray, sigmas: np.ndarray, n_nodes: int) -> np.ndarray:
+    """Camera centres ``(n_nodes, 3)`` (NaN for nodes without a measurement) from world directions
+    ``directions (P, 3)`` of ``c_b - c_a``, ``keys (P, 2) = (a, b)``, by the linear cross-product method
+    (Govindu, CVPR 2001): minimise ``sum |[d]_x (c_b - c_a)|^2 / sigma^2`` with the centres' mean at
+    the origin and unit norm (smallest eigenvector of the normal matrix once the three translations of
+    the gauge are lifted out), the sign that puts the most measurements in front.
+    Deterministic; the initial values of :func:`recover_centres`."""
+    keys = np.asarray(keys, np.int64)
+    d = np.asarray(directions, np.float64)
+    present = np.unique(keys)
+    index = -np.ones(max(int(n_nodes), 1), np.int64)
+    index[present] = np.arange(len(present))
+    n = len(present)
+    out = np.full((n_nodes, 3), np.nan)
+    if n < 2:
+        return out
+    w = 1.0 / np.maximum(np.asarray(sigmas, np.float64), 1e-9)
+    X = np.zeros((len(d), 3, 3))
+    X[:, 0, 1], X[:, 0, 2], X[:, 1, 2] = -d[:, 2], d[:, 1], -d[:, 0]
+    X -= np.swapaxes(X, 1, 2)
+    X *= w[:, None, None]
+    A = np.zeros((3 * len(d), 3 * n))
+    rows = 3 * np.arange(len(d))[:, None] + np.arange(3)
+    for col, sign in ((index[keys[:, 1]], 1.0), (index[keys[:, 0]], -1.0)):
+        cols = 3 * col[:, None] + np.arange(3)
+        A[rows[:, :, None], cols[:, None, :]] = sign * X
+    M = A.T @ A
+    U = np.kron(np.ones((n, 1)), np.eye(3)) / np.sqrt(n)
+    M += (np.trace(M) + 1.0) * (U @ U.T)  # lift the gauge's translations above every other mode
+    c = np.linalg.eigh(M)[1][:, 0].reshape(n, 3)
+    if np.sum(np.einsum("pa,pa->p", d, c[index[keys[:, 1]]] - c[index[keys[:, 0]]])) < 0:
+        c = -c
+    out[present] = c
+    return out
+
+
 def recover_centres(keys: np.ndarray, directions: np.ndarray, sigmas: np.ndarray, n_nodes: int) -> np.ndarray:
-    """Camera centres ``(n_nodes, 3)`` from world directions of ``c_b - c_a`` (``gtsam.TranslationRecovery``)."""
+    """Camera centres ``(n_nodes, 3)`` from world directions of ``c_b - c_a`` (``gtsam.TranslationRecovery``),
+    started from :func:`linear_centres` (gtsam's own start is random, from a generator it keeps across
+    calls, so results would depend on what ran before) scaled to the gauge it fixes: the first
+    measurement's length 1."""
     import gtsam
 
+    keys = np.asarray(keys, np.int64)
     meas = [gtsam.BinaryMeasurementUnit3(int(a), int(b), gtsam.Unit3(d), gtsam.noiseModel.Isotropic.Sigma(2, float(s)))
             for (a, b), d, s in zip(keys, directions, sigmas)]
-    vals = gtsam.TranslationRecovery().run(meas, 1.0)
+    init = gtsam.Values()
+    c0 = linear_centres(keys, directions, sigmas, n_nodes)
+    a, b = keys[0]
+    length = float(np.linalg.norm(c0[b] - c0[a])) if len(keys) else 0.0
+    if np.isfinite(length) and length > 1e-9:
+        c0 = (c0 - c0[a]) / length
+        for k in np.unique(keys):
+            init.insert(int(k), gtsam.Point3(*c0[k]))
+    vals = gtsam.TranslationRecovery().run(meas, 1.0, [], init)
     out = np.full((n_nodes, 3), np.nan)
     for k in range(n_nodes):
         if vals.exists(k):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from fusion_edges import trajectory, window_edges
 
-from geocond_core.control.fusion import fixed_sigma_covariance, fuse, world_directions
+from geocond_core.control.fusion import fixed_sigma_covariance, fuse, linear_centres, recover_centres, world_directions
 from geocond_core.geometry.alignment import align_sim3, ate_sim3, umeyama_sim3
 from geocond_core.experiments.fusion import relative_length_std
 from geocond_core.geometry import camera_centers, look_at, relative_poses, so3_exp
@@ -27,6 +27,41 @@ def test_umeyama_recovers_a_similarity():
     assert ate_sim3(X, Y + rng.normal(scale=0.1, size=Y.shape)) > 0.05
     with pytest.raises(ValueError):
         umeyama_sim3(X[:2], Y[:2])
+
+
+def _directions(c: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    d = c[keys[:, 1]] - c[keys[:, 0]]
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def test_linear_centres_recover_noise_free_centres_up_to_a_similarity():
+    rng = np.random.default_rng(1)
+    c = rng.normal(size=(7, 3))
+    keys = np.array([(a, b) for a in range(7) for b in range(7) if a < b and (b - a) <= 3])
+    est = linear_centres(keys, _directions(c, keys), np.full(len(keys), 0.01), 9)
+    assert np.isnan(est[7:]).all() and np.isfinite(est[:7]).all()
+    assert ate_sim3(est[:7], c) < 1e-9
+    d = _directions(est[:7], keys)
+    assert np.all(np.einsum("pa,pa->p", d, _directions(c, keys)) > 0.999)  # not the mirrored solution
+
+
+def test_recover_centres_is_deterministic_whatever_ran_before():
+    """gtsam's TranslationRecovery starts from a random point of a generator it keeps: the linear start makes
+    the result the same on every call (another recovery in between used to change it)."""
+    import gtsam
+
+    rng = np.random.default_rng(2)
+    c = rng.normal(size=(8, 3))
+    keys = np.array([(a, b) for a in range(8) for b in range(8) if a < b and (b - a) <= 2])
+    d = _directions(c, keys) + rng.normal(scale=0.02, size=(len(keys), 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    first = recover_centres(keys, d, np.full(len(keys), 0.02), 8)
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 0.02)
+    gtsam.TranslationRecovery().run([gtsam.BinaryMeasurementUnit3(int(a), int(b), gtsam.Unit3(v), noise)
+                                     for (a, b), v in zip(keys, d)], 1.0)
+    np.testing.assert_array_equal(recover_centres(keys, d, np.full(len(keys), 0.02), 8), first)
+    assert ate_sim3(first, c) < 0.2 * np.std(c)
+    assert np.linalg.norm(first[keys[0, 1]] - first[keys[0, 0]]) == pytest.approx(1.0, abs=1e-2)  # the gauge gtsam fixes (a soft prior)
 
 
 def test_world_directions_point_from_j_to_i():
