@@ -14,7 +14,8 @@
 * ``assessor=True`` adds the ``assessor`` (the ``/geocond/assess_edges`` service for loop-closure
   verification; the frontend's backbone and the predictor's model, from the same params file);
 * ``managed=True`` starts :data:`MANAGED_NODES` as lifecycle nodes (``--managed``): they wait
-  unconfigured until the supervisor (or ``ros2 lifecycle set``) configures and activates them.
+  unconfigured until the supervisor (or ``ros2 lifecycle set``) configures and activates them, or,
+  with ``autostart=True`` (the launch files' ``managed:=true``), configure and activate themselves.
 
 Each node runs as ``python -m geocond_ros.nodes.<name> [flags] --ros-args --params-file C
 [-p name:=value ...]`` (:meth:`NodeSpec.command`). Imports no rclpy.
@@ -141,11 +142,14 @@ def bag_topic_types(bag: str | Path) -> dict[str, str]:
 def build_graph(bag: str | Path | None = None, *, record: str | Path | None = None, frontend: bool = True,
                 rate: float | None = None, journal: str | Path | None = None,
                 bag_topics: Mapping[str, str] | None = None, loop: bool = False,
-                managed: bool = False, assessor: bool = False) -> list[NodeSpec]:
+                managed: bool = False, assessor: bool = False, autostart: bool = False) -> list[NodeSpec]:
     """The node graph for a mode (see module docstring), in start order (the player last).
 
     ``loop`` replays the bag repeatedly (the player's ``--loop``) until the graph is stopped;
-    ``managed`` starts :data:`MANAGED_NODES` as lifecycle nodes; ``assessor`` adds the AssessEdges service node.
+    ``managed`` starts :data:`MANAGED_NODES` as lifecycle nodes, with their ``autostart`` parameter set to
+    ``autostart`` (True: each configures and activates itself, for launchers that drive no transitions;
+    False: they wait for ``geocond launch`` or ``ros2 lifecycle set``); ``assessor`` adds the AssessEdges
+    service node.
 
     ``bag_topics`` (``{topic: type}``) skips reading the bag. ``ValueError`` when a bag has
     neither image batches nor an image topic, or several image topics.
@@ -187,8 +191,8 @@ def build_graph(bag: str | Path | None = None, *, record: str | Path | None = No
         specs.append(NodeSpec("recorder", ("--output", str(record), "--topic", *RECORD_TOPICS),
                               stop_last=True, output_flag="--output"))
     if managed:
-        specs = [NodeSpec(s.name, (*s.args, "--managed"), s.params, managed=True) if s.name in MANAGED_NODES else s
-                 for s in specs]
+        specs = [NodeSpec(s.name, (*s.args, "--managed"), (*s.params, ("autostart", bool(autostart))), managed=True)
+                 if s.name in MANAGED_NODES else s for s in specs]
     if bag is not None:
         args = ["--bag", str(bag), "--wait-for-subscribers", "1", "--wait-topics", *wait_topics]
         if rate is not None:

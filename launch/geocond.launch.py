@@ -1,12 +1,14 @@
 """GeoCond graph on a live camera, for a real ROS 2 install (``launch`` / ``launch_ros`` needed).
 
     ros2 launch geocond_ros geocond.launch.py [config:=PATH] [record:=OUT] [frontend:=true|false]
-        [journal:=PATH] [assessor:=false]
+        [journal:=PATH] [assessor:=false] [managed:=false]
 
 The nodes come from :func:`geocond_ros.supervisor.build_graph` -- the one graph description
 shared with ``geocond launch`` (which runs the same graph where ``launch`` is not installed):
 batcher -> frontend -> predictor -> pose_graph (+ recorder with ``record:=OUT``, + the
-``/geocond/assess_edges`` service node with ``assessor:=true``). Each node is a
+``/geocond/assess_edges`` service node with ``assessor:=true``); ``managed:=true`` starts frontend,
+predictor and pose_graph as lifecycle nodes that configure and activate themselves (``autostart``;
+a respawned one does so again; ``ros2 lifecycle set`` drives later transitions). Each node is a
 console script of the ``geocond_ros`` package started with the params file ``config`` (default:
 the package's ``config/geocond.yaml``); crashed nodes are respawned by launch. Remap the camera
 with the params file (``batcher.image_topic`` / ``camera_info_topic``).
@@ -31,7 +33,8 @@ def _truthy(text: str) -> bool:
 def _graph(context, *_args, **_kwargs):
     value = lambda name: LaunchConfiguration(name).perform(context)  # noqa: E731
     specs = build_graph(None, record=value("record") or None, frontend=_truthy(value("frontend")),
-                        journal=value("journal") or None, assessor=_truthy(value("assessor")))
+                        journal=value("journal") or None, assessor=_truthy(value("assessor")),
+                        managed=_truthy(value("managed")), autostart=True)
     return to_launch_nodes(specs, value("config"))
 
 
@@ -44,5 +47,8 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("journal", default_value="",
                               description="pose-graph edge journal (a respawned pose_graph restores from it)"),
         DeclareLaunchArgument("assessor", default_value="false", description="serve /geocond/assess_edges too"),
+        DeclareLaunchArgument("managed", default_value="false",
+                              description="frontend, predictor, pose_graph as lifecycle nodes that configure and "
+                                          "activate themselves (autostart); later transitions: ros2 lifecycle set"),
         OpaqueFunction(function=_graph),
     ])

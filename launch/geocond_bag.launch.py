@@ -1,12 +1,15 @@
 """GeoCond graph replaying an MCAP bag, for a real ROS 2 install (``launch`` / ``launch_ros`` needed).
 
     ros2 launch geocond_ros geocond_bag.launch.py bag:=bags/demo [config:=PATH] [record:=OUT]
-        [rate:=1.0] [frontend:=true|false] [assessor:=false] [exit_when_done:=true] [drain:=5.0]
+        [rate:=1.0] [frontend:=true|false] [assessor:=false] [managed:=false] [exit_when_done:=true]
+        [drain:=5.0]
 
 The nodes come from :func:`geocond_ros.supervisor.build_graph` (shared with ``geocond launch
 --bag``), chosen from the bag's topics: precomputed ``/geocond/backbone_output`` -> predictor +
 pose_graph + bag_player; image batches only -> + frontend; raw ``sensor_msgs/Image`` -> +
-batcher; ``assessor:=true`` adds the ``/geocond/assess_edges`` service node. The player waits for the graph's subscriptions before replaying. With
+batcher; ``assessor:=true`` adds the ``/geocond/assess_edges`` service node; ``managed:=true`` starts
+frontend, predictor and pose_graph as lifecycle nodes that configure and activate themselves
+(``autostart``; a respawned one does so again). The player waits for the graph's subscriptions before replaying. With
 ``exit_when_done`` (default) the launch shuts down ``drain`` seconds after the player exits
 (``geocond launch --exit-when-done`` instead waits for the outputs to drain on /diagnostics and
 stops the recorder last).
@@ -36,7 +39,7 @@ def _graph(context, *_args, **_kwargs):
         raise RuntimeError("geocond_bag.launch.py: give the bag, e.g. bag:=bags/demo")
     specs = build_graph(value("bag"), record=value("record") or None, frontend=_truthy(value("frontend")),
                         rate=float(value("rate")) if value("rate") else None, journal=value("journal") or None,
-                        assessor=_truthy(value("assessor")))
+                        assessor=_truthy(value("assessor")), managed=_truthy(value("managed")), autostart=True)
     nodes = to_launch_nodes(specs, value("config"))
     actions = list(nodes)
     if _truthy(value("exit_when_done")):
@@ -60,6 +63,9 @@ def generate_launch_description() -> LaunchDescription:
                               description="run the front-end when the bag has no backbone outputs"),
         DeclareLaunchArgument("journal", default_value="", description="pose-graph edge journal file"),
         DeclareLaunchArgument("assessor", default_value="false", description="serve /geocond/assess_edges too"),
+        DeclareLaunchArgument("managed", default_value="false",
+                              description="frontend, predictor, pose_graph as lifecycle nodes that configure and "
+                                          "activate themselves (autostart); later transitions: ros2 lifecycle set"),
         DeclareLaunchArgument("exit_when_done", default_value="true",
                               description="shut down after the player finished"),
         DeclareLaunchArgument("drain", default_value="5.0",

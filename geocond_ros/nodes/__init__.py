@@ -352,7 +352,9 @@ def run_node(name: str, node_class: type | Callable[[], type], args: argparse.Na
         except (ParameterError, *start_errors) as exc:
             print(f"{name}: error: {exc}", file=sys.stderr, flush=True)
             return 2
-        if getattr(node, "MANAGED", False):
+        if getattr(node, "MANAGED", False) and getattr(node, "autostarted", ""):
+            print(f"{name}: ready, managed, autostart: {node.autostarted}", flush=True)
+        elif getattr(node, "MANAGED", False):
             print(f"{name}: ready, managed: unconfigured until {node.get_fully_qualified_name()}/change_state "
                   "configures it", flush=True)
         elif ready is not None:

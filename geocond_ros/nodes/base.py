@@ -47,6 +47,9 @@ creates:
   / backbone (``gc.collect()`` after); a later configure loads it again.
 * ``shutdown`` (from any state): deactivate and cleanup as needed, then sets the stop flag: the
   work method returns and the process exits 0.
+* ``autostart`` (parameter): the node configures and activates itself once started (a failed configure
+  leaves it unconfigured, reported as above); its lifecycle services serve later transitions. What
+  ``ros2 launch geocond_ros geocond.launch.py managed:=true`` sets, where no supervisor drives them.
 Any transition callback that raises fails its transition (never the ``ErrorProcessing`` state)
 with the reason reported as above.
 """
@@ -260,6 +263,18 @@ def _make_base(ros_node: type, managed: bool = False) -> type:
             self.executor_ = SingleThreadedExecutor(context=context)
             self.executor_.add_node(self)
             self.on_started()
+            self.autostarted = self.autostart() if self.MANAGED and self.params.get("autostart") else ""
+
+        def autostart(self) -> str:
+            """Managed: configure, then activate if that succeeded (the ``autostart`` parameter); returns the
+            state reached (a failure is reported as for any transition and leaves the node where it stopped)."""
+            from rclpy.lifecycle import TransitionCallbackReturn
+
+            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:  # type: ignore[attr-defined]
+                return "unconfigured"
+            if self.trigger_activate() != TransitionCallbackReturn.SUCCESS:  # type: ignore[attr-defined]
+                return "inactive"
+            return "active"
 
         # -- hooks -------------------------------------------------------------------------
         def hardware_id(self) -> str:

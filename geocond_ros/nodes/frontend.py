@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from geocond_ros.nodes import Limit, run_node
-from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
+from geocond_ros.nodes.params import AUTOSTART, DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "frontend"
 CLASSICAL = "classical"
@@ -67,6 +67,7 @@ SPEC = Parameters([
           Limit(1, 100_000), flag=True),
     DIAGNOSTICS_PERIOD,
     MANAGED,
+    AUTOSTART,
 ])
 #: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
 PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table

@@ -25,7 +25,7 @@ from typing import Any, Iterable, Iterator, Mapping
 
 from geocond_ros.nodes import Limit, add_ros_args, coerce_parameter, declare
 
-__all__ = ["Param", "Parameters", "DIAGNOSTICS_PERIOD", "MANAGED", "QOS_DEPTH"]
+__all__ = ["Param", "Parameters", "DIAGNOSTICS_PERIOD", "MANAGED", "AUTOSTART", "QOS_DEPTH"]
 
 
 @dataclass(frozen=True)
@@ -167,6 +167,13 @@ MANAGED = Param("managed", False, "Start as a lifecycle (managed) node: unconfig
                                   "/<node>/change_state (configure loads and validates the model, activate "
                                   "subscribes, deactivate drains, cleanup frees the model). Default: a plain node "
                                   "that configures itself and runs at once.", flag=True)
+
+
+#: A managed node that drives itself to active at start (what ``ros2 launch ... managed:=true`` sets).
+AUTOSTART = Param("autostart", False, "Managed only: configure and activate at start, as a lifecycle manager with "
+                                      "autostart would (the lifecycle services stay for later transitions; a failed "
+                                      "configure leaves the node unconfigured, the reason on /diagnostics). Ignored "
+                                      "by a plain node.", flag=True)
 
 
 def QOS_DEPTH(default: int, description: str, flag: bool | tuple[str, ...] = False) -> Param:  # noqa: N802

@@ -59,7 +59,7 @@ import numpy as np
 
 from geocond_core.control.edge_graph import EdgeGraph  # also imported from here (benchmarks)
 from geocond_ros.nodes import Limit, run_node
-from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
+from geocond_ros.nodes.params import AUTOSTART, DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "pose_graph"
 
@@ -91,6 +91,7 @@ SPEC = Parameters([
           Limit(choices=("none", "gnc"))),
     Param("path_topic", "/geocond/path", "Output nav_msgs/Path of the fused trajectory (full / sfm modes)."),
     MANAGED,
+    AUTOSTART,
 ])
 #: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
 PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table

@@ -43,7 +43,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from geocond_ros.nodes import Limit, run_node
-from geocond_ros.nodes.params import DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
+from geocond_ros.nodes.params import AUTOSTART, DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
 
 NODE_NAME = "predictor"
 DEFAULT_MODEL = str(Path(__file__).resolve().parents[2] / "geocond_core" / "models" / "geocond_real.pt")
@@ -88,6 +88,7 @@ SPEC = Parameters([
                                        "kernel (glibc: no page faults on reused memory; the resident size stays at "
                                        "its peak)."),
     MANAGED,
+    AUTOSTART,
 ])
 #: parameter -> (default, description), and the valid values checked at start-up (exit 2 naming the first bad one)
 PARAMETERS: dict[str, tuple[Any, str]] = SPEC.table

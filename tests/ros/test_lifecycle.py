@@ -81,10 +81,12 @@ class Lifecycle:
 
 
 @contextlib.contextmanager
-def _managed(context: Any, node: str, *args: str, flag: bool = True):
+def _managed(context: Any, node: str, *args: str, flag: bool = True, autostart: bool = False):
     """``(process, probe, lifecycle client)`` of ``node --managed ARGS`` (``flag=False``: ``-p managed:=true``
-    instead); it must be alive at the end of the block and exit 0 (no traceback) after the shutdown transition."""
-    ros = ("-p", "diagnostics_period:=0.1") + (() if flag else ("-p", "managed:=true"))
+    instead; ``autostart``: ``-p autostart:=true``); it must be alive at the end of the block and exit 0 (no
+    traceback) after the shutdown transition."""
+    ros = ("-p", "diagnostics_period:=0.1") + (() if flag else ("-p", "managed:=true")) \
+        + (("-p", "autostart:=true") if autostart else ())
     proc = start_node(node, *(("--managed",) if flag else ()), *args, ros_args=ros)
     probe = Probe(context)
     try:
@@ -200,6 +202,30 @@ def test_managed_predictor_lifecycle(rclpy_context, pairs, tmp_path):
         assert lc.transition("configure")
         assert _wait_diag(probe, "predictor", "lifecycle_state", "inactive", proc).get("model_id")
         assert len({m.batch_id for m in edges}) == 5 and len(edges) == 5  # each batch once
+
+
+def test_autostart_predictor_configures_and_activates_itself(rclpy_context, pairs, tmp_path):
+    """``-p autostart:=true`` (what the launch files' ``managed:=true`` sets): no transition is sent, the
+    node is active and publishes edges, and its lifecycle services serve later transitions; with a
+    corrupt checkpoint it stays unconfigured and up, the reason on /diagnostics."""
+    ids = sorted(pairs)
+    with _managed(rclpy_context, "predictor", "--refinement", "off", autostart=True) as (proc, probe, lc):
+        probe.collect(EDGES, EdgeReliabilityArray, output_qos(50))
+        edges = probe.got[EDGES]
+        tx = _Sender(probe, {IB: ImageBatch, BO: BackboneOutput})
+        assert lc.state() == "active"
+        _wait_diag(probe, "predictor", "lifecycle_state", "active", proc)
+        assert tx.subscribed(probe, proc)
+        tx.send(IB, pairs[ids[0]]["batch"])
+        tx.send(BO, pairs[ids[0]]["output"])
+        assert probe.spin_until(lambda: any(m.batch_id == ids[0] for m in edges), WAIT, proc), _diag(probe, "predictor")
+        assert lc.transition("deactivate") and lc.state() == "inactive"
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    with _managed(rclpy_context, "predictor", "--model", str(corrupt), autostart=True) as (proc, probe, lc):
+        h = _wait_diag(probe, "predictor", "lifecycle_state", "unconfigured", proc)
+        assert h["_level"] == "2" and "corrupt.pt" in h.get("last_transition_error", ""), h
+        assert lc.state() == "unconfigured" and probe.node.count_subscribers(IB) == 0
 
 
 def test_managed_frontend_lifecycle(rclpy_context, pairs):

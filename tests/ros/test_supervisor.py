@@ -36,6 +36,12 @@ def test_graph_modes():
     assert names(build_graph()) == ["batcher", "frontend", "predictor", "pose_graph"]
     assert names(build_graph(frontend=False)) == ["batcher", "predictor", "pose_graph"]
     assert names(build_graph(assessor=True)) == ["batcher", "frontend", "predictor", "assessor", "pose_graph"]
+    for autostart in (False, True):  # geocond launch --managed drives them; the launch files' managed:=true autostarts
+        managed = {s.name: s for s in build_graph(managed=True, autostart=autostart)}
+        assert {n for n, s in managed.items() if s.managed} == {"frontend", "predictor", "pose_graph"}
+        cmd = managed["predictor"].command(None)
+        assert "--managed" in cmd and f"predictor:autostart:={'true' if autostart else 'false'}" in cmd
+        assert managed["batcher"].params == () and "--managed" not in managed["batcher"].command(None)
     g = build_graph("B", bag_topics=batches_and_outputs, record="OUT", rate=2.0)
     assert names(g) == ["predictor", "pose_graph", "recorder", "bag_player"]
     player, recorder = g[-1], g[-2]
@@ -91,6 +97,7 @@ def test_launch_files_compile_and_use_the_shared_graph():
         text = path.read_text()
         assert "build_graph(" in text and "to_launch_nodes(" in text and "generate_launch_description" in text
         assert 'assessor=_truthy(value("assessor"))' in text and 'DeclareLaunchArgument("assessor"' in text
+        assert 'managed=_truthy(value("managed")), autostart=True' in text and 'DeclareLaunchArgument("managed"' in text
 
 
 # --------------------------------------------------------------------------- config/geocond.yaml in each node
