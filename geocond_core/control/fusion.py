@@ -43,7 +43,8 @@ import numpy as np
 from geocond_core.control.covariance import to_gtsam_order
 from geocond_core.geometry import camera_centers
 
-__all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres", "recover_centres", "tuple_scales", "fixed_sigma_covariance", "inlier_count_covariance"]
+__all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres", "recover_centres",
+           "tuple_scales", "fixed_sigma_covariance", "inlier_count_covariance"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,7 +124,7 @@ def linear_centres(keys: np.ndarray, directions: np.ndarray, sigmas: np.ndarray,
     ``directions (P, 3)`` of ``c_b - c_a``, ``keys (P, 2) = (a, b)``, by the linear cross-product method
     (Govindu, CVPR 2001): minimise ``sum |[d]_x (c_b - c_a)|^2 / sigma^2`` with the centres' mean at
     the origin and unit norm (smallest eigenvector of the normal matrix once the three translations of
-    the gauge are lifted out), the sign that puts the most measurements in front.
+    the gauge are lifted out), the sign with ``sum d . (c_b - c_a) > 0``.
     Deterministic; the initial values of :func:`recover_centres`."""
     keys = np.asarray(keys, np.int64)
     d = np.asarray(directions, np.float64)

@@ -12,7 +12,8 @@ from geocond_core.control.fusion import fixed_sigma_covariance, fuse, inlier_cou
 from geocond_core.geometry import camera_centers
 from geocond_core.geometry.alignment import align_sim3, ate_sim3
 
-__all__ = ["SETTINGS", "stream_edges", "folder_edges", "frames_edges", "window_starts", "setting_covariances", "coverage_scale", "ate_comparison"]
+__all__ = ["SETTINGS", "stream_edges", "folder_edges", "frames_edges", "window_starts", "setting_covariances",
+           "coverage_scale", "ate_comparison"]
 
 
 #: the edge covariance settings compared by :func:`ate_comparison`

@@ -52,7 +52,8 @@ def write_fusion_report(out_dir: str | Path, res: Mapping[str, Any], title: str,
     paths = report_folder(out_dir, "fusion_trajectories")
     write_metrics(paths["metrics"], {m: public(r) for m, r in res.items()}, private=True, default=float)
     lines = report_header(title, command)
-    lines += [f"{streams} test streams of {frames} frames (windows of 5, stride 2, the last one ending at the last frame; trusted edges only), "
+    lines += [f"{streams} test streams of {frames} frames (windows of 5, stride 2, the last one ending at the last "
+              "frame; trusted edges only), "
               f"equal-coverage scales from {val_streams} validation streams. ATE: RMSE of camera centres after "
               "Umeyama Sim(3) alignment, ground-truth units.", "",
               "| route | " + " | ".join(f"{s} median ATE" for s in SETTINGS) + " | GeoCond / best baseline |",
@@ -64,7 +65,8 @@ def write_fusion_report(out_dir: str | Path, res: Mapping[str, Any], title: str,
     lines += ["", "Per stream (full route):", "", "| stream | edges | " + " | ".join(SETTINGS) + " |",
               "|---|---|" + "---|" * len(SETTINGS)]
     for row in res["full"]["streams"]:
-        lines.append(f"| {row.get('name', row['stream'])} | {row['n_edges']} | " + " | ".join(f"{row[s]:.4f}" for s in SETTINGS) + " |")
+        lines.append(f"| {row.get('name', row['stream'])} | {row['n_edges']} | "
+                     + " | ".join(f"{row[s]:.4f}" for s in SETTINGS) + " |")
     if res["full"].get("_trajectories"):
         trajectory_figure(paths["fusion_trajectories"], res["full"])
         lines += ["", "![fused trajectories](fusion_trajectories.png)"]
