@@ -122,36 +122,45 @@ def mfas_inliers(keys: np.ndarray, directions: np.ndarray, n_projections: int = 
 def linear_centres(keys: np.ndarray, directions: np.ndarray, sigmas: np.ndarray, n_nodes: int) -> np.ndarray:
     """Camera centres ``(n_nodes, 3)`` (NaN for nodes without a measurement) from world directions
     ``directions (P, 3)`` of ``c_b - c_a``, ``keys (P, 2) = (a, b)``, by the linear cross-product method
-    (Govindu, CVPR 2001): minimise ``sum |[d]_x (c_b - c_a)|^2 / sigma^2`` with the centres' mean at
-    the origin and unit norm (smallest eigenvector of the normal matrix once the three translations of
-    the gauge are lifted out), the sign with ``sum d . (c_b - c_a) > 0``.
-    Deterministic; the initial values of :func:`recover_centres`."""
+    (Govindu, CVPR 2001): minimise ``sum |[d]_x (c_b - c_a)|^2 / sigma^2`` with the first measured node
+    at the origin and unit norm (the smallest eigenvector of the sparse normal matrix; dense below 200
+    nodes), the sign with ``sum d . (c_b - c_a) > 0``. Deterministic; the initial values of
+    :func:`recover_centres`."""
+    import scipy.sparse as sp
+
     keys = np.asarray(keys, np.int64)
     d = np.asarray(directions, np.float64)
     present = np.unique(keys)
-    index = -np.ones(max(int(n_nodes), 1), np.int64)
-    index[present] = np.arange(len(present))
-    n = len(present)
     out = np.full((n_nodes, 3), np.nan)
+    n = len(present)
     if n < 2:
         return out
+    index = -np.ones(max(int(n_nodes), int(present[-1]) + 1), np.int64)
+    index[present] = np.arange(n)
     w = 1.0 / np.maximum(np.asarray(sigmas, np.float64), 1e-9)
     X = np.zeros((len(d), 3, 3))
     X[:, 0, 1], X[:, 0, 2], X[:, 1, 2] = -d[:, 2], d[:, 1], -d[:, 0]
     X -= np.swapaxes(X, 1, 2)
     X *= w[:, None, None]
-    A = np.zeros((3 * len(d), 3 * n))
-    rows = 3 * np.arange(len(d))[:, None] + np.arange(3)
-    for col, sign in ((index[keys[:, 1]], 1.0), (index[keys[:, 0]], -1.0)):
-        cols = 3 * col[:, None] + np.arange(3)
-        A[rows[:, :, None], cols[:, None, :]] = sign * X
-    M = A.T @ A
-    U = np.kron(np.ones((n, 1)), np.eye(3)) / np.sqrt(n)
-    M += (np.trace(M) + 1.0) * (U @ U.T)  # lift the gauge's translations above every other mode
-    c = np.linalg.eigh(M)[1][:, 0].reshape(n, 3)
-    if np.sum(np.einsum("pa,pa->p", d, c[index[keys[:, 1]]] - c[index[keys[:, 0]]])) < 0:
-        c = -c
-    out[present] = c
+    rows = np.broadcast_to((3 * np.arange(len(d))[:, None] + np.arange(3))[:, :, None], (len(d), 3, 3))
+    parts = []
+    for node, sign in ((index[keys[:, 1]], 1.0), (index[keys[:, 0]], -1.0)):
+        cols = np.broadcast_to((3 * node[:, None] + np.arange(3))[:, None, :], (len(d), 3, 3))
+        parts.append((rows.ravel(), cols.ravel(), (sign * X).ravel()))
+    r, c, v = (np.concatenate(z) for z in zip(*parts))
+    A = sp.csc_matrix((v, (r, c)), shape=(3 * len(d), 3 * n))[:, 3:]  # node 0 at the origin: the gauge
+    M = (A.T @ A).tocsc()
+    if M.shape[0] <= 600:
+        x = np.linalg.eigh(M.toarray())[1][:, 0]
+    else:
+        from scipy.sparse.linalg import eigsh
+
+        shift = -1e-9 * max(float(M.diagonal().mean()), 1e-300)  # M - shift I is positive definite
+        x = eigsh(M, k=1, sigma=shift, which="LM")[1][:, 0]
+    cen = np.vstack([np.zeros(3), x.reshape(n - 1, 3)])
+    if np.sum(np.einsum("pa,pa->p", d, cen[index[keys[:, 1]]] - cen[index[keys[:, 0]]])) < 0:
+        cen = -cen
+    out[present] = cen
     return out
 
 

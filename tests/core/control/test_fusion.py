@@ -45,6 +45,14 @@ def test_linear_centres_recover_noise_free_centres_up_to_a_similarity():
     assert np.all(np.einsum("pa,pa->p", d, _directions(c, keys)) > 0.999)  # not the mirrored solution
 
 
+def test_linear_centres_of_a_long_chain_take_the_sparse_path():
+    rng = np.random.default_rng(3)
+    c = np.cumsum(rng.normal(size=(400, 3)), axis=0)  # 400 nodes: above the dense limit
+    keys = np.array([(a, b) for a in range(400) for b in range(a + 1, min(a + 4, 400))])
+    est = linear_centres(keys, _directions(c, keys), np.full(len(keys), 0.01), 400)
+    assert ate_sim3(est, c) < 1e-6 * np.std(c)
+
+
 def test_recover_centres_is_deterministic_whatever_ran_before():
     """gtsam's TranslationRecovery starts from a random point of a generator it keeps: the linear start makes
     the result the same on every call (another recovery in between used to change it)."""
