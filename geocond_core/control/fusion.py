@@ -164,24 +164,34 @@ def linear_centres(keys: np.ndarray, directions: np.ndarray, sigmas: np.ndarray,
     return out
 
 
-def recover_centres(keys: np.ndarray, directions: np.ndarray, sigmas: np.ndarray, n_nodes: int) -> np.ndarray:
-    """Camera centres ``(n_nodes, 3)`` from world directions of ``c_b - c_a`` (``gtsam.TranslationRecovery``),
-    started from :func:`linear_centres` (gtsam's own start is random, from a generator it keeps across
-    calls, so results would depend on what ran before) scaled to the gauge it fixes: the first
-    measurement's length 1."""
+def recover_centres(keys: np.ndarray, directions: np.ndarray, sigmas: np.ndarray, n_nodes: int,
+                    seed: int = 0) -> np.ndarray:
+    """Camera centres ``(n_nodes, 3)`` from world directions of ``c_b - c_a`` (``gtsam.TranslationRecovery``).
+
+    Started from :func:`linear_centres` scaled to the gauge gtsam fixes (the first measurement's length
+    1), or, where that solution is degenerate (its mass on fewer than a quarter of the nodes: a node
+    free to slide, e.g. along collinear directions), from positions drawn uniformly in the unit cube
+    with ``seed``. Never from gtsam's own random start, which draws from a generator it keeps across
+    calls, so results would depend on what ran before."""
     import gtsam
 
     keys = np.asarray(keys, np.int64)
     meas = [gtsam.BinaryMeasurementUnit3(int(a), int(b), gtsam.Unit3(d), gtsam.noiseModel.Isotropic.Sigma(2, float(s)))
             for (a, b), d, s in zip(keys, directions, sigmas)]
-    init = gtsam.Values()
+    present = np.unique(keys)
     c0 = linear_centres(keys, directions, sigmas, n_nodes)
     a, b = keys[0]
-    length = float(np.linalg.norm(c0[b] - c0[a])) if len(keys) else 0.0
-    if np.isfinite(length) and length > 1e-9:
-        c0 = (c0 - c0[a]) / length
-        for k in np.unique(keys):
-            init.insert(int(k), gtsam.Point3(*c0[k]))
+    length = float(np.linalg.norm(c0[b] - c0[a]))
+    r2 = np.sum((c0[present] - c0[present].mean(0)) ** 2, axis=1)
+    spread = float(r2.sum() ** 2 / max(np.sum(r2**2), 1e-300))  # participation ratio: nodes carrying the mass
+    if not (np.isfinite(length) and length > 1e-9 and spread >= len(present) / 4):
+        c0 = np.full((n_nodes, 3), np.nan)
+        c0[present] = np.random.default_rng(seed).uniform(-1.0, 1.0, (len(present), 3))
+        length = max(float(np.linalg.norm(c0[b] - c0[a])), 1e-9)
+    c0 = (c0 - c0[a]) / length
+    init = gtsam.Values()
+    for k in present:
+        init.insert(int(k), gtsam.Point3(*c0[k]))
     vals = gtsam.TranslationRecovery().run(meas, 1.0, [], init)
     out = np.full((n_nodes, 3), np.nan)
     for k in range(n_nodes):

@@ -45,6 +45,18 @@ def test_linear_centres_recover_noise_free_centres_up_to_a_similarity():
     assert np.all(np.einsum("pa,pa->p", d, _directions(c, keys)) > 0.999)  # not the mirrored solution
 
 
+def test_recover_centres_is_deterministic_where_the_linear_start_degenerates():
+    """Collinear directions leave nodes free to slide: the linear solution piles onto one node, and the
+    seeded start takes over (before, gtsam's own random start made every call differ)."""
+    c = np.column_stack([np.arange(6.0), np.zeros(6), np.zeros(6)])
+    keys = np.array([(a, b) for a in range(6) for b in range(a + 1, min(a + 3, 6))])
+    d = _directions(c, keys)
+    runs = [recover_centres(keys, d, np.full(len(keys), 0.01), 6) for _ in range(3)]
+    for r in runs[1:]:
+        np.testing.assert_array_equal(r, runs[0])
+    assert np.isfinite(runs[0]).all()
+
+
 def test_linear_centres_of_a_long_chain_take_the_sparse_path():
     rng = np.random.default_rng(3)
     c = np.cumsum(rng.normal(size=(400, 3)), axis=0)  # 400 nodes: above the dense limit
