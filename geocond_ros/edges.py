@@ -22,6 +22,7 @@ from geocond_core.errors import InputError
 from geocond_core.learn.features import FEATURE_NAMES
 from geocond_core.learn.head import GeoCondModel
 from geocond_core.prediction import Prediction
+from geocond_core.control.covariance import uses_ba_covariance  # re-exported: the nodes' import
 from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
 from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
                                      edge_frame_ids, image_batch_to_arrays, transform_to_matrix)
@@ -84,12 +85,6 @@ def assess_prediction(batch: Any, pred: Prediction, batch_id: int, model: GeoCon
     except MessageError as exc:
         raise BatchInputError(str(exc)) from exc
     return _assess(arrays, pred, batch_id, model, policy, refinement, stride, ba_covariance)
-
-
-def uses_ba_covariance(covariance_model: Any) -> bool:
-    """Whether ``covariance_model`` publishes bundle adjustment's own covariance for refined edges
-    (it has ``ba_scales``): then the predictor asks BA for it."""
-    return getattr(covariance_model, "ba_scales", None) is not None
 
 
 def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred: Prediction, batch_id: int,

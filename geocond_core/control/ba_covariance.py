@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geocond_core.control.covariance import CovarianceError, tangent_basis
+from geocond_core.control.covariance import CovarianceError, tangent_basis, valid_ba_rows
 
 __all__ = ["ba_variances", "pair_ba_variances"]
 
@@ -54,5 +54,5 @@ def pair_ba_variances(relative_covariance: np.ndarray | None, pairs: np.ndarray,
     ok = np.isfinite(C).all(axis=(1, 2))
     if ok.any():
         out[ok] = ba_variances(C[ok], np.asarray(T_est, np.float64)[ok])
-    out[~(np.isfinite(out).all(1) & (out > 0).all(1))] = np.nan
+    out[~valid_ba_rows(out)] = np.nan
     return out

@@ -69,7 +69,7 @@ __all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError
            "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
            "nees", "coverage", "fit_ba_scales", "table_errors", "fit_covariance_model", "save_covariance_model",
            "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "consistency", "covariance_nees",
-           "consistency_from_nees", "LEVELS"]
+           "consistency_from_nees", "LEVELS", "valid_ba_rows", "uses_ba_covariance"]
 
 FORMAT = "geocond-covariance"
 FORMAT_VERSION = 1
@@ -88,6 +88,18 @@ gtsam_permutation = np.array([3, 4, 5, 0, 1, 2])
 
 class CovarianceError(InputError):
     """A covariance model file or input that is wrong (the message names what)."""
+
+
+def valid_ba_rows(ba: np.ndarray) -> np.ndarray:
+    """``(P,)`` bool: the rows of bundle adjustment's variances ``ba (P, 5)`` that are usable (all finite, > 0)."""
+    b = np.asarray(ba, np.float64)
+    return np.isfinite(b).all(1) & (b > 0).all(1)
+
+
+def uses_ba_covariance(covariance_model: Any) -> bool:
+    """Whether ``covariance_model`` (a :class:`CovarianceModel` or None) publishes bundle adjustment's own
+    covariance for refined edges (it has ``ba_scales``): then the caller asks BA for it."""
+    return getattr(covariance_model, "ba_scales", None) is not None
 
 
 # --------------------------------------------------------------------------- geometry
@@ -277,7 +289,7 @@ class CovarianceModel:
         b = np.asarray(ba, np.float64)
         if b.shape != (P, 5):
             raise CovarianceError(f"ba: expected ({P}, 5) variances, got {b.shape}")
-        return (np.asarray(refined) > 0.5) & np.isfinite(b).all(1) & (b > 0).all(1)
+        return (np.asarray(refined) > 0.5) & valid_ba_rows(b)
 
     def covariance(self, phi: np.ndarray, u: np.ndarray, g: np.ndarray, refined: np.ndarray,
                    T_est: np.ndarray, ba: np.ndarray | None = None) -> np.ndarray:
@@ -465,8 +477,7 @@ def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, s
 
 
 def _ba_rows(te: Mapping[str, np.ndarray], keep: np.ndarray) -> np.ndarray:
-    b = te["ba_var"]
-    return keep & te["trusted"] & te["recommended_ba"] & np.isfinite(b).all(1) & (b > 0).all(1)
+    return keep & te["trusted"] & te["recommended_ba"] & valid_ba_rows(te["ba_var"])
 
 
 def fit_ba_scales(val: Mapping[str, np.ndarray], keep: np.ndarray | None = None) -> dict[str, float]:
