@@ -9,7 +9,11 @@ ROS order (:mod:`geocond_core.control.covariance`: ``T_true = T_est Exp(xi)``, `
 Route (:func:`fuse`):
 
 1. **Rotation averaging** (:func:`geocond_core.control.posegraph.average_rotations`, weights ``w``) ->
-   world-from-camera ``R_wi``; the largest connected component of the used edges is fused.
+   world-from-camera ``R_wi``; the largest connected component of the used edges is fused. With
+   ``robust="gnc"`` this step is robust too (``rotation_solver`` ``"gnc_tls"`` unless given): a
+   gross rotation left in by a least-squares averaging bends every rotation, the directions built
+   on them and the Pose3 graph's start, and GNC then spends its iterations (and inlier weights) on
+   the damage (``benchmarks/bench_fusion.py``, 5 % outlier edges).
 2. **Translation directions** in the world frame: camera ``i``'s centre seen from camera ``j`` is
    ``t_k`` in camera-j axes, so ``c_i - c_j`` points along ``R_wj t_k``
    (:func:`world_directions`).
@@ -239,12 +243,14 @@ def _pose3(T_wc: np.ndarray) -> Any:
 def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance: Any = None, *,
          mode: Literal["sfm", "full"] = "full", robust: Literal["none", "gnc"] = "none", rounds: int = 3,
          n_projections: int = 48, mfas_threshold: float = 0.1, gnc_chi2: float = 16.81, seed: int = 0,
-         rotation_solver: str = "chordal_lm", max_iterations: int = 100) -> FusionResult:
+         rotation_solver: str | None = None, max_iterations: int = 100) -> FusionResult:
     """Fuse edges into camera poses (see the module docstring).
 
     ``mode="sfm"`` stops after translation recovery (rotations + centres); ``"full"`` adds the Pose3
     refinement with ``covariance`` (``None``: identity covariance). ``gnc_chi2``: TLS inlier threshold
-    on the squared whitened 6-dof error (default chi2(6) at 0.99).
+    on the squared whitened 6-dof error (default chi2(6) at 0.99). ``rotation_solver``: that of
+    :func:`~geocond_core.control.posegraph.average_rotations`; ``None``: ``"gnc_tls"`` with
+    ``robust="gnc"``, else ``"chordal_lm"``.
     """
     import gtsam
 
@@ -255,6 +261,8 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
         raise ValueError(f"mode must be sfm or full and robust none or gnc, got {mode!r}, {robust!r}")
     if cov is None:
         cov = np.broadcast_to(np.eye(6), (len(f), 6, 6)).copy()
+    if rotation_solver is None:
+        rotation_solver = "gnc_tls" if robust == "gnc" else "chordal_lm"
     ra = average_rotations(f, T[:, :3, :3], w, solver=rotation_solver)
     node_ids = ra.node_ids
     N = len(node_ids)

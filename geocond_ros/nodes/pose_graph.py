@@ -32,6 +32,8 @@ permuted to gtsam's), each batch's translation scale a variable; ``sfm`` stops a
 translation recovery. Both publish positions in the PoseArray and the trajectory as a
 ``nav_msgs/Path`` on ``path_topic`` (frames in id order; the largest connected component; scale
 and origin are the gauge of the solve: first frame at the origin, the first batch's scale).
+``fusion_robust:=gnc`` makes every step robust: the rotation averaging runs as ``gnc_tls`` (whatever
+``solver`` says) and the Pose3 graph under ``gtsam.GncLMOptimizer``.
 
 ``join_components`` (rotation mode): PRUNE / REQUEST_VIEWS edges are kept apart as join
 candidates (lowest ``u`` per pair, feed-forward rotation), and each solve adds the ones that join
@@ -87,7 +89,8 @@ SPEC = Parameters([
                               "translation recovery and a Pose3 graph with the edges' covariances and per-batch "
                               "scales; sfm: without the Pose3 graph (geocond_core.control.fusion).",
           Limit(choices=MODES), flag=True),
-    Param("fusion_robust", "none", "full mode: none, or gnc (truncated least squares on the Pose3 graph).",
+    Param("fusion_robust", "none", "full / sfm modes: none, or gnc (truncated least squares on the Pose3 graph, and "
+                                   "the rotation step by gnc_tls whatever solver says).",
           Limit(choices=("none", "gnc"))),
     Param("path_topic", "/geocond/path", "Output nav_msgs/Path of the fused trajectory (full / sfm modes)."),
     MANAGED,
@@ -300,6 +303,13 @@ def _node_class(managed: bool = False) -> type:
             self.health.set_value("edges", str(len(edges)))
             self.health.set_value("components", str(res.n_components))
 
+        def fusion_rotation_solver(self) -> str:
+            """The rotation step of full / sfm fusion: ``gnc_tls`` with ``fusion_robust:=gnc`` (robust at every
+            step), else ``solver`` (``shonan`` runs as ``chordal_lm`` here)."""
+            if self.params["fusion_robust"] == "gnc":
+                return "gnc_tls"
+            return self.params["solver"] if self.params["solver"] != "shonan" else "chordal_lm"
+
         def _fuse_and_publish(self, stamp: Any, t0: float) -> None:
             """Full-pose fusion (mode full / sfm) -> PoseGraphEstimate, PoseArray with positions, nav_msgs/Path."""
             from geometry_msgs.msg import Point, PoseStamped
@@ -313,7 +323,7 @@ def _node_class(managed: bool = False) -> type:
                 return
             ts = time.perf_counter()
             res = fuse(fids, T, batch, w, cov, mode=self.params["mode"], robust=self.params["fusion_robust"],
-                       rotation_solver=self.params["solver"] if self.params["solver"] != "shonan" else "chordal_lm")
+                       rotation_solver=self.fusion_rotation_solver())
             solve_s = time.perf_counter() - ts
             ids = res.node_ids[res.fused]
             T_cw = res.cam_from_world[res.fused]
@@ -321,7 +331,7 @@ def _node_class(managed: bool = False) -> type:
             centres = res.centres[res.fused]
             q = matrix_to_quat(R_wc)
             header = self.get_clock().now().to_msg()
-            est = PoseGraphEstimate(solver=f"{self.params['mode']}:{self.params['solver']}", solve_time=float(solve_s),
+            est = PoseGraphEstimate(solver=f"{self.params['mode']}:{self.fusion_rotation_solver()}", solve_time=float(solve_s),
                                     edges_used=int((res.used & res.direction_inlier).sum()),
                                     edges_pruned=int(len(fids) - (res.used & res.direction_inlier).sum()))
             est.header.stamp = stamp if stamp is not None else header

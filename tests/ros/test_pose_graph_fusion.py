@@ -36,22 +36,26 @@ def _edges_publisher(probe, proc, outputs):
     return pub
 
 
-def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context):
+@pytest.mark.parametrize("robust", ["none", "gnc"])
+def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, robust):
     """A real pose_graph process in mode full: edges with translations and covariances in, a
-    nav_msgs/Path and a PoseArray of the trajectory (up to a similarity) out."""
+    nav_msgs/Path and a PoseArray of the trajectory (up to a similarity) out; with
+    ``fusion_robust:=gnc`` the rotation step is robust too (the estimate names its solver)."""
     from geometry_msgs.msg import PoseArray
     from nav_msgs.msg import Path as PathMsg
 
-    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
+    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray, PoseGraphEstimate
     from node_harness import Probe, start_node, stop
 
     T = trajectory(10)
     f, Tr, tid, _ = window_edges(T, np.random.default_rng(5), rot_noise=0.001, t_noise=0.002)
     ids = np.unique(f)  # the frames the windows cover, in id order (the Path's order)
-    proc = start_node("pose_graph", "--mode", "full", ros_args=("-p", "diagnostics_period:=0.2"))
+    proc = start_node("pose_graph", "--mode", "full",
+                      ros_args=("-p", "diagnostics_period:=0.2", "-p", f"fusion_robust:={robust}"))
     probe = Probe(rclpy_context)
     try:
-        pub = _edges_publisher(probe, proc, {"/geocond/path": PathMsg, "/geocond/poses": PoseArray})
+        pub = _edges_publisher(probe, proc, {"/geocond/path": PathMsg, "/geocond/poses": PoseArray,
+                                             "/geocond/pose_graph": PoseGraphEstimate})
         for k in np.unique(tid):  # one array per tuple (batch id = tuple)
             edges = [_edge(f[e, 0], f[e, 1], Tr[e], 0.1, 0.9, EdgeReliability.KEEP) for e in np.flatnonzero(tid == k)]
             pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
@@ -67,6 +71,8 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context):
         assert ate_sim3(c, camera_centers(T)[ids]) < 0.05
         arr = probe.got["/geocond/poses"][-1]
         assert len(arr.poses) == len(ids) and any(p.position.x != 0.0 for p in arr.poses)
+        assert probe.spin_until(lambda: bool(probe.got["/geocond/pose_graph"]), 10, proc)
+        assert probe.got["/geocond/pose_graph"][-1].solver == ("full:gnc_tls" if robust == "gnc" else "full:chordal_lm")
         assert proc.poll() is None, "pose_graph died"
     finally:
         probe.close()

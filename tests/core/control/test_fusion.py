@@ -134,6 +134,28 @@ def test_covariances_downweight_noisy_edges_and_mfas_drops_a_flipped_direction()
     assert ate_sim3(r.centres, gt[r.node_ids]) < 0.1
 
 
+def test_robust_fusion_averages_rotations_robustly():
+    """robust="gnc" makes the rotation step robust too (gnc_tls): gross rotation outliers left in by a
+    least-squares averaging bend every rotation, and GNC on the Pose3 graph then cannot recover."""
+    T = trajectory(19)
+    gt = camera_centers(T)
+    f, Tr, tid, _ = window_edges(T, np.random.default_rng(5), rot_noise=0.005, t_noise=0.005)
+    rng = np.random.default_rng(6)
+    bad = rng.choice(len(f), size=len(f) // 12, replace=False)
+    axes = rng.normal(size=(len(bad), 3))
+    angles = rng.uniform(np.pi / 2, np.pi, len(bad))  # 90-180 deg rotation errors
+    Tr[bad, :3, :3] = Tr[bad, :3, :3] @ so3_exp(axes / np.linalg.norm(axes, axis=1, keepdims=True) * angles[:, None])
+    cov = fixed_sigma_covariance(len(f))
+    robust = fuse(f, Tr, tid, None, cov, mode="full", robust="gnc")
+    plain_rotations = fuse(f, Tr, tid, None, cov, mode="full", robust="gnc", rotation_solver="chordal_lm")
+    ate = ate_sim3(robust.centres[robust.fused], gt[robust.node_ids[robust.fused]])
+    ate_plain = ate_sim3(plain_rotations.centres[plain_rotations.fused],
+                         gt[plain_rotations.node_ids[plain_rotations.fused]])
+    assert robust.fused.all() and ate < 0.1 and ate < 0.3 * ate_plain
+    good = np.setdiff1d(np.arange(len(f)), bad)
+    assert np.mean(robust.gnc_weight[bad] < 0.5) > 0.9 and np.mean(robust.gnc_weight[good] > 0.5) > 0.9
+
+
 def test_relative_length_std_and_bad_input():
     T = trajectory()
     f, Tr, tid, _ = window_edges(T, np.random.default_rng(4))
