@@ -149,6 +149,9 @@ def run_fusion(args: argparse.Namespace) -> int:
     if bool(args.val_folder) != bool(args.test_folder):
         raise SystemExit("geocond covariance fusion: --val-folder and --test-folder go together")
     folders = bool(args.test_folder)
+    missing = [str(p) for p in [*args.val_folder, *args.test_folder] if not (p / "scene.json").is_file()]
+    if missing:  # before any backbone pass: a typo in the last folder would otherwise cost the whole run
+        raise SystemExit(f"geocond covariance fusion: not a scene folder (no scene.json): {', '.join(missing)}")
     backbone = args.backbone or ("classical" if folders else "classical-silent")
     head = load_checkpoint(args.model)
     cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)

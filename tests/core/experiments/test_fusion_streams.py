@@ -83,3 +83,7 @@ def test_fusion_cli_on_scene_folders_writes_the_report_and_the_trajectory_figure
     assert main(["covariance", "fusion", "--model", MODEL, "--val-folder", str(folders / "val"),
                  "--report", str(tmp_path / "other")]) == 2
     assert "--val-folder and --test-folder go together" in capsys.readouterr().err
+    assert main(["covariance", "fusion", "--model", MODEL, "--val-folder", str(folders / "val"),
+                 "--test-folder", str(tmp_path / "typo"), "--report", str(tmp_path / "other")]) == 2
+    err = capsys.readouterr().err
+    assert "not a scene folder" in err and "typo" in err and "stream " not in err  # checked before any pass
