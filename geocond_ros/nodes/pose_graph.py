@@ -331,7 +331,8 @@ def _node_class(managed: bool = False) -> type:
             centres = res.centres[res.fused]
             q = matrix_to_quat(R_wc)
             header = self.get_clock().now().to_msg()
-            est = PoseGraphEstimate(solver=f"{self.params['mode']}:{self.fusion_rotation_solver()}", solve_time=float(solve_s),
+            est = PoseGraphEstimate(solver=f"{self.params['mode']}:{self.fusion_rotation_solver()}",
+                                    solve_time=float(solve_s),
                                     edges_used=int((res.used & res.direction_inlier).sum()),
                                     edges_pruned=int(len(fids) - (res.used & res.direction_inlier).sum()))
             est.header.stamp = stamp if stamp is not None else header
