@@ -7,7 +7,8 @@ of ``N`` frames looking ahead) cut into windows of 5 frames every 2, the last en
 1 deg rotation and 1 % translation noise and, in the ``outliers`` scenario, 5 % of the edges replaced
 by 90-180 deg rotation errors; covariances: one fixed sigma (0.05 rad / tuple units) for every edge.
 Times are wall times of the whole ``fuse`` call (rotation averaging, MFAS, translation recovery from
-its linear start, and for ``full`` the Pose3 graph, 3 rounds; ``gnc``: GNC-TLS, on the rotations too); the median over
+its linear start, and for ``full`` the Pose3 graph with the tuple scales as variables, one joint solve; ``gnc``:
+GNC-TLS, on the rotations too, then the joint solve on its inliers); the median over
 ``--runs`` timed runs after one warm-up (none with ``--runs 1``). ATE: RMSE of the fused camera centres
 after the Sim(3) alignment, in units of the path's mean step. The GNC route is timed up to
 ``--gnc-max`` frames only: it grows fastest (minutes per call at 1000 frames), which is what the

@@ -23,14 +23,22 @@ Route (:func:`fuse`):
 4. **Translation recovery** (``gtsam.TranslationRecovery``, Unit3 factors with isotropic
    ``sigma_dir`` per edge, started from the linear cross-product solution :func:`linear_centres`)
    -> camera centres up to a global similarity.
-5. **Pose3 refinement with the published covariances**: one ``BetweenFactorPose3(j, i, T_k')``
-   per inlier edge on world-from-camera poses (its error is exactly ``xi`` in gtsam's
-   ``(phi, rho)`` order), ``T_k'`` = ``T_k`` with its translation times the tuple's scale
-   ``s``; every tuple's scale is a variable, updated in closed form (weighted least squares of
-   ``s t_k`` against the current relative translations) between ``rounds`` Gauss-Newton / LM
-   solves, the first tuple's scale held (the global scale gauge), the first node held by a prior
-   (the SE(3) gauge). ``robust="gnc"`` wraps the graph in ``gtsam.GncLMOptimizer`` (truncated
-   least squares, inlier threshold ``gnc_chi2`` on the 6-dof whitened error).
+5. **Pose3 graph with the published covariances, each tuple's scale a variable**: one factor per
+   inlier edge on world-from-camera poses and the tuple's log-scale
+   (:func:`geocond_core.control.scaled_between.scaled_between_factor`: at a fixed scale ``s`` it is
+   ``BetweenFactorPose3(j, i, T_k')`` with ``T_k'`` = ``T_k``'s translation times ``s``, whose error
+   is exactly ``xi`` in gtsam's ``(phi, rho)`` order), the edge's covariance as its noise model;
+   the scales start from the closed form against the translation-recovery poses
+   (:func:`tuple_scales`) and are solved jointly with the poses in one Levenberg-Marquardt solve,
+   the first tuple's scale held (the global scale gauge) and the first node held (the SE(3)
+   gauge), both by tight priors. ``robust="gnc"`` first runs ``gtsam.GncLMOptimizer`` (truncated
+   least squares, inlier threshold ``gnc_chi2`` on the 6-dof whitened error) on the graph at the
+   starting scales (``BetweenFactorPose3``), and the joint solve keeps its inliers (weight >= 0.5).
+6. **Pose covariances** (``covariance_of``, full mode): ``gtsam.Marginals`` of the graph at its
+   solution; gtsam's body-frame tangent ``(phi, rho)``
+   rotated into world axes and put in ROS order, ``(x, y, z, rx, ry, rz)`` about the fused world
+   frame's fixed axes (``geometry_msgs/PoseWithCovariance``), in the solve's gauge: relative to the
+   first node (held) and in the first tuple's scale, the tuple scales' uncertainty marginalised.
 
 The evaluation metric :func:`geocond_core.geometry.alignment.ate_sim3` aligns the estimated camera centres to ground truth with the
 Umeyama similarity (scale, rotation, translation; as ``evo_ape --align --correct_scale``) and
@@ -45,6 +53,7 @@ from typing import Any, Literal
 import numpy as np
 
 from geocond_core.control.covariance import to_gtsam_order
+from geocond_core.control.scaled_between import scaled_between_factor
 from geocond_core.geometry import camera_centers
 
 __all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres", "recover_centres",
@@ -55,7 +64,9 @@ __all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_c
 class FusionResult:
     """``node_ids (N,)``; ``cam_from_world (N,4,4)`` (NaN for nodes outside the fused component);
     ``fused (N,)`` bool; per edge ``used``/``direction_inlier (P,)`` bool, ``gnc_weight (P,)``;
-    ``scales``: tuple id -> scale; ``centres_sfm (N,3)``: the translation-recovery centres."""
+    ``scales``: tuple id -> scale; ``centres_sfm (N,3)``: the translation-recovery centres;
+    ``pose_covariance``: node id -> ROS-order 6x6 world-axes covariance of its world-from-camera pose
+    (the nodes :func:`fuse` was asked for, full mode; see the module docstring, step 6)."""
 
     node_ids: np.ndarray
     cam_from_world: np.ndarray
@@ -66,6 +77,7 @@ class FusionResult:
     scales: dict[int, float]
     centres_sfm: np.ndarray
     mode: str
+    pose_covariance: dict[int, np.ndarray] = None  # type: ignore[assignment]  # node id -> (6, 6), step 6
 
     @property
     def centres(self) -> np.ndarray:
@@ -234,6 +246,19 @@ def inlier_count_covariance(num_inliers: np.ndarray, sigma_at_100: float = 0.05)
     return np.eye(6)[None] * s2[:, None, None]
 
 
+def _scaled(T: np.ndarray, s: float) -> np.ndarray:
+    """``T (4, 4)`` with its translation times ``s``."""
+    out = np.array(T, np.float64)
+    out[:3, 3] *= s
+    return out
+
+
+def _scaled_cov(C: np.ndarray, s: float) -> np.ndarray:
+    """A gtsam-order 6x6 covariance of a pose whose translation is multiplied by ``s``."""
+    D = np.diag([1.0, 1.0, 1.0, s, s, s])
+    return D @ C @ D
+
+
 def _pose3(T_wc: np.ndarray) -> Any:
     import gtsam
 
@@ -241,16 +266,17 @@ def _pose3(T_wc: np.ndarray) -> Any:
 
 
 def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance: Any = None, *,
-         mode: Literal["sfm", "full"] = "full", robust: Literal["none", "gnc"] = "none", rounds: int = 3,
+         mode: Literal["sfm", "full"] = "full", robust: Literal["none", "gnc"] = "none",
          n_projections: int = 48, mfas_threshold: float = 0.1, gnc_chi2: float = 16.81, seed: int = 0,
-         rotation_solver: str | None = None, max_iterations: int = 100) -> FusionResult:
+         rotation_solver: str | None = None, max_iterations: int = 100, covariance_of: Any = None) -> FusionResult:
     """Fuse edges into camera poses (see the module docstring).
 
     ``mode="sfm"`` stops after translation recovery (rotations + centres); ``"full"`` adds the Pose3
     refinement with ``covariance`` (``None``: identity covariance). ``gnc_chi2``: TLS inlier threshold
     on the squared whitened 6-dof error (default chi2(6) at 0.99). ``rotation_solver``: that of
     :func:`~geocond_core.control.posegraph.average_rotations`; ``None``: ``"gnc_tls"`` with
-    ``robust="gnc"``, else ``"chordal_lm"``.
+    ``robust="gnc"``, else ``"chordal_lm"``. ``covariance_of``: node ids whose pose covariance to
+    return (``mode="full"``; ids not fused are left out).
     """
     import gtsam
 
@@ -313,56 +339,92 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
     if mode == "full":
         kk = np.column_stack([kj, ki])[idx]
         inv_var = 1.0 / np.maximum(along[idx], 1e-300)
+        # start: each tuple's scale in closed form against the translation-recovery poses
         scales = tuple_scales(kk, T[idx], tid[idx], cw(np.nan_to_num(T_wc)), inv_var)
-        anchor = int(tid[idx[0]])
+        tuples = sorted(k for k, v in scales.items() if np.isfinite(v))
+        scale_key = {k: len(comp) + n for n, k in enumerate(tuples)}  # pose keys are 0 .. len(comp) - 1
         G = to_gtsam_order(cov[idx])
-        for r in range(max(int(rounds), 1)):
-            graph = gtsam.NonlinearFactorGraph()
-            init = gtsam.Values()
-            for n in comp:
-                init.insert(int(local[n]), _pose3(T_wc[n]))
-            first = int(local[comp[0]])
-            graph.add(gtsam.PriorFactorPose3(first, _pose3(T_wc[comp[0]]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
-            for m, e in enumerate(idx):
-                s = scales.get(int(tid[e]), float("nan"))
-                if not np.isfinite(s):
-                    continue
-                Tm = T[e].copy()
-                Tm[:3, 3] *= s
-                C = G[m].copy()
-                C[3:, 3:] *= s**2
-                C[3:, :3] *= s
-                C[:3, 3:] *= s
-                noise = gtsam.noiseModel.Gaussian.Covariance(C)
-                graph.add(gtsam.BetweenFactorPose3(int(local[kj[e]]), int(local[ki[e]]), _pose3(Tm), noise))
-            if robust == "gnc":
-                lm = gtsam.LevenbergMarquardtParams()
-                lm.setMaxIterations(max_iterations)
-                gp = gtsam.GncLMParams(lm)
-                gp.setLossType(gtsam.GncLossType.TLS)
-                gp.setKnownInliers([0])
-                opt = gtsam.GncLMOptimizer(graph, init, gp)
-                opt.setInlierCostThresholds(float(gnc_chi2))
-                vals = opt.optimize()
-                gw = np.asarray(opt.getWeights())
-            else:
-                lm = gtsam.LevenbergMarquardtParams()
-                lm.setMaxIterations(max_iterations)
-                vals = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
-                gw = None
-            for n in comp:
-                T_wc[n] = vals.atPose3(int(local[n])).matrix()
-            if gw is not None:
-                factor_edges = [e for e in idx if np.isfinite(scales.get(int(tid[e]), np.nan))]
-                gnc_w[:] = 0.0
-                gnc_w[factor_edges] = gw[1:1 + len(factor_edges)]
-            if r + 1 < rounds:
-                new = tuple_scales(kk, T[idx], tid[idx], cw(T_wc), inv_var)
-                scales = {k: (scales[k] if k == anchor else v) for k, v in new.items()}
+        factor_edges = [m for m, e in enumerate(idx) if int(tid[e]) in scale_key]
+    graph = vals = None
+    if mode == "full" and factor_edges:  # (without a tuple of usable scale the translation-recovery poses stand)
+        anchor = int(tid[idx[factor_edges[0]]])  # the global scale gauge: the first usable edge's tuple
+        # the nodes the factors reach (and the gauge node); any other keeps its translation-recovery pose
+        held = sorted({int(comp[0])} | {int(n) for m in factor_edges for n in (kj[idx[m]], ki[idx[m]])})
+        init = gtsam.Values()
+        for n in held:
+            init.insert(int(local[n]), _pose3(T_wc[n]))
+        first = int(local[comp[0]])
+        prior = gtsam.PriorFactorPose3(first, _pose3(T_wc[comp[0]]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6))
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setMaxIterations(max_iterations)
+        inlier = np.ones(len(factor_edges), bool)
+        if robust == "gnc":
+            # GNC-TLS picks the inliers on the graph at the starting scales (gtsam's GNC clones its
+            # factors, which a Python CustomFactor cannot do); the joint solve below uses its inliers
+            fixed = gtsam.NonlinearFactorGraph()
+            fixed.add(prior)
+            for m in factor_edges:
+                e, s = idx[m], scales[int(tid[idx[m]])]
+                noise = gtsam.noiseModel.Gaussian.Covariance(_scaled_cov(G[m], s))
+                fixed.add(gtsam.BetweenFactorPose3(int(local[kj[e]]), int(local[ki[e]]), _pose3(_scaled(T[e], s)), noise))
+            gp = gtsam.GncLMParams(lm)
+            gp.setLossType(gtsam.GncLossType.TLS)
+            gp.setKnownInliers([0])
+            opt = gtsam.GncLMOptimizer(fixed, init, gp)
+            opt.setInlierCostThresholds(float(gnc_chi2))
+            start = opt.optimize()
+            w_gnc = np.asarray(opt.getWeights())[1:1 + len(factor_edges)]
+            gnc_w[:] = 0.0
+            gnc_w[idx[factor_edges]] = w_gnc
+            inlier = w_gnc >= 0.5
+            init = start
+        for k in tuples:
+            init.insert(scale_key[k], float(np.log(scales[k])))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(prior)
+        graph.add(gtsam.PriorFactorDouble(scale_key[anchor], float(np.log(scales[anchor])),
+                                          gtsam.noiseModel.Isotropic.Sigma(1, 1e-6)))
+        for m, ok in zip(factor_edges, inlier):  # GNC's outliers stay, at 1e-6 of their weight (as in GNC)
+            e = idx[m]
+            key_s = scale_key[int(tid[e])]
+            graph.add(scaled_between_factor(int(local[kj[e]]), int(local[ki[e]]), key_s, T[e],
+                                            G[m] if ok else G[m] * _OUTLIER_INFLATION))
+        vals = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
+        for n in held:
+            T_wc[n] = vals.atPose3(int(local[n])).matrix()
+        scales = {k: float(np.exp(vals.atDouble(scale_key[k]))) for k in tuples}
+    pose_cov: dict[int, np.ndarray] = {}
+    if graph is not None and covariance_of is not None:
+        want = [int(n) for n in np.atleast_1d(np.asarray(covariance_of, np.int64)) if int(n) in index]
+        want = [n for n in want if fused[index[n]] and vals.exists(int(local[index[n]]))]
+        if want:
+            pose_cov = _pose_covariances(graph, vals, {n: int(local[index[n]]) for n in want},
+                                         {n: T_wc[index[n], :3, :3] for n in want})
     T_cw = np.full((N, 4, 4), np.nan)
     T_cw[fused] = cw(T_wc[fused])
     return FusionResult(node_ids=node_ids, cam_from_world=T_cw, fused=fused, used=used, direction_inlier=inl,
-                        gnc_weight=gnc_w, scales=scales, centres_sfm=centres_sfm, mode=mode)
+                        gnc_weight=gnc_w, scales=scales, centres_sfm=centres_sfm, mode=mode, pose_covariance=pose_cov)
+
+
+def _pose_covariances(graph: Any, values: Any, keys: dict[int, int],
+                      R_wc: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """Step 6 of the module docstring: ROS-order world-axes 6x6 of the nodes ``keys`` (id -> graph key)."""
+    import gtsam
+
+    marginals = gtsam.Marginals(graph, values)
+    out = {}
+    for n, key in keys.items():
+        C = np.asarray(marginals.marginalCovariance(key))  # (phi, rho), body axes: T_wc * Exp(xi)
+        A = np.kron(np.eye(2), R_wc[n])  # to world axes: R dphi, R drho
+        Cw = A @ C @ A.T
+        out[n] = Cw[np.ix_(_TO_ROS, _TO_ROS)]
+    return out
+
+
+#: covariance factor of the edges GNC rejected, kept in the joint solve so that nothing it holds floats
+_OUTLIER_INFLATION = 1e6
+#: gtsam Pose3 tangent (rx, ry, rz, x, y, z) -> ROS (x, y, z, rx, ry, rz)
+_TO_ROS = np.array([3, 4, 5, 0, 1, 2])
 
 
 # --------------------------------------------------------------------------- rendered-stream experiment

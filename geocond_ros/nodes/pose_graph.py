@@ -32,6 +32,9 @@ permuted to gtsam's), each batch's translation scale a variable; ``sfm`` stops a
 translation recovery. Both publish positions in the PoseArray and the trajectory as a
 ``nav_msgs/Path`` on ``path_topic`` (frames in id order; the largest connected component; scale
 and origin are the gauge of the solve: first frame at the origin, the first batch's scale).
+``full`` also publishes the newest fused frame (highest id) with its marginal covariance as a
+``geometry_msgs/PoseWithCovarianceStamped`` on ``pose_topic`` (ROS order about the world frame's
+axes, relative to the first frame, the batch scales marginalised: ``fuse``'s ``covariance_of``).
 ``fusion_robust:=gnc`` makes every step robust: the rotation averaging runs as ``gnc_tls`` (whatever
 ``solver`` says) and the Pose3 graph under ``gtsam.GncLMOptimizer``.
 
@@ -93,6 +96,8 @@ SPEC = Parameters([
                                    "the rotation step by gnc_tls whatever solver says).",
           Limit(choices=("none", "gnc"))),
     Param("path_topic", "/geocond/path", "Output nav_msgs/Path of the fused trajectory (full / sfm modes)."),
+    Param("pose_topic", "/geocond/pose", "Output geometry_msgs/PoseWithCovarianceStamped: the newest fused frame and "
+                                         "its marginal covariance (full mode; the solve's gauge)."),
     MANAGED,
     AUTOSTART,
 ])
@@ -159,6 +164,11 @@ def _node_class(managed: bool = False) -> type:
                 from nav_msgs.msg import Path as PathMsg
 
                 self.pub_path = self.create_publisher(PathMsg, p["path_topic"], qos)
+            self.pub_pose = None
+            if p["mode"] == "full":
+                from geometry_msgs.msg import PoseWithCovarianceStamped
+
+                self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, p["pose_topic"], qos)
             self.create_subscription(EdgeReliabilityArray, p["edges_topic"], self._on_edges,
                                      output_qos(int(p["input_depth"])), raw=True)
             if p["journal"]:
@@ -322,8 +332,9 @@ def _node_class(managed: bool = False) -> type:
             if len(fids) == 0:
                 return
             ts = time.perf_counter()
+            newest = int(np.max(fids))
             res = fuse(fids, T, batch, w, cov, mode=self.params["mode"], robust=self.params["fusion_robust"],
-                       rotation_solver=self.fusion_rotation_solver())
+                       rotation_solver=self.fusion_rotation_solver(), covariance_of=[newest])
             solve_s = time.perf_counter() - ts
             ids = res.node_ids[res.fused]
             T_cw = res.cam_from_world[res.fused]
@@ -348,7 +359,17 @@ def _node_class(managed: bool = False) -> type:
             self.pub_est.publish(est)
             self.pub_poses.publish(arr)
             self.pub_path.publish(path)
-            self.health.published(3)
+            published = 3
+            if self.pub_pose is not None and newest in res.pose_covariance:
+                from geometry_msgs.msg import PoseWithCovarianceStamped
+
+                k = int(np.flatnonzero(ids == newest)[0])
+                msg = PoseWithCovarianceStamped(header=est.header)
+                msg.pose.pose = poses[k]
+                msg.pose.covariance = [float(v) for v in res.pose_covariance[newest].ravel()]
+                self.pub_pose.publish(msg)
+                published += 1
+            self.health.published(published)
             self.health.record_latency(time.perf_counter() - t0)
             self.health.set_value("nodes", str(len(ids)))
             self.health.set_value("edges", str(len(fids)))

@@ -41,7 +41,7 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
     """A real pose_graph process in mode full: edges with translations and covariances in, a
     nav_msgs/Path and a PoseArray of the trajectory (up to a similarity) out; with
     ``fusion_robust:=gnc`` the rotation step is robust too (the estimate names its solver)."""
-    from geometry_msgs.msg import PoseArray
+    from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
     from nav_msgs.msg import Path as PathMsg
 
     from msg_defs.msg import EdgeReliability, EdgeReliabilityArray, PoseGraphEstimate
@@ -55,7 +55,8 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
     probe = Probe(rclpy_context)
     try:
         pub = _edges_publisher(probe, proc, {"/geocond/path": PathMsg, "/geocond/poses": PoseArray,
-                                             "/geocond/pose_graph": PoseGraphEstimate})
+                                             "/geocond/pose_graph": PoseGraphEstimate,
+                                             "/geocond/pose": PoseWithCovarianceStamped})
         for k in np.unique(tid):  # one array per tuple (batch id = tuple)
             edges = [_edge(f[e, 0], f[e, 1], Tr[e], 0.1, 0.9, EdgeReliability.KEEP) for e in np.flatnonzero(tid == k)]
             pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
@@ -73,6 +74,12 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
         assert len(arr.poses) == len(ids) and any(p.position.x != 0.0 for p in arr.poses)
         assert probe.spin_until(lambda: bool(probe.got["/geocond/pose_graph"]), 10, proc)
         assert probe.got["/geocond/pose_graph"][-1].solver == ("full:gnc_tls" if robust == "gnc" else "full:chordal_lm")
+        # the newest frame with its marginal covariance (the Path's last pose; a covariance growing from frame 0)
+        assert probe.spin_until(lambda: any(len(m.pose.covariance) == 36 for m in probe.got["/geocond/pose"]), 10, proc)
+        last = probe.got["/geocond/pose"][-1]
+        assert last.pose.pose == path.poses[-1].pose and last.header.frame_id == path.header.frame_id
+        C = np.array(last.pose.covariance).reshape(6, 6)
+        assert np.isfinite(C).all() and np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
         assert proc.poll() is None, "pose_graph died"
     finally:
         probe.close()

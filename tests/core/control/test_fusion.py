@@ -156,6 +156,52 @@ def test_robust_fusion_averages_rotations_robustly():
     assert np.mean(robust.gnc_weight[bad] < 0.5) > 0.9 and np.mean(robust.gnc_weight[good] > 0.5) > 0.9
 
 
+def test_pose_covariances_are_consistent_with_the_fused_errors():
+    """Monte Carlo: edges drawn as ``T_est = T_true Exp(-xi)``, ``xi ~ N(0, sigma^2 I)`` (the published
+    convention), each window in a random scale; the NEES of two fused poses under ``pose_covariance``
+    (relative to the first node, in the anchor tuple's scale: the solve's gauge) follows chi2(6)
+    (median 5.35). Marginals with the tuple scales held fixed (the route before the scales were
+    variables) are far too small, and fail it."""
+    import gtsam
+
+    from geocond_core.geometry import invert_se3
+
+    T = trajectory(11)
+    Twc_g = invert_se3(T)
+    pairs = np.array([(a, b) for a in range(5) for b in range(a + 1, 5)])
+    sig, rng = 0.01, np.random.default_rng(0)
+    nees: dict[int, list[float]] = {5: [], 10: []}
+    for _ in range(40):
+        f, Ts, tid, scl = [], [], [], []
+        for k, s0 in enumerate(range(0, len(T) - 4, 2)):
+            w = np.arange(s0, s0 + 5)
+            Tr = relative_poses(T[w], pairs)
+            s = rng.uniform(0.5, 2.0) if k else 1.0
+            for m in range(len(Tr)):
+                xi = rng.normal(0, sig, 6)  # ROS order (rho, phi)
+                Tr[m] = Tr[m] @ np.linalg.inv(gtsam.Pose3.Expmap(np.r_[xi[3:], xi[:3]]).matrix())
+                Tr[m, :3, 3] *= s
+            f.append(w[pairs]), Ts.append(Tr), tid.append(np.full(len(Tr), k)), scl.append(s)
+        r = fuse(np.concatenate(f), np.concatenate(Ts), np.concatenate(tid), None,
+                 fixed_sigma_covariance(len(pairs) * len(f), sig), mode="full", covariance_of=[5, 10, 99])
+        assert set(r.pose_covariance) == {5, 10}  # 99 is not a node
+        Twc_f = invert_se3(r.cam_from_world)
+        G = Twc_f[0] @ np.linalg.inv(Twc_g[0])  # ground truth into the solve's gauge (node 0, anchor scale)
+        k = r.scales[0] / scl[0]
+        for n in nees:
+            R_exp = G[:3, :3] @ Twc_g[n][:3, :3]
+            t_exp = Twc_f[0][:3, 3] + k * G[:3, :3] @ (Twc_g[n][:3, 3] - Twc_g[0][:3, 3])
+            e = np.r_[Twc_f[n][:3, 3] - t_exp, gtsam.Rot3.Logmap(gtsam.Rot3(Twc_f[n][:3, :3] @ R_exp.T))]
+            C = r.pose_covariance[n]
+            assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
+            nees[n].append(float(e @ np.linalg.solve(C, e)))
+    for n, v in nees.items():
+        assert 3.5 < np.median(v) < 8.0 and np.mean(v) < 10.0, (n, np.median(v), np.mean(v))
+    assert np.trace(r.pose_covariance[10][:3, :3]) > np.trace(r.pose_covariance[5][:3, :3])  # grows along the path
+    sfm = fuse(np.concatenate(f), np.concatenate(Ts), np.concatenate(tid), mode="sfm", covariance_of=[5])
+    assert sfm.pose_covariance == {}
+
+
 def test_relative_length_std_and_bad_input():
     T = trajectory()
     f, Tr, tid, _ = window_edges(T, np.random.default_rng(4))
