@@ -8,7 +8,8 @@ of ``N`` frames looking ahead) cut into windows of 5 frames every 2, the last en
 by 90-180 deg rotation errors; covariances: one fixed sigma (0.05 rad / tuple units) for every edge.
 Times are wall times of the whole ``fuse`` call (rotation averaging, MFAS, translation recovery from
 its linear start, and for ``full`` the Pose3 graph with the tuple scales as variables, one joint solve; ``gnc``:
-GNC-TLS, on the rotations too, then the joint solve on its inliers); the median over
+GNC-TLS, on the rotations too, then the joint solve on its inliers; full mode also computes the
+newest frame's marginal covariance, as the node does); the median over
 ``--runs`` timed runs after one warm-up (none with ``--runs 1``). ATE: RMSE of the fused camera centres
 after the Sim(3) alignment, in units of the path's mean step. The GNC route is timed up to
 ``--gnc-max`` frames only: it grows fastest (minutes per call at 1000 frames), which is what the
@@ -84,12 +85,13 @@ def main() -> None:
         for mode, robust in ROUTES:
             if robust == "gnc" and N > args.gnc_max:
                 continue
+            newest = [int(f.max())]  # the pose_graph node asks for the newest frame's marginal covariance
             if runs > 1:
-                fuse(f, T, tid, None, cov, mode=mode, robust=robust)  # warm-up
+                fuse(f, T, tid, None, cov, mode=mode, robust=robust, covariance_of=newest)  # warm-up
             times = []
             for _ in range(runs):
                 t0 = time.perf_counter()
-                res = fuse(f, T, tid, None, cov, mode=mode, robust=robust)
+                res = fuse(f, T, tid, None, cov, mode=mode, robust=robust, covariance_of=newest)
                 times.append((time.perf_counter() - t0) * 1e3)
             ids = res.node_ids[res.fused]
             ate = ate_sim3(res.centres[res.fused], camera_centers(gt)[ids]) / step if len(ids) >= 3 else float("nan")

@@ -28,12 +28,15 @@ Route (:func:`fuse`):
    (:func:`geocond_core.control.scaled_between.scaled_between_factor`: at a fixed scale ``s`` it is
    ``BetweenFactorPose3(j, i, T_k')`` with ``T_k'`` = ``T_k``'s translation times ``s``, whose error
    is exactly ``xi`` in gtsam's ``(phi, rho)`` order), the edge's covariance as its noise model;
-   the scales start from the closed form against the translation-recovery poses
-   (:func:`tuple_scales`) and are solved jointly with the poses in one Levenberg-Marquardt solve,
    the first tuple's scale held (the global scale gauge) and the first node held (the SE(3)
-   gauge), both by tight priors. ``robust="gnc"`` first runs ``gtsam.GncLMOptimizer`` (truncated
-   least squares, inlier threshold ``gnc_chi2`` on the 6-dof whitened error) on the graph at the
-   starting scales (``BetweenFactorPose3``), and the joint solve keeps its inliers (weight >= 0.5).
+   gauge), both by tight priors. The start: ``rounds`` fast solves of the same graph at fixed
+   scales (gtsam's C++ ``BetweenFactorPose3``), the scales in closed form (:func:`tuple_scales`)
+   against the translation-recovery poses and then between the solves; then at most
+   ``joint_iterations`` Levenberg-Marquardt iterations of the joint graph (its Python factor costs
+   about 0.1 ms per edge and iteration). ``robust="gnc"`` runs the first fast solve under
+   ``gtsam.GncLMOptimizer`` (truncated least squares, inlier threshold ``gnc_chi2`` on the 6-dof
+   whitened error; gtsam's GNC clones its factors, which a Python factor cannot do), and the later
+   solves keep its outliers (weight < 0.5) at 1e-6 of their weight.
 6. **Pose covariances** (``covariance_of``, full mode): ``gtsam.Marginals`` of the graph at its
    solution; gtsam's body-frame tangent ``(phi, rho)``
    rotated into world axes and put in ROS order, ``(x, y, z, rx, ry, rz)`` about the fused world
@@ -266,7 +269,8 @@ def _pose3(T_wc: np.ndarray) -> Any:
 
 
 def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance: Any = None, *,
-         mode: Literal["sfm", "full"] = "full", robust: Literal["none", "gnc"] = "none",
+         mode: Literal["sfm", "full"] = "full", robust: Literal["none", "gnc"] = "none", rounds: int = 3,
+         joint_iterations: int = 10,
          n_projections: int = 48, mfas_threshold: float = 0.1, gnc_chi2: float = 16.81, seed: int = 0,
          rotation_solver: str | None = None, max_iterations: int = 100, covariance_of: Any = None) -> FusionResult:
     """Fuse edges into camera poses (see the module docstring).
@@ -275,7 +279,8 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
     refinement with ``covariance`` (``None``: identity covariance). ``gnc_chi2``: TLS inlier threshold
     on the squared whitened 6-dof error (default chi2(6) at 0.99). ``rotation_solver``: that of
     :func:`~geocond_core.control.posegraph.average_rotations`; ``None``: ``"gnc_tls"`` with
-    ``robust="gnc"``, else ``"chordal_lm"``. ``covariance_of``: node ids whose pose covariance to
+    ``robust="gnc"``, else ``"chordal_lm"``. ``rounds`` / ``joint_iterations``: the fast start's solves and
+    the joint solve's iteration cap (module docstring, step 5). ``covariance_of``: node ids whose pose covariance to
     return (``mode="full"``; ids not fused are left out).
     """
     import gtsam
@@ -358,38 +363,54 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
         lm = gtsam.LevenbergMarquardtParams()
         lm.setMaxIterations(max_iterations)
         inlier = np.ones(len(factor_edges), bool)
-        if robust == "gnc":
-            # GNC-TLS picks the inliers on the graph at the starting scales (gtsam's GNC clones its
-            # factors, which a Python CustomFactor cannot do); the joint solve below uses its inliers
+        kk_f, tid_f = kk[factor_edges], tid[idx[factor_edges]]
+        for r in range(max(int(rounds), 1)):
+            # fast start (gtsam's C++ BetweenFactorPose3 at fixed scales, closed-form scale updates between
+            # solves); robust: GNC-TLS in the first round picks the inliers (gtsam's GNC clones its factors,
+            # which a Python CustomFactor cannot do)
             fixed = gtsam.NonlinearFactorGraph()
             fixed.add(prior)
-            for m in factor_edges:
+            for m, ok in zip(factor_edges, inlier):
                 e, s = idx[m], scales[int(tid[idx[m]])]
-                noise = gtsam.noiseModel.Gaussian.Covariance(_scaled_cov(G[m], s))
-                fixed.add(gtsam.BetweenFactorPose3(int(local[kj[e]]), int(local[ki[e]]), _pose3(_scaled(T[e], s)), noise))
-            gp = gtsam.GncLMParams(lm)
-            gp.setLossType(gtsam.GncLossType.TLS)
-            gp.setKnownInliers([0])
-            opt = gtsam.GncLMOptimizer(fixed, init, gp)
-            opt.setInlierCostThresholds(float(gnc_chi2))
-            start = opt.optimize()
-            w_gnc = np.asarray(opt.getWeights())[1:1 + len(factor_edges)]
-            gnc_w[:] = 0.0
-            gnc_w[idx[factor_edges]] = w_gnc
-            inlier = w_gnc >= 0.5
-            init = start
+                C = _scaled_cov(G[m], s) * (1.0 if ok else _OUTLIER_INFLATION)
+                fixed.add(gtsam.BetweenFactorPose3(int(local[kj[e]]), int(local[ki[e]]), _pose3(_scaled(T[e], s)),
+                                                   gtsam.noiseModel.Gaussian.Covariance(C)))
+            if robust == "gnc" and r == 0:
+                gp = gtsam.GncLMParams(lm)
+                gp.setLossType(gtsam.GncLossType.TLS)
+                gp.setKnownInliers([0])
+                opt = gtsam.GncLMOptimizer(fixed, init, gp)
+                opt.setInlierCostThresholds(float(gnc_chi2))
+                init = opt.optimize()
+                w_gnc = np.asarray(opt.getWeights())[1:1 + len(factor_edges)]
+                gnc_w[:] = 0.0
+                gnc_w[idx[factor_edges]] = w_gnc
+                inlier = w_gnc >= 0.5
+            else:
+                init = gtsam.LevenbergMarquardtOptimizer(fixed, init, lm).optimize()
+            if r + 1 < rounds:
+                T_now = np.nan_to_num(T_wc.copy())
+                for n in held:
+                    T_now[n] = init.atPose3(int(local[n])).matrix()
+                w_s = np.where(inlier, inv_var[factor_edges], 0.0)
+                new = tuple_scales(kk_f, T[idx[factor_edges]], tid_f, cw(T_now), w_s)
+                scales = {k: (scales[k] if k == anchor or not np.isfinite(new.get(k, np.nan)) else new[k])
+                          for k in tuples}
+        # the joint solve: poses and log-scales together (scaled_between), from the fast start
+        lm_joint = gtsam.LevenbergMarquardtParams()
+        lm_joint.setMaxIterations(joint_iterations)
         for k in tuples:
             init.insert(scale_key[k], float(np.log(scales[k])))
         graph = gtsam.NonlinearFactorGraph()
         graph.add(prior)
         graph.add(gtsam.PriorFactorDouble(scale_key[anchor], float(np.log(scales[anchor])),
                                           gtsam.noiseModel.Isotropic.Sigma(1, 1e-6)))
-        for m, ok in zip(factor_edges, inlier):  # GNC's outliers stay, at 1e-6 of their weight (as in GNC)
+        for m, ok in zip(factor_edges, inlier):  # GNC's outliers stay, at 1e-6 of their weight
             e = idx[m]
             key_s = scale_key[int(tid[e])]
             graph.add(scaled_between_factor(int(local[kj[e]]), int(local[ki[e]]), key_s, T[e],
                                             G[m] if ok else G[m] * _OUTLIER_INFLATION))
-        vals = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
+        vals = gtsam.LevenbergMarquardtOptimizer(graph, init, lm_joint).optimize()
         for n in held:
             T_wc[n] = vals.atPose3(int(local[n])).matrix()
         scales = {k: float(np.exp(vals.atDouble(scale_key[k]))) for k in tuples}
