@@ -281,7 +281,8 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
     :func:`~geocond_core.control.posegraph.average_rotations`; ``None``: ``"gnc_tls"`` with
     ``robust="gnc"``, else ``"chordal_lm"``. ``rounds`` / ``joint_iterations``: the fast start's solves and
     the joint solve's iteration cap (module docstring, step 5). ``covariance_of``: node ids whose pose covariance to
-    return (``mode="full"``; ids not fused are left out).
+    return (``mode="full"``; ids not fused are left out, and all of them where gtsam finds the
+    linear system indeterminate).
     """
     import gtsam
 
@@ -432,7 +433,10 @@ def _pose_covariances(graph: Any, values: Any, keys: dict[int, int],
     """Step 6 of the module docstring: ROS-order world-axes 6x6 of the nodes ``keys`` (id -> graph key)."""
     import gtsam
 
-    marginals = gtsam.Marginals(graph, values)
+    try:
+        marginals = gtsam.Marginals(graph, values)
+    except RuntimeError:  # gtsam's IndeterminantLinearSystemException: a node or scale the edges barely hold
+        return {}
     out = {}
     for n, key in keys.items():
         C = np.asarray(marginals.marginalCovariance(key))  # (phi, rho), body axes: T_wc * Exp(xi)
