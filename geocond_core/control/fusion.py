@@ -37,11 +37,11 @@ Route (:func:`fuse`):
    ``gtsam.GncLMOptimizer`` (truncated least squares, inlier threshold ``gnc_chi2`` on the 6-dof
    whitened error; gtsam's GNC clones its factors, which a Python factor cannot do), and the later
    solves keep its outliers (weight < 0.5) at 1e-6 of their weight.
-6. **Pose covariances** (``covariance_of``, full mode): ``gtsam.Marginals`` of the graph at its
-   solution; gtsam's body-frame tangent ``(phi, rho)``
-   rotated into world axes and put in ROS order, ``(x, y, z, rx, ry, rz)`` about the fused world
-   frame's fixed axes (``geometry_msgs/PoseWithCovariance``), in the solve's gauge: relative to the
-   first node (held) and in the first tuple's scale, the tuple scales' uncertainty marginalised.
+6. **Pose covariances** (``covariance_of``, full mode): ``gtsam.Marginals`` of the joint graph at
+   its solution; gtsam's body-frame tangent ``(phi, rho)`` rotated into world axes and put in ROS
+   order, ``(x, y, z, rx, ry, rz)`` about the fused world frame's fixed axes
+   (``geometry_msgs/PoseWithCovariance``), in the solve's gauge: relative to the first node (held)
+   and in the first tuple's scale, the tuple scales' uncertainty marginalised.
 
 The evaluation metric :func:`geocond_core.geometry.alignment.ate_sim3` aligns the estimated camera centres to ground truth with the
 Umeyama similarity (scale, rotation, translation; as ``evo_ape --align --correct_scale``) and
@@ -50,7 +50,7 @@ returns the RMSE of the aligned centres.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -80,7 +80,7 @@ class FusionResult:
     scales: dict[int, float]
     centres_sfm: np.ndarray
     mode: str
-    pose_covariance: dict[int, np.ndarray] = None  # type: ignore[assignment]  # node id -> (6, 6), step 6
+    pose_covariance: dict[int, np.ndarray] = field(default_factory=dict)  # node id -> (6, 6), step 6
 
     @property
     def centres(self) -> np.ndarray:

@@ -322,7 +322,7 @@ def _node_class(managed: bool = False) -> type:
 
         def _fuse_and_publish(self, stamp: Any, t0: float) -> None:
             """Full-pose fusion (mode full / sfm) -> PoseGraphEstimate, PoseArray with positions, nav_msgs/Path."""
-            from geometry_msgs.msg import Point, PoseStamped
+            from geometry_msgs.msg import Point, PoseStamped, PoseWithCovarianceStamped
             from nav_msgs.msg import Path as PathMsg
 
             from geocond_core.control.fusion import fuse
@@ -360,9 +360,11 @@ def _node_class(managed: bool = False) -> type:
             self.pub_poses.publish(arr)
             self.pub_path.publish(path)
             published = 3
-            if self.pub_pose is not None and newest in res.pose_covariance:
-                from geometry_msgs.msg import PoseWithCovarianceStamped
-
+            if self.pub_pose is not None and newest not in res.pose_covariance:
+                self.health.set_value("pose", f"frame {newest}: no marginal covariance (not fused, or gtsam found "
+                                              "the system indeterminate); not published")
+            elif self.pub_pose is not None:
+                self.health.set_value("pose", f"frame {newest}")
                 k = int(np.flatnonzero(ids == newest)[0])
                 msg = PoseWithCovarianceStamped(header=est.header)
                 msg.pose.pose = poses[k]

@@ -80,6 +80,9 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
         assert last.pose.pose == path.poses[-1].pose and last.header.frame_id == path.header.frame_id
         C = np.array(last.pose.covariance).reshape(6, 6)
         assert np.isfinite(C).all() and np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
+        want = f"frame {int(ids[-1])}"  # the node's diagnostics name the frame it published
+        assert probe.spin_until(lambda: probe.last_diag("/pose_graph").get("pose") == want, 10, proc), \
+            probe.last_diag("/pose_graph")
         assert proc.poll() is None, "pose_graph died"
     finally:
         probe.close()
