@@ -55,7 +55,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from geocond_core.control.covariance import to_gtsam_order
+from geocond_core.control.covariance import gtsam_permutation, to_gtsam_order
 from geocond_core.control.scaled_between import scaled_between_factor
 from geocond_core.geometry import camera_centers
 
@@ -442,14 +442,12 @@ def _pose_covariances(graph: Any, values: Any, keys: dict[int, int],
         C = np.asarray(marginals.marginalCovariance(key))  # (phi, rho), body axes: T_wc * Exp(xi)
         A = np.kron(np.eye(2), R_wc[n])  # to world axes: R dphi, R drho
         Cw = A @ C @ A.T
-        out[n] = Cw[np.ix_(_TO_ROS, _TO_ROS)]
+        out[n] = Cw[np.ix_(gtsam_permutation, gtsam_permutation)]  # its own inverse: gtsam -> ROS order
     return out
 
 
 #: covariance factor of the edges GNC rejected, kept in the joint solve so that nothing it holds floats
 _OUTLIER_INFLATION = 1e6
-#: gtsam Pose3 tangent (rx, ry, rz, x, y, z) -> ROS (x, y, z, rx, ry, rz)
-_TO_ROS = np.array([3, 4, 5, 0, 1, 2])
 
 
 # --------------------------------------------------------------------------- rendered-stream experiment

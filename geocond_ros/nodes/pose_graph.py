@@ -36,7 +36,7 @@ and origin are the gauge of the solve: first frame at the origin, the first batc
 ``geometry_msgs/PoseWithCovarianceStamped`` on ``pose_topic`` (ROS order about the world frame's
 axes, relative to the first frame, the batch scales marginalised: ``fuse``'s ``covariance_of``).
 ``fusion_robust:=gnc`` makes every step robust: the rotation averaging runs as ``gnc_tls`` (whatever
-``solver`` says) and the Pose3 graph under ``gtsam.GncLMOptimizer``.
+``solver`` says) and ``gtsam.GncLMOptimizer`` picks the Pose3 graph's inliers.
 
 ``join_components`` (rotation mode): PRUNE / REQUEST_VIEWS edges are kept apart as join
 candidates (lowest ``u`` per pair, feed-forward rotation), and each solve adds the ones that join
