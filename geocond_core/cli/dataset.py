@@ -8,10 +8,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
-
 from geocond_core.executors import add_executor_arguments, executor_from_args
-from geocond_core.data.table_builder import BuildConfig, FolderBuildConfig, build_table, build_table_from_folders
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -59,6 +56,8 @@ def run_build(args: argparse.Namespace) -> int:
         raise SystemExit("geocond dataset build: give either --family (render scenes) or --from (scene folders)")
     if args.from_:
         return _run_build_from(args)
+    from geocond_core.data.table_builder import BuildConfig, build_table
+
     config = BuildConfig(families=tuple(args.family), scenes=args.scenes, frames_per_scene=args.frames,
                          tuple_size=args.tuple_size, tuples_per_scene=args.tuples_per_scene,
                          trajectory=args.trajectory, width=args.width, height=args.height, seed=args.seed,
@@ -69,6 +68,8 @@ def run_build(args: argparse.Namespace) -> int:
 
 def _run_build_from(args: argparse.Namespace) -> int:
     """``--from``: a table from scene folders (rendered or imported)."""
+    from geocond_core.data.table_builder import FolderBuildConfig, build_table_from_folders
+
     config = FolderBuildConfig(folders=tuple(args.from_), tuple_size=args.tuple_size,
                                tuples_per_scene=args.tuples_per_scene, wide_tuples=args.wide_tuples,
                                orbit_permutations=args.permutations, cycle=not args.no_cycle,
@@ -86,6 +87,8 @@ def _build_and_summarise(args: argparse.Namespace, build: Callable[..., Any], co
     with executor:
         table = build(args.out, config, progress=_progress(args), executor=executor)
     dt = time.perf_counter() - t0
+    import numpy as np
+
     splits = {s: int((table["split"] == s).sum()) for s in ("train", "val", "test")}
     print(f"{args.out}: {len(table)} pairs from {len(table.scenes)} scenes {splits}; "
           f"median FF error {np.median(table['err_ff']):.2f} deg; {dt:.0f} s")

@@ -12,16 +12,15 @@ import shlex
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from importlib.metadata import entry_points
+from typing import TYPE_CHECKING
 
 from geocond_core.errors import InputError
-from geocond_core.evaluation.evaluate import evaluate
-from geocond_core.reports.evaluation import write_report
 from geocond_core.executors import add_executor_arguments, executor_from_args
-from geocond_core.learn.head import DEFAULT_MODEL, load_checkpoint
-from geocond_core.pairtable import PairTable, load_table
+from geocond_core.learn.config import DEFAULT_MODEL
+
+if TYPE_CHECKING:  # the parsers load no model code (geocond --help); the commands import what they run
+    from geocond_core.pairtable import PairTable
 
 #: Fewest pairs an evaluation ranks (AUSE and Spearman are undefined below).
 MIN_PAIRS = 2
@@ -117,6 +116,10 @@ def _counts(text: str) -> tuple[int, ...]:
 
 
 def _load_data(args: argparse.Namespace) -> PairTable:
+    import numpy as np
+
+    from geocond_core.pairtable import load_table
+
     if (args.data / "meta.json").is_file():
         table = load_table(args.data)
         if args.split != "all":
@@ -165,6 +168,13 @@ def run(args: argparse.Namespace) -> int:
     if unavailable and not (args.data / "meta.json").is_file() and not (args.data / "scene.json").is_file():
         raise InputError(f"{args.data}: not a pair table or scene folder, and the evaluation sources for other data "
                          f"could not be loaded: {'; '.join(unavailable)}")
+    import numpy as np
+
+    from geocond_core.evaluation.evaluate import evaluate
+    from geocond_core.learn.head import load_checkpoint
+    from geocond_core.pairtable import load_table
+    from geocond_core.reports.evaluation import write_report
+
     model = load_checkpoint(args.model)
     table = _load_data(args)
     train = load_table(args.train_table) if args.train_table else None
@@ -229,6 +239,8 @@ def register_law(sub: argparse._SubParsersAction) -> None:
 
 def run_law(args: argparse.Namespace) -> int:
     from geocond_core.evaluation.evaluate import HIGH_PARALLAX_DEG, LOW_PARALLAX_DEG, conditioning_law
+    from geocond_core.learn.head import load_checkpoint
+    from geocond_core.pairtable import load_table
 
     table = load_table(args.table)
     if args.split != "all":

@@ -12,8 +12,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from geocond_core.data.importers import ImportFormatError
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("import", help="import COLMAP, nerfstudio, pair lists, SfM or Strecha data as scene folders",
@@ -82,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
                                             num_threads=args.threads, **kw)]
         else:
             folders = importers.import_strecha(args.dir, args.out, **kw)
-    except (ImportFormatError, FileExistsError) as e:
+    except (importers.ImportFormatError, FileExistsError) as e:
         print(f"geocond import {cmd}: error: {e}", file=sys.stderr)
         return 2
     for f in folders:

@@ -13,15 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from geocond_core.learn.calibration import PlattScaler
-from geocond_core.evaluation.evaluate import best_gate_threshold
-from geocond_core.learn.head import save_checkpoint
-from geocond_core.metrics import ause
-from geocond_core.pairtable import load_table
-from geocond_core.learn.features import FEATURE_NAMES, PSI_NAMES
-from geocond_core.learn.train import TEACHERS, TrainConfig, concat_tables, select_teacher, train_head
+from geocond_core.learn.config import FEATURE_NAMES, PSI_NAMES, TEACHERS, TrainConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,6 +42,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from geocond_core.evaluation.evaluate import best_gate_threshold
+    from geocond_core.learn.calibration import PlattScaler
+    from geocond_core.learn.head import save_checkpoint
+    from geocond_core.learn.train import concat_tables, select_teacher, train_head
+    from geocond_core.metrics import ause
+    from geocond_core.pairtable import load_table
+
     paths = args.table if isinstance(args.table, list) else [args.table]
     tables = [load_table(p) for p in paths]
     table = tables[0] if len(tables) == 1 else concat_tables(tables)

@@ -73,6 +73,7 @@ from functools import lru_cache
 import numpy as np
 
 from geocond_core.geometry import camera_centers, invert_se3, matrix_to_quat, pixel_grid
+from geocond_core.learn.config import FEATURE_NAMES, PSI_NAMES
 from geocond_core.learn.covisibility_kernel import middle_pair, parallax_covisibility
 from geocond_core.prediction import Prediction
 
@@ -87,20 +88,6 @@ __all__ = [
     "pose_encoding",
     "warm_up",
 ]
-
-FEATURE_NAMES: tuple[str, ...] = (
-    "parallax",
-    "covisibility",
-    "baseline",
-    "rel_rotation",
-    "head_corr_rot",
-    "head_corr_trans",
-    "native_conf",
-)
-"""Order of the columns of ``phi`` (paper Eq. 4)."""
-
-PSI_NAMES: tuple[str, ...] = ("qx", "qy", "qz", "qw", "tx", "ty", "tz")
-"""Order of the columns of :func:`pose_encoding`."""
 
 LOST_PAIR_FEATURES: dict[str, float] = {
     "parallax": 0.0,

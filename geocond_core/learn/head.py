@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from geocond_core.errors import GeoCondError, limits as current_limits
-from geocond_core.learn.features import FEATURE_NAMES, PSI_NAMES
+from geocond_core.learn.config import DEFAULT_MODEL, FEATURE_NAMES, PSI_NAMES
 
 __all__ = [
     "DEFAULT_MODEL",
@@ -48,10 +48,6 @@ __all__ = [
     "load_checkpoint",
     "save_checkpoint",
 ]
-
-#: The shipped default head (the one ``geocond eval`` and the predictor node load when given none):
-#: trained on real photographs and rendered scenes, chosen on validation scenes (README, "Real photos").
-DEFAULT_MODEL: Path = Path(__file__).resolve().parents[1] / "models" / "geocond_real.pt"
 
 CHECKPOINT_FORMAT = "geocond-head"
 CHECKPOINT_VERSION = 1

@@ -32,38 +32,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from geocond_core.learn.features import FEATURE_NAMES, PSI_NAMES
+from geocond_core.learn.config import FEATURE_NAMES, PSI_NAMES, TEACHERS, TrainConfig
 from geocond_core.learn.head import GeoCondHead, GeoCondModel
 from geocond_core.metrics import ause
 from geocond_core.pairtable import COLUMNS, PairTable, TableError
 
 __all__ = ["TEACHERS", "TrainConfig", "TrainResult", "concat_tables", "select_teacher", "teacher_target", "train_head"]
 
-TEACHERS = ("orbit", "gt", "gt-fail", "cycle")
 LAMBDA_R = 2.0
 #: standardisation std of a dropped input (``TrainConfig.drop_features``); any |x| < 1e254 maps to 0.
 DROPPED_STD = 1e300
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Hyper-parameters; defaults are the ones the shipped checkpoint uses."""
-
-    teacher: str = "orbit"
-    residual: bool = False
-    seed: int = 0
-    hidden: int = 128
-    dropout: float = 0.1
-    lr: float = 2e-3
-    weight_decay: float = 1e-4
-    batch_size: int = 256
-    max_epochs: int = 400
-    patience: int = 40
-    tau_deg: float = 30.0
-    #: "geocond" (the paper's losses) or "nll" (heteroscedastic Gaussian-NLL baseline).
-    objective: str = "geocond"
-    #: feature names whose input is removed (ablation): their standardised value is always 0.
-    drop_features: tuple[str, ...] = ()
 
 
 @dataclass

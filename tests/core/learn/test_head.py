@@ -179,8 +179,13 @@ def test_eval_forward_is_the_module_forward_bit_for_bit():
             for a, b in zip(ref, fast):
                 assert a.shape == b.shape and torch.equal(a, b)
         phi, psi = _inputs(10, seed=9)
-        out = m.predict(phi, psi)
-        with torch.no_grad():
-            u, g_logit, _ = m.head(m.inputs(phi, psi))
+        out = m.predict(phi, psi)  # on one thread, whatever the process's setting (its docstring)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with torch.no_grad():
+                u, g_logit, _ = m.head(m.inputs(phi, psi))
+        finally:
+            torch.set_num_threads(threads)
         np.testing.assert_array_equal(out.uncertainty, u.double().numpy())
         np.testing.assert_array_equal(out.gate, torch.sigmoid(g_logit).double().numpy())
