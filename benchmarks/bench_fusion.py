@@ -7,7 +7,8 @@ of ``N`` frames looking ahead) cut into windows of 5 frames every 2, the last en
 1 deg rotation and 1 % translation noise and, in the ``outliers`` scenario, 5 % of the edges replaced
 by 90-180 deg rotation errors; covariances: one fixed sigma (0.05 rad / tuple units) for every edge.
 Times are wall times of the whole ``fuse`` call (rotation averaging, MFAS, translation recovery from
-its linear start, and for ``full`` the Pose3 graph with the tuple scales as variables, one joint solve; ``gnc``:
+its linear start, and for ``full`` the Pose3 graph with the tuple scales as variables, one joint solve (Gauss-Newton;
+``--joint-solver lm``: Levenberg-Marquardt, as before); ``gnc``:
 GNC-TLS, on the rotations too, then the joint solve on its inliers; full mode also computes the
 newest frame's marginal covariance, as the node does); the median over
 ``--runs`` timed runs after one warm-up (none with ``--runs 1``). ATE: RMSE of the fused camera centres
@@ -15,7 +16,7 @@ after the Sim(3) alignment, in units of the path's mean step. The GNC route is t
 ``--gnc-max`` frames only: it grows fastest (minutes per call at 1000 frames), which is what the
 pose_graph node's ``window`` parameter is for.
 
-Usage: ``python benchmarks/bench_fusion.py [--runs 3] [--sizes 50,200,500] [--gnc-max 200]``
+Usage: ``python benchmarks/bench_fusion.py [--runs 3] [--sizes 50,200,500] [--gnc-max 200] [--joint-solver lm]``
 """
 
 from __future__ import annotations
@@ -73,6 +74,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3, help="timed runs per case (median reported)")
     ap.add_argument("--sizes", default="50,200,500", help="frames per path, comma-separated")
     ap.add_argument("--gnc-max", type=int, default=200, help="time the GNC route on paths up to this many frames")
+    ap.add_argument("--joint-solver", default="gauss_newton", choices=["gauss_newton", "lm"],
+                    help="optimiser of the full route's joint solve (lm: Levenberg-Marquardt, the route before)")
     args = ap.parse_args()
     runs = max(1, args.runs)
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -87,11 +90,13 @@ def main() -> None:
                 continue
             newest = [int(f.max())]  # the pose_graph node asks for the newest frame's marginal covariance
             if runs > 1:
-                fuse(f, T, tid, None, cov, mode=mode, robust=robust, covariance_of=newest)  # warm-up
+                fuse(f, T, tid, None, cov, mode=mode, robust=robust, covariance_of=newest,
+                     joint_solver=args.joint_solver)  # warm-up
             times = []
             for _ in range(runs):
                 t0 = time.perf_counter()
-                res = fuse(f, T, tid, None, cov, mode=mode, robust=robust, covariance_of=newest)
+                res = fuse(f, T, tid, None, cov, mode=mode, robust=robust, covariance_of=newest,
+                           joint_solver=args.joint_solver)
                 times.append((time.perf_counter() - t0) * 1e3)
             ids = res.node_ids[res.fused]
             ate = ate_sim3(res.centres[res.fused], camera_centers(gt)[ids]) / step if len(ids) >= 3 else float("nan")
@@ -100,7 +105,7 @@ def main() -> None:
                           "max_ms": round(max(times), 1), "fused_frames": int(len(ids)),
                           "ate_in_mean_steps": round(ate, 4), "outlier_edges": int(out.sum())})
     print(json.dumps({
-        "benchmark": "fusion_time", "runs": runs, "gnc_max_frames": args.gnc_max, "cases": cases, "python": platform.python_version(),
+        "benchmark": "fusion_time", "runs": runs, "joint_solver": args.joint_solver, "gnc_max_frames": args.gnc_max, "cases": cases, "python": platform.python_version(),
         "numpy": np.__version__, "gtsam": importlib.metadata.version("gtsam"), "cpu_count": os.cpu_count(),
         "loadavg_1min_before_after": [round(load_before, 2), round(os.getloadavg()[0], 2)],
     }))

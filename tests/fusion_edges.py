@@ -26,3 +26,12 @@ def window_edges(T: np.ndarray, rng, rot_noise: float = 0.0, t_noise: float = 0.
             Tr[m, :3, 3] = (Tr[m, :3, 3] + rng.normal(0, t_noise, 3)) * s
         fids.append(w[pairs]), Ts.append(Tr), tids.append(np.full(len(Tr), k)), scales.append(s)
     return np.concatenate(fids), np.concatenate(Ts), np.concatenate(tids), np.array(scales)
+
+
+def random_walk(n: int, seed: int = 0) -> np.ndarray:
+    """Camera-from-world poses ``(n, 4, 4)`` of a smooth random walk looking ahead (unit mean step)."""
+    rng = np.random.default_rng(seed)
+    heading = np.cumsum(rng.normal(0, 0.15, n))
+    steps = np.column_stack([np.cos(heading), rng.normal(0, 0.1, n), np.sin(heading)])
+    eyes = np.cumsum(steps, axis=0)
+    return np.array([look_at(e, e + 3.0 * s + np.array([0.0, 0.2, 0.0])) for e, s in zip(eyes, steps)])

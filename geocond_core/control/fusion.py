@@ -32,8 +32,9 @@ Route (:func:`fuse`):
    gauge), both by tight priors. The start: ``rounds`` fast solves of the same graph at fixed
    scales (gtsam's C++ ``BetweenFactorPose3``), the scales in closed form (:func:`tuple_scales`)
    against the translation-recovery poses and then between the solves; then at most
-   ``joint_iterations`` Levenberg-Marquardt iterations of the joint graph (its Python factor costs
-   about 0.1 ms per edge and iteration). ``robust="gnc"`` runs the first fast solve under
+   ``joint_iterations`` Gauss-Newton iterations of the joint graph (:func:`_gauss_newton`: the lowest
+   error seen, which Levenberg-Marquardt's damping reached only slowly along a long stream's scale
+   drift; its Python factor costs about 0.1 ms per edge and iteration). ``robust="gnc"`` runs the first fast solve under
    ``gtsam.GncLMOptimizer`` (truncated least squares, inlier threshold ``gnc_chi2`` on the 6-dof
    whitened error; gtsam's GNC clones its factors, which a Python factor cannot do), and the later
    solves keep its outliers (weight < 0.5) at 1e-6 of their weight.
@@ -271,6 +272,7 @@ def _pose3(T_wc: np.ndarray) -> Any:
 def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance: Any = None, *,
          mode: Literal["sfm", "full"] = "full", robust: Literal["none", "gnc"] = "none", rounds: int = 3,
          joint_iterations: int = 10,
+         joint_solver: Literal["gauss_newton", "lm"] = "gauss_newton",
          n_projections: int = 48, mfas_threshold: float = 0.1, gnc_chi2: float = 16.81, seed: int = 0,
          rotation_solver: str | None = None, max_iterations: int = 100, covariance_of: Any = None) -> FusionResult:
     """Fuse edges into camera poses (see the module docstring).
@@ -280,7 +282,8 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
     on the squared whitened 6-dof error (default chi2(6) at 0.99). ``rotation_solver``: that of
     :func:`~geocond_core.control.posegraph.average_rotations`; ``None``: ``"gnc_tls"`` with
     ``robust="gnc"``, else ``"chordal_lm"``. ``rounds`` / ``joint_iterations``: the fast start's solves and
-    the joint solve's iteration cap (module docstring, step 5). ``covariance_of``: node ids whose pose covariance to
+    the joint solve's iteration cap (module docstring, step 5); ``joint_solver``: its optimiser
+    (``"lm"``: Levenberg-Marquardt, the route before Gauss-Newton, for comparison). ``covariance_of``: node ids whose pose covariance to
     return (``mode="full"``; ids not fused are left out, and all of them where gtsam finds the
     linear system indeterminate).
     """
@@ -411,7 +414,10 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
             key_s = scale_key[int(tid[e])]
             graph.add(scaled_between_factor(int(local[kj[e]]), int(local[ki[e]]), key_s, T[e],
                                             G[m] if ok else G[m] * _OUTLIER_INFLATION))
-        vals = gtsam.LevenbergMarquardtOptimizer(graph, init, lm_joint).optimize()
+        if joint_solver == "gauss_newton":
+            vals = _gauss_newton(graph, init, joint_iterations)
+        else:
+            vals = gtsam.LevenbergMarquardtOptimizer(graph, init, lm_joint).optimize()
         for n in held:
             T_wc[n] = vals.atPose3(int(local[n])).matrix()
         scales = {k: float(np.exp(vals.atDouble(scale_key[k]))) for k in tuples}
@@ -444,6 +450,40 @@ def _pose_covariances(graph: Any, values: Any, keys: dict[int, int],
         Cw = A @ C @ A.T
         out[n] = Cw[np.ix_(gtsam_permutation, gtsam_permutation)]  # its own inverse: gtsam -> ROS order
     return out
+
+
+def _gauss_newton(graph: Any, init: Any, iterations: int, rtol: float = 1e-6) -> Any:
+    """At most ``iterations`` Gauss-Newton steps of ``graph`` from ``init``; the values of lowest error seen.
+
+    The joint graph's soft direction (scale drift along a chain of tuples) is what Levenberg-Marquardt's
+    damping slows down: a long stream's joint solve gained little per LM iteration, while undamped steps
+    reach its minimum in three or four (a first step may overshoot, the next ones land; ``bench_fusion.py``).
+    Stops when the error changes by less than ``rtol`` (relative); falls back to Levenberg-Marquardt from
+    ``init`` when no step lowers the error or gtsam finds the linear system indeterminate at the start.
+    """
+    import gtsam
+
+    best, best_err = init, float(graph.error(init))
+    prev = best_err
+    opt = gtsam.GaussNewtonOptimizer(graph, init, gtsam.GaussNewtonParams())
+    for _ in range(max(int(iterations), 0)):
+        try:
+            opt.iterate()
+        except RuntimeError:  # IndeterminantLinearSystemException: a node or scale the edges barely hold
+            break
+        err = float(opt.error())
+        if not np.isfinite(err):
+            break
+        if err < best_err:
+            best, best_err = opt.values(), err
+        if abs(prev - err) <= rtol * max(prev, 1e-12):
+            break
+        prev = err
+    if best is init and iterations > 0:
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setMaxIterations(int(iterations))
+        best = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
+    return best
 
 
 #: covariance factor of the edges GNC rejected, kept in the joint solve so that nothing it holds floats

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fusion_edges import trajectory, window_edges
+from fusion_edges import random_walk, trajectory, window_edges
 
 from geocond_core.control.fusion import fixed_sigma_covariance, fuse, linear_centres, recover_centres, world_directions
 from geocond_core.geometry.alignment import align_sim3, ate_sim3, umeyama_sim3
@@ -106,6 +106,20 @@ def test_noise_free_edges_with_per_tuple_scales_give_thetrajectory(mode):
         est = np.array([r.scales[k] for k in sorted(r.scales)])
         ratio = est * scales
         np.testing.assert_allclose(ratio / ratio[0], 1.0, rtol=1e-5)
+
+
+def test_joint_solve_reaches_the_minimum_along_a_long_stream():
+    """80 frames in 38 windows, each in a scale of its own: the scale drift along the chain is the joint
+    graph's soft direction, where Levenberg-Marquardt's damping creeps (10 iterations leave the path
+    bent) and Gauss-Newton steps, the default, reach the minimum."""
+    T = random_walk(80, seed=2)
+    f, Tr, tid, _ = window_edges(T, np.random.default_rng(2), rot_noise=0.01, t_noise=0.01)
+    cov = fixed_sigma_covariance(len(f), 0.05)
+    gt = camera_centers(T)
+    gn = fuse(f, Tr, tid, None, cov, mode="full")
+    lm = fuse(f, Tr, tid, None, cov, mode="full", joint_solver="lm")
+    ate_gn, ate_lm = ate_sim3(gn.centres, gt[gn.node_ids]), ate_sim3(lm.centres, gt[lm.node_ids])
+    assert gn.fused.all() and ate_gn < 0.15 and ate_gn < 0.1 * ate_lm, (ate_gn, ate_lm)
 
 
 def test_covariances_downweight_noisy_edges_and_mfas_drops_a_flipped_direction():
