@@ -33,6 +33,9 @@ def _edges_publisher(probe, proc, outputs):
         probe.collect(topic, kind, output_qos(10))
     pub = probe.node.create_publisher(EdgeReliabilityArray, "/geocond/edges", output_qos(10))
     assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 120, proc), "pose_graph did not subscribe"
+    # the outputs are volatile: an estimate published before its reader is matched is lost
+    assert probe.spin_until(lambda: all(probe.node.count_publishers(t) >= 1 for t in outputs), 120, proc), \
+        "pose_graph's outputs were not discovered"
     return pub
 
 
