@@ -27,23 +27,23 @@ import numpy as np
 __all__ = ["scaled_between_error", "scaled_between_factor"]
 
 
-def scaled_between_error(T_m: np.ndarray, P_j: Any, P_i: Any, log_scale: float,
+def scaled_between_error(T_m: Any, P_j: Any, P_i: Any, log_scale: float,
                          want_jacobians: bool = False) -> tuple[np.ndarray, list[np.ndarray] | None]:
-    """Error ``e (6,)`` (gtsam order) of the measurement ``T_m (4, 4)`` at ``gtsam.Pose3`` ``P_j, P_i`` and
-    ``log_scale``; with ``want_jacobians`` also ``[de/dP_j (6,6), de/dP_i (6,6), de/dlambda (6,1)]``."""
+    """Error ``e (6,)`` (gtsam order) of the measurement ``T_m`` (``(4, 4)`` or a ``gtsam.Pose3``) at
+    ``gtsam.Pose3`` ``P_j, P_i`` and ``log_scale``; with ``want_jacobians`` also
+    ``[de/dP_j (6,6), de/dP_i (6,6), de/dlambda (6,1)]``."""
     import gtsam
 
     s = float(np.exp(log_scale))
     X = P_j.between(P_i)
     t_x = np.asarray(X.translation(), np.float64)
     Xs = gtsam.Pose3(X.rotation(), t_x / s)
-    H = gtsam.Pose3(T_m).between(Xs)
+    H = (T_m if isinstance(T_m, gtsam.Pose3) else gtsam.Pose3(np.asarray(T_m, np.float64))).between(Xs)
     e = np.asarray(gtsam.Pose3.Logmap(H), np.float64)
     if not want_jacobians:
         return e, None
     J = np.asarray(gtsam.Pose3.LogmapDerivative(H), np.float64)
-    S = np.diag([1.0, 1.0, 1.0, 1.0 / s, 1.0 / s, 1.0 / s])
-    JS = J @ S
+    JS = J * np.array([1.0, 1.0, 1.0, 1.0 / s, 1.0 / s, 1.0 / s])  # J @ diag(S)
     R_x = np.asarray(X.rotation().matrix(), np.float64)
     d_lambda = J @ np.concatenate([np.zeros(3), -R_x.T @ t_x / s])
     return e, [-JS @ np.asarray(X.inverse().AdjointMap(), np.float64), JS, d_lambda[:, None]]
@@ -54,7 +54,7 @@ def scaled_between_factor(key_j: int, key_i: int, key_scale: int, T_m: np.ndarra
     of ``covariance_gtsam (6, 6)`` (gtsam order, tuple units)."""
     import gtsam
 
-    T_m = np.array(T_m, np.float64)
+    T_m = gtsam.Pose3(np.array(T_m, np.float64))  # built once: the error runs at every linearisation
     noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(covariance_gtsam, np.float64))
 
     def error(this: Any, values: Any, jacobians: Any) -> np.ndarray:
