@@ -29,13 +29,18 @@ def _edges_publisher(probe, proc, outputs):
     from geocond_ros.qos import output_qos
     from msg_defs.msg import EdgeReliabilityArray
 
-    for topic, kind in outputs.items():
-        probe.collect(topic, kind, output_qos(10))
+    import time
+
+    subs = [probe.collect(topic, kind, output_qos(10)) for topic, kind in outputs.items()]
     pub = probe.node.create_publisher(EdgeReliabilityArray, "/geocond/edges", output_qos(10))
     assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 120, proc), "pose_graph did not subscribe"
-    # the outputs are volatile: an estimate published before its reader is matched is lost
-    assert probe.spin_until(lambda: all(probe.node.count_publishers(t) >= 1 for t in outputs), 120, proc), \
-        "pose_graph's outputs were not discovered"
+    # the outputs are volatile: an estimate the node publishes before its writer has matched our reader is
+    # lost (seen once in CI: the node published, the probe got nothing); wait for every reader to match
+    # its writer, then a moment for the writers' side of the match
+    assert probe.spin_until(lambda: all(s.get_publisher_count() >= 1 for s in subs), 120, proc), \
+        "pose_graph's outputs were not matched"
+    settle = time.monotonic() + 0.5
+    probe.spin_until(lambda: time.monotonic() > settle, 1.0, proc)
     return pub
 
 
