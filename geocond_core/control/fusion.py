@@ -292,8 +292,9 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
     from geocond_core.control.posegraph import average_rotations
 
     f, T, tid, w, cov = _check(frame_ids, T, tuple_id, weights, covariance)
-    if mode not in ("sfm", "full") or robust not in ("none", "gnc"):
-        raise ValueError(f"mode must be sfm or full and robust none or gnc, got {mode!r}, {robust!r}")
+    if mode not in ("sfm", "full") or robust not in ("none", "gnc") or joint_solver not in ("gauss_newton", "lm"):
+        raise ValueError(f"mode must be sfm or full, robust none or gnc and joint_solver gauss_newton or lm, got "
+                         f"{mode!r}, {robust!r}, {joint_solver!r}")
     if cov is None:
         cov = np.broadcast_to(np.eye(6), (len(f), 6, 6)).copy()
     if rotation_solver is None:
@@ -401,8 +402,6 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
                 scales = {k: (scales[k] if k == anchor or not np.isfinite(new.get(k, np.nan)) else new[k])
                           for k in tuples}
         # the joint solve: poses and log-scales together (scaled_between), from the fast start
-        lm_joint = gtsam.LevenbergMarquardtParams()
-        lm_joint.setMaxIterations(joint_iterations)
         for k in tuples:
             init.insert(scale_key[k], float(np.log(scales[k])))
         graph = gtsam.NonlinearFactorGraph()
@@ -417,7 +416,7 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
         if joint_solver == "gauss_newton":
             vals = _gauss_newton(graph, init, joint_iterations)
         else:
-            vals = gtsam.LevenbergMarquardtOptimizer(graph, init, lm_joint).optimize()
+            vals = _levenberg_marquardt(graph, init, joint_iterations)
         for n in held:
             T_wc[n] = vals.atPose3(int(local[n])).matrix()
         scales = {k: float(np.exp(vals.atDouble(scale_key[k]))) for k in tuples}
@@ -480,10 +479,17 @@ def _gauss_newton(graph: Any, init: Any, iterations: int, rtol: float = 1e-6) ->
             break
         prev = err
     if best is init and iterations > 0:
-        lm = gtsam.LevenbergMarquardtParams()
-        lm.setMaxIterations(int(iterations))
-        best = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
+        best = _levenberg_marquardt(graph, init, iterations)
     return best
+
+
+def _levenberg_marquardt(graph: Any, init: Any, iterations: int) -> Any:
+    """At most ``iterations`` Levenberg-Marquardt iterations of ``graph`` from ``init`` (gtsam's defaults else)."""
+    import gtsam
+
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(int(iterations))
+    return gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
 
 
 #: covariance factor of the edges GNC rejected, kept in the joint solve so that nothing it holds floats

@@ -227,3 +227,5 @@ def test_relative_length_std_and_bad_input():
         fuse(np.array([[1, 1]]), Tr[:1], tid[:1])
     with pytest.raises(ValueError, match="mode"):
         fuse(f, Tr, tid, mode="bogus")
+    with pytest.raises(ValueError, match="joint_solver.*'dogleg'"):
+        fuse(f, Tr, tid, joint_solver="dogleg")
