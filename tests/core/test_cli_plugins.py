@@ -74,9 +74,9 @@ def test_core_help_without_rclpy(tmp_path: Path):
 
 def test_parsers_load_no_model_code(tmp_path: Path):
     """Building every parser (``geocond --help``, the ROS plugin's included) imports no torch, numba,
-    scipy.stats or gtsam: the commands import what they run."""
+    scipy.stats, gtsam or pycolmap: the commands import what they run."""
     heavy = ("torch", "numba", "scipy.stats", "gtsam", "pycolmap")
-    code = ("import sys; from geocond_core.cli import build_parser, load_plugins; build_parser(); "
+    code = ("import sys; from geocond_core.cli import build_parser; build_parser(); "
             f"print(','.join(m for m in {heavy!r} if m in sys.modules))")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True,

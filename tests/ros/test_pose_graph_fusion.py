@@ -3,6 +3,8 @@ trajectory as nav_msgs/Path and a PoseArray, positions included."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from fusion_edges import trajectory, window_edges
@@ -28,8 +30,6 @@ def _edges_publisher(probe, proc, outputs):
     """Collect ``outputs`` ({topic: type}) and return a publisher of /geocond/edges the node subscribes to."""
     from geocond_ros.qos import output_qos
     from msg_defs.msg import EdgeReliabilityArray
-
-    import time
 
     subs = [probe.collect(topic, kind, output_qos(10)) for topic, kind in outputs.items()]
     pub = probe.node.create_publisher(EdgeReliabilityArray, "/geocond/edges", output_qos(10))
