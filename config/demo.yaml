@@ -105,7 +105,7 @@ pose_graph:
     # edges' components (frames only pruned edges reach get a rotation; the others do not move).
     join_components: false
     frame_id: "world"  # frame_id of the published estimate.
-    qos_depth: 10  # KEEP_LAST depth of the publishers (reliable).
+    qos_depth: 10  # KEEP_LAST depth of the publishers (reliable, transient local: a transient-local subscriber that joins late gets the newest qos_depth estimates; 1 = the latest only).
     # KEEP_LAST depth of the edge-array subscription (reliable; arrays are small, a deep reader queue absorbs
     # bursts while a solve holds the interpreter).
     input_depth: 100

@@ -21,7 +21,10 @@ would overwrite arrays unseen) is drained while a solve runs. Each solve covers 
 received before it started; arrays that arrive during a solve are *coalesced* into the next
 estimate (one estimate for several arrays; counted as ``coalesced`` on ``/diagnostics``).
 ``latency`` is measured from the receipt of the oldest array an estimate covers to its
-publication. With ``window`` = 0 the solve time grows with
+publication. The outputs are latest-state topics, published reliable and *transient local*
+(:func:`geocond_ros.qos.latched_qos`, depth ``qos_depth``): a viewer or SLAM back-end that subscribes
+with transient-local durability after a solve still gets the newest estimate, Path and pose
+(a volatile subscriber matches too and gets what is published after it joined). With ``window`` = 0 the solve time grows with
 the graph; a streaming deployment bounds it with ``window``.
 
 ``mode``: ``rotation`` (default) is the above. ``full`` fuses whole poses
@@ -84,7 +87,8 @@ SPEC = Parameters([
                                     "frames the kept edges leave unconnected get a rotation, the others do not move)."),
     Param("journal", "", "Append-only JSON-lines file of accepted edges; restored at start-up ('' = off).", flag=True),
     Param("frame_id", "world", "frame_id of the published estimate."),
-    QOS_DEPTH(10, "KEEP_LAST depth of the publishers (reliable)."),
+    QOS_DEPTH(10, "KEEP_LAST depth of the publishers (reliable, transient local: a transient-local subscriber that "
+                  "joins late gets the newest qos_depth estimates; 1 = the latest only)."),
     Param("input_depth", 100, "KEEP_LAST depth of the edge-array subscription (reliable; arrays are small, a deep "
                               "reader queue absorbs bursts while a solve holds the interpreter).", Limit(1, 100_000)),
     DIAGNOSTICS_PERIOD,
@@ -116,7 +120,7 @@ def _node_class(managed: bool = False) -> type:
     from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS
     from geocond_ros.conversions import MessageError, edge_frame_ids, transform_to_matrix
     from geocond_ros.nodes.base import node_base, wait_idle
-    from geocond_ros.qos import output_qos
+    from geocond_ros.qos import latched_qos, output_qos
     from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
 
     def _read_edge(e: Any, f: str, field: str, weight: float | None = None) -> tuple[int, int, float, np.ndarray]:
@@ -156,7 +160,7 @@ def _node_class(managed: bool = False) -> type:
             if p["solver"] not in SOLVERS:
                 raise ValueError(f"solver: must be one of {SOLVERS}, got {p['solver']!r}")
             self.graph = EdgeGraph(int(p["window"]))
-            qos = output_qos(int(p["qos_depth"]))
+            qos = latched_qos(int(p["qos_depth"]))  # latest-state topics: late joiners get the estimate
             self.pub_est = self.create_publisher(PoseGraphEstimate, p["estimate_topic"], qos)
             self.pub_poses = self.create_publisher(PoseArray, p["poses_topic"], qos)
             self.pub_path = None

@@ -3,8 +3,6 @@ trajectory as nav_msgs/Path and a PoseArray, positions included."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from fusion_edges import trajectory, window_edges
@@ -28,19 +26,16 @@ def _edge(i: int, j: int, T_ij: np.ndarray, u: float, weight: float, decision: i
 
 def _edges_publisher(probe, proc, outputs):
     """Collect ``outputs`` ({topic: type}) and return a publisher of /geocond/edges the node subscribes to."""
-    from geocond_ros.qos import output_qos
+    from geocond_ros.qos import latched_qos, output_qos
     from msg_defs.msg import EdgeReliabilityArray
 
-    subs = [probe.collect(topic, kind, output_qos(10)) for topic, kind in outputs.items()]
+    # the outputs are latched (transient local): a reader that matches the node's writer only after an
+    # estimate was published still gets it (with volatile outputs CI once lost the join test's only estimate)
+    subs = [probe.collect(topic, kind, latched_qos(10)) for topic, kind in outputs.items()]
     pub = probe.node.create_publisher(EdgeReliabilityArray, "/geocond/edges", output_qos(10))
     assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 120, proc), "pose_graph did not subscribe"
-    # the outputs are volatile: an estimate the node publishes before its writer has matched our reader is
-    # lost (seen once in CI: the node published, the probe got nothing); wait for every reader to match
-    # its writer, then a moment for the writers' side of the match
     assert probe.spin_until(lambda: all(s.get_publisher_count() >= 1 for s in subs), 120, proc), \
         "pose_graph's outputs were not matched"
-    settle = time.monotonic() + 0.5
-    probe.spin_until(lambda: time.monotonic() > settle, 1.0, proc)
     return pub
 
 
@@ -48,10 +43,12 @@ def _edges_publisher(probe, proc, outputs):
 def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, robust):
     """A real pose_graph process in mode full: edges with translations and covariances in, a
     nav_msgs/Path and a PoseArray of the trajectory (up to a similarity) out; with
-    ``fusion_robust:=gnc`` the rotation step is robust too (the estimate names its solver)."""
+    ``fusion_robust:=gnc`` the rotation step is robust too (the estimate names its solver); a
+    subscriber that joins after the solve gets the latched outputs."""
     from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
     from nav_msgs.msg import Path as PathMsg
 
+    from geocond_ros.qos import latched_qos
     from msg_defs.msg import EdgeReliability, EdgeReliabilityArray, PoseGraphEstimate
     from node_harness import Probe, start_node, stop
 
@@ -91,6 +88,16 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
         want = f"frame {int(ids[-1])}"  # the node's diagnostics name the frame it published
         assert probe.spin_until(lambda: probe.last_diag("/pose_graph").get("pose") == want, 10, proc), \
             probe.last_diag("/pose_graph")
+        # latest-state topics are latched: a transient-local reader that joins after the solve still gets
+        # the newest Path, pose and estimate (a volatile writer would not even match it)
+        late = {topic: [] for topic in ("/geocond/path", "/geocond/pose", "/geocond/pose_graph")}
+        for topic, kind in (("/geocond/path", PathMsg), ("/geocond/pose", PoseWithCovarianceStamped),
+                            ("/geocond/pose_graph", PoseGraphEstimate)):
+            probe.node.create_subscription(kind, topic, late[topic].append, latched_qos(1))
+        assert probe.spin_until(lambda: all(late.values()), 10, proc), {t: len(m) for t, m in late.items()}
+        assert late["/geocond/path"][-1].poses == probe.got["/geocond/path"][-1].poses
+        assert late["/geocond/pose"][-1].pose == probe.got["/geocond/pose"][-1].pose
+        assert late["/geocond/pose_graph"][-1].frame_ids == probe.got["/geocond/pose_graph"][-1].frame_ids
         assert proc.poll() is None, "pose_graph died"
     finally:
         probe.close()
