@@ -37,7 +37,12 @@ Route (:func:`fuse`):
    drift; its Python factor costs about 0.1 ms per edge and iteration). ``robust="gnc"`` runs the first fast solve under
    ``gtsam.GncLMOptimizer`` (truncated least squares, inlier threshold ``gnc_chi2`` on the 6-dof
    whitened error; gtsam's GNC clones its factors, which a Python factor cannot do), and the later
-   solves keep its outliers (weight < 0.5) at 1e-6 of their weight.
+   solves keep its outliers (weight < 0.5) at 1e-6 of their weight. The edges of one tuple are not
+   independent: its ``E`` pairs among ``n`` frames derive from the backbone's ``n`` poses, so the
+   joint solve multiplies their covariances by ``E / (n - 1)`` (:func:`tuple_inflation`; 2.5 for all
+   pairs of 5 frames) and counts the tuple's information once; the fast start and GNC's inlier test
+   use the published (marginal) covariances. Without it the pose covariances of step 6 are too small
+   by that factor (``tests/core/control/test_fusion.py``'s Monte Carlo of per-frame backbone noise).
 6. **Pose covariances** (``covariance_of``, full mode): ``gtsam.Marginals`` of the joint graph at
    its solution; gtsam's body-frame tangent ``(phi, rho)`` rotated into world axes and put in ROS
    order, ``(x, y, z, rx, ry, rz)`` about the fused world frame's fixed axes
@@ -61,7 +66,7 @@ from geocond_core.control.scaled_between import scaled_between_factor
 from geocond_core.geometry import camera_centers
 
 __all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres", "recover_centres",
-           "tuple_scales", "fixed_sigma_covariance", "inlier_count_covariance"]
+           "tuple_scales", "tuple_inflation", "fixed_sigma_covariance", "inlier_count_covariance"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,7 +75,9 @@ class FusionResult:
     ``fused (N,)`` bool; per edge ``used``/``direction_inlier (P,)`` bool, ``gnc_weight (P,)``;
     ``scales``: tuple id -> scale; ``centres_sfm (N,3)``: the translation-recovery centres;
     ``pose_covariance``: node id -> ROS-order 6x6 world-axes covariance of its world-from-camera pose
-    (the nodes :func:`fuse` was asked for, full mode; see the module docstring, step 6)."""
+    (the nodes :func:`fuse` was asked for, full mode; see the module docstring, step 6);
+    ``tuple_inflation``: tuple id -> the factor its edges' covariances got in the joint solve (step 5;
+    empty with ``tuple_correlation=False`` or without a Pose3 graph)."""
 
     node_ids: np.ndarray
     cam_from_world: np.ndarray
@@ -82,6 +89,7 @@ class FusionResult:
     centres_sfm: np.ndarray
     mode: str
     pose_covariance: dict[int, np.ndarray] = field(default_factory=dict)  # node id -> (6, 6), step 6
+    tuple_inflation: dict[int, float] = field(default_factory=dict)  # tuple id -> covariance factor, step 5
 
     @property
     def centres(self) -> np.ndarray:
@@ -274,7 +282,8 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
          joint_iterations: int = 10,
          joint_solver: Literal["gauss_newton", "lm"] = "gauss_newton",
          n_projections: int = 48, mfas_threshold: float = 0.1, gnc_chi2: float = 16.81, seed: int = 0,
-         rotation_solver: str | None = None, max_iterations: int = 100, covariance_of: Any = None) -> FusionResult:
+         rotation_solver: str | None = None, max_iterations: int = 100, covariance_of: Any = None,
+         tuple_correlation: bool = True) -> FusionResult:
     """Fuse edges into camera poses (see the module docstring).
 
     ``mode="sfm"`` stops after translation recovery (rotations + centres); ``"full"`` adds the Pose3
@@ -284,8 +293,9 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
     ``robust="gnc"``, else ``"chordal_lm"``. ``rounds`` / ``joint_iterations``: the fast start's solves and
     the joint solve's iteration cap (module docstring, step 5); ``joint_solver``: its optimiser
     (``"lm"``: Levenberg-Marquardt, the route before Gauss-Newton, for comparison). ``covariance_of``: node ids whose pose covariance to
-    return (``mode="full"``; ids not fused are left out, and all of them where gtsam finds the
-    linear system indeterminate).
+    return (``mode="full"``; ids not fused are left out, and those whose marginal gtsam finds
+    indeterminate: all of them when the whole linear system is). ``tuple_correlation``: the joint solve counts each tuple's information
+    once (:func:`tuple_inflation`); ``False`` treats every edge as an independent measurement.
     """
     import gtsam
 
@@ -356,6 +366,7 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
         G = to_gtsam_order(cov[idx])
         factor_edges = [m for m, e in enumerate(idx) if int(tid[e]) in scale_key]
     graph = vals = None
+    inflation: dict[int, float] = {}
     if mode == "full" and factor_edges:  # (without a tuple of usable scale the translation-recovery poses stand)
         anchor = int(tid[idx[factor_edges[0]]])  # the global scale gauge: the first usable edge's tuple
         # the nodes the factors reach (and the gauge node); any other keeps its translation-recovery pose
@@ -408,11 +419,14 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
         graph.add(prior)
         graph.add(gtsam.PriorFactorDouble(scale_key[anchor], float(np.log(scales[anchor])),
                                           gtsam.noiseModel.Isotropic.Sigma(1, 1e-6)))
+        if tuple_correlation:
+            ok_e = idx[np.asarray(factor_edges, np.int64)[inlier]]
+            inflation = tuple_inflation(f[ok_e], tid[ok_e])
         for m, ok in zip(factor_edges, inlier):  # GNC's outliers stay, at 1e-6 of their weight
             e = idx[m]
             key_s = scale_key[int(tid[e])]
-            graph.add(scaled_between_factor(int(local[kj[e]]), int(local[ki[e]]), key_s, T[e],
-                                            G[m] if ok else G[m] * _OUTLIER_INFLATION))
+            c = inflation.get(int(tid[e]), 1.0) if ok else _OUTLIER_INFLATION
+            graph.add(scaled_between_factor(int(local[kj[e]]), int(local[ki[e]]), key_s, T[e], G[m] * c))
         if joint_solver == "gauss_newton":
             vals = _gauss_newton(graph, init, joint_iterations)
         else:
@@ -430,7 +444,26 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
     T_cw = np.full((N, 4, 4), np.nan)
     T_cw[fused] = cw(T_wc[fused])
     return FusionResult(node_ids=node_ids, cam_from_world=T_cw, fused=fused, used=used, direction_inlier=inl,
-                        gnc_weight=gnc_w, scales=scales, centres_sfm=centres_sfm, mode=mode, pose_covariance=pose_cov)
+                        gnc_weight=gnc_w, scales=scales, centres_sfm=centres_sfm, mode=mode, pose_covariance=pose_cov,
+                        tuple_inflation=inflation)
+
+
+def tuple_inflation(frame_ids: np.ndarray, tuple_id: np.ndarray) -> dict[int, float]:
+    """Covariance factor per tuple for edges that derive from their tuple's poses (step 5 of the module docstring).
+
+    A tuple's ``E`` edges among ``n`` frames are functions of ``n`` poses, not ``E`` independent
+    measurements: added as independent factors they count its information ``E / (n - 1)`` times.
+    Exact for one pose-noise draw per frame in the linear case (the complete graph ``K_n``: effective
+    resistance ``2 / n`` against the true ``1`` of a difference of two poses, ``E / (n - 1) = n / 2``);
+    1 for a spanning tree. ``frame_ids (P, 2)``, ``tuple_id (P,)``; returns tuple id -> ``E / max(n - 1, 1)``.
+    """
+    f = np.asarray(frame_ids, np.int64).reshape(-1, 2)
+    t = np.asarray(tuple_id, np.int64).reshape(-1)
+    out = {}
+    for k in np.unique(t):
+        fk = f[t == k]
+        out[int(k)] = len(fk) / max(len(np.unique(fk)) - 1, 1)
+    return out
 
 
 def _pose_covariances(graph: Any, values: Any, keys: dict[int, int],
@@ -444,7 +477,10 @@ def _pose_covariances(graph: Any, values: Any, keys: dict[int, int],
         return {}
     out = {}
     for n, key in keys.items():
-        C = np.asarray(marginals.marginalCovariance(key))  # (phi, rho), body axes: T_wc * Exp(xi)
+        try:
+            C = np.asarray(marginals.marginalCovariance(key))  # (phi, rho), body axes: T_wc * Exp(xi)
+        except RuntimeError:  # the same exception for one node's block (the graph factored, its marginal did not)
+            continue
         A = np.kron(np.eye(2), R_wc[n])  # to world axes: R dphi, R drho
         Cw = A @ C @ A.T
         out[n] = Cw[np.ix_(gtsam_permutation, gtsam_permutation)]  # its own inverse: gtsam -> ROS order

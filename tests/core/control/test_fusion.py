@@ -170,35 +170,48 @@ def test_robust_fusion_averages_rotations_robustly():
     assert np.mean(robust.gnc_weight[bad] < 0.5) > 0.9 and np.mean(robust.gnc_weight[good] > 0.5) > 0.9
 
 
-def test_pose_covariances_are_consistent_with_the_fused_errors():
-    """Monte Carlo: edges drawn as ``T_est = T_true Exp(-xi)``, ``xi ~ N(0, sigma^2 I)`` (the published
-    convention), each window in a random scale; the NEES of two fused poses under ``pose_covariance``
-    (relative to the first node, in the anchor tuple's scale: the solve's gauge) follows chi2(6)
-    (median 5.35). Marginals with the tuple scales held fixed (the route before the scales were
-    variables) are far too small, and fail it."""
+def _fused_nees(noise: str, tuple_correlation: bool, draws: int = 40) -> dict[int, list[float]]:
+    """NEES of fused poses 5 and 10 under ``pose_covariance`` over ``draws`` Monte Carlo draws (relative to
+    the first node, in the anchor tuple's scale: the solve's gauge). Windows of 5 frames every 2, each
+    in a random scale (the first in 1: the anchor), all 10 pairs; ``noise="edge"``: each edge drawn as
+    ``T_est = T_true Exp(-xi)``, ``xi ~ N(0, sigma^2 I)`` (ROS order, tuple units); ``"frame"``: as a
+    backbone errs, one draw per frame ``T_k' = T_k Exp(eta_k)`` (gtsam order, ``eta ~ N(0, sigma^2 I)``)
+    and the edges built from those poses, each with its first-order marginal ``2 sigma^2 Ad Ad^T`` (the
+    edges of a window then share their frames' errors)."""
     import gtsam
 
+    from geocond_core.control.covariance import gtsam_permutation
     from geocond_core.geometry import invert_se3
 
     T = trajectory(11)
     Twc_g = invert_se3(T)
     pairs = np.array([(a, b) for a in range(5) for b in range(a + 1, 5)])
     sig, rng = 0.01, np.random.default_rng(0)
+    perm = np.ix_(gtsam_permutation, gtsam_permutation)
     nees: dict[int, list[float]] = {5: [], 10: []}
-    for _ in range(40):
-        f, Ts, tid, scl = [], [], [], []
+    for _ in range(draws):
+        f, Ts, tid, covs, scl = [], [], [], [], []
         for k, s0 in enumerate(range(0, len(T) - 4, 2)):
             w = np.arange(s0, s0 + 5)
-            Tr = relative_poses(T[w], pairs)
             s = rng.uniform(0.5, 2.0) if k else 1.0
-            for m in range(len(Tr)):
-                xi = rng.normal(0, sig, 6)  # ROS order (rho, phi)
-                Tr[m] = Tr[m] @ np.linalg.inv(gtsam.Pose3.Expmap(np.r_[xi[3:], xi[:3]]).matrix())
-                Tr[m, :3, 3] *= s
-            f.append(w[pairs]), Ts.append(Tr), tid.append(np.full(len(Tr), k)), scl.append(s)
-        r = fuse(np.concatenate(f), np.concatenate(Ts), np.concatenate(tid), None,
-                 fixed_sigma_covariance(len(pairs) * len(f), sig), mode="full", covariance_of=[5, 10, 99])
+            Tw = T[w].copy()
+            Tw[:, :3, 3] *= s  # the window in its own scale
+            if noise == "edge":
+                Tr = relative_poses(Tw, pairs)
+                for m in range(len(Tr)):
+                    xi = rng.normal(0, sig, 6)  # ROS order (rho, phi)
+                    Tr[m] = Tr[m] @ np.linalg.inv(gtsam.Pose3.Expmap(np.r_[xi[3:], xi[:3]]).matrix())
+                C = np.broadcast_to(np.eye(6) * sig**2, (len(pairs), 6, 6))
+            else:
+                Te = np.stack([Tk @ gtsam.Pose3.Expmap(rng.normal(0, sig, 6)).matrix() for Tk in Tw])
+                Tr = relative_poses(Te, pairs)
+                Ad = [gtsam.Pose3(Tw[i]).AdjointMap() for i in pairs[:, 0]]  # xi = Ad_{T_i} (eta_i - eta_j)
+                C = np.stack([(2 * sig**2 * A @ A.T)[perm] for A in Ad])
+            f.append(w[pairs]), Ts.append(Tr), tid.append(np.full(len(Tr), k)), covs.append(C), scl.append(s)
+        r = fuse(np.concatenate(f), np.concatenate(Ts), np.concatenate(tid), None, np.concatenate(covs),
+                 mode="full", covariance_of=[5, 10, 99], tuple_correlation=tuple_correlation)
         assert set(r.pose_covariance) == {5, 10}  # 99 is not a node
+        assert r.tuple_inflation == ({k: 2.5 for k in range(len(f))} if tuple_correlation else {})
         Twc_f = invert_se3(r.cam_from_world)
         G = Twc_f[0] @ np.linalg.inv(Twc_g[0])  # ground truth into the solve's gauge (node 0, anchor scale)
         k = r.scales[0] / scl[0]
@@ -209,11 +222,47 @@ def test_pose_covariances_are_consistent_with_the_fused_errors():
             C = r.pose_covariance[n]
             assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
             nees[n].append(float(e @ np.linalg.solve(C, e)))
-    for n, v in nees.items():
-        assert 3.5 < np.median(v) < 8.0 and np.mean(v) < 10.0, (n, np.median(v), np.mean(v))
     assert np.trace(r.pose_covariance[10][:3, :3]) > np.trace(r.pose_covariance[5][:3, :3])  # grows along the path
-    sfm = fuse(np.concatenate(f), np.concatenate(Ts), np.concatenate(tid), mode="sfm", covariance_of=[5])
-    assert sfm.pose_covariance == {}
+    return nees
+
+
+@pytest.mark.parametrize("noise, tuple_correlation", [("edge", False), ("frame", True)])
+def test_pose_covariances_are_consistent_with_the_fused_errors(noise, tuple_correlation):
+    """The fused poses' NEES follows chi2(6) (median 5.35) when the joint solve's model of the edges is
+    the one they were drawn from: independent edges without the tuple correction, a backbone's per-frame
+    errors (every window's pairs built from its poses) with it (:func:`~geocond_core.control.fusion.tuple_inflation`).
+    Marginals with the tuple scales held fixed (the route before the scales were variables) are far too
+    small, and fail it."""
+    for n, v in _fused_nees(noise, tuple_correlation).items():
+        assert 3.5 < np.median(v) < 8.0 and np.mean(v) < 10.0, (n, np.median(v), np.mean(v))
+
+
+def test_pose_covariances_of_correlated_edges_taken_as_independent_are_too_small():
+    """A backbone's per-frame errors fused as if its edges were independent: the pose covariances are
+    too small by about ``E / (n - 1) = 2.5`` (NEES median well above chi2(6)'s 5.35); ``sfm`` mode has none."""
+    for n, v in _fused_nees("frame", False, draws=20).items():
+        assert np.median(v) > 9.0, (n, np.median(v))
+    T = trajectory(11)
+    f, Tr, tid, _ = window_edges(T, np.random.default_rng(4))
+    assert fuse(f, Tr, tid, mode="sfm", covariance_of=[5]).pose_covariance == {}
+
+
+def test_a_node_whose_marginal_is_indeterminate_gets_no_covariance_and_the_others_do():
+    """The trusted edges of a rendered stream (``tests/core/control/data/outdoor_502_refined_edges.npz``:
+    ``experiments.fusion.stream_edges("outdoor", 502, geocond_general, refine=True)``, GeoCond's
+    equal-coverage covariances of ``geocond covariance fusion --refine``): frame 6 hangs on one edge
+    of a tuple whose other edge GNC drops, so its distance and the tuple's scale barely separate and
+    gtsam's marginal of that node raised where the graph itself factored (the fusion then failed and
+    with it the pose_graph node's estimate). Now such a node is left out of ``pose_covariance``."""
+    from pathlib import Path
+
+    z = np.load(Path(__file__).parent / "data" / "outdoor_502_refined_edges.npz")
+    ids = np.unique(z["frame_ids"])
+    r = fuse(z["frame_ids"], z["T"], z["tuple_id"], z["weights"], z["covariance"], mode="full", robust="gnc",
+             covariance_of=ids)
+    assert {0, 1, 2, 3, 4} <= set(r.pose_covariance) <= set(int(n) for n in r.node_ids[r.fused])
+    for C in r.pose_covariance.values():
+        assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
 
 
 def test_relative_length_std_and_bad_input():
