@@ -34,19 +34,22 @@ def scaled_between_error(T_m: Any, P_j: Any, P_i: Any, log_scale: float,
     ``[de/dP_j (6,6), de/dP_i (6,6), de/dlambda (6,1)]``."""
     import gtsam
 
-    s = float(np.exp(log_scale))
-    X = P_j.between(P_i)
-    t_x = np.asarray(X.translation(), np.float64)
-    Xs = gtsam.Pose3(X.rotation(), t_x / s)
-    H = (T_m if isinstance(T_m, gtsam.Pose3) else gtsam.Pose3(np.asarray(T_m, np.float64))).between(Xs)
-    e = np.asarray(gtsam.Pose3.Logmap(H), np.float64)
-    if not want_jacobians:
-        return e, None
-    J = np.asarray(gtsam.Pose3.LogmapDerivative(H), np.float64)
-    JS = J * np.array([1.0, 1.0, 1.0, 1.0 / s, 1.0 / s, 1.0 / s])  # J @ diag(S)
-    R_x = np.asarray(X.rotation().matrix(), np.float64)
-    d_lambda = J @ np.concatenate([np.zeros(3), -R_x.T @ t_x / s])
-    return e, [-JS @ np.asarray(X.inverse().AdjointMap(), np.float64), JS, d_lambda[:, None]]
+    # an overshooting Gauss-Newton step may try an absurd scale: the error is then not finite, which
+    # fusion._gauss_newton takes as a failed step (no overflow warnings needed)
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        s = float(np.exp(log_scale))
+        X = P_j.between(P_i)
+        t_x = np.asarray(X.translation(), np.float64)
+        Xs = gtsam.Pose3(X.rotation(), t_x / s)
+        H = (T_m if isinstance(T_m, gtsam.Pose3) else gtsam.Pose3(np.asarray(T_m, np.float64))).between(Xs)
+        e = np.asarray(gtsam.Pose3.Logmap(H), np.float64)
+        if not want_jacobians:
+            return e, None
+        J = np.asarray(gtsam.Pose3.LogmapDerivative(H), np.float64)
+        JS = J * np.array([1.0, 1.0, 1.0, 1.0 / s, 1.0 / s, 1.0 / s])  # J @ diag(S)
+        R_x = np.asarray(X.rotation().matrix(), np.float64)
+        d_lambda = J @ np.concatenate([np.zeros(3), -R_x.T @ t_x / s])
+        return e, [-JS @ np.asarray(X.inverse().AdjointMap(), np.float64), JS, d_lambda[:, None]]
 
 
 def scaled_between_factor(key_j: int, key_i: int, key_scale: int, T_m: np.ndarray, covariance_gtsam: np.ndarray) -> Any:
