@@ -13,7 +13,7 @@ from geocond_core.geometry import camera_centers
 from geocond_core.geometry.alignment import align_sim3, ate_sim3
 
 __all__ = ["SETTINGS", "stream_edges", "folder_edges", "frames_edges", "window_starts", "setting_covariances",
-           "coverage_scale", "ate_comparison"]
+           "coverage_scale", "fused_rotation_nees", "ate_comparison"]
 
 
 #: the edge covariance settings compared by :func:`ate_comparison`
@@ -169,17 +169,45 @@ def coverage_scale(edge_sets: list[dict[str, np.ndarray]], setting: str) -> floa
     return float(np.median(np.concatenate(vals)) / CHI2_MEDIAN["rotation"])
 
 
+def fused_rotation_nees(result: Any, gt_cam_from_world: np.ndarray) -> np.ndarray:
+    """NEES ``(M,)`` of the fused rotations under the rotation block of ``result.pose_covariance`` (the
+    nodes it holds but the first fused one, the gauge): ``e = Log(R_wc G R_wc_gt^T)`` about the world
+    axes, with ``G`` the rotation that puts the ground truth ``gt_cam_from_world (N, 4, 4)`` (indexed by
+    node id) into the solve's gauge at the first fused node. Rotation only: no scale to align, and
+    ~chi2(3) when the covariances are right."""
+    from geocond_core.geometry import invert_se3, matrix_to_axis_angle
+
+    ids = result.node_ids[result.fused]
+    q = np.array([k for k in range(1, len(ids)) if int(ids[k]) in result.pose_covariance], np.int64)
+    if not len(q):
+        return np.zeros(0)
+    R_f = invert_se3(result.cam_from_world[result.fused])[:, :3, :3]
+    R_g = invert_se3(np.asarray(gt_cam_from_world, np.float64)[ids])[:, :3, :3]
+    axis, angle = matrix_to_axis_angle(R_f[q] @ np.swapaxes(R_f[0] @ R_g[0].T @ R_g[q], 1, 2))
+    e = axis * np.radians(angle)[:, None]
+    C = np.stack([result.pose_covariance[int(ids[k])][3:, 3:] for k in q])
+    return np.einsum("ma,ma->m", e, np.linalg.solve(C, e[..., None])[..., 0])
+
+
 def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.ndarray]], *,
-                   robust: str = "gnc", mode: str = "full", trusted_only: bool = True) -> dict[str, Any]:
+                   robust: str = "gnc", mode: str = "full", trusted_only: bool = True,
+                   tuple_correlation: bool = True) -> dict[str, Any]:
     """ATE (Sim(3)-aligned RMSE of camera centres, gt units) per stream and setting, every setting's
     covariances scaled to equal coverage on ``val`` (:func:`coverage_scale`); the same edges (KEEP /
     REFINE when ``trusted_only``) for every setting. ``"_trajectories"`` (one per stream): ``gt (N, 3)``
-    camera centres and, per setting, its fused centres aligned onto them (NaN rows: frames not fused)."""
+    camera centres and, per setting, its fused centres aligned onto them (NaN rows: frames not fused).
+    Full mode also scores the fused poses' covariances: ``"fused_rotation_nees"``, per setting the
+    median and chi2(3) 95 % coverage of :func:`fused_rotation_nees` over every test stream's frames
+    (and ``"{setting}_rotation_nees"`` per stream). ``tuple_correlation``: that of
+    :func:`~geocond_core.control.fusion.fuse`."""
+    from scipy.stats import chi2
+
     from geocond_core.control.decisions import KEEP, REFINE
 
     scales = {s: coverage_scale(val, s) for s in SETTINGS}
     scale_std = relative_length_std(val)
     rows, trajectories = [], []
+    nees: dict[str, list[np.ndarray]] = {s: [] for s in SETTINGS}
     for k, e in enumerate(test):
         m = ((e["decision"] == KEEP) | (e["decision"] == REFINE)) if trusted_only else np.ones(len(e["u"]), bool)
         gt_c = camera_centers(e["gt_cam_from_world"])
@@ -189,7 +217,11 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
             cov, w = setting_covariances(e, s, scale_std)
             try:
                 r = fuse(e["frame_ids"][m], e["T"][m], e["tuple_id"][m], w[m], cov[m] * scales[s], mode=mode,
-                         robust=robust)
+                         robust=robust, tuple_correlation=tuple_correlation,
+                         covariance_of=np.unique(e["frame_ids"][m]) if mode == "full" else None)
+                if mode == "full":
+                    nees[s].append(fused_rotation_nees(r, e["gt_cam_from_world"]))
+                    row[f"{s}_rotation_nees"] = float(np.median(nees[s][-1])) if len(nees[s][-1]) else float("nan")
                 ids = r.node_ids[r.fused]
                 row[s] = ate_sim3(r.centres[r.fused], gt_c[ids]) if len(ids) >= 3 else float("nan")
                 row[f"{s}_nodes"] = int(len(ids))
@@ -202,5 +234,12 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
         trajectories.append(traj)
     med = {s: float(np.nanmedian([r[s] for r in rows])) for s in SETTINGS}
     mean = {s: float(np.nanmean([r[s] for r in rows])) for s in SETTINGS}
-    return {"streams": rows, "median_ate": med, "mean_ate": mean, "coverage_scales": scales, "robust": robust,
-            "mode": mode, "geocond_scale_std": scale_std, "_trajectories": trajectories}
+    out = {"streams": rows, "median_ate": med, "mean_ate": mean, "coverage_scales": scales, "robust": robust,
+           "mode": mode, "geocond_scale_std": scale_std, "tuple_correlation": tuple_correlation,
+           "_trajectories": trajectories}
+    if mode == "full":
+        pooled = {s: np.concatenate(v) if v else np.zeros(0) for s, v in nees.items()}
+        out["fused_rotation_nees"] = {s: {"n": int(len(v)), "median": float(np.median(v)) if len(v) else float("nan"),
+                                          "coverage95": float(np.mean(v <= chi2.ppf(0.95, 3))) if len(v) else float("nan")}
+                                      for s, v in pooled.items()}
+    return out

@@ -62,11 +62,22 @@ def write_fusion_report(out_dir: str | Path, res: Mapping[str, Any], title: str,
         best = min(r["median_ate"]["fixed"], r["median_ate"]["inliers"])
         lines.append(f"| {m} ({r['robust']}) | " + " | ".join(f"{r['median_ate'][s]:.4f}" for s in SETTINGS)
                      + f" | {r['median_ate']['geocond'] / best:.2f} |")
-    lines += ["", "Per stream (full route):", "", "| stream | edges | " + " | ".join(SETTINGS) + " |",
-              "|---|---|" + "---|" * len(SETTINGS)]
+    lines += ["", "Per stream (full route; ATE, and the median fused-rotation NEES in brackets):", "",
+              "| stream | edges | " + " | ".join(SETTINGS) + " |", "|---|---|" + "---|" * len(SETTINGS)]
     for row in res["full"]["streams"]:
         lines.append(f"| {row.get('name', row['stream'])} | {row['n_edges']} | "
-                     + " | ".join(f"{row[s]:.4f}" for s in SETTINGS) + " |")
+                     + " | ".join(f"{row[s]:.4f} ({row.get(f'{s}_rotation_nees', float('nan')):.2f})" for s in SETTINGS)
+                     + " |")
+    fn = res["full"].get("fused_rotation_nees")
+    if fn:
+        how = ("each tuple's edges counted once (their covariances times E / (n - 1), "
+               "`control.fusion.tuple_inflation`)" if res["full"].get("tuple_correlation", True)
+               else "every edge taken as independent (`--independent-edges`)")
+        lines += ["", "Fused poses' covariances (full route, " + how + "): NEES of every test stream's fused "
+                  "rotations but the gauge frame under their marginal (rotation block of `pose_covariance`), "
+                  "chi2(3) median 2.37:", "",
+                  "| setting | frames | NEES median | 95 % coverage |", "|---|---|---|---|"]
+        lines += [f"| {s} | {fn[s]['n']} | {fn[s]['median']:.2f} | {fn[s]['coverage95']:.3f} |" for s in SETTINGS]
     if res["full"].get("_trajectories"):
         trajectory_figure(paths["fusion_trajectories"], res["full"])
         lines += ["", "![fused trajectories](fusion_trajectories.png)"]

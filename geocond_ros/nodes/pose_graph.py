@@ -31,7 +31,9 @@ the graph; a streaming deployment bounds it with ``window``.
 (:func:`geocond_core.control.fusion.fuse`): the same weighted rotation averaging, then 1DSfM (MFAS)
 filtering of the translation directions, ``gtsam.TranslationRecovery``, and a Pose3 factor graph
 whose noise models are the edges' published covariances (``T_true = T_est Exp(xi)``, ROS order
-permuted to gtsam's), each batch's translation scale a variable; ``sfm`` stops after the
+permuted to gtsam's; a batch's ``E`` edges among ``n`` frames derive from one backbone pass, so
+their covariances count ``E / (n - 1)`` times wider there: ``fusion.tuple_inflation``), each batch's
+translation scale a variable; ``sfm`` stops after the
 translation recovery. Both publish positions in the PoseArray and the trajectory as a
 ``nav_msgs/Path`` on ``path_topic`` (frames in id order; the largest connected component; scale
 and origin are the gauge of the solve: first frame at the origin, the first batch's scale).
