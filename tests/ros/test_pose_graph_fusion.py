@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from fusion_edges import trajectory, window_edges
 
-from geocond_core.geometry import camera_centers, look_at, quat_to_matrix, relative_poses, so3_exp
+from geocond_core.geometry import camera_centers, quat_to_matrix, relative_poses, so3_exp
 from geocond_core.geometry.alignment import ate_sim3
 
 

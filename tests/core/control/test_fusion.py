@@ -10,7 +10,7 @@ from fusion_edges import random_walk, trajectory, window_edges
 from geocond_core.control.fusion import fixed_sigma_covariance, fuse, linear_centres, recover_centres, world_directions
 from geocond_core.geometry.alignment import align_sim3, ate_sim3, umeyama_sim3
 from geocond_core.experiments.fusion import relative_length_std
-from geocond_core.geometry import camera_centers, look_at, relative_poses, so3_exp
+from geocond_core.geometry import camera_centers, relative_poses, so3_exp
 
 
 def test_umeyama_recovers_a_similarity():
