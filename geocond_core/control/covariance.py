@@ -63,7 +63,7 @@ import numpy as np
 
 from geocond_core.errors import InputError
 from geocond_core.learn.features import FEATURE_NAMES
-from geocond_core.geometry import matrix_to_axis_angle, quat_to_matrix
+from geocond_core.geometry import quat_to_matrix, so3_log
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError", "CovarianceModel",
            "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
@@ -119,11 +119,6 @@ def tangent_basis(d: np.ndarray) -> np.ndarray:
     return np.stack([b1, b2], axis=-1)
 
 
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    axis, angle = matrix_to_axis_angle(R)
-    return axis * np.radians(angle)[..., None]
-
-
 def _split_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     T = np.asarray(T, np.float64)
     if T.shape[-2:] == (4, 4):
@@ -143,7 +138,7 @@ def error_vectors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[np.ndarray, np
     """
     R_e, t_e = _split_pose(T_est)
     R_g, t_g = _split_pose(T_true)
-    phi = _rotvec(np.swapaxes(R_e, -1, -2) @ R_g)
+    phi = so3_log(np.swapaxes(R_e, -1, -2) @ R_g)
     d_e = t_e / np.maximum(np.linalg.norm(t_e, axis=-1, keepdims=True), 1e-300)
     d_g = t_g / np.maximum(np.linalg.norm(t_g, axis=-1, keepdims=True), 1e-300)
     c = np.clip(np.sum(d_e * d_g, axis=-1), -1.0, 1.0)
@@ -402,6 +397,7 @@ def table_errors(table: Any, head: Any, policy: Any = None) -> dict[str, np.ndar
 def _recommended(te: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     ba = te["recommended_ba"][:, None]
     return np.where(ba, te["x_ba"], te["x_ff"]), np.where(ba, te["e_ba"], te["e_ff"])
+
 
 
 def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, seed: int = 0, max_epochs: int = 3000,

@@ -175,7 +175,7 @@ def fused_rotation_nees(result: Any, gt_cam_from_world: np.ndarray) -> np.ndarra
     axes, with ``G`` the rotation that puts the ground truth ``gt_cam_from_world (N, 4, 4)`` (indexed by
     node id) into the solve's gauge at the first fused node. Rotation only: no scale to align, and
     ~chi2(3) when the covariances are right."""
-    from geocond_core.geometry import invert_se3, matrix_to_axis_angle
+    from geocond_core.geometry import invert_se3, so3_log
 
     ids = result.node_ids[result.fused]
     q = np.array([k for k in range(1, len(ids)) if int(ids[k]) in result.pose_covariance], np.int64)
@@ -183,8 +183,7 @@ def fused_rotation_nees(result: Any, gt_cam_from_world: np.ndarray) -> np.ndarra
         return np.zeros(0)
     R_f = invert_se3(result.cam_from_world[result.fused])[:, :3, :3]
     R_g = invert_se3(np.asarray(gt_cam_from_world, np.float64)[ids])[:, :3, :3]
-    axis, angle = matrix_to_axis_angle(R_f[q] @ np.swapaxes(R_f[0] @ R_g[0].T @ R_g[q], 1, 2))
-    e = axis * np.radians(angle)[:, None]
+    e = so3_log(R_f[q] @ np.swapaxes(R_f[0] @ R_g[0].T @ R_g[q], 1, 2))
     C = np.stack([result.pose_covariance[int(ids[k])][3:, 3:] for k in q])
     return np.einsum("ma,ma->m", e, np.linalg.solve(C, e[..., None])[..., 0])
 

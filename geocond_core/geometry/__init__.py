@@ -40,6 +40,7 @@ __all__ = [
     "axis_angle_to_matrix",
     "matrix_to_axis_angle",
     "so3_exp",
+    "so3_log",
     "skew",
     "project_to_so3",
     "camera_centers",
@@ -236,6 +237,13 @@ def axis_angle_to_matrix(axis: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
         raise ValueError("axis: zero-length rotation axis")
     ang = np.radians(np.asarray(angle_deg, dtype=np.float64))[..., None]
     return so3_exp(axis / n * ang)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`so3_exp`: rotations ``(*, 3, 3)`` -> rotation vectors ``(*, 3)`` in **radians**
+    (angle in [0, pi]; via :func:`matrix_to_axis_angle`)."""
+    axis, angle = matrix_to_axis_angle(R)
+    return axis * np.radians(angle)[..., None]
 
 
 def matrix_to_axis_angle(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -106,6 +106,10 @@ def test_axis_angle_roundtrip_and_rodrigues_vs_scipy():
     wrapped = np.mod(th + np.pi, 2 * np.pi) - np.pi
     np.testing.assert_allclose(ang, np.degrees(np.abs(wrapped)), atol=1e-9)
     np.testing.assert_allclose(g.axis_angle_to_matrix(axis, ang), g.so3_exp(w), atol=1e-12)
+    small = w[np.linalg.norm(w, axis=1) < np.pi - 1e-3]  # so3_log inverts so3_exp inside the ball of radius pi
+    np.testing.assert_allclose(g.so3_log(g.so3_exp(small)), small, atol=1e-9)
+    np.testing.assert_allclose(g.so3_log(g.so3_exp(w)), Rotation.from_matrix(g.so3_exp(w)).as_rotvec(), atol=1e-9)
+    assert g.so3_log(np.eye(3)).shape == (3,) and not g.so3_log(np.eye(3)).any()
 
 
 def test_camera_centers_and_look_at():
