@@ -43,11 +43,10 @@ def main() -> int:
     for split in ("train", "val", "test"):
         t = table.split(split)
         te = cov.table_errors(t, head)
-        x, e = cov._recommended(te)
+        e, static, uses_ba = cov.recommended_variances(te, model)
         phi, delta = cov.error_vectors(t["psi_ba"], t["psi"])
-        data[split] = {"e": e, "static": model.input_variances(x, ba=te["ba_var"]), "ba": te["ba_var"],
-                       "use_ba": te["trusted"] & model.uses_ba(te["ba_var"], x[:, -1]), "trusted": te["trusted"],
-                       "d": np.column_stack([phi, delta])}
+        data[split] = {"e": e, "static": static, "ba": te["ba_var"], "use_ba": te["trusted"] & uses_ba,
+                       "trusted": te["trusted"], "d": np.column_stack([phi, delta])}
     for name, cols in cov.BLOCKS.items():
         c, dof = list(cols), len(cols)
 

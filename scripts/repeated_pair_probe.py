@@ -62,9 +62,8 @@ def main() -> int:
     for split in ("val", "test"):
         t = table.split(split)
         te = cov.table_errors(t, head)
-        x, e = cov._recommended(te)
-        use = te["trusted"] & model.uses_ba(te["ba_var"], x[:, -1])
-        static = model.input_variances(x, ba=te["ba_var"])
+        e, static, uses_ba = cov.recommended_variances(te, model)
+        use = te["trusted"] & uses_ba
         scene, tup = np.asarray(t["scene"]), np.asarray(t["tuple_index"])
         fi, fj, psi = np.asarray(t["frame_i"]), np.asarray(t["frame_j"]), np.asarray(t["psi_ba"])
         ba = te["ba_var"]

@@ -40,9 +40,8 @@ def main() -> int:
     for split in ("val", "test"):
         t = table.split(split)
         te = cov.table_errors(t, head)
-        x, e = cov._recommended(te)
-        use = te["trusted"] & model.uses_ba(te["ba_var"], x[:, -1])
-        v = model.input_variances(x, ba=te["ba_var"])
+        e, v, uses_ba = cov.recommended_variances(te, model)
+        use = te["trusted"] & uses_ba
         scene = np.asarray(t["scene"])[use]
         for name, cols in cov.BLOCKS.items():
             c, dof = list(cols), len(cols)

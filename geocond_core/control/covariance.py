@@ -69,7 +69,7 @@ __all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError
            "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
            "nees", "coverage", "fit_ba_scales", "table_errors", "fit_covariance_model", "save_covariance_model",
            "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "consistency", "covariance_nees",
-           "consistency_from_nees", "LEVELS", "valid_ba_rows", "uses_ba_covariance"]
+           "consistency_from_nees", "LEVELS", "valid_ba_rows", "uses_ba_covariance", "recommended_variances"]
 
 FORMAT = "geocond-covariance"
 FORMAT_VERSION = 1
@@ -398,6 +398,16 @@ def _recommended(te: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     ba = te["recommended_ba"][:, None]
     return np.where(ba, te["x_ba"], te["x_ff"]), np.where(ba, te["e_ba"], te["e_ff"])
 
+
+def recommended_variances(te: Mapping[str, np.ndarray],
+                          covariance_model: CovarianceModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What a covariance model publishes for the rows of :func:`table_errors` ``te``: the errors ``(P, 5)``
+    of the pose each row recommends (bundle-adjusted for REFINE, else feed-forward), the model's
+    calibrated variances ``(P, 5)`` of it (BA's own where the model has ``ba_scales``), and ``uses_ba (P,)``,
+    where they are BA's."""
+    x, e = _recommended(te)
+    return (e, covariance_model.input_variances(x, ba=te["ba_var"]),
+            covariance_model.uses_ba(te["ba_var"], x[:, -1]))
 
 
 def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, seed: int = 0, max_epochs: int = 3000,

@@ -445,10 +445,8 @@ def covariance_consistency(table: PairTable, model: GeoCondModel, covariance_mod
     for split in [s for s in ("train", "val", "test") if (table["split"] == s).any()]:
         t = table.split(split)
         te = cov.table_errors(t, model, policy)
-        x, e = cov._recommended(te)
+        e, var, use_ba = cov.recommended_variances(te, covariance_model)
         keep = te["trusted"]
-        var = covariance_model.input_variances(x, ba=te["ba_var"])
-        use_ba = covariance_model.uses_ba(te["ba_var"], x[:, -1])
         res = {"all": cov.consistency(e[keep], var[keep]) | {"n_pairs": int(len(t)), "n_scenes": len(t.scenes),
                                                               "n_ba": int((keep & use_ba).sum())}}
         for fam in sorted(set(t["family"].tolist())):
