@@ -3,6 +3,9 @@ SHELL := /bin/bash
 .SHELLFLAGS := -eo pipefail -c
 ENV := . scripts/env.sh
 PYTEST_ARGS ?=
+# pytest-xdist workers (0: one process); a test file stays on one worker (its module fixtures run once)
+TEST_WORKERS ?= 2
+XDIST = -n $(TEST_WORKERS) --dist loadfile
 
 .PHONY: setup test test-core demo bench model control real lock clean help
 
@@ -13,10 +16,10 @@ setup:  ## create/refresh .venv, install pins, build msg_defs (idempotent)
 	@bash scripts/setup.sh
 
 test: setup  ## run the whole test suite
-	@$(ENV) && python -m pytest tests $(PYTEST_ARGS)
+	@$(ENV) && python -m pytest tests $(XDIST) $(PYTEST_ARGS)
 
 test-core: setup  ## the core tests only (tests/core and the architecture check; no ROS process, no DDS)
-	@$(ENV) && python -m pytest tests/core tests/test_architecture.py $(PYTEST_ARGS)
+	@$(ENV) && python -m pytest tests/core tests/test_architecture.py $(XDIST) $(PYTEST_ARGS)
 
 demo: setup  ## run the main job on the bundled bag
 	@$(ENV) && bash scripts/demo.sh

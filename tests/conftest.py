@@ -14,16 +14,35 @@ import pytest
 # file; the tests, in folders mirroring the package tree (core/<layer>/, ros/), import them by name.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-_domains = itertools.count(100 + (os.getpid() % 50) * 2)
+# Domains 10..209, split between pytest-xdist workers (``make test`` runs two) so that two tests
+# running at once never share one; each process starts at a pid-dependent point of its share.
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+_SHARE = 200 // max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+_domains = itertools.count(os.getpid() % _SHARE)
+
+
+def _fresh_domain() -> int:
+    return 10 + _WORKER * _SHARE + next(_domains) % _SHARE
+
+
+def _enter_domain(monkeypatch: pytest.MonkeyPatch) -> int:
+    domain = _fresh_domain()
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return domain
 
 
 @pytest.fixture
 def ros_domain(monkeypatch: pytest.MonkeyPatch) -> int:
     """A fresh ROS_DOMAIN_ID for this test (inherited by subprocesses), loopback discovery only."""
-    domain = next(_domains) % 200 + 10
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    return domain
+    return _enter_domain(monkeypatch)
+
+
+@pytest.fixture(scope="module")
+def module_ros_domain():
+    """As ``ros_domain``, for a module-scoped fixture: one domain for the module's tests."""
+    with pytest.MonkeyPatch.context() as mp:
+        yield _enter_domain(mp)
 
 
 @pytest.fixture

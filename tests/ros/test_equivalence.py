@@ -20,17 +20,13 @@ N_BATCHES = 18  # 3 streams x 6 tuples (bags/generate.py)
 
 
 @pytest.fixture(scope="module")
-def live_run(tmp_path_factory):
+def live_run(tmp_path_factory, module_ros_domain):
     """Run the graph once on the bag; returns (edge arrays, pose-graph estimates, recorded bag path)."""
-    import os
-
     from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
-
-    os.environ["ROS_DOMAIN_ID"] = "77"
     from rclpy.context import Context
 
     ctx = Context()
-    rclpy.init(context=ctx, domain_id=77)
+    rclpy.init(context=ctx, domain_id=module_ros_domain)
     node = rclpy.create_node("slam_stack", context=ctx)
     edges: list = []
     estimates: list = []
