@@ -509,8 +509,8 @@ def _gauss_newton(graph: Any, init: Any, iterations: int, rtol: float = 1e-6) ->
         err = float(opt.error())
         if not np.isfinite(err):
             break
-        if err < best_err:
-            best, best_err = opt.values(), err
+        if err < best_err:  # a copy: values() is a reference into the optimizer's state, which the
+            best, best_err = gtsam.Values(opt.values()), err  # next iterate() frees (read later: a segfault)
         if abs(prev - err) <= rtol * max(prev, 1e-12):
             break
         prev = err

@@ -122,6 +122,31 @@ def test_joint_solve_reaches_the_minimum_along_a_long_stream():
     assert gn.fused.all() and ate_gn < 0.15 and ate_gn < 0.1 * ate_lm, (ate_gn, ate_lm)
 
 
+def test_gauss_newton_returns_its_lowest_error_values_and_they_outlive_the_optimizer():
+    """``_gauss_newton`` keeps the values of its best step: gtsam's ``values()`` is a reference into the
+    optimizer's state that the next step frees, so the best step's values, kept past a step that did
+    not lower the error, pointed at freed memory; read later they segfaulted (a refined rendered stream's
+    fusion crashed this way) or read garbage. Here Newton's 2-cycle of ``r(x) = x^3 - 2x + 2`` from 0
+    (0 -> 1 -> 0 -> ...): the best step is the first, and every later one frees it again."""
+    import gtsam
+
+    from geocond_core.control.fusion import _gauss_newton
+
+    def residual(this, values, H):
+        x = values.atDouble(this.keys()[0])
+        if H is not None:
+            H[0] = np.array([[3 * x * x - 2.0]])
+        return np.array([x ** 3 - 2 * x + 2])
+
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [0], residual))
+    init = gtsam.Values()
+    init.insert(0, 0.0)
+    best = _gauss_newton(graph, init, 6)
+    churn = [gtsam.Values(init) for _ in range(100)]  # reuse freed memory, as later work would
+    assert best.atDouble(0) == pytest.approx(1.0) and graph.error(best) == pytest.approx(0.5) and len(churn) == 100
+
+
 def test_covariances_downweight_noisy_edges_and_mfas_drops_a_flipped_direction():
     rng = np.random.default_rng(2)
     T = trajectory()
