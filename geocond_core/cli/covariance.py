@@ -70,6 +70,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--independent-edges", action="store_true",
                    help="fuse every edge as an independent measurement (without the per-tuple covariance factor "
                         "E / (n - 1) of geocond_core.control.fusion.tuple_inflation; for comparison)")
+    u.add_argument("--one-per-pair", action="store_true",
+                   help="fuse only the lowest-u estimate of a pair that several tuples estimate (the pose_graph "
+                        "node's rotation-mode rule; its full mode fuses them all, as the default here; for comparison)")
     u.add_argument("--val-folder", type=Path, action="append", default=[],
                    help="a scene folder (real photos in file order) as a validation stream instead of rendered "
                         "ones (repeatable; with --test-folder)")
@@ -179,8 +182,8 @@ def run_fusion(args: argparse.Namespace) -> int:
         test_src = list(range(args.seed, args.seed + args.streams))
         title, frames = f"Full-pose fusion on rendered {args.family} streams ({backbone})", args.frames
     val, test = streams(val_src), streams(test_src)
-    res = {m: ate_comparison(test, val, robust=args.robust, mode=m, tuple_correlation=not args.independent_edges)
-           for m in ("sfm", "full")}
+    res = {m: ate_comparison(test, val, robust=args.robust, mode=m, tuple_correlation=not args.independent_edges,
+                             one_per_pair=args.one_per_pair) for m in ("sfm", "full")}
     for r in res.values():
         for row, src in zip(r["streams"], test_src):
             row["name"] = src.name if folders else f"seed {src}"

@@ -1,4 +1,4 @@
-"""The accumulated edge graph of a stream, and its rule: one measurement per pair, the lowest ``u``.
+"""The accumulated edge graph of a stream, and its rule: one rotation measurement per pair, the lowest ``u``.
 
 Pairs are unordered: ``(i, j)`` and ``(j, i)`` are the same pair, stored as ``i < j`` with the
 rotation inverted (``R_ji = R_ij^T``; camera-from-world convention, ``R_ij`` maps camera-i
@@ -6,6 +6,10 @@ coordinates to camera j). The rule (:func:`is_better`): an occurrence replaces t
 its score is strictly lower, so the first one is kept on ties; a NaN score is never chosen.
 :class:`EdgeGraph` applies it as edges arrive (the ``pose_graph`` node), :func:`lowest_per_pair`
 to a finished edge stream (:mod:`geocond_core.evaluation.run_summary`); both give the same choice.
+Full-pose measurements (:meth:`EdgeGraph.full_arrays`) are kept one per pair *and batch*: every
+batch's pose carries its own scale, and fusing each batch's estimate of a pair is what the fusion
+experiment measures (:mod:`geocond_core.experiments.fusion`; keeping only the lowest-``u`` one raises
+GeoCond's median ATE there: ``geocond covariance fusion --one-per-pair``, README).
 """
 
 from __future__ import annotations
@@ -93,9 +97,11 @@ def joining_edges(frame_ids: np.ndarray, kept: np.ndarray, score: np.ndarray) ->
 
 
 class EdgeGraph:
-    """The accumulated graph: ``(i, j) -> (R_ij (3,3), weight, u, full)`` with ``i < j``.
+    """The accumulated graph: ``(i, j) -> (R_ij (3,3), weight, u)`` with ``i < j``, and the
+    full-pose measurements ``(i, j, batch) -> (i, j, T_ij, covariance, batch, weight, u)``.
 
-    An edge seen again replaces the kept one when its ``u`` is lower (:func:`is_better`).
+    An edge seen again replaces the kept one when its ``u`` is lower (:func:`is_better`); for a
+    full-pose measurement, one of the same pair from the same batch.
     ``window`` > 0 keeps only the ``window`` most recently touched frames (and the edges
     between them); 0 keeps every frame. Pruned edges may be kept apart as join candidates
     (:meth:`add_candidate`, the same rule per pair): ``arrays(join=True)`` adds those that join
@@ -105,8 +111,9 @@ class EdgeGraph:
 
     def __init__(self, window: int = 0) -> None:
         self.window = int(window)
-        self.edges: dict[tuple[int, int], tuple[np.ndarray, float, float, tuple | None]] = {}
+        self.edges: dict[tuple[int, int], tuple[np.ndarray, float, float]] = {}
         self.candidates: dict[tuple[int, int], tuple[np.ndarray, float]] = {}
+        self.full: dict[tuple[int, int, int], tuple] = {}
         self.node_order: dict[int, int] = {}
         self._tick = 0
 
@@ -125,15 +132,27 @@ class EdgeGraph:
         Refused (``False``): a self-edge, a non-finite rotation or weight, ``weight <= 0``, and an
         edge whose pair already holds one with ``u`` at most as high. ``full``:
         ``(T_ij (4,4), covariance (6,6) ROS order, batch_id)`` of the edge as received (``i -> j``,
-        not inverted), kept for full-pose fusion (:meth:`full_arrays`).
+        not inverted), kept for full-pose fusion (:meth:`full_arrays`) under its pair and batch: then
+        refused only where that batch already gave the pair a ``u`` at most as high (the rotation store
+        keeps its rule either way).
 
         Raises ``ValueError`` for a frame id outside the int64 range of core frame ids (e.g. a
         journal line written by a version that did not check)."""
         _check_ids(i, j)
         if i == j or not np.isfinite(R_ij).all() or not np.isfinite(weight) or weight <= 0:
             return False
-        extra = None if full is None else (int(i), int(j), *full)
-        return self._keep(self.edges, i, j, R_ij, float(u), (float(weight), float(u), extra), u_at=2)
+        rotation = (float(weight), float(u))
+        if full is None:
+            return self._keep(self.edges, i, j, R_ij, float(u), rotation, u_at=2)
+        key = (*pair_key(i, j), int(full[2]))
+        old = self.full.get(key)
+        if not is_better(float(u), None if old is None else old[6]):
+            return False
+        self.full[key] = (int(i), int(j), np.asarray(full[0], np.float64), np.asarray(full[1], np.float64),
+                          int(full[2]), float(weight), float(u))
+        if not self._keep(self.edges, i, j, R_ij, float(u), rotation, u_at=2):
+            self._touch(pair_key(i, j))
+        return True
 
     def _keep(self, store: dict, i: int, j: int, R_ij: np.ndarray, u: float, rest: tuple, *, u_at: int) -> bool:
         """Put ``(R_ij as i < j, *rest)`` into ``store`` under the pair's key when ``u`` beats the kept
@@ -146,11 +165,15 @@ class EdgeGraph:
         if not is_better(u, None if old is None else old[u_at]):
             return False
         store[key] = (np.asarray(R_ij, np.float64), *rest)
+        self._touch(key)
+        return True
+
+    def _touch(self, key: tuple[int, int]) -> None:
+        """The pair's frames are the most recently touched; then the window applies."""
         for n in key:
             self._tick += 1
             self.node_order[n] = self._tick
         self._apply_window()
-        return True
 
     def _apply_window(self) -> None:
         if self.window <= 0 or len(self.node_order) <= self.window:
@@ -159,6 +182,7 @@ class EdgeGraph:
         self.node_order = {n: t for n, t in self.node_order.items() if n in keep}
         self.edges = {k: v for k, v in self.edges.items() if k[0] in keep and k[1] in keep}
         self.candidates = {k: v for k, v in self.candidates.items() if k[0] in keep and k[1] in keep}
+        self.full = {k: v for k, v in self.full.items() if k[0] in keep and k[1] in keep}
 
     def arrays(self, join: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(node_ids (N,), edges (P,2), R (P,3,3), weights (P,))`` in sorted node order; ``join``:
@@ -183,13 +207,11 @@ class EdgeGraph:
         return nodes, np.array(keys, np.int64), np.stack(R), np.array(w)
 
     def full_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Edges added with ``full``: ``(frame_ids (P,2) as received, T (P,4,4), covariance (P,6,6),
-        batch ids (P,), weights (P,))`` in sorted key order."""
-        keys = [k for k in sorted(self.edges) if self.edges[k][3] is not None]
-        ex = [self.edges[k][3] for k in keys]
-        if not keys:
+        """Full-pose measurements, one per pair and batch: ``(frame_ids (P,2) as received, T (P,4,4),
+        covariance (P,6,6), batch ids (P,), weights (P,))`` in sorted ``(i, j, batch)`` order."""
+        ex = [self.full[k] for k in sorted(self.full)]
+        if not ex:
             return (np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)), np.zeros(0, np.int64),
                     np.zeros(0))
         return (np.array([(e[0], e[1]) for e in ex], np.int64), np.stack([e[2] for e in ex]),
-                np.stack([e[3] for e in ex]), np.array([e[4] for e in ex], np.int64),
-                np.array([self.edges[k][1] for k in keys]))
+                np.stack([e[3] for e in ex]), np.array([e[4] for e in ex], np.int64), np.array([e[5] for e in ex]))

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from geocond_core.control.edge_graph import lowest_per_pair
 from geocond_core.control.fusion import fixed_sigma_covariance, fuse, inlier_count_covariance
 from geocond_core.geometry import camera_centers
 from geocond_core.geometry.alignment import align_sim3, ate_sim3
@@ -190,7 +191,7 @@ def fused_rotation_nees(result: Any, gt_cam_from_world: np.ndarray) -> np.ndarra
 
 def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.ndarray]], *,
                    robust: str = "gnc", mode: str = "full", trusted_only: bool = True,
-                   tuple_correlation: bool = True) -> dict[str, Any]:
+                   tuple_correlation: bool = True, one_per_pair: bool = False) -> dict[str, Any]:
     """ATE (Sim(3)-aligned RMSE of camera centres, gt units) per stream and setting, every setting's
     covariances scaled to equal coverage on ``val`` (:func:`coverage_scale`); the same edges (KEEP /
     REFINE when ``trusted_only``) for every setting. ``"_trajectories"`` (one per stream): ``gt (N, 3)``
@@ -198,7 +199,9 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
     Full mode also scores the fused poses' covariances: ``"fused_rotation_nees"``, per setting the
     median and chi2(3) 95 % coverage of :func:`fused_rotation_nees` over every test stream's frames
     (and ``"{setting}_rotation_nees"`` per stream). ``tuple_correlation``: that of
-    :func:`~geocond_core.control.fusion.fuse`."""
+    :func:`~geocond_core.control.fusion.fuse`. Every tuple's estimate of a pair is fused, as the
+    pose_graph node's full mode fuses them; ``one_per_pair`` keeps only the lowest-``u`` one of the
+    pair (:func:`~geocond_core.control.edge_graph.lowest_per_pair`, the node's rotation-mode rule)."""
     from scipy.stats import chi2
 
     from geocond_core.control.decisions import KEEP, REFINE
@@ -209,6 +212,10 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
     nees: dict[str, list[np.ndarray]] = {s: [] for s in SETTINGS}
     for k, e in enumerate(test):
         m = ((e["decision"] == KEEP) | (e["decision"] == REFINE)) if trusted_only else np.ones(len(e["u"]), bool)
+        if one_per_pair:
+            keep = np.flatnonzero(m)[lowest_per_pair(e["frame_ids"][m], e["u"][m])]
+            m = np.zeros_like(m)
+            m[keep] = True
         gt_c = camera_centers(e["gt_cam_from_world"])
         row: dict[str, Any] = {"stream": k, "n_edges": int(m.sum())}
         traj = {"gt": gt_c}
@@ -235,6 +242,7 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
     mean = {s: float(np.nanmean([r[s] for r in rows])) for s in SETTINGS}
     out = {"streams": rows, "median_ate": med, "mean_ate": mean, "coverage_scales": scales, "robust": robust,
            "mode": mode, "geocond_scale_std": scale_std, "tuple_correlation": tuple_correlation,
+           "one_per_pair": one_per_pair,
            "_trajectories": trajectories}
     if mode == "full":
         pooled = {s: np.concatenate(v) if v else np.zeros(0) for s, v in nees.items()}

@@ -53,7 +53,9 @@ def write_fusion_report(out_dir: str | Path, res: Mapping[str, Any], title: str,
     write_metrics(paths["metrics"], {m: public(r) for m, r in res.items()}, private=True, default=float)
     lines = report_header(title, command)
     lines += [f"{streams} test streams of {frames} frames (windows of 5, stride 2, the last one ending at the last "
-              "frame; trusted edges only), "
+              "frame; trusted edges only, "
+              + ("the lowest-u estimate of each pair (`--one-per-pair`)"
+                 if res["full"].get("one_per_pair") else "every tuple's estimate of a pair") + "), "
               f"equal-coverage scales from {val_streams} validation streams. ATE: RMSE of camera centres after "
               "Umeyama Sim(3) alignment, ground-truth units.", "",
               "| route | " + " | ".join(f"{s} median ATE" for s in SETTINGS) + " | GeoCond / best baseline |",

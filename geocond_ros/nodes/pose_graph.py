@@ -33,7 +33,10 @@ filtering of the translation directions, ``gtsam.TranslationRecovery``, and a Po
 whose noise models are the edges' published covariances (``T_true = T_est Exp(xi)``, ROS order
 permuted to gtsam's; a batch's ``E`` edges among ``n`` frames derive from one backbone pass, so
 their covariances count ``E / (n - 1)`` times wider there: ``fusion.tuple_inflation``), each batch's
-translation scale a variable; ``sfm`` stops after the
+translation scale a variable. Where overlapping batches both estimate a pair, each estimate is a
+measurement of its own (one per pair and batch, the lowest ``u`` should a batch repeat a pair:
+:meth:`~geocond_core.control.edge_graph.EdgeGraph.full_arrays`), as in the fusion experiment; the
+rotation mode keeps one per pair. ``sfm`` stops after the
 translation recovery. Both publish positions in the PoseArray and the trajectory as a
 ``nav_msgs/Path`` on ``path_topic`` (frames in id order; the largest connected component; scale
 and origin are the gauge of the solve: first frame at the origin, the first batch's scale).

@@ -78,7 +78,10 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
         arr = probe.got["/geocond/poses"][-1]
         assert len(arr.poses) == len(ids) and any(p.position.x != 0.0 for p in arr.poses)
         assert probe.spin_until(lambda: bool(probe.got["/geocond/pose_graph"]), 10, proc)
-        assert probe.got["/geocond/pose_graph"][-1].solver == ("full:gnc_tls" if robust == "gnc" else "full:chordal_lm")
+        est = probe.got["/geocond/pose_graph"][-1]
+        assert est.solver == ("full:gnc_tls" if robust == "gnc" else "full:chordal_lm")
+        # every window's estimate of a pair that overlapping windows share is a measurement of its own
+        assert len(f) > len({(int(a), int(b)) for a, b in f}) and est.edges_used + est.edges_pruned == len(f)
         # the newest frame with its marginal covariance (the Path's last pose; a covariance growing from frame 0)
         assert probe.spin_until(lambda: any(len(m.pose.covariance) == 36 for m in probe.got["/geocond/pose"]), 10, proc)
         last = probe.got["/geocond/pose"][-1]

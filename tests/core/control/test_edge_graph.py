@@ -47,7 +47,7 @@ def test_live_graph_keeps_what_the_summary_keeps(seed):
     assert sorted(g.edges) == sorted(pair_key(*fid[k]) for k in keep)
     for k in keep:
         i, j = fid[k]
-        R_kept, w, u_kept, _ = g.edges[pair_key(i, j)]
+        R_kept, w, u_kept = g.edges[pair_key(i, j)]
         assert u_kept == u[k] and w == pytest.approx(np.exp(-u[k]))
         assert np.allclose(R_kept, R[k] if i < j else R[k].T)  # stored i < j, a reversed edge inverted
 
@@ -91,6 +91,27 @@ def test_full_arrays_keep_the_edge_as_received():
     assert batch.tolist() == [7] and w.tolist() == [0.5]
     empty = EdgeGraph().full_arrays()
     assert [a.shape for a in empty] == [(0, 2), (0, 4, 4), (0, 6, 6), (0,), (0,)]
+
+
+def test_full_pose_measurements_are_kept_per_pair_and_batch():
+    g = EdgeGraph()
+    cov = np.eye(6) * 0.01
+    T = [np.eye(4) for _ in range(4)]
+    for k, Tk in enumerate(T):
+        Tk[0, 3] = k + 1.0
+    assert g.add(1, 2, np.eye(3), 1.0, 0.3, (T[0], cov, 0))
+    assert g.add(2, 1, np.eye(3), 0.5, 0.5, (T[1], cov, 1))  # the same pair from another batch: kept too
+    assert not g.add(1, 2, np.eye(3), 1.0, 0.4, (T[2], cov, 0))  # batch 0 already gave it a lower u
+    assert g.add(1, 2, np.eye(3), 0.8, 0.2, (T[3], cov, 0))  # ... and now a lower one: replaces it
+    fids, Ts, _, batch, w = g.full_arrays()
+    assert fids.tolist() == [[1, 2], [2, 1]] and batch.tolist() == [0, 1] and w.tolist() == [0.8, 0.5]
+    assert Ts[:, 0, 3].tolist() == [4.0, 2.0]
+    assert list(g.edges) == [(1, 2)] and g.edges[(1, 2)][2] == 0.2  # the rotation store: lowest u per pair
+    g = EdgeGraph(window=2)
+    assert g.add(1, 2, np.eye(3), 1.0, 0.3, (T[0], cov, 0)) and g.add(1, 2, np.eye(3), 1.0, 0.1, (T[1], cov, 1))
+    assert g.add(3, 4, np.eye(3), 1.0, 0.5, (T[2], cov, 1))  # frames 1, 2 leave the window, with both batches' edges
+    fids, _, _, batch, _ = g.full_arrays()
+    assert fids.tolist() == [[3, 4]] and batch.tolist() == [1]
 
 
 def test_joining_edges_is_the_lowest_score_forest_between_the_kept_components():
