@@ -108,6 +108,51 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
     assert rc == 0 and "Traceback" not in out, out
 
 
+def test_pose_graph_node_full_mode_restores_every_batchs_estimate_from_its_journal(rclpy_context, tmp_path):
+    """mode full with a journal: every batch's estimate of a pair that overlapping windows share is a
+    journal line of its own, and a restarted node restores all of them: its next estimate (on an
+    array that adds nothing) fuses the same measurements to the same poses."""
+    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray, PoseGraphEstimate
+    from node_harness import Probe, start_node, stop
+
+    T = trajectory(10)
+    f, Tr, tid, _ = window_edges(T, np.random.default_rng(5), rot_noise=0.001, t_noise=0.002)
+    journal = tmp_path / "pg.jsonl"
+    args = ("--mode", "full", "--journal", str(journal))
+    ros_args = ("-p", "diagnostics_period:=0.2")
+    proc = start_node("pose_graph", *args, ros_args=ros_args)
+    probe = Probe(rclpy_context)
+    try:
+        pub = _edges_publisher(probe, proc, {"/geocond/pose_graph": PoseGraphEstimate})
+        est = probe.got["/geocond/pose_graph"]
+        for k in np.unique(tid):
+            edges = [_edge(f[e, 0], f[e, 1], Tr[e], 0.1, 0.9, EdgeReliability.KEEP) for e in np.flatnonzero(tid == k)]
+            pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
+            probe.spin_for(0.2)
+        assert probe.spin_until(lambda: bool(est) and est[-1].edges_used + est[-1].edges_pruned == len(f), 120, proc), \
+            probe.last_diag("/pose_graph")
+        before = est[-1]
+        assert len(journal.read_text().splitlines()) == len(f) > len({(int(a), int(b)) for a, b in f})
+        rc, out = stop(proc)
+        assert rc == 0, out
+        proc = start_node("pose_graph", *args, ros_args=ros_args)
+        n_before = len(est)
+        assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 120, proc)
+        assert probe.spin_until(lambda: probe.last_diag("/pose_graph").get("restored_edges") == str(len(f)), 60, proc), \
+            probe.last_diag("/pose_graph")
+        pruned = _edge(0, 9, np.eye(4), 3.0, 0.0, EdgeReliability.PRUNE, 0.9)
+        pub.publish(EdgeReliabilityArray(batch_id=99, model_id="test", failure_threshold_deg=30.0, edges=[pruned]))
+        assert probe.spin_until(lambda: len(est) > n_before, 60, proc), probe.last_diag("/pose_graph")
+        after = est[-1]
+        assert after.edges_used + after.edges_pruned == len(f) and list(after.frame_ids) == list(before.frame_ids)
+        q = lambda m: np.array([[o.x, o.y, o.z, o.w] for o in m.world_from_camera])  # noqa: E731
+        assert np.allclose(np.abs(np.sum(q(after) * q(before), axis=1)), 1.0, atol=1e-6)
+    finally:
+        probe.close()
+        rc, out = stop(proc)
+    assert rc == 0 and "Traceback" not in out, out
+
+
 @pytest.mark.parametrize("join", [False, True])
 def test_pose_graph_node_joins_components_with_pruned_edges(rclpy_context, join, tmp_path):
     """A real pose_graph process: frames 0-3 joined by KEEP edges, frame 4 reached only by PRUNE
