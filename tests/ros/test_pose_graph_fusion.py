@@ -145,8 +145,8 @@ def test_pose_graph_node_full_mode_restores_every_batchs_estimate_from_its_journ
         assert probe.spin_until(lambda: len(est) > n_before, 60, proc), probe.last_diag("/pose_graph")
         after = est[-1]
         assert after.edges_used + after.edges_pruned == len(f) and list(after.frame_ids) == list(before.frame_ids)
-        q = lambda m: np.array([[o.x, o.y, o.z, o.w] for o in m.world_from_camera])  # noqa: E731
-        assert np.allclose(np.abs(np.sum(q(after) * q(before), axis=1)), 1.0, atol=1e-6)
+        qa, qb = (np.array([[o.x, o.y, o.z, o.w] for o in m.world_from_camera]) for m in (after, before))
+        assert np.allclose(np.abs(np.sum(qa * qb, axis=1)), 1.0, atol=1e-6)
     finally:
         probe.close()
         rc, out = stop(proc)
