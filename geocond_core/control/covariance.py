@@ -531,11 +531,13 @@ LEVELS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 
 GATE_FAILURE_DEG: Mapping[str, float] = {"rotation": 2.0, "direction": 10.0}
 
 
-def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[float] = LEVELS) -> dict[str, Any]:
+def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[float] = LEVELS,
+                failure_probability: np.ndarray | None = None) -> dict[str, Any]:
     """NEES median and ellipsoid coverage per block of errors / variances ``(P, 5)`` (rad, rad^2), and
     Mahalanobis gating at the 95 % ellipsoid: ``gate_rejected`` the fraction of the edges off by more
     than :data:`GATE_FAILURE_DEG` that fall outside it (NaN without any), ``gate_accepted`` that of
-    the others inside it."""
+    the others inside it. With ``failure_probability (P,)`` (the predictor's, of the same edges),
+    ``p_fail_gross`` / ``p_fail_others``: its median over the gross edges and over the others."""
     out: dict[str, Any] = {"n": int(len(errors))}
     for block, cols in BLOCKS.items():
         c = list(cols)
@@ -554,6 +556,12 @@ def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[floa
         out[block] |= {"gate_failure_deg": GATE_FAILURE_DEG[block], "n_gross": int(bad.sum()),
                        "gate_rejected": float(np.mean(~inside[bad])) if bad.any() else float("nan"),
                        "gate_accepted": float(np.mean(inside[~bad])) if (~bad).any() else float("nan")}
+        if failure_probability is not None:
+            pf = np.asarray(failure_probability, np.float64).reshape(-1)
+            if pf.shape != (len(errors),):
+                raise CovarianceError(f"failure_probability: expected ({len(errors)},), got {pf.shape}")
+            out[block] |= {"p_fail_gross": float(np.median(pf[bad])) if bad.any() else float("nan"),
+                           "p_fail_others": float(np.median(pf[~bad])) if (~bad).any() else float("nan")}
     return out
 
 

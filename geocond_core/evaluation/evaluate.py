@@ -447,11 +447,12 @@ def covariance_consistency(table: PairTable, model: GeoCondModel, covariance_mod
         te = cov.table_errors(t, model, policy)
         e, var, use_ba = cov.recommended_variances(te, covariance_model)
         keep = te["trusted"]
-        res = {"all": cov.consistency(e[keep], var[keep]) | {"n_pairs": int(len(t)), "n_scenes": len(t.scenes),
-                                                              "n_ba": int((keep & use_ba).sum())}}
+        pf = model.failure_probability(te["u"]) if model.calibration else None
+        res = {"all": cov.consistency(e[keep], var[keep], failure_probability=None if pf is None else pf[keep])
+               | {"n_pairs": int(len(t)), "n_scenes": len(t.scenes), "n_ba": int((keep & use_ba).sum())}}
         for fam in sorted(set(t["family"].tolist())):
             m = keep & (t["family"] == fam)
-            res[fam] = cov.consistency(e[m], var[m])
+            res[fam] = cov.consistency(e[m], var[m], failure_probability=None if pf is None else pf[m])
         res["_nees"] = {b: cov.nees(e[keep][:, list(c)], var[keep][:, list(c)]) for b, c in cov.BLOCKS.items()}
         out[split] = res
     return out

@@ -176,6 +176,15 @@ def covariance_report_lines(consistency: Mapping[str, Any], extra: Mapping[str, 
                      f"{di.get('error_deg_p50', float('nan')):.2f} / {di.get('error_deg_p95', float('nan')):.2f} | "
                      + " | ".join(f"{b.get('n_gross', 0)} / {b.get('gate_rejected', float('nan')):.2f} / "
                                   f"{b.get('gate_accepted', float('nan')):.3f}" for b in (ro, di)) + " |")
+    pf = [(name, r) for name, r in rows if r.get("n") and "p_fail_gross" in r["rotation"]]
+    if pf and heading:  # (the same edges' probabilities whatever the covariance: once per report)
+        lines += ["", "The predictor's failure probability (`failure_probability`, P(e > 30 deg)) of the same edges, "
+                  "median over the gross ones (off by more than 2 deg in rotation / 10 deg in direction) and over "
+                  "the others: a back-end can down-weight or gate on it where the covariance cannot.", "",
+                  "| rows | rotation: gross / p_fail gross / p_fail others | direction: gross / p_fail gross / "
+                  "p_fail others |", "|---|---|---|"]
+        lines += [f"| {name} | " + " | ".join(f"{b['n_gross']} / {b['p_fail_gross']:.3f} / {b['p_fail_others']:.3f}"
+                                              for b in (r["rotation"], r["direction"])) + " |" for name, r in pf]
     return lines
 
 

@@ -159,6 +159,21 @@ def test_learned_model_is_anisotropic_with_parallax_and_calibrated_on_held_out(f
     assert np.all(np.diff(res["test"]["all"]["rotation"]["curve"]["coverage"]) >= 0)
 
 
+def test_consistency_gates_gross_errors_and_reports_their_failure_probability():
+    rng = np.random.default_rng(0)
+    var = np.full((200, 5), 1e-4)
+    e = rng.normal(0.0, 1e-2, (200, 5))
+    e[:10, :3] = 0.2  # 10 rotation failures (20 deg), far outside their ellipsoid
+    pf = np.where(np.arange(200) < 10, 0.4, 0.01)
+    r = C.consistency(e, var, failure_probability=pf)
+    assert r["rotation"]["n_gross"] == 10 and r["rotation"]["gate_rejected"] == 1.0
+    assert r["rotation"]["p_fail_gross"] == pytest.approx(0.4) and r["rotation"]["p_fail_others"] == pytest.approx(0.01)
+    assert r["direction"]["n_gross"] == 0 and np.isnan(r["direction"]["p_fail_gross"])
+    assert "p_fail_gross" not in C.consistency(e, var)["rotation"]
+    with pytest.raises(C.CovarianceError, match="failure_probability: expected"):
+        C.consistency(e, var, failure_probability=pf[:5])
+
+
 def test_serialisation_round_trip_and_errors(fitted, head, tmp_path):
     t, m = fitted
     path = C.save_covariance_model(m, tmp_path / "x.cov.json")
