@@ -175,7 +175,7 @@ def format_summary(summary: dict[str, Any]) -> list[str]:
         n = next(iter(ra.values()))["n"]
         lines += [f"rotation averaging, median global error over the same {n} frames (unlocalised = 180 deg), "
                   "coverage within 5 / 10 deg:"]
-        lines += [f"  {POSE_GRAPH_LABELS[m]:<30} {r['median']:7.2f} deg   {100 * r['within_5']:5.1f}% / "
+        lines += [f"  {POSE_GRAPH_LABELS[m]:<30} {r['median']:8.3f} deg   {100 * r['within_5']:5.1f}% / "
                   f"{100 * r['within_10']:5.1f}%" for m, r in ra.items()]
     return lines
 

@@ -10,13 +10,14 @@ Full-pose measurements (:meth:`EdgeGraph.full_arrays`) are kept one per pair *an
 batch's pose carries its own scale, and fusing each batch's estimate of a pair is what the fusion
 experiment measures (:mod:`geocond_core.experiments.fusion`; keeping only the lowest-``u`` one raises
 GeoCond's median ATE there: ``geocond covariance fusion --one-per-pair``, README).
+Which of an edge's two poses the graph takes, feed-forward or refined, is :func:`fuses_refined`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["INT64_MAX", "EdgeGraph", "is_better", "joining_edges", "lowest_per_pair", "pair_key"]
+__all__ = ["INT64_MAX", "EdgeGraph", "fuses_refined", "is_better", "joining_edges", "lowest_per_pair", "pair_key"]
 
 #: Largest frame id of the core (frame ids are int64 arrays).
 INT64_MAX = 2**63 - 1
@@ -38,6 +39,20 @@ def is_better(new: float, old: float | None) -> bool:
     """Whether an occurrence with score ``new`` replaces the kept one of score ``old`` (``None``:
     nothing kept yet): strictly lower wins, the first is kept on ties, NaN never wins."""
     return new == new and (old is None or new < old)
+
+
+def fuses_refined(refined: np.ndarray | bool, decision: np.ndarray | int, *, use_refined: bool = True,
+                  mode: str = "rotation") -> np.ndarray:
+    """Whether the ``pose_graph`` node fuses an edge's refined pose instead of its feed-forward one
+    (``(P,)`` bool, or a 0-d array for scalars): ``use_refined`` and the edge was ``refined``, and in
+    ``mode`` ``"rotation"`` only where its ``decision`` is REFINE (a KEEP edge that bundle adjustment
+    also refined keeps its feed-forward rotation); the ``full`` / ``sfm`` modes fuse the pose the
+    edge's covariance describes, refined whenever refined. The run summary's GeoCond methods follow
+    the same rule (:func:`geocond_core.evaluation.run_summary.summarize_run`)."""
+    from geocond_core.control.decisions import REFINE
+
+    refined = np.asarray(refined, bool)
+    return np.asarray(bool(use_refined) & refined & ((np.asarray(decision) == REFINE) | (mode != "rotation")))
 
 
 def lowest_per_pair(frame_ids: np.ndarray, score: np.ndarray) -> np.ndarray:

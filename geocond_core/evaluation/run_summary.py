@@ -17,8 +17,11 @@ feed-forward backbone never sets them):
   edge), a frame it leaves unlocalised counts 180 deg, and the coverage within 5 / 10 deg is
   reported beside the median. The edges are fused as the ``pose_graph`` node fuses them: one
   measurement per pair, the one with the method's best score (GeoCond: lowest ``u``, the node's
-  rule, one implementation: :func:`geocond_core.control.edge_graph.lowest_per_pair`), with its
-  feed-forward rotation.
+  rule, one implementation: :func:`geocond_core.control.edge_graph.lowest_per_pair`). GeoCond's
+  methods fuse the rotation the node fuses (the refined one of a REFINE edge that was refined, else
+  the feed-forward one: :func:`geocond_core.control.edge_graph.fuses_refined`); the baselines, which
+  have no gate, fuse the refined rotation of every edge bundle adjustment refined (all of them when
+  it ran on every batch), else the feed-forward one: the best rotation the run offers them.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from typing import Mapping
 
 import numpy as np
 
-from geocond_core.control.edge_graph import joining_edges, lowest_per_pair
+from geocond_core.control.edge_graph import fuses_refined, joining_edges, lowest_per_pair
 from geocond_core.learn.features import FEATURE_NAMES
 from geocond_core.geometry import pose_error_deg, rotation_error_deg
 from geocond_core.metrics import auc, ause
@@ -83,21 +86,26 @@ def _oriented(frame_ids: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 def pose_graph_comparison(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.ndarray], *, u: np.ndarray,
                           weight: np.ndarray, native: np.ndarray, lost: np.ndarray | None = None,
-                          gnc_threshold_deg: float = 20.0) -> dict[str, dict[str, float]]:
+                          gnc_threshold_deg: float = 20.0,
+                          baseline_rotations: np.ndarray | None = None) -> dict[str, dict[str, float]]:
     """``{method: coverage_summary}`` of :func:`pose_graph_errors` (same arguments)."""
     _, errs = pose_graph_errors(frame_ids, R, gt, u=u, weight=weight, native=native, lost=lost,
-                                gnc_threshold_deg=gnc_threshold_deg)
+                                gnc_threshold_deg=gnc_threshold_deg, baseline_rotations=baseline_rotations)
     return {m: coverage_summary(e) for m, e in errs.items()}
 
 
 def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.ndarray], *, u: np.ndarray,
                       weight: np.ndarray, native: np.ndarray, lost: np.ndarray | None = None,
-                      gnc_threshold_deg: float = 20.0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+                      gnc_threshold_deg: float = 20.0,
+                      baseline_rotations: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Rotation averaging of an edge stream under every method of :data:`POSE_GRAPH_METHODS`.
 
     Args:
         frame_ids: ``(P, 2)`` frame ids of every published edge (a pair may occur in several tuples).
-        R: ``(P, 3, 3)`` their rotations ``R_ij`` (camera-from-world convention).
+        R: ``(P, 3, 3)`` their rotations ``R_ij`` (camera-from-world convention) as GeoCond's methods
+            fuse them.
+        baseline_rotations: ``(P, 3, 3)`` the rotations the other methods (``uniform``,
+            ``uniform_unflagged``, ``native``, ``gnc``, ``oracle``) fuse; ``None``: ``R``.
         gt: ground-truth camera-from-world poses by frame id.
         u: ``(P,)`` GeoCond uncertainty; ``weight``: ``(P,)`` the published fusion weights
             (``exp(-gamma u)``, 0 for pruned edges); ``native``: ``(P,)`` native-confidence score.
@@ -121,13 +129,17 @@ def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.
         ``(frames (N,), {method: per-frame error (N,) degrees})``, the same frames for every
         method: every frame id of ``frame_ids`` (unlocalised: 180).
     """
-    fid, R = _oriented(np.asarray(frame_ids, np.int64), np.asarray(R, np.float64))
+    fid0 = np.asarray(frame_ids, np.int64)
+    fid, R = _oriented(fid0, np.asarray(R, np.float64))
+    R_base = R if baseline_rotations is None else _oriented(fid0, np.asarray(baseline_rotations, np.float64))[1]
+    if R_base.shape != R.shape:
+        raise ValueError(f"baseline_rotations: expected shape {R.shape}, got {R_base.shape}")
     P = len(fid)
     u = np.asarray(u, np.float64)
     nodes = np.unique(fid)
     gt_wc = np.stack([np.asarray(gt[int(n)])[:3, :3].T for n in nodes])
     T_gt = np.stack([gt[int(j)][:3, :3] @ gt[int(i)][:3, :3].T for i, j in fid])
-    rot_err = rotation_error_deg(R, T_gt)
+    rot_err = rotation_error_deg(R_base, T_gt)
     order = np.arange(P, dtype=np.float64)
     pruned = ~(np.asarray(weight) > 0)
     s = np.asarray(native, np.float64)
@@ -156,7 +168,9 @@ def pose_graph_errors(frame_ids: np.ndarray, R: np.ndarray, gt: Mapping[int, np.
         if m == "geocond_joined":  # forest edges: any positive weight gives the same estimate
             join = joining_edges(fid, keep, np.where(pruned, u, np.inf))
             wk[join] = np.maximum(np.exp(-u[join]), 1e-12)
-        out[m] = fair_rotation_errors(fid, R, wk, gt_wc, nodes, solver=solver, gnc_threshold_deg=gnc_threshold_deg)
+        rotations = R if m.startswith("geocond") else R_base
+        out[m] = fair_rotation_errors(fid, rotations, wk, gt_wc, nodes, solver=solver,
+                                      gnc_threshold_deg=gnc_threshold_deg)
     return nodes, out
 
 
@@ -203,8 +217,11 @@ def summarize_run(edges: Mapping[str, np.ndarray], gt: Mapping[int, np.ndarray],
     if all(refined[batches == b].any() for b in np.unique(batches)):  # BA ran on every batch
         out["auc30"]["ba"] = float(auc(e_ref, 30))
     pruned = np.isin(edges["decision"], (PRUNE, REQUEST_VIEWS))
-    ra = pose_graph_comparison(fid, edges["T_ff"][:, :3, :3], gt, u=u, weight=np.where(pruned, 0.0, edges["weight"]),
-                               native=native, lost=flags)
+    R_ff, R_ref = edges["T_ff"][:, :3, :3], edges["T_refined"][:, :3, :3]
+    R_node = np.where(fuses_refined(refined, edges["decision"])[:, None, None], R_ref, R_ff)
+    ra = pose_graph_comparison(fid, R_node, gt, u=u, weight=np.where(pruned, 0.0, edges["weight"]),
+                               native=native, lost=flags,
+                               baseline_rotations=np.where(np.asarray(refined, bool)[:, None, None], R_ref, R_ff))
     out["rotation_averaging"] = ra
     out["rotation_averaging_median_deg"] = {m: r["median"] for m, r in ra.items()}
     out["n_frames"] = int(len(np.unique(fid)))

@@ -70,7 +70,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_core.control.edge_graph import EdgeGraph  # also imported from here (benchmarks)
+from geocond_core.control.edge_graph import EdgeGraph, fuses_refined  # EdgeGraph: also imported from here (benchmarks)
 from geocond_ros.nodes import Limit, run_node
 from geocond_ros.nodes.params import AUTOSTART, DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
 
@@ -122,7 +122,7 @@ def _node_class(managed: bool = False) -> type:
 
     from geocond_core.geometry import matrix_to_quat
     from geocond_core.control.posegraph import SOLVERS, average_rotations
-    from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS
+    from geocond_core.control.decisions import PRUNE, REQUEST_VIEWS
     from geocond_ros.conversions import MessageError, edge_frame_ids, transform_to_matrix
     from geocond_ros.nodes.base import node_base, wait_idle
     from geocond_ros.qos import latched_qos, output_qos
@@ -241,8 +241,8 @@ def _node_class(managed: bool = False) -> type:
                         accepted += self._add_candidate(e, f"EdgeReliabilityArray.edges[{k}]")
                     continue
                 # full / sfm: the pose the covariance describes (refined whenever refined)
-                use_ref = self.params["use_refined"] and bool(e.refined) and (
-                    e.decision == REFINE or self.params["mode"] != "rotation")
+                use_ref = fuses_refined(bool(e.refined), int(e.decision), use_refined=self.params["use_refined"],
+                                        mode=self.params["mode"])
                 field = "refined_j_from_i" if use_ref else "ff_j_from_i"
                 f = f"EdgeReliabilityArray.edges[{k}]"
                 w = float(e.weight) if self.params["use_weights"] else 1.0

@@ -122,16 +122,57 @@ def test_recording_reopens_with_rosbags_and_mcap(live_run):
     assert sorted(ids) == list(range(N_BATCHES))
 
 
-def test_live_equals_offline(live_run):
+@pytest.fixture(scope="module")
+def offline_run():
+    """``geocond eval BAG --refinement always``'s computation (:func:`geocond_ros.offline.evaluate_bag`)."""
     from geocond_core.learn.head import load_checkpoint
+    from geocond_ros.nodes.predictor import DEFAULT_MODEL
+    from geocond_ros.offline import evaluate_bag
+
+    return evaluate_bag(BAG, load_checkpoint(DEFAULT_MODEL), refinement="always")
+
+
+def test_the_summarys_geocond_row_is_what_the_pose_graph_node_fused(live_run, offline_run):
+    """The summary's GeoCond-weighted line scores the rotations the live pose_graph node published: its last
+    estimate, scored as the summary scores every method (each stream its own gauge, the largest component
+    localised, every other frame 180 deg), has the same per-frame median and coverage. Before the summary
+    fused the rotation the node fuses (refined for REFINE edges), its median here was 0.28 deg, the node's 0.06."""
+    from geocond_core.evaluation.rotation_errors import UNLOCALISED_DEG, coverage_summary, robust_gauge_errors
+    from geocond_core.geometry import quat_to_matrix
+
+    _, estimates, _ = live_run
+    offline = offline_run
+    last = estimates[-1]
+    ids = np.array(last.frame_ids, np.int64)
+    R_wc = quat_to_matrix(np.array([[q.x, q.y, q.z, q.w] for q in last.world_from_camera]))
+    comp = np.array(last.component, np.int64)
+    frames = np.unique(offline.edges["frame_ids"])
+    err = {int(f): UNLOCALISED_DEG for f in frames}
+    for stream in np.unique(frames // 1000):  # bags/generate.py: stream k's frame ids start at 1000 k
+        mine = ids // 1000 == stream
+        if not mine.any():
+            continue
+        largest = np.bincount(comp[mine]).argmax()
+        m = mine & (comp == largest)
+        gt = np.stack([np.linalg.inv(offline.gt[int(f)])[:3, :3] for f in ids[m]])
+        for f, e in zip(ids[m], robust_gauge_errors(R_wc[m], gt)):
+            err[int(f)] = float(e)
+    node = coverage_summary(np.array(list(err.values())))
+    row = offline.summary["rotation_averaging"]["geocond"]
+    assert node["n"] == row["n"] == len(frames)
+    assert node["median"] == pytest.approx(row["median"], abs=1e-4)
+    for key in ("within_5", "within_10", "localised"):
+        assert node[key] == row[key], key
+
+
+def test_live_equals_offline(live_run, offline_run):
     from geocond_core.evaluation.run_summary import summarize_run
     from geocond_ros.edges import edges_from_message
-    from geocond_ros.nodes.predictor import DEFAULT_MODEL
-    from geocond_ros.offline import concat_edges, evaluate_bag, lost_flags_from_bag
+    from geocond_ros.offline import concat_edges, lost_flags_from_bag
 
     edges, _, _ = live_run
     live = concat_edges([edges_from_message(m) for m in sorted(edges, key=lambda m: m.batch_id)])
-    offline = evaluate_bag(BAG, load_checkpoint(DEFAULT_MODEL), refinement="always")
+    offline = offline_run
     for key in ("frame_ids", "decision", "refined"):
         np.testing.assert_array_equal(live[key], offline.edges[key], err_msg=key)
     for key in ("u", "g", "p_fail", "weight", "features", "T_ff", "T_refined"):

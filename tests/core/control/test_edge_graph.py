@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geocond_core.control.edge_graph import INT64_MAX, EdgeGraph, is_better, lowest_per_pair, pair_key
+from geocond_core.control.edge_graph import INT64_MAX, EdgeGraph, fuses_refined, is_better, lowest_per_pair, pair_key
 from geocond_core.geometry import so3_exp
 
 
@@ -149,3 +149,14 @@ def test_join_candidates_place_unconnected_frames_without_moving_the_others():
     win.add(0, 1, R, 0.9, 0.1)
     win.add_candidate(1, 2, R, 1.0)  # touches 1 and 2: frame 0 leaves the window, with its edge
     assert win.edges == {} and list(win.candidates) == [(1, 2)]
+
+
+def test_fuses_refined_follows_the_nodes_modes():
+    from geocond_core.control.decisions import KEEP, PRUNE, REFINE
+
+    refined = np.array([True, True, True, False])
+    decision = np.array([REFINE, KEEP, PRUNE, REFINE], np.uint8)
+    assert fuses_refined(refined, decision).tolist() == [True, False, False, False]
+    assert fuses_refined(refined, decision, mode="full").tolist() == [True, True, True, False]
+    assert not fuses_refined(refined, decision, use_refined=False, mode="full").any()
+    assert bool(fuses_refined(True, int(REFINE))) and not bool(fuses_refined(True, int(KEEP)))

@@ -116,3 +116,23 @@ def test_backbone_flag_baseline_and_unflagged_scores():
     assert ra["uniform"]["localised"] == 1.0 and ra["uniform"]["median"] > ra["uniform_unflagged"]["median"]
     score = backbone_flag_score(np.array([False, True, False]), np.array([0.9, -1.0, 0.1]))
     assert np.argsort(-score).tolist() == [1, 0, 2]
+
+
+def test_geocond_fuses_the_nodes_rotation_and_the_baselines_every_refined_one():
+    """GeoCond's methods fuse what the pose_graph node fuses (refined for refined REFINE edges, feed-forward
+    for the rest, KEEP included: ``fuses_refined``); the baselines the refined rotation of every refined edge."""
+    gt, pairs, T = _stream(5)
+    noisy = T.copy()
+    noisy[:, :3, :3] = axis_angle_to_matrix(np.tile([0, 0, 1.0], (len(T), 1)), np.full(len(T), 3.0)) @ T[:, :3, :3]
+    noisy[::3, :3, :3] = T[::3, :3, :3]  # a third of the feed-forward rotations exact: the others 3 deg off
+    P = len(pairs)
+    refine_all = _edges(pairs, noisy, np.zeros(P), np.full(P, REFINE, np.uint8), refined_T=T)
+    ra = summarize_run(refine_all, gt)["rotation_averaging_median_deg"]
+    assert ra["geocond"] < 1e-4 and ra["uniform"] < 1e-4  # every edge refined and REFINE: exact for all
+    keep_all = _edges(pairs, noisy, np.zeros(P), np.full(P, KEEP, np.uint8), refined_T=T)
+    ra = summarize_run(keep_all, gt)["rotation_averaging_median_deg"]
+    assert ra["geocond"] > 0.1  # KEEP: the node fuses the feed-forward rotations
+    assert ra["uniform"] < 1e-4 and ra["native"] < 1e-4 and ra["oracle"] < 1e-4  # baselines: BA's where it ran
+    keep_all["refined"][:] = False  # BA never ran: everybody fuses the feed-forward rotations
+    ra = summarize_run(keep_all, gt)["rotation_averaging_median_deg"]
+    assert ra["uniform"] > 0.1 and abs(ra["geocond"] - ra["uniform"]) < 1e-6
