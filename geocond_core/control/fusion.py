@@ -47,7 +47,13 @@ Route (:func:`fuse`):
    its solution; gtsam's body-frame tangent ``(phi, rho)`` rotated into world axes and put in ROS
    order, ``(x, y, z, rx, ry, rz)`` about the fused world frame's fixed axes
    (``geometry_msgs/PoseWithCovariance``), in the solve's gauge: relative to the first node (held)
-   and in the first tuple's scale, the tuple scales' uncertainty marginalised.
+   and in the first tuple's scale, the tuple scales' uncertainty marginalised. Where a piece of the
+   stream shares too little with the rest to fix its scale (two pieces joined at one frame: the
+   relative scale is unobservable, the joint graph's information singular and gtsam's ``Marginals``
+   indeterminate), the marginals are taken with a weak prior on every tuple's log-scale at its
+   solution (std :data:`FREE_SCALE_PRIOR_STD`): the frames of such a piece get a covariance that
+   says their distance from the gauge is unknown, instead of none (``FusionResult.scale_prior``);
+   the estimate itself is unchanged.
 
 The evaluation metric :func:`geocond_core.geometry.alignment.ate_sim3` aligns the estimated camera centres to ground truth with the
 Umeyama similarity (scale, rotation, translation; as ``evo_ape --align --correct_scale``) and
@@ -65,7 +71,7 @@ from geocond_core.control.covariance import gtsam_permutation, to_gtsam_order
 from geocond_core.control.scaled_between import scaled_between_factor
 from geocond_core.geometry import camera_centers
 
-__all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres", "recover_centres",
+__all__ = ["FREE_SCALE_PRIOR_STD", "FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres", "recover_centres",
            "tuple_scales", "tuple_inflation", "fixed_sigma_covariance", "inlier_count_covariance"]
 
 
@@ -77,7 +83,8 @@ class FusionResult:
     ``pose_covariance``: node id -> ROS-order 6x6 world-axes covariance of its world-from-camera pose
     (the nodes :func:`fuse` was asked for, full mode; see the module docstring, step 6);
     ``tuple_inflation``: tuple id -> the factor its edges' covariances got in the joint solve (step 5;
-    empty with ``tuple_correlation=False`` or without a Pose3 graph)."""
+    empty with ``tuple_correlation=False`` or without a Pose3 graph); ``scale_prior``: the pose
+    covariances needed the weak log-scale priors of step 6 (a piece's scale is unobservable)."""
 
     node_ids: np.ndarray
     cam_from_world: np.ndarray
@@ -90,6 +97,7 @@ class FusionResult:
     mode: str
     pose_covariance: dict[int, np.ndarray] = field(default_factory=dict)  # node id -> (6, 6), step 6
     tuple_inflation: dict[int, float] = field(default_factory=dict)  # tuple id -> covariance factor, step 5
+    scale_prior: bool = False  # step 6: the marginals took weak priors on the tuple log-scales
 
     @property
     def centres(self) -> np.ndarray:
@@ -435,17 +443,19 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
             T_wc[n] = vals.atPose3(int(local[n])).matrix()
         scales = {k: float(np.exp(vals.atDouble(scale_key[k]))) for k in tuples}
     pose_cov: dict[int, np.ndarray] = {}
+    scale_prior = False
     if graph is not None and covariance_of is not None:
         want = [int(n) for n in np.atleast_1d(np.asarray(covariance_of, np.int64)) if int(n) in index]
         want = [n for n in want if fused[index[n]] and vals.exists(int(local[index[n]]))]
         if want:
-            pose_cov = _pose_covariances(graph, vals, {n: int(local[index[n]]) for n in want},
-                                         {n: T_wc[index[n], :3, :3] for n in want})
+            pose_cov, scale_prior = _pose_covariances(graph, vals, {n: int(local[index[n]]) for n in want},
+                                                      {n: T_wc[index[n], :3, :3] for n in want},
+                                                      [scale_key[k] for k in tuples if k != anchor])
     T_cw = np.full((N, 4, 4), np.nan)
     T_cw[fused] = cw(T_wc[fused])
     return FusionResult(node_ids=node_ids, cam_from_world=T_cw, fused=fused, used=used, direction_inlier=inl,
                         gnc_weight=gnc_w, scales=scales, centres_sfm=centres_sfm, mode=mode, pose_covariance=pose_cov,
-                        tuple_inflation=inflation)
+                        tuple_inflation=inflation, scale_prior=scale_prior)
 
 
 def tuple_inflation(frame_ids: np.ndarray, tuple_id: np.ndarray) -> dict[int, float]:
@@ -466,15 +476,28 @@ def tuple_inflation(frame_ids: np.ndarray, tuple_id: np.ndarray) -> dict[int, fl
     return out
 
 
-def _pose_covariances(graph: Any, values: Any, keys: dict[int, int],
-                      R_wc: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
-    """Step 6 of the module docstring: ROS-order world-axes 6x6 of the nodes ``keys`` (id -> graph key)."""
+#: std of the weak log-scale priors under which step 6 takes the marginals when a piece's scale is free
+#: (10: a factor e^10 either way, next to nothing against any tuple the edges do scale)
+FREE_SCALE_PRIOR_STD = 10.0
+
+
+def _pose_covariances(graph: Any, values: Any, keys: dict[int, int], R_wc: dict[int, np.ndarray],
+                      scale_keys: list[int]) -> tuple[dict[int, np.ndarray], bool]:
+    """Step 6 of the module docstring: ROS-order world-axes 6x6 of the nodes ``keys`` (id -> graph key),
+    and whether they needed the weak priors on the log-scales ``scale_keys`` (the non-gauge tuples)."""
     import gtsam
 
+    prior = False
     try:
         marginals = gtsam.Marginals(graph, values)
-    except RuntimeError:  # gtsam's IndeterminantLinearSystemException: a node or scale the edges barely hold
-        return {}
+    except RuntimeError:  # gtsam's IndeterminantLinearSystemException: typically a piece whose scale is free
+        held = gtsam.NonlinearFactorGraph(graph)
+        for k in scale_keys:
+            held.add(gtsam.PriorFactorDouble(k, values.atDouble(k), gtsam.noiseModel.Isotropic.Sigma(1, FREE_SCALE_PRIOR_STD)))
+        try:
+            marginals, prior = gtsam.Marginals(held, values), True
+        except RuntimeError:  # something else the edges barely hold: no covariance
+            return {}, False
     out = {}
     for n, key in keys.items():
         try:
@@ -484,7 +507,7 @@ def _pose_covariances(graph: Any, values: Any, keys: dict[int, int],
         A = np.kron(np.eye(2), R_wc[n])  # to world axes: R dphi, R drho
         Cw = A @ C @ A.T
         out[n] = Cw[np.ix_(gtsam_permutation, gtsam_permutation)]  # its own inverse: gtsam -> ROS order
-    return out
+    return out, prior
 
 
 def _gauss_newton(graph: Any, init: Any, iterations: int, rtol: float = 1e-6) -> Any:

@@ -373,7 +373,9 @@ def _node_class(managed: bool = False) -> type:
                 self.health.set_value("pose", f"frame {newest}: no marginal covariance (not fused, or gtsam found "
                                               "the system indeterminate); not published")
             elif self.pub_pose is not None:
-                self.health.set_value("pose", f"frame {newest}")
+                self.health.set_value("pose", f"frame {newest}" + (
+                    " (a fused piece's scale is unobservable: marginals under a weak prior on the batch scales, "
+                    "fusion.FREE_SCALE_PRIOR_STD)" if res.scale_prior else ""))
                 k = int(np.flatnonzero(ids == newest)[0])
                 msg = PoseWithCovarianceStamped(header=est.header)
                 msg.pose.pose = poses[k]

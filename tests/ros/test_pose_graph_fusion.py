@@ -11,8 +11,9 @@ from geocond_core.geometry import camera_centers, quat_to_matrix, relative_poses
 from geocond_core.geometry.alignment import ate_sim3
 
 
-def _edge(i: int, j: int, T_ij: np.ndarray, u: float, weight: float, decision: int, p_fail: float = 0.01):
-    """An EdgeReliability ``i -> j`` with pose ``T_ij`` (feed-forward = refined) and covariance 1e-4 I."""
+def _edge(i: int, j: int, T_ij: np.ndarray, u: float, weight: float, decision: int, p_fail: float = 0.01,
+          covariance: np.ndarray | None = None):
+    """An EdgeReliability ``i -> j`` with pose ``T_ij`` (feed-forward = refined) and ``covariance`` (1e-4 I)."""
     from geocond_ros.conversions import matrix_to_transform
     from msg_defs.msg import EdgeReliability
 
@@ -20,7 +21,7 @@ def _edge(i: int, j: int, T_ij: np.ndarray, u: float, weight: float, decision: i
                         failure_probability=p_fail, decision=decision, ff_j_from_i=matrix_to_transform(T_ij),
                         refined_j_from_i=matrix_to_transform(T_ij))
     x.features = [1.0] * 7
-    x.covariance = (np.eye(6) * 1e-4).ravel().tolist()
+    x.covariance = (np.eye(6) * 1e-4 if covariance is None else np.asarray(covariance, np.float64)).ravel().tolist()
     return x
 
 
@@ -101,6 +102,46 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
         assert late["/geocond/path"][-1].poses == probe.got["/geocond/path"][-1].poses
         assert late["/geocond/pose"][-1].pose == probe.got["/geocond/pose"][-1].pose
         assert late["/geocond/pose_graph"][-1].frame_ids == probe.got["/geocond/pose_graph"][-1].frame_ids
+        assert proc.poll() is None, "pose_graph died"
+    finally:
+        probe.close()
+        rc, out = stop(proc)
+    assert rc == 0 and "Traceback" not in out, out
+
+
+def test_pose_graph_node_publishes_the_pose_of_a_piece_whose_scale_is_free(rclpy_context):
+    """The edges of ``tests/core/control/test_fusion.py``'s stream whose two pieces share one frame (their
+    relative scale unobservable) through a real pose_graph process, one array per tuple: the newest
+    frame's pose and covariance are published, and the diagnostics say the marginals took the weak
+    scale prior (before, gtsam found them indeterminate and ``/geocond/pose`` stayed silent)."""
+    from pathlib import Path
+
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
+    from node_harness import Probe, start_node, stop
+
+    z = np.load(Path(__file__).parents[1] / "core" / "control" / "data" / "outdoor_9_refined_edges.npz")
+    proc = start_node("pose_graph", "--mode", "full",
+                      ros_args=("-p", "diagnostics_period:=0.2", "-p", "fusion_robust:=gnc"))
+    probe = Probe(rclpy_context)
+    try:
+        pub = _edges_publisher(probe, proc, {"/geocond/pose": PoseWithCovarianceStamped})
+        for k in np.unique(z["tuple_id"]):
+            edges = [_edge(z["frame_ids"][e, 0], z["frame_ids"][e, 1], z["T"][e], 0.1, float(z["weights"][e]),
+                           EdgeReliability.REFINE, covariance=z["covariance"][e])
+                     for e in np.flatnonzero(z["tuple_id"] == k)]
+            pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
+            probe.spin_for(0.2)
+        newest = int(z["frame_ids"].max())
+
+        def prior_named() -> bool:
+            return str(probe.last_diag("/pose_graph").get("pose", "")).startswith(f"frame {newest} (a fused piece's scale")
+
+        assert probe.spin_until(prior_named, 120, proc), probe.last_diag("/pose_graph")
+        assert probe.spin_until(lambda: bool(probe.got["/geocond/pose"]), 10, proc)
+        C = np.array(probe.got["/geocond/pose"][-1].pose.covariance).reshape(6, 6)
+        assert np.isfinite(C).all() and np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
         assert proc.poll() is None, "pose_graph died"
     finally:
         probe.close()
