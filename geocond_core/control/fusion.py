@@ -51,7 +51,8 @@ Route (:func:`fuse`):
    stream shares too little with the rest to fix its scale (two pieces joined at one frame: the
    relative scale is unobservable, the joint graph's information singular and gtsam's ``Marginals``
    indeterminate), the marginals are taken with a weak prior on every tuple's log-scale at its
-   solution (std :data:`FREE_SCALE_PRIOR_STD`): the frames of such a piece get a covariance that
+   solution (std 10, or 1 where the edges are so tight that gtsam cannot factor the graph with a
+   prior that weak: :data:`FREE_SCALE_PRIOR_STDS`): the frames of such a piece get a covariance that
    says their distance from the gauge is unknown, instead of none (``FusionResult.scale_prior``);
    the estimate itself is unchanged.
 
@@ -71,8 +72,8 @@ from geocond_core.control.covariance import gtsam_permutation, to_gtsam_order
 from geocond_core.control.scaled_between import scaled_between_factor
 from geocond_core.geometry import camera_centers
 
-__all__ = ["FREE_SCALE_PRIOR_STD", "FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres", "recover_centres",
-           "tuple_scales", "tuple_inflation", "fixed_sigma_covariance", "inlier_count_covariance"]
+__all__ = ["FREE_SCALE_PRIOR_STDS", "FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres",
+           "recover_centres", "tuple_scales", "tuple_inflation", "fixed_sigma_covariance", "inlier_count_covariance"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,8 +84,8 @@ class FusionResult:
     ``pose_covariance``: node id -> ROS-order 6x6 world-axes covariance of its world-from-camera pose
     (the nodes :func:`fuse` was asked for, full mode; see the module docstring, step 6);
     ``tuple_inflation``: tuple id -> the factor its edges' covariances got in the joint solve (step 5;
-    empty with ``tuple_correlation=False`` or without a Pose3 graph); ``scale_prior``: the pose
-    covariances needed the weak log-scale priors of step 6 (a piece's scale is unobservable)."""
+    empty with ``tuple_correlation=False`` or without a Pose3 graph); ``scale_prior``: the std of the
+    weak log-scale priors the pose covariances needed (step 6: a piece's scale is unobservable), 0 if none."""
 
     node_ids: np.ndarray
     cam_from_world: np.ndarray
@@ -97,7 +98,7 @@ class FusionResult:
     mode: str
     pose_covariance: dict[int, np.ndarray] = field(default_factory=dict)  # node id -> (6, 6), step 6
     tuple_inflation: dict[int, float] = field(default_factory=dict)  # tuple id -> covariance factor, step 5
-    scale_prior: bool = False  # step 6: the marginals took weak priors on the tuple log-scales
+    scale_prior: float = 0.0  # step 6: std of the weak priors on the tuple log-scales the marginals took (0: none)
 
     @property
     def centres(self) -> np.ndarray:
@@ -443,7 +444,7 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
             T_wc[n] = vals.atPose3(int(local[n])).matrix()
         scales = {k: float(np.exp(vals.atDouble(scale_key[k]))) for k in tuples}
     pose_cov: dict[int, np.ndarray] = {}
-    scale_prior = False
+    scale_prior = 0.0
     if graph is not None and covariance_of is not None:
         want = [int(n) for n in np.atleast_1d(np.asarray(covariance_of, np.int64)) if int(n) in index]
         want = [n for n in want if fused[index[n]] and vals.exists(int(local[index[n]]))]
@@ -476,28 +477,35 @@ def tuple_inflation(frame_ids: np.ndarray, tuple_id: np.ndarray) -> dict[int, fl
     return out
 
 
-#: std of the weak log-scale priors under which step 6 takes the marginals when a piece's scale is free
-#: (10: a factor e^10 either way, next to nothing against any tuple the edges do scale)
-FREE_SCALE_PRIOR_STD = 10.0
+#: stds of the weak log-scale priors under which step 6 takes the marginals when a piece's scale is free,
+#: tried in turn (10: a factor e^10 either way, next to nothing against any tuple the edges do scale; 1
+#: where edges of sub-millimetre sigmas make the system with the weaker one too ill-conditioned to factor)
+FREE_SCALE_PRIOR_STDS = (10.0, 1.0)
 
 
 def _pose_covariances(graph: Any, values: Any, keys: dict[int, int], R_wc: dict[int, np.ndarray],
-                      scale_keys: list[int]) -> tuple[dict[int, np.ndarray], bool]:
+                      scale_keys: list[int]) -> tuple[dict[int, np.ndarray], float]:
     """Step 6 of the module docstring: ROS-order world-axes 6x6 of the nodes ``keys`` (id -> graph key),
-    and whether they needed the weak priors on the log-scales ``scale_keys`` (the non-gauge tuples)."""
+    and the std of the weak priors on the log-scales ``scale_keys`` (the non-gauge tuples) they needed
+    (0: none)."""
     import gtsam
 
-    prior = False
+    marginals, prior = None, 0.0
     try:
         marginals = gtsam.Marginals(graph, values)
     except RuntimeError:  # gtsam's IndeterminantLinearSystemException: typically a piece whose scale is free
-        held = gtsam.NonlinearFactorGraph(graph)
-        for k in scale_keys:
-            held.add(gtsam.PriorFactorDouble(k, values.atDouble(k), gtsam.noiseModel.Isotropic.Sigma(1, FREE_SCALE_PRIOR_STD)))
-        try:
-            marginals, prior = gtsam.Marginals(held, values), True
-        except RuntimeError:  # something else the edges barely hold: no covariance
-            return {}, False
+        for std in FREE_SCALE_PRIOR_STDS:
+            held = gtsam.NonlinearFactorGraph(graph)
+            weak = gtsam.noiseModel.Isotropic.Sigma(1, std)
+            for k in scale_keys:
+                held.add(gtsam.PriorFactorDouble(k, values.atDouble(k), weak))
+            try:
+                marginals, prior = gtsam.Marginals(held, values), std
+                break
+            except RuntimeError:
+                continue
+    if marginals is None:  # something else the edges barely hold: no covariance
+        return {}, 0.0
     out = {}
     for n, key in keys.items():
         try:

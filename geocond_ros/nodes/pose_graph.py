@@ -374,8 +374,8 @@ def _node_class(managed: bool = False) -> type:
                                               "the system indeterminate); not published")
             elif self.pub_pose is not None:
                 self.health.set_value("pose", f"frame {newest}" + (
-                    " (a fused piece's scale is unobservable: marginals under a weak prior on the batch scales, "
-                    "fusion.FREE_SCALE_PRIOR_STD)" if res.scale_prior else ""))
+                    f" (a fused piece's scale is unobservable: marginals under a weak prior, std {res.scale_prior:g}, "
+                    "on the batch log-scales)" if res.scale_prior else ""))
                 k = int(np.flatnonzero(ids == newest)[0])
                 msg = PoseWithCovarianceStamped(header=est.header)
                 msg.pose.pose = poses[k]

@@ -290,31 +290,39 @@ def test_a_node_whose_marginal_is_indeterminate_gets_no_covariance_and_the_other
         assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
 
 
-def test_a_piece_whose_scale_is_free_gets_covariances_under_a_weak_scale_prior():
+def test_a_piece_whose_scale_is_free_gets_covariances_under_a_weak_scale_prior(monkeypatch):
     """The trusted edges of a rendered stream (``tests/core/control/data/outdoor_9_refined_edges.npz``:
     ``experiments.fusion.stream_edges("outdoor", 9, geocond_general, refine=True)``, GeoCond's covariances
     with the along-t std 0.051 and coverage factor 0.927 that ``geocond covariance fusion --refine`` fitted):
     the tuples over frames 0-6 and those over 6-15 share frame 6 only, so their relative scale is free
     and gtsam found the joint graph's marginals indeterminate: no frame got a covariance (and the
     pose_graph node published no ``/geocond/pose``), as on 6 of the 12 rendered test streams. The
-    marginals are now taken under a weak prior on the tuple log-scales; the estimate is unchanged."""
+    marginals are now taken under a weak prior on the tuple log-scales; the estimate is unchanged.
+    Where a prior that weak leaves the system too ill-conditioned to factor (the fixed-sigma setting's
+    sub-millimetre sigmas on 4 of those streams), the next, firmer one of ``FREE_SCALE_PRIOR_STDS``."""
     from pathlib import Path
 
-    from geocond_core.control.fusion import FREE_SCALE_PRIOR_STD
+    from geocond_core.control import fusion
 
     z = np.load(Path(__file__).parent / "data" / "outdoor_9_refined_edges.npz")
     ids = np.unique(z["frame_ids"])
     args = (z["frame_ids"], z["T"], z["tuple_id"], z["weights"], z["covariance"])
     r = fuse(*args, mode="full", robust="gnc", covariance_of=ids)
-    assert r.scale_prior and FREE_SCALE_PRIOR_STD >= 10
+    assert r.scale_prior == fusion.FREE_SCALE_PRIOR_STDS[0] == 10
     assert set(r.pose_covariance) == set(int(n) for n in r.node_ids[r.fused]) and len(r.pose_covariance) >= 14
     for C in r.pose_covariance.values():
         assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
     np.testing.assert_array_equal(r.cam_from_world, fuse(*args, mode="full", robust="gnc").cam_from_world)
+    monkeypatch.setattr(fusion, "FREE_SCALE_PRIOR_STDS", (1e9, 1.0))  # 1e9: no factorisation takes it
+    r1 = fuse(*args, mode="full", robust="gnc", covariance_of=ids)
+    assert r1.scale_prior == 1.0 and set(r1.pose_covariance) == set(r.pose_covariance)
+    monkeypatch.setattr(fusion, "FREE_SCALE_PRIOR_STDS", (1e9,))
+    assert fuse(*args, mode="full", robust="gnc", covariance_of=ids).pose_covariance == {}
+    monkeypatch.undo()
     z = np.load(Path(__file__).parent / "data" / "outdoor_502_refined_edges.npz")
     r = fuse(z["frame_ids"], z["T"], z["tuple_id"], z["weights"], z["covariance"], mode="full", robust="gnc",
              covariance_of=np.unique(z["frame_ids"]))
-    assert not r.scale_prior  # where the graph factors as it is, no prior
+    assert r.scale_prior == 0.0  # where the graph factors as it is, no prior
 
 
 def test_relative_length_std_and_bad_input():
