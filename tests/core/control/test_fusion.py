@@ -298,8 +298,8 @@ def test_a_piece_whose_scale_is_free_gets_covariances_under_a_weak_scale_prior(m
     and gtsam found the joint graph's marginals indeterminate: no frame got a covariance (and the
     pose_graph node published no ``/geocond/pose``), as on 6 of the 12 rendered test streams. The
     marginals are now taken under a weak prior on the tuple log-scales; the estimate is unchanged.
-    Where a prior that weak leaves the system too ill-conditioned to factor (the fixed-sigma setting's
-    sub-millimetre sigmas on 4 of those streams), the next, firmer one of ``FREE_SCALE_PRIOR_STDS``."""
+    Where a prior that weak leaves the system too ill-conditioned to factor (the baseline settings'
+    sub-millimetre sigmas on 5 of those streams), the next, firmer one of ``FREE_SCALE_PRIOR_STDS``."""
     from pathlib import Path
 
     from geocond_core.control import fusion
