@@ -240,7 +240,7 @@ def _node_class(managed: bool = False) -> type:
                     if join:
                         accepted += self._add_candidate(e, f"EdgeReliabilityArray.edges[{k}]")
                     continue
-                # full / sfm: the pose the covariance describes (refined whenever refined)
+                # rotation: refined for REFINE edges; full / sfm: the pose the covariance describes (refined if refined)
                 use_ref = fuses_refined(bool(e.refined), int(e.decision), use_refined=self.params["use_refined"],
                                         mode=self.params["mode"])
                 field = "refined_j_from_i" if use_ref else "ff_j_from_i"
