@@ -33,11 +33,9 @@ def main() -> int:
     from scipy.stats import chi2
 
     from geocond_core.control import covariance as cov
-    from geocond_core.learn.head import load_checkpoint
     from geocond_core.pairtable import load_table
 
-    head = load_checkpoint(args.model)
-    model = cov.load_covariance_model(cov.sidecar_path(args.model), head.model_id)
+    head, model = cov.load_head_and_covariance(args.model)
     table = load_table(args.table)
     data = {}
     for split in ("train", "val", "test"):

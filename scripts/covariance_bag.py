@@ -23,7 +23,7 @@ import numpy as np
 
 
 def bag_consistency(run) -> dict:
-    from geocond_core.control.covariance import consistency_from_nees, covariance_nees
+    from geocond_core.evaluation.covariance_consistency import consistency_from_nees, covariance_nees
     from geocond_core.geometry import relative_pose
     from geocond_core.control.decisions import KEEP, REFINE
 

@@ -7,7 +7,7 @@
   adjustment's own covariance of the refined edges (``ba_scales``); ``--ba-only`` does only that,
   on the existing model file (its learned part unchanged).
 * ``eval TABLE --model CKPT --report DIR``: NEES and ellipsoid coverage per split and family
-  (:func:`geocond_core.evaluation.evaluate.covariance_consistency`), ``report.md``, ``metrics.json`` and plots;
+  (:func:`geocond_core.evaluation.covariance_consistency.covariance_consistency`), ``report.md``, ``metrics.json`` and plots;
   with ``ba_scales`` also the learned part alone on the same edges.
 * ``fusion --model CKPT --report DIR``: ATE of full-pose fusion with one fixed sigma, inlier-count sigmas
   and GeoCond covariances at equal coverage (:mod:`geocond_core.experiments.fusion`) on rendered streams,
@@ -121,13 +121,11 @@ def run_fit(args: argparse.Namespace) -> int:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from geocond_core.control.covariance import load_covariance_model, sidecar_path
-    from geocond_core.evaluation.evaluate import covariance_consistency
+    from geocond_core.control.covariance import load_head_and_covariance
+    from geocond_core.evaluation.covariance_consistency import covariance_consistency
     from geocond_core.reports.covariance import write_covariance_report
-    from geocond_core.learn.head import load_checkpoint
 
-    head = load_checkpoint(args.model)
-    cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)
+    head, cov_model = load_head_and_covariance(args.model, args.covariance)
     t = _table(args.table, args.family)
     res = covariance_consistency(t, head, cov_model)
     learned = covariance_consistency(t, head, replace(cov_model, ba_scales=None)) if cov_model.ba_scales else None
@@ -147,10 +145,9 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def run_fusion(args: argparse.Namespace) -> int:
-    from geocond_core.control.covariance import load_covariance_model, sidecar_path
+    from geocond_core.control.covariance import load_head_and_covariance
     from geocond_core.experiments.fusion import ate_comparison, folder_edges, stream_edges
     from geocond_core.reports.covariance import write_fusion_report
-    from geocond_core.learn.head import load_checkpoint
 
     if bool(args.val_folder) != bool(args.test_folder):
         raise SystemExit("geocond covariance fusion: --val-folder and --test-folder go together")
@@ -159,8 +156,7 @@ def run_fusion(args: argparse.Namespace) -> int:
     if missing:  # before any backbone pass: a typo in the last folder would otherwise cost the whole run
         raise SystemExit(f"geocond covariance fusion: not a scene folder (no scene.json): {', '.join(missing)}")
     backbone = args.backbone or ("classical" if folders else "classical-silent")
-    head = load_checkpoint(args.model)
-    cov_model = load_covariance_model(args.covariance or sidecar_path(args.model), head.model_id)
+    head, cov_model = load_head_and_covariance(args.model, args.covariance)
 
     def streams(sources: list) -> list:
         out = []

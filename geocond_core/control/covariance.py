@@ -68,8 +68,8 @@ from geocond_core.geometry import quat_to_matrix, so3_log
 __all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError", "CovarianceModel",
            "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
            "nees", "coverage", "fit_ba_scales", "table_errors", "fit_covariance_model", "save_covariance_model",
-           "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "consistency", "covariance_nees",
-           "consistency_from_nees", "LEVELS", "valid_ba_rows", "uses_ba_covariance", "recommended_variances"]
+           "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "valid_ba_rows",
+           "uses_ba_covariance", "recommended_variances", "load_head_and_covariance"]
 
 FORMAT = "geocond-covariance"
 FORMAT_VERSION = 1
@@ -365,6 +365,16 @@ def load_covariance_model(path: str | Path, head_model_id: str | None = None) ->
     return model
 
 
+def load_head_and_covariance(checkpoint: str | Path, covariance: str | Path | None = None) -> tuple[Any, CovarianceModel]:
+    """The GeoCond head of ``checkpoint`` and the covariance model fitted on it: ``covariance``, or the
+    file beside the checkpoint (:func:`sidecar_path`); :class:`CovarianceError` when it is missing or
+    belongs to another head."""
+    from geocond_core.learn.head import load_checkpoint
+
+    head = load_checkpoint(checkpoint)
+    return head, load_covariance_model(covariance or sidecar_path(checkpoint), head.model_id)
+
+
 # --------------------------------------------------------------------------- table
 def table_errors(table: Any, head: Any, policy: Any = None) -> dict[str, np.ndarray]:
     """Per-row model inputs and errors of a pair table with the ``psi_gt`` column.
@@ -522,77 +532,3 @@ def calibration_scale(raw_nees: np.ndarray, dof: int) -> float:
     c95 = float(np.quantile(v, 0.95)) / chi2.ppf(0.95, dof)
     lo, hi = CALIBRATION_MEDIAN_RANGE
     return float(np.clip(math.sqrt(c50 * c95), med / hi, med / lo))
-
-
-LEVELS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
-
-
-#: gross error per block [deg] for the gating figures of :func:`consistency`
-GATE_FAILURE_DEG: Mapping[str, float] = {"rotation": 2.0, "direction": 10.0}
-
-
-def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[float] = LEVELS,
-                failure_probability: np.ndarray | None = None) -> dict[str, Any]:
-    """NEES median and ellipsoid coverage per block of errors / variances ``(P, 5)`` (rad, rad^2), and
-    Mahalanobis gating at the 95 % ellipsoid: ``gate_rejected`` the fraction of the edges off by more
-    than :data:`GATE_FAILURE_DEG` that fall outside it (NaN without any), ``gate_accepted`` that of
-    the others inside it. With ``failure_probability (P,)`` (the predictor's, of the same edges),
-    ``p_fail_gross`` / ``p_fail_others``: its median over the gross edges and over the others."""
-    out: dict[str, Any] = {"n": int(len(errors))}
-    for block, cols in BLOCKS.items():
-        c = list(cols)
-        v = nees(errors[:, c], variances[:, c]) if len(errors) else np.zeros(0)
-        cov = coverage(v, len(c), levels)
-        ang = np.degrees(np.linalg.norm(errors[:, c], axis=1)) if len(errors) else np.zeros(0)
-        out[block] = {"dof": len(c), "nees_median": float(np.median(v)) if len(v) else float("nan"),
-                      "chi2_median": CHI2_MEDIAN[block],
-                      "error_deg_p50": float(np.median(ang)) if len(ang) else float("nan"),
-                      "error_deg_p95": float(np.quantile(ang, 0.95)) if len(ang) else float("nan"),
-                      "coverage95": float(cov[list(levels).index(0.95)]) if 0.95 in levels else float("nan"),
-                      "curve": {"levels": list(levels), "coverage": cov.tolist()}}
-        from scipy.stats import chi2
-
-        inside, bad = v <= chi2.ppf(0.95, len(c)), ang > GATE_FAILURE_DEG[block]
-        out[block] |= {"gate_failure_deg": GATE_FAILURE_DEG[block], "n_gross": int(bad.sum()),
-                       "gate_rejected": float(np.mean(~inside[bad])) if bad.any() else float("nan"),
-                       "gate_accepted": float(np.mean(inside[~bad])) if (~bad).any() else float("nan")}
-        if failure_probability is not None:
-            pf = np.asarray(failure_probability, np.float64).reshape(-1)
-            if pf.shape != (len(errors),):
-                raise CovarianceError(f"failure_probability: expected ({len(errors)},), got {pf.shape}")
-            out[block] |= {"p_fail_gross": float(np.median(pf[bad])) if bad.any() else float("nan"),
-                           "p_fail_others": float(np.median(pf[~bad])) if (~bad).any() else float("nan")}
-    return out
-
-
-def covariance_nees(T_est: np.ndarray, T_true: np.ndarray, cov: np.ndarray) -> dict[str, np.ndarray]:
-    """Rotation (3 dof) and direction (2 dof) NEES ``(P,)`` of any ROS-order covariances ``cov (P, 6, 6)``
-    (or ``(P, 36)``) of ``T_est (P,4,4)`` against ``T_true`` (translation direction only).
-
-    The direction block is the translation block seen in the tangent basis at ``t_est``:
-    ``Sigma_dir = U^T Sigma_rho U / |t|^2`` with ``U = R_est^T B`` (``rho = |t| R^T B delta``).
-    Used for published messages (e.g. the u-derived fallback) as for the learned model.
-    """
-    C = np.asarray(cov, np.float64).reshape(-1, 6, 6)
-    T_est = np.asarray(T_est, np.float64)
-    phi, delta = error_vectors(T_est, T_true)
-    rot = np.einsum("pa,pab,pb->p", phi, np.linalg.inv(C[:, 3:, 3:]), phi)
-    t = T_est[:, :3, 3]
-    n = np.linalg.norm(t, axis=1)
-    B = tangent_basis(t)
-    U = np.swapaxes(T_est[:, :3, :3], 1, 2) @ B
-    S = np.swapaxes(U, 1, 2) @ C[:, :3, :3] @ U / np.maximum(n, 1e-300)[:, None, None] ** 2
-    dirn = np.einsum("pa,pab,pb->p", delta, np.linalg.inv(S), delta)
-    return {"rotation": rot, "direction": dirn}
-
-
-def consistency_from_nees(values: Mapping[str, np.ndarray], levels: Sequence[float] = LEVELS) -> dict[str, Any]:
-    """:func:`consistency`'s layout from per-block NEES arrays."""
-    out: dict[str, Any] = {"n": int(len(next(iter(values.values()))))}
-    for block, v in values.items():
-        dof = len(BLOCKS[block])
-        cov = coverage(v, dof, levels)
-        out[block] = {"dof": dof, "nees_median": float(np.median(v)) if len(v) else float("nan"),
-                      "chi2_median": CHI2_MEDIAN[block], "coverage95": float(cov[list(levels).index(0.95)]),
-                      "curve": {"levels": list(levels), "coverage": cov.tolist()}}
-    return out

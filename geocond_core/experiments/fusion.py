@@ -159,7 +159,8 @@ def _relative_gt(edges: dict[str, np.ndarray]) -> np.ndarray:
 def coverage_scale(edge_sets: list[dict[str, np.ndarray]], setting: str) -> float:
     """Global variance factor of ``setting`` that puts the median rotation NEES of the trusted edges of
     ``edge_sets`` (validation streams) at the chi2(3) median: "equal coverage" for every setting."""
-    from geocond_core.control.covariance import CHI2_MEDIAN, covariance_nees
+    from geocond_core.control.covariance import CHI2_MEDIAN
+    from geocond_core.evaluation.covariance_consistency import covariance_nees
     from geocond_core.control.decisions import KEEP, REFINE
 
     vals = []

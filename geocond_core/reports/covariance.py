@@ -18,7 +18,7 @@ def write_covariance_report(out_dir: str | Path, res: Mapping[str, Any], model_i
                             title: str, command: str = "", ba_scales: Mapping[str, float] | None = None,
                             learned_only: Mapping[str, Any] | None = None) -> dict[str, Path]:
     """``report.md``, ``metrics.json`` and the NEES / coverage plots of
-    :func:`geocond_core.evaluation.evaluate.covariance_consistency` (``res``: per split; ``learned_only``:
+    :func:`geocond_core.evaluation.covariance_consistency.covariance_consistency` (``res``: per split; ``learned_only``:
     the same for the model without ``ba_scales``, a second table)."""
     paths = report_folder(out_dir)
     plots = covariance_plots(out_dir, res)

@@ -10,7 +10,8 @@ import numpy as np
 
 from geocond_core.metrics import auc, ause, sparsification_curve, spearman
 from geocond_core.pairtable import PairTable
-from geocond_core.evaluation.evaluate import AUC_TAUS, CATASTROPHIC_DEG, COVARIANCE_TARGETS
+from geocond_core.evaluation.covariance_consistency import COVARIANCE_TARGETS
+from geocond_core.evaluation.evaluate import AUC_TAUS, CATASTROPHIC_DEG
 from geocond_core.reports.writer import public, pyplot, report_folder, report_header, save_figure, write_markdown, write_metrics
 
 __all__ = ["write_report"]

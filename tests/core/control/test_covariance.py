@@ -1,5 +1,5 @@
 """geocond_core.control.covariance: the xi convention against gtsam, error vectors, assembly, learning,
-calibration, serialisation; pair tables with and without the optional psi_gt column."""
+calibration, serialisation, loading beside a checkpoint; pair tables with and without the optional psi_gt column."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import pytest
 from scipy.stats import chi2
 
 from geocond_core.control import covariance as C
+from geocond_core.evaluation.covariance_consistency import covariance_consistency, covariance_nees
 from geocond_core.learn.features import pose_encoding
 from geocond_core.geometry import make_se3, so3_exp
 from geocond_core.pairtable import PairTable, load_table, write_shard
@@ -83,7 +84,7 @@ def test_assembled_covariance_blocks_and_nees_paths_agree():
     # NEES from the full 6x6 (as a consumer reads the message) equals NEES from the variances
     T_true = np.stack([T[k] @ _se3_exp(rng.normal(scale=0.01, size=6)) for k in range(30)])
     phi, delta = C.error_vectors(T, T_true)
-    full = C.covariance_nees(T, T_true, cov)
+    full = covariance_nees(T, T_true, cov)
     np.testing.assert_allclose(full["rotation"], C.nees(phi, var[:, :3]), rtol=1e-8)
     np.testing.assert_allclose(full["direction"], C.nees(delta, var[:, 3:]), rtol=1e-8)
 
@@ -139,8 +140,6 @@ def fitted(head):
 
 
 def test_learned_model_is_anisotropic_with_parallax_and_calibrated_on_held_out(fitted, head):
-    from geocond_core.evaluation.evaluate import covariance_consistency
-
     t, m = fitted
     te = C.table_errors(t.split("test"), head)
     var = m.variances(t.split("test")["phi"], te["u"], te["g"], te["recommended_ba"].astype(float))
@@ -157,21 +156,6 @@ def test_learned_model_is_anisotropic_with_parallax_and_calibrated_on_held_out(f
         assert 0.8 < r["coverage95"] <= 1.0, (block, r)
     # the curve: observed coverage rises with the nominal level
     assert np.all(np.diff(res["test"]["all"]["rotation"]["curve"]["coverage"]) >= 0)
-
-
-def test_consistency_gates_gross_errors_and_reports_their_failure_probability():
-    rng = np.random.default_rng(0)
-    var = np.full((200, 5), 1e-4)
-    e = rng.normal(0.0, 1e-2, (200, 5))
-    e[:10, :3] = 0.2  # 10 rotation failures (20 deg), far outside their ellipsoid
-    pf = np.where(np.arange(200) < 10, 0.4, 0.01)
-    r = C.consistency(e, var, failure_probability=pf)
-    assert r["rotation"]["n_gross"] == 10 and r["rotation"]["gate_rejected"] == 1.0
-    assert r["rotation"]["p_fail_gross"] == pytest.approx(0.4) and r["rotation"]["p_fail_others"] == pytest.approx(0.01)
-    assert r["direction"]["n_gross"] == 0 and np.isnan(r["direction"]["p_fail_gross"])
-    assert "p_fail_gross" not in C.consistency(e, var)["rotation"]
-    with pytest.raises(C.CovarianceError, match="failure_probability: expected"):
-        C.consistency(e, var, failure_probability=pf[:5])
 
 
 def test_serialisation_round_trip_and_errors(fitted, head, tmp_path):
@@ -264,3 +248,15 @@ def test_model_uses_ba_variances_for_refined_edges_and_keeps_them_on_disk(fitted
         C.load_covariance_model(tmp_path / "bad.json")
     with pytest.raises(C.CovarianceError, match="ba: expected"):
         mb.variances(*args, ba=ba[:3])
+
+
+def test_load_head_and_covariance_reads_the_file_beside_the_checkpoint_and_checks_its_head():
+    from pathlib import Path
+
+    models = Path(C.__file__).resolve().parents[1] / "models"
+    head, model = C.load_head_and_covariance(models / "geocond_general.pt")
+    assert model.head_model_id == head.model_id and model.ba_scales is not None
+    with pytest.raises(C.CovarianceError, match="not on the loaded head"):
+        C.load_head_and_covariance(models / "geocond_general.pt", models / "geocond_indoor.cov.json")
+    with pytest.raises(C.CovarianceError, match="no such covariance model file"):
+        C.load_head_and_covariance(models / "geocond_general.pt", models / "missing.cov.json")
