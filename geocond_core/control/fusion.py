@@ -52,9 +52,12 @@ Route (:func:`fuse`):
    relative scale is unobservable, the joint graph's information singular and gtsam's ``Marginals``
    indeterminate), the marginals are taken with a weak prior on every tuple's log-scale at its
    solution (std 10, or 1 where the edges are so tight that gtsam cannot factor the graph with a
-   prior that weak: :data:`FREE_SCALE_PRIOR_STDS`): the frames of such a piece get a covariance that
-   says their distance from the gauge is unknown, instead of none (``FusionResult.scale_prior``);
-   the estimate itself is unchanged.
+   prior that weak: :data:`~geocond_core.control.fusion_marginals.FREE_SCALE_PRIOR_STDS`): the frames
+   of such a piece get a covariance that says their distance from the gauge is unknown, instead of none
+   (``FusionResult.scale_prior``); the estimate itself is unchanged. The global test
+   (:func:`~geocond_core.control.fusion_marginals.variance_factor`): where the inlier edges' residuals at
+   the solution exceed what their covariances allow (chi2 over the redundancy, ``global_test`` level),
+   the marginals are scaled by the a-posteriori variance factor (``FusionResult.covariance_scale``).
 
 The evaluation metric :func:`geocond_core.geometry.alignment.ate_sim3` aligns the estimated camera centres to ground truth with the
 Umeyama similarity (scale, rotation, translation; as ``evo_ape --align --correct_scale``) and
@@ -68,11 +71,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from geocond_core.control.covariance import gtsam_permutation, to_gtsam_order
+from geocond_core.control.covariance import to_gtsam_order
+from geocond_core.control.fusion_marginals import GLOBAL_TEST_LEVEL, pose_covariances, variance_factor
 from geocond_core.control.scaled_between import scaled_between_factor
 from geocond_core.geometry import camera_centers
 
-__all__ = ["FREE_SCALE_PRIOR_STDS", "FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres",
+__all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres",
            "recover_centres", "tuple_scales", "tuple_inflation", "fixed_sigma_covariance", "inlier_count_covariance"]
 
 
@@ -85,7 +89,10 @@ class FusionResult:
     (the nodes :func:`fuse` was asked for, full mode; see the module docstring, step 6);
     ``tuple_inflation``: tuple id -> the factor its edges' covariances got in the joint solve (step 5;
     empty with ``tuple_correlation=False`` or without a Pose3 graph); ``scale_prior``: the std of the
-    weak log-scale priors the pose covariances needed (step 6: a piece's scale is unobservable), 0 if none."""
+    weak log-scale priors the pose covariances needed (step 6: a piece's scale is unobservable), 0 if none;
+    ``variance_factor`` / ``redundancy``: the joint solve's a-posteriori variance factor and its redundancy
+    (NaN / 0 without a Pose3 graph or redundancy), ``covariance_scale``: the factor the pose covariances got
+    (step 6's global test; 1 where it passed)."""
 
     node_ids: np.ndarray
     cam_from_world: np.ndarray
@@ -99,6 +106,9 @@ class FusionResult:
     pose_covariance: dict[int, np.ndarray] = field(default_factory=dict)  # node id -> (6, 6), step 6
     tuple_inflation: dict[int, float] = field(default_factory=dict)  # tuple id -> covariance factor, step 5
     scale_prior: float = 0.0  # step 6: std of the weak priors on the tuple log-scales the marginals took (0: none)
+    variance_factor: float = float("nan")  # step 6: sigma0^2 = chi2 / r of the joint solve's inlier edges
+    redundancy: float = 0.0
+    covariance_scale: float = 1.0  # step 6: sigma0^2 where the global test rejected the edges' covariances, else 1
 
     @property
     def centres(self) -> np.ndarray:
@@ -292,7 +302,7 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
          joint_solver: Literal["gauss_newton", "lm"] = "gauss_newton",
          n_projections: int = 48, mfas_threshold: float = 0.1, gnc_chi2: float = 16.81, seed: int = 0,
          rotation_solver: str | None = None, max_iterations: int = 100, covariance_of: Any = None,
-         tuple_correlation: bool = True) -> FusionResult:
+         tuple_correlation: bool = True, global_test: float | None = GLOBAL_TEST_LEVEL) -> FusionResult:
     """Fuse edges into camera poses (see the module docstring).
 
     ``mode="sfm"`` stops after translation recovery (rotations + centres); ``"full"`` adds the Pose3
@@ -305,6 +315,7 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
     return (``mode="full"``; ids not fused are left out, and those whose marginal gtsam finds
     indeterminate: all of them when the whole linear system is). ``tuple_correlation``: the joint solve counts each tuple's information
     once (:func:`tuple_inflation`); ``False`` treats every edge as an independent measurement.
+    ``global_test``: level of step 6's global test (``None``: the pose covariances are never scaled).
     """
     import gtsam
 
@@ -376,6 +387,7 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
         factor_edges = [m for m, e in enumerate(idx) if int(tid[e]) in scale_key]
     graph = vals = None
     inflation: dict[int, float] = {}
+    fit = (float("nan"), 0.0, 1.0)
     if mode == "full" and factor_edges:  # (without a tuple of usable scale the translation-recovery poses stand)
         anchor = int(tid[idx[factor_edges[0]]])  # the global scale gauge: the first usable edge's tuple
         # the nodes the factors reach (and the gauge node); any other keeps its translation-recovery pose
@@ -443,20 +455,26 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
         for n in held:
             T_wc[n] = vals.atPose3(int(local[n])).matrix()
         scales = {k: float(np.exp(vals.atDouble(scale_key[k]))) for k in tuples}
+        ok_e = idx[np.asarray(factor_edges, np.int64)[inlier]]
+        fit = variance_factor(2.0 * sum(float(graph.at(2 + m).error(vals)) for m in np.flatnonzero(inlier)),
+                              np.column_stack([kj, ki])[ok_e], tid[ok_e], inflation, (int(comp[0]), anchor),
+                              global_test)
     pose_cov: dict[int, np.ndarray] = {}
     scale_prior = 0.0
     if graph is not None and covariance_of is not None:
         want = [int(n) for n in np.atleast_1d(np.asarray(covariance_of, np.int64)) if int(n) in index]
         want = [n for n in want if fused[index[n]] and vals.exists(int(local[index[n]]))]
         if want:
-            pose_cov, scale_prior = _pose_covariances(graph, vals, {n: int(local[index[n]]) for n in want},
-                                                      {n: T_wc[index[n], :3, :3] for n in want},
-                                                      [scale_key[k] for k in tuples if k != anchor])
+            pose_cov, scale_prior = pose_covariances(graph, vals, {n: int(local[index[n]]) for n in want},
+                                                     {n: T_wc[index[n], :3, :3] for n in want},
+                                                     [scale_key[k] for k in tuples if k != anchor])
+            pose_cov = {n: C * fit[2] for n, C in pose_cov.items()}
     T_cw = np.full((N, 4, 4), np.nan)
     T_cw[fused] = cw(T_wc[fused])
     return FusionResult(node_ids=node_ids, cam_from_world=T_cw, fused=fused, used=used, direction_inlier=inl,
                         gnc_weight=gnc_w, scales=scales, centres_sfm=centres_sfm, mode=mode, pose_covariance=pose_cov,
-                        tuple_inflation=inflation, scale_prior=scale_prior)
+                        tuple_inflation=inflation, scale_prior=scale_prior, variance_factor=fit[0],
+                        redundancy=fit[1], covariance_scale=fit[2])
 
 
 def tuple_inflation(frame_ids: np.ndarray, tuple_id: np.ndarray) -> dict[int, float]:
@@ -475,47 +493,6 @@ def tuple_inflation(frame_ids: np.ndarray, tuple_id: np.ndarray) -> dict[int, fl
         fk = f[t == k]
         out[int(k)] = len(fk) / max(len(np.unique(fk)) - 1, 1)
     return out
-
-
-#: stds of the weak log-scale priors under which step 6 takes the marginals when a piece's scale is free,
-#: tried in turn (10: a factor e^10 either way, next to nothing against any tuple the edges do scale; 1
-#: where edges of sub-millimetre sigmas make the system with the weaker one too ill-conditioned to factor)
-FREE_SCALE_PRIOR_STDS = (10.0, 1.0)
-
-
-def _pose_covariances(graph: Any, values: Any, keys: dict[int, int], R_wc: dict[int, np.ndarray],
-                      scale_keys: list[int]) -> tuple[dict[int, np.ndarray], float]:
-    """Step 6 of the module docstring: ROS-order world-axes 6x6 of the nodes ``keys`` (id -> graph key),
-    and the std of the weak priors on the log-scales ``scale_keys`` (the non-gauge tuples) they needed
-    (0: none)."""
-    import gtsam
-
-    marginals, prior = None, 0.0
-    try:
-        marginals = gtsam.Marginals(graph, values)
-    except RuntimeError:  # gtsam's IndeterminantLinearSystemException: typically a piece whose scale is free
-        for std in FREE_SCALE_PRIOR_STDS:
-            held = gtsam.NonlinearFactorGraph(graph)
-            weak = gtsam.noiseModel.Isotropic.Sigma(1, std)
-            for k in scale_keys:
-                held.add(gtsam.PriorFactorDouble(k, values.atDouble(k), weak))
-            try:
-                marginals, prior = gtsam.Marginals(held, values), std
-                break
-            except RuntimeError:
-                continue
-    if marginals is None:  # something else the edges barely hold: no covariance
-        return {}, 0.0
-    out = {}
-    for n, key in keys.items():
-        try:
-            C = np.asarray(marginals.marginalCovariance(key))  # (phi, rho), body axes: T_wc * Exp(xi)
-        except RuntimeError:  # the same exception for one node's block (the graph factored, its marginal did not)
-            continue
-        A = np.kron(np.eye(2), R_wc[n])  # to world axes: R dphi, R drho
-        Cw = A @ C @ A.T
-        out[n] = Cw[np.ix_(gtsam_permutation, gtsam_permutation)]  # its own inverse: gtsam -> ROS order
-    return out, prior
 
 
 def _gauss_newton(graph: Any, init: Any, iterations: int, rtol: float = 1e-6) -> Any:

@@ -375,7 +375,9 @@ def _node_class(managed: bool = False) -> type:
             elif self.pub_pose is not None:
                 self.health.set_value("pose", f"frame {newest}" + (
                     f" (a fused piece's scale is unobservable: marginals under a weak prior, std {res.scale_prior:g}, "
-                    "on the batch log-scales)" if res.scale_prior else ""))
+                    "on the batch log-scales)" if res.scale_prior else "") + (
+                    f" (the edges disagree more than their covariances say: marginals scaled by the variance factor "
+                    f"{res.covariance_scale:.3g}, global test)" if res.covariance_scale != 1.0 else ""))
                 k = int(np.flatnonzero(ids == newest)[0])
                 msg = PoseWithCovarianceStamped(header=est.header)
                 msg.pose.pose = poses[k]
@@ -386,6 +388,8 @@ def _node_class(managed: bool = False) -> type:
             self.health.record_latency(time.perf_counter() - t0)
             self.health.set_value("nodes", str(len(ids)))
             self.health.set_value("edges", str(len(fids)))
+            if res.redundancy > 0:  # full mode: the joint solve's a-posteriori variance factor (chi2 / r)
+                self.health.set_value("variance_factor", f"{res.variance_factor:.3g} on {res.redundancy:g} redundant dof")
 
         def _solver(self) -> None:
             while True:

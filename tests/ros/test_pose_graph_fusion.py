@@ -76,15 +76,18 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
         path = probe.got["/geocond/path"][-1]
         c = np.array([[ps.pose.position.x, ps.pose.position.y, ps.pose.position.z] for ps in path.poses])
         assert ate_sim3(c, camera_centers(T)[ids]) < 0.05
+        # the PoseArray and the estimate of the same solve come on topics of their own: they may arrive after the Path
+        assert probe.spin_until(lambda: len(probe.got["/geocond/poses"][-1].poses) == len(ids), 10, proc)
         arr = probe.got["/geocond/poses"][-1]
         assert len(arr.poses) == len(ids) and any(p.position.x != 0.0 for p in arr.poses)
-        assert probe.spin_until(lambda: bool(probe.got["/geocond/pose_graph"]), 10, proc)
+        assert probe.spin_until(lambda: len(probe.got["/geocond/pose_graph"][-1].frame_ids) == len(ids), 10, proc)
         est = probe.got["/geocond/pose_graph"][-1]
         assert est.solver == ("full:gnc_tls" if robust == "gnc" else "full:chordal_lm")
         # every window's estimate of a pair that overlapping windows share is a measurement of its own
         assert len(f) > len({(int(a), int(b)) for a, b in f}) and est.edges_used + est.edges_pruned == len(f)
         # the newest frame with its marginal covariance (the Path's last pose; a covariance growing from frame 0)
-        assert probe.spin_until(lambda: any(len(m.pose.covariance) == 36 for m in probe.got["/geocond/pose"]), 10, proc)
+        assert probe.spin_until(lambda: bool(probe.got["/geocond/pose"]) and
+                                probe.got["/geocond/pose"][-1].pose.pose == path.poses[-1].pose, 10, proc)
         last = probe.got["/geocond/pose"][-1]
         assert last.pose.pose == path.poses[-1].pose and last.header.frame_id == path.header.frame_id
         C = np.array(last.pose.covariance).reshape(6, 6)
@@ -92,6 +95,8 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
         want = f"frame {int(ids[-1])}"  # the node's diagnostics name the frame it published
         assert probe.spin_until(lambda: probe.last_diag("/pose_graph").get("pose") == want, 10, proc), \
             probe.last_diag("/pose_graph")
+        # edges far tighter than their covariances say: a variance factor below 1, the marginals left as they are
+        assert float(probe.last_diag("/pose_graph")["variance_factor"].split()[0]) < 1.0
         # latest-state topics are latched: a transient-local reader that joins after the solve still gets
         # the newest Path, pose and estimate (a volatile writer would not even match it)
         late = {topic: [] for topic in ("/geocond/path", "/geocond/pose", "/geocond/pose_graph")}
@@ -102,6 +107,52 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
         assert late["/geocond/path"][-1].poses == probe.got["/geocond/path"][-1].poses
         assert late["/geocond/pose"][-1].pose == probe.got["/geocond/pose"][-1].pose
         assert late["/geocond/pose_graph"][-1].frame_ids == probe.got["/geocond/pose_graph"][-1].frame_ids
+        assert proc.poll() is None, "pose_graph died"
+    finally:
+        probe.close()
+        rc, out = stop(proc)
+    assert rc == 0 and "Traceback" not in out, out
+
+
+def test_pose_graph_node_scales_the_pose_covariance_of_edges_noisier_than_they_say(rclpy_context):
+    """Edges whose errors are about 5 x the std their covariances give, through a real pose_graph process:
+    the global test rejects them, the diagnostics name the variance factor, and the published covariance
+    of the newest frame is the unscaled marginal times that factor (the core's ``fuse`` on the same edges
+    with ``global_test=None``)."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    from geocond_core.control.fusion import fuse
+    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
+    from node_harness import Probe, start_node, stop
+
+    T = trajectory(10)
+    f, Tr, tid, _ = window_edges(T, np.random.default_rng(6), rot_noise=0.01, t_noise=0.02)
+    cov = np.eye(6) * 0.002**2
+    newest = int(f.max())
+    proc = start_node("pose_graph", "--mode", "full", ros_args=("-p", "diagnostics_period:=0.2"))
+    probe = Probe(rclpy_context)
+    try:
+        pub = _edges_publisher(probe, proc, {"/geocond/pose": PoseWithCovarianceStamped})
+        for k in np.unique(tid):
+            edges = [_edge(f[e, 0], f[e, 1], Tr[e], 0.1, 0.9, EdgeReliability.KEEP, covariance=cov)
+                     for e in np.flatnonzero(tid == k)]
+            pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
+            probe.spin_for(0.2)
+
+        def scaled() -> bool:
+            return "marginals scaled by the variance factor" in str(probe.last_diag("/pose_graph").get("pose", ""))
+
+        assert probe.spin_until(scaled, 120, proc), probe.last_diag("/pose_graph")
+        assert probe.spin_until(lambda: bool(probe.got["/geocond/pose"]), 10, proc)
+        C = np.array(probe.got["/geocond/pose"][-1].pose.covariance).reshape(6, 6)
+        core = fuse(f, Tr, tid, np.full(len(f), 0.9), np.broadcast_to(cov, (len(f), 6, 6)), mode="full",
+                    covariance_of=[newest])
+        plain = fuse(f, Tr, tid, np.full(len(f), 0.9), np.broadcast_to(cov, (len(f), 6, 6)), mode="full",
+                     covariance_of=[newest], global_test=None)
+        assert core.covariance_scale > 5.0 and core.covariance_scale == core.variance_factor
+        np.testing.assert_allclose(C, core.pose_covariance[newest], rtol=1e-3, atol=1e-12)
+        np.testing.assert_allclose(C, plain.pose_covariance[newest] * core.covariance_scale, rtol=1e-3, atol=1e-12)
+        assert f"{core.covariance_scale:.3g}" in probe.last_diag("/pose_graph")["pose"]
         assert proc.poll() is None, "pose_graph died"
     finally:
         probe.close()

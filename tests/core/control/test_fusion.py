@@ -195,14 +195,16 @@ def test_robust_fusion_averages_rotations_robustly():
     assert np.mean(robust.gnc_weight[bad] < 0.5) > 0.9 and np.mean(robust.gnc_weight[good] > 0.5) > 0.9
 
 
-def _fused_nees(noise: str, tuple_correlation: bool, draws: int = 40) -> dict[int, list[float]]:
+def _fused_nees(noise: str, tuple_correlation: bool, draws: int = 40, error_factor: float = 1.0,
+                global_test: float | None = 0.95, fits: list | None = None) -> dict[int, list[float]]:
     """NEES of fused poses 5 and 10 under ``pose_covariance`` over ``draws`` Monte Carlo draws (relative to
     the first node, in the anchor tuple's scale: the solve's gauge). Windows of 5 frames every 2, each
     in a random scale (the first in 1: the anchor), all 10 pairs; ``noise="edge"``: each edge drawn as
     ``T_est = T_true Exp(-xi)``, ``xi ~ N(0, sigma^2 I)`` (ROS order, tuple units); ``"frame"``: as a
     backbone errs, one draw per frame ``T_k' = T_k Exp(eta_k)`` (gtsam order, ``eta ~ N(0, sigma^2 I)``)
     and the edges built from those poses, each with its first-order marginal ``2 sigma^2 Ad Ad^T`` (the
-    edges of a window then share their frames' errors)."""
+    edges of a window then share their frames' errors). ``error_factor``: the errors are drawn that many
+    times larger than the covariances say; ``fits`` collects each draw's ``(variance_factor, covariance_scale)``."""
     import gtsam
 
     from geocond_core.control.covariance import gtsam_permutation
@@ -212,6 +214,7 @@ def _fused_nees(noise: str, tuple_correlation: bool, draws: int = 40) -> dict[in
     Twc_g = invert_se3(T)
     pairs = np.array([(a, b) for a in range(5) for b in range(a + 1, 5)])
     sig, rng = 0.01, np.random.default_rng(0)
+    sig_err = sig * error_factor
     perm = np.ix_(gtsam_permutation, gtsam_permutation)
     nees: dict[int, list[float]] = {5: [], 10: []}
     for _ in range(draws):
@@ -224,17 +227,19 @@ def _fused_nees(noise: str, tuple_correlation: bool, draws: int = 40) -> dict[in
             if noise == "edge":
                 Tr = relative_poses(Tw, pairs)
                 for m in range(len(Tr)):
-                    xi = rng.normal(0, sig, 6)  # ROS order (rho, phi)
+                    xi = rng.normal(0, sig_err, 6)  # ROS order (rho, phi)
                     Tr[m] = Tr[m] @ np.linalg.inv(gtsam.Pose3.Expmap(np.r_[xi[3:], xi[:3]]).matrix())
                 C = np.broadcast_to(np.eye(6) * sig**2, (len(pairs), 6, 6))
             else:
-                Te = np.stack([Tk @ gtsam.Pose3.Expmap(rng.normal(0, sig, 6)).matrix() for Tk in Tw])
+                Te = np.stack([Tk @ gtsam.Pose3.Expmap(rng.normal(0, sig_err, 6)).matrix() for Tk in Tw])
                 Tr = relative_poses(Te, pairs)
                 Ad = [gtsam.Pose3(Tw[i]).AdjointMap() for i in pairs[:, 0]]  # xi = Ad_{T_i} (eta_i - eta_j)
                 C = np.stack([(2 * sig**2 * A @ A.T)[perm] for A in Ad])
             f.append(w[pairs]), Ts.append(Tr), tid.append(np.full(len(Tr), k)), covs.append(C), scl.append(s)
         r = fuse(np.concatenate(f), np.concatenate(Ts), np.concatenate(tid), None, np.concatenate(covs),
-                 mode="full", covariance_of=[5, 10, 99], tuple_correlation=tuple_correlation)
+                 mode="full", covariance_of=[5, 10, 99], tuple_correlation=tuple_correlation, global_test=global_test)
+        if fits is not None:
+            fits.append((r.variance_factor, r.covariance_scale))
         assert set(r.pose_covariance) == {5, 10}  # 99 is not a node
         assert r.tuple_inflation == ({k: 2.5 for k in range(len(f))} if tuple_correlation else {})
         Twc_f = invert_se3(r.cam_from_world)
@@ -258,8 +263,27 @@ def test_pose_covariances_are_consistent_with_the_fused_errors(noise, tuple_corr
     errors (every window's pairs built from its poses) with it (:func:`~geocond_core.control.fusion.tuple_inflation`).
     Marginals with the tuple scales held fixed (the route before the scales were variables) are far too
     small, and fail it."""
-    for n, v in _fused_nees(noise, tuple_correlation).items():
+    fits: list = []
+    for n, v in _fused_nees(noise, tuple_correlation, fits=fits).items():
         assert 3.5 < np.median(v) < 8.0 and np.mean(v) < 10.0, (n, np.median(v), np.mean(v))
+    # the edges agree with their covariances: sigma0^2 about 1, and the global test rarely scales anything
+    s2, scale = np.array(fits).T
+    assert 0.8 < np.mean(s2) < 1.25 and np.mean(scale == 1.0) >= 0.85, (np.mean(s2), np.mean(scale == 1.0))
+
+
+@pytest.mark.parametrize("noise, tuple_correlation", [("edge", False), ("frame", True)])
+def test_the_global_test_scales_the_pose_covariances_of_edges_noisier_than_they_say(noise, tuple_correlation):
+    """Errors drawn twice as large as the edges' covariances say: the fused poses' NEES is about four times
+    chi2(6)'s without the global test; with it, the a-posteriori variance factor (about 4) scales the
+    marginals back to chi2(6) (:func:`~geocond_core.control.fusion_marginals.variance_factor`)."""
+    fits: list = []
+    scaled = _fused_nees(noise, tuple_correlation, draws=20, error_factor=2.0, fits=fits)
+    s2, scale = np.array(fits).T
+    assert 3.0 < np.median(s2) < 5.5 and np.all(scale == s2), (np.median(s2), scale)
+    plain = _fused_nees(noise, tuple_correlation, draws=20, error_factor=2.0, global_test=None)
+    for n in scaled:
+        assert np.median(plain[n]) > 15.0, (n, np.median(plain[n]))
+        assert 3.5 < np.median(scaled[n]) < 8.0, (n, np.median(scaled[n]))
 
 
 def test_pose_covariances_of_correlated_edges_taken_as_independent_are_too_small():
@@ -302,21 +326,21 @@ def test_a_piece_whose_scale_is_free_gets_covariances_under_a_weak_scale_prior(m
     sub-millimetre sigmas on 5 of those streams), the next, firmer one of ``FREE_SCALE_PRIOR_STDS``."""
     from pathlib import Path
 
-    from geocond_core.control import fusion
+    from geocond_core.control import fusion_marginals
 
     z = np.load(Path(__file__).parent / "data" / "outdoor_9_refined_edges.npz")
     ids = np.unique(z["frame_ids"])
     args = (z["frame_ids"], z["T"], z["tuple_id"], z["weights"], z["covariance"])
     r = fuse(*args, mode="full", robust="gnc", covariance_of=ids)
-    assert r.scale_prior == fusion.FREE_SCALE_PRIOR_STDS[0] == 10
+    assert r.scale_prior == fusion_marginals.FREE_SCALE_PRIOR_STDS[0] == 10
     assert set(r.pose_covariance) == set(int(n) for n in r.node_ids[r.fused]) and len(r.pose_covariance) >= 14
     for C in r.pose_covariance.values():
         assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
     np.testing.assert_array_equal(r.cam_from_world, fuse(*args, mode="full", robust="gnc").cam_from_world)
-    monkeypatch.setattr(fusion, "FREE_SCALE_PRIOR_STDS", (1e9, 1.0))  # 1e9: no factorisation takes it
+    monkeypatch.setattr(fusion_marginals, "FREE_SCALE_PRIOR_STDS", (1e9, 1.0))  # 1e9: no factorisation takes it
     r1 = fuse(*args, mode="full", robust="gnc", covariance_of=ids)
     assert r1.scale_prior == 1.0 and set(r1.pose_covariance) == set(r.pose_covariance)
-    monkeypatch.setattr(fusion, "FREE_SCALE_PRIOR_STDS", (1e9,))
+    monkeypatch.setattr(fusion_marginals, "FREE_SCALE_PRIOR_STDS", (1e9,))
     assert fuse(*args, mode="full", robust="gnc", covariance_of=ids).pose_covariance == {}
     monkeypatch.undo()
     z = np.load(Path(__file__).parent / "data" / "outdoor_502_refined_edges.npz")
