@@ -198,8 +198,9 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
     REFINE when ``trusted_only``) for every setting. ``"_trajectories"`` (one per stream): ``gt (N, 3)``
     camera centres and, per setting, its fused centres aligned onto them (NaN rows: frames not fused).
     Full mode also scores the fused poses' covariances: ``"fused_rotation_nees"``, per setting the
-    median and chi2(3) 95 % coverage of :func:`fused_rotation_nees` over every test stream's frames
-    (and ``"{setting}_rotation_nees"`` per stream). ``tuple_correlation``: that of
+    median and chi2(3) 95 % coverage of :func:`fused_rotation_nees` over every test stream's frames,
+    the same before the global test's factor (``"without_global_test"``) and the number of streams it
+    scaled (and ``"{setting}_rotation_nees"``, ``"{setting}_covariance_scale"`` per stream). ``tuple_correlation``: that of
     :func:`~geocond_core.control.fusion.fuse`. Every tuple's estimate of a pair is fused, as the
     pose_graph node's full mode fuses them; ``one_per_pair`` keeps only the lowest-``u`` one of the
     pair (:func:`~geocond_core.control.edge_graph.lowest_per_pair`, the node's rotation-mode rule)."""
@@ -211,6 +212,7 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
     scale_std = relative_length_std(val)
     rows, trajectories = [], []
     nees: dict[str, list[np.ndarray]] = {s: [] for s in SETTINGS}
+    unscaled: dict[str, list[np.ndarray]] = {s: [] for s in SETTINGS}  # the same, before the global test's factor
     for k, e in enumerate(test):
         m = ((e["decision"] == KEEP) | (e["decision"] == REFINE)) if trusted_only else np.ones(len(e["u"]), bool)
         if one_per_pair:
@@ -228,6 +230,8 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
                          covariance_of=np.unique(e["frame_ids"][m]) if mode == "full" else None)
                 if mode == "full":
                     nees[s].append(fused_rotation_nees(r, e["gt_cam_from_world"]))
+                    unscaled[s].append(nees[s][-1] * r.covariance_scale)
+                    row[f"{s}_covariance_scale"] = float(r.covariance_scale)
                     row[f"{s}_rotation_nees"] = float(np.median(nees[s][-1])) if len(nees[s][-1]) else float("nan")
                 ids = r.node_ids[r.fused]
                 row[s] = ate_sim3(r.centres[r.fused], gt_c[ids]) if len(ids) >= 3 else float("nan")
@@ -246,8 +250,12 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
            "one_per_pair": one_per_pair,
            "_trajectories": trajectories}
     if mode == "full":
-        pooled = {s: np.concatenate(v) if v else np.zeros(0) for s, v in nees.items()}
-        out["fused_rotation_nees"] = {s: {"n": int(len(v)), "median": float(np.median(v)) if len(v) else float("nan"),
-                                          "coverage95": float(np.mean(v <= chi2.ppf(0.95, 3))) if len(v) else float("nan")}
-                                      for s, v in pooled.items()}
+        def summary(v: list[np.ndarray]) -> dict[str, Any]:
+            a = np.concatenate(v) if v else np.zeros(0)
+            return {"n": int(len(a)), "median": float(np.median(a)) if len(a) else float("nan"),
+                    "coverage95": float(np.mean(a <= chi2.ppf(0.95, 3))) if len(a) else float("nan")}
+
+        out["fused_rotation_nees"] = {s: summary(nees[s]) | {
+            "without_global_test": summary(unscaled[s]),
+            "streams_scaled": int(sum(r.get(f"{s}_covariance_scale", 1.0) != 1.0 for r in rows))} for s in SETTINGS}
     return out

@@ -77,9 +77,15 @@ def write_fusion_report(out_dir: str | Path, res: Mapping[str, Any], title: str,
                else "every edge taken as independent (`--independent-edges`)")
         lines += ["", "Fused poses' covariances (full route, " + how + "): NEES of every test stream's fused "
                   "rotations but the gauge frame under their marginal (rotation block of `pose_covariance`), "
-                  "chi2(3) median 2.37:", "",
-                  "| setting | frames | NEES median | 95 % coverage |", "|---|---|---|---|"]
-        lines += [f"| {s} | {fn[s]['n']} | {fn[s]['median']:.2f} | {fn[s]['coverage95']:.3f} |" for s in SETTINGS]
+                  "chi2(3) median 2.37; the marginals of a stream whose edges fail the global test scaled by its "
+                  "variance factor (`control.fusion_marginals.variance_factor`), and before that:", "",
+                  "| setting | frames | NEES median | 95 % coverage | streams scaled | without the global test |",
+                  "|---|---|---|---|---|---|"]
+        for s in SETTINGS:
+            w = fn[s].get("without_global_test")
+            lines.append(f"| {s} | {fn[s]['n']} | {fn[s]['median']:.2f} | {fn[s]['coverage95']:.3f} | "
+                         f"{fn[s].get('streams_scaled', 0)} | " +
+                         (f"{w['median']:.2f} / {w['coverage95']:.3f} |" if w else "- |"))
     if res["full"].get("_trajectories"):
         trajectory_figure(paths["fusion_trajectories"], res["full"])
         lines += ["", "![fused trajectories](fusion_trajectories.png)"]

@@ -75,10 +75,17 @@ def test_fusion_cli_on_scene_folders_writes_the_report_and_the_trajectory_figure
     row = metrics["full"]["streams"][0]
     assert row["name"] == "test" and set(SETTINGS) <= set(row)
     assert all(np.isfinite(row[s]) and row[f"{s}_nodes"] >= 3 for s in SETTINGS)
+    # the fused poses' covariances with and without the global test's factor (the same where it did not scale)
+    fn = metrics["full"]["fused_rotation_nees"]
+    for s in SETTINGS:
+        scale, w = row[f"{s}_covariance_scale"], fn[s]["without_global_test"]
+        assert scale >= 1.0 and fn[s]["streams_scaled"] == int(scale != 1.0) and w["n"] == fn[s]["n"]
+        assert (w["median"] == pytest.approx(fn[s]["median"] * scale)) if fn[s]["n"] else True
     assert "_trajectories" not in metrics["full"]
     assert (out / "fusion_trajectories.png").stat().st_size > 1000
     report = (out / "report.md").read_text()
     assert "real scenes" in report and "| test |" in report and "fusion_trajectories.png" in report
+    assert "without the global test" in report
     capsys.readouterr()
     assert main(["covariance", "fusion", "--model", MODEL, "--val-folder", str(folders / "val"),
                  "--report", str(tmp_path / "other")]) == 2
