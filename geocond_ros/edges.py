@@ -22,7 +22,7 @@ from geocond_core.errors import InputError
 from geocond_core.learn.features import FEATURE_NAMES
 from geocond_core.learn.head import GeoCondModel
 from geocond_core.prediction import Prediction
-from geocond_core.control.covariance import direction_shift_deg, uses_ba_covariance  # the latter re-exported
+from geocond_core.control.covariance import uses_ba_covariance  # re-exported: the nodes' import
 from geocond_core.control.decisions import PRUNE, REFINE, REQUEST_VIEWS, DecisionPolicy, EdgeAssessment, assess
 from geocond_ros.conversions import (MessageError, backbone_output_to_prediction, covariance_from_uncertainty,
                                      edge_frame_ids, image_batch_to_arrays, transform_to_matrix)
@@ -144,17 +144,14 @@ def edge_covariances(result: BatchResult, covariance_model: Any = None) -> np.nd
 
     With a :class:`~geocond_core.control.covariance.CovarianceModel`: its calibrated covariance of
     ``T_true = T_est Exp(xi)`` (bundle adjustment's own for the refined edges that have ``ba_var``,
-    when the model has ``ba_scales``; direction unknown where BA moved a refined edge's direction too far:
-    :attr:`~geocond_core.control.covariance.CovarianceModel.max_refinement_shift_deg`); without one: the
-    u-derived isotropic fallback
+    when the model has ``ba_scales``); without one: the u-derived isotropic fallback
     (:func:`~geocond_ros.conversions.covariance_from_uncertainty`).
     """
     a = result.assessment
     T_rec = np.where(result.refined[:, None, None], result.T_refined, a.T_ff)
     if covariance_model is None:
         return covariance_from_uncertainty(a.u, np.linalg.norm(T_rec[:, :3, 3], axis=1))
-    cov = covariance_model.covariance(a.phi, a.u, a.g, result.refined.astype(np.float64), T_rec, ba=result.ba_var,
-                                      shift_deg=direction_shift_deg(result.T_refined, a.T_ff))
+    cov = covariance_model.covariance(a.phi, a.u, a.g, result.refined.astype(np.float64), T_rec, ba=result.ba_var)
     return cov.reshape(len(cov), 36)
 
 

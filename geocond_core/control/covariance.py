@@ -69,8 +69,7 @@ __all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError
            "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
            "nees", "coverage", "fit_ba_scales", "table_errors", "fit_covariance_model", "save_covariance_model",
            "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "valid_ba_rows",
-           "uses_ba_covariance", "recommended_variances", "load_head_and_covariance", "direction_shift_deg",
-           "DIRECTION_UNKNOWN_VAR"]
+           "uses_ba_covariance", "recommended_variances", "load_head_and_covariance"]
 
 FORMAT = "geocond-covariance"
 FORMAT_VERSION = 1
@@ -83,9 +82,6 @@ CHI2_MEDIAN: Mapping[str, float] = {"rotation": 2.365973884375338, "direction": 
 #: model inputs: the conditioning features (some log1p-transformed), u, g, refined flag
 INPUT_NAMES: tuple[str, ...] = tuple(FEATURE_NAMES) + ("u", "g", "refined")
 _LOG1P = ("parallax", "baseline", "rel_rotation", "head_corr_rot", "head_corr_trans")
-#: variance [rad^2] per direction tangent of an edge whose direction is unknown (std 1 rad, as
-#: ``scale_std`` 1.0 says "length unknown"): see :attr:`CovarianceModel.max_refinement_shift_deg`
-DIRECTION_UNKNOWN_VAR = 1.0
 #: ROS (x, y, z, rx, ry, rz) -> gtsam Pose3 tangent (rx, ry, rz, x, y, z)
 gtsam_permutation = np.array([3, 4, 5, 0, 1, 2])
 
@@ -156,12 +152,6 @@ def error_vectors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[np.ndarray, np
     zero = (np.linalg.norm(t_e, axis=-1) == 0) | (np.linalg.norm(t_g, axis=-1) == 0)
     delta[zero] = 0.0
     return phi, delta
-
-
-def direction_shift_deg(T_refined: np.ndarray, T_ff: np.ndarray) -> np.ndarray:
-    """Angle [deg] ``(P,)`` between the translation directions of two estimates of the same relative poses
-    (``(P, 4, 4)`` or pose encodings ``(P, 7)``): how far bundle adjustment moved each edge's direction."""
-    return np.degrees(np.linalg.norm(error_vectors(T_refined, T_ff)[1], axis=1))
 
 
 def assemble_covariance(variances: np.ndarray, T_est: np.ndarray, scale_std: float = 1.0) -> np.ndarray:
@@ -240,13 +230,7 @@ class CovarianceModel:
     ``head_model_id``: the head whose outputs it reads; ``data``: provenance and metrics;
     ``ba_scales``: per block, the factor (pixel variance) on bundle adjustment's own unit-noise
     variances (:func:`geocond_core.control.ba_covariance.ba_variances`), used for refined edges that
-    have them (None: the MLP for all); ``max_refinement_shift_deg``: a refined edge whose translation
-    direction bundle adjustment moved by more than this [deg] from the feed-forward one gets
-    :data:`DIRECTION_UNKNOWN_VAR` in its direction block (the feed-forward pose was grossly off, and BA
-    started from it lands in a wrong basin as often as not: on the rendered test split 20 of the 24
-    trusted edges off by more than 10 deg, on the demo bag 27 of the 28 refined edges it catches; the
-    rotation keeps BA's variance: such edges' rotations are mostly right); 10 deg, the gross direction
-    error of the consistency checks; inf: never.
+    have them (None: the MLP for all).
     """
 
     mean: np.ndarray
@@ -262,7 +246,6 @@ class CovarianceModel:
     min_log_var: float = math.log(1e-10)
     max_log_var: float = math.log(10.0)
     ba_scales: Mapping[str, float] | None = None
-    max_refinement_shift_deg: float = 10.0
 
     def raw_log_variances(self, x: np.ndarray) -> np.ndarray:
         """Uncalibrated log-variances ``(P, 5)`` of raw inputs ``x (P, 10)``."""
@@ -271,20 +254,16 @@ class CovarianceModel:
         return np.clip(h @ self.W2.T + self.b2, self.min_log_var, self.max_log_var)
 
     def variances(self, phi: np.ndarray, u: np.ndarray, g: np.ndarray, refined: np.ndarray,
-                  calibrated: bool = True, ba: np.ndarray | None = None,
-                  shift_deg: np.ndarray | None = None) -> np.ndarray:
+                  calibrated: bool = True, ba: np.ndarray | None = None) -> np.ndarray:
         """Variances ``(P, 5)`` [rad^2]: ``rx, ry, rz`` (camera-i axes), direction ``b1, b2``.
 
         ``ba (P, 5)``: bundle adjustment's unit-noise variances of the refined poses (NaN rows
         elsewhere); with :attr:`ba_scales` (and ``calibrated``) the refined rows that have them get
-        ``ba * ba_scales`` instead of the MLP's. ``shift_deg (P,)``: how far BA moved each edge's translation
-        direction (:func:`direction_shift_deg`; calibrated only): a refined row beyond
-        :attr:`max_refinement_shift_deg` gets :data:`DIRECTION_UNKNOWN_VAR` in its direction block.
+        ``ba * ba_scales`` instead of the MLP's.
         """
-        return self.input_variances(model_inputs(phi, u, g, refined), calibrated, ba, shift_deg)
+        return self.input_variances(model_inputs(phi, u, g, refined), calibrated, ba)
 
-    def input_variances(self, x: np.ndarray, calibrated: bool = True, ba: np.ndarray | None = None,
-                        shift_deg: np.ndarray | None = None) -> np.ndarray:
+    def input_variances(self, x: np.ndarray, calibrated: bool = True, ba: np.ndarray | None = None) -> np.ndarray:
         """:meth:`variances` of raw inputs ``x (P, 10)`` (:func:`model_inputs`; the last column is ``refined``)."""
         var = np.exp(self.raw_log_variances(x))
         if calibrated:
@@ -295,19 +274,7 @@ class CovarianceModel:
                 b = np.asarray(ba, np.float64)
                 for block, cols in BLOCKS.items():
                     var[np.ix_(use, list(cols))] = b[np.ix_(use, list(cols))] * float(self.ba_scales[block])
-            lost = self.direction_lost(shift_deg, x[:, -1])
-            var[np.ix_(lost, list(BLOCKS["direction"]))] = DIRECTION_UNKNOWN_VAR
         return var
-
-    def direction_lost(self, shift_deg: np.ndarray | None, refined: np.ndarray) -> np.ndarray:
-        """``(P,)`` bool: the refined rows whose direction BA moved beyond :attr:`max_refinement_shift_deg`."""
-        P = len(np.atleast_1d(refined))
-        if shift_deg is None:
-            return np.zeros(P, bool)
-        d = np.asarray(shift_deg, np.float64).reshape(-1)
-        if d.shape != (P,):
-            raise CovarianceError(f"shift_deg: expected ({P},), got {d.shape}")
-        return (np.asarray(refined) > 0.5) & (np.nan_to_num(d, nan=0.0) > self.max_refinement_shift_deg)
 
     def uses_ba(self, ba: np.ndarray | None, refined: np.ndarray) -> np.ndarray:
         """``(P,)`` bool: the rows whose variances come from bundle adjustment (see :meth:`variances`)."""
@@ -320,11 +287,10 @@ class CovarianceModel:
         return (np.asarray(refined) > 0.5) & valid_ba_rows(b)
 
     def covariance(self, phi: np.ndarray, u: np.ndarray, g: np.ndarray, refined: np.ndarray,
-                   T_est: np.ndarray, ba: np.ndarray | None = None, shift_deg: np.ndarray | None = None) -> np.ndarray:
+                   T_est: np.ndarray, ba: np.ndarray | None = None) -> np.ndarray:
         """Calibrated 6x6 covariances ``(P, 6, 6)``, ROS order, of the recommended poses ``T_est (P,4,4)``
-        (``ba``, ``shift_deg``: see :meth:`variances`)."""
-        return assemble_covariance(self.variances(phi, u, g, refined, ba=ba, shift_deg=shift_deg), T_est,
-                                   self.scale_std)
+        (``ba``: see :meth:`variances`)."""
+        return assemble_covariance(self.variances(phi, u, g, refined, ba=ba), T_est, self.scale_std)
 
     def check_head(self, head_model_id: str) -> None:
         """Raise :class:`CovarianceError` when this model was trained on another head's outputs."""
@@ -347,9 +313,7 @@ def save_covariance_model(model: CovarianceModel, path: str | Path) -> Path:
                "W1": model.W1.tolist(), "b1": model.b1.tolist(), "W2": model.W2.tolist(), "b2": model.b2.tolist(),
                "scales": dict(model.scales), "scale_std": model.scale_std, "head_model_id": model.head_model_id,
                "min_log_var": model.min_log_var, "max_log_var": model.max_log_var, "data": dict(model.data),
-               "ba_scales": dict(model.ba_scales) if model.ba_scales is not None else None,
-               "max_refinement_shift_deg": (model.max_refinement_shift_deg if math.isfinite(model.max_refinement_shift_deg)
-                                            else None)}  # null: never
+               "ba_scales": dict(model.ba_scales) if model.ba_scales is not None else None}
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(payload, indent=1) + "\n")
     tmp.replace(path)
@@ -378,7 +342,6 @@ def load_covariance_model(path: str | Path, head_model_id: str | None = None) ->
         scales = {b: float(d["scales"][b]) for b in BLOCKS}
         scale_std = float(d["scale_std"])
         ba_scales = None if d.get("ba_scales") is None else {b: float(d["ba_scales"][b]) for b in BLOCKS}
-        max_shift = float(d.get("max_refinement_shift_deg", 10.0) or math.inf)  # older files: 10; null: never
     except (KeyError, TypeError, ValueError) as exc:
         raise CovarianceError(f"{path}: missing or malformed field ({type(exc).__name__}: {exc})") from exc
     n_in, H = len(INPUT_NAMES), len(arr["b1"])
@@ -394,12 +357,9 @@ def load_covariance_model(path: str | Path, head_model_id: str | None = None) ->
         raise CovarianceError(f"{path}: scales {scales} and scale_std {scale_std} must be finite and > 0")
     if ba_scales is not None and not all(math.isfinite(s) and s > 0 for s in ba_scales.values()):
         raise CovarianceError(f"{path}: ba_scales {ba_scales} must be finite and > 0")
-    if not max_shift > 0:
-        raise CovarianceError(f"{path}: max_refinement_shift_deg {max_shift} must be > 0 (inf: never)")
     model = CovarianceModel(scales=scales, scale_std=scale_std, head_model_id=str(d.get("head_model_id", "")),
                             data=dict(d.get("data", {})), min_log_var=float(d.get("min_log_var", math.log(1e-10))),
-                            max_log_var=float(d.get("max_log_var", math.log(10.0))), ba_scales=ba_scales,
-                            max_refinement_shift_deg=max_shift, **arr)
+                            max_log_var=float(d.get("max_log_var", math.log(10.0))), ba_scales=ba_scales, **arr)
     if head_model_id is not None:
         model.check_head(head_model_id)
     return model
@@ -422,8 +382,8 @@ def table_errors(table: Any, head: Any, policy: Any = None) -> dict[str, np.ndar
     Returns ``x_ff``/``x_ba (P, 10)`` inputs (``refined`` 0 / 1), ``e_ff``/``e_ba (P, 5)`` errors
     (``phi`` then ``delta``, rad) of the feed-forward and bundle-adjusted poses, ``decision (P,)``,
     ``trusted (P,)`` (KEEP / REFINE), ``recommended_ba (P,)`` (REFINE: the BA pose is the one
-    recommended), ``u``, ``g``, ``shift_deg (P,)`` (:func:`direction_shift_deg` of the BA pose from the
-    feed-forward one) and ``ba_var (P, 5)``: the table's ``ba_var`` column (NaN when it has none).
+    recommended), ``u``, ``g``, and ``ba_var (P, 5)``: the table's ``ba_var`` column (NaN when it
+    has none).
     """
     from geocond_core.control.decisions import KEEP, REFINE, DecisionPolicy, decide
 
@@ -441,7 +401,6 @@ def table_errors(table: Any, head: Any, policy: Any = None) -> dict[str, np.ndar
             "e_ff": np.column_stack([phi_ff, d_ff]), "e_ba": np.column_stack([phi_ba, d_ba]),
             "decision": decision, "trusted": (decision == KEEP) | (decision == REFINE),
             "recommended_ba": decision == REFINE, "u": u, "g": g,
-            "shift_deg": direction_shift_deg(table["psi_ba"], table["psi"]),
             "ba_var": np.asarray(table["ba_var"], np.float64) if "ba_var" in table.columns else np.full((len(u), 5), np.nan)}
 
 
@@ -457,7 +416,7 @@ def recommended_variances(te: Mapping[str, np.ndarray],
     calibrated variances ``(P, 5)`` of it (BA's own where the model has ``ba_scales``), and ``uses_ba (P,)``,
     where they are BA's."""
     x, e = _recommended(te)
-    return (e, covariance_model.input_variances(x, ba=te["ba_var"], shift_deg=te.get("shift_deg")),
+    return (e, covariance_model.input_variances(x, ba=te["ba_var"]),
             covariance_model.uses_ba(te["ba_var"], x[:, -1]))
 
 
@@ -533,11 +492,8 @@ def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, s
                            head_model_id=head.model_id, data=data, ba_scales=ba_scales)
 
 
-def _ba_rows(te: Mapping[str, np.ndarray], keep: np.ndarray, max_shift_deg: float = 10.0) -> np.ndarray:
-    """Trusted refined rows with BA variances, but those whose direction BA moved beyond ``max_shift_deg``
-    (their direction block is not BA's: :attr:`CovarianceModel.max_refinement_shift_deg`)."""
-    shift = te.get("shift_deg", np.zeros(len(keep)))
-    return keep & te["trusted"] & te["recommended_ba"] & valid_ba_rows(te["ba_var"]) & ~(shift > max_shift_deg)
+def _ba_rows(te: Mapping[str, np.ndarray], keep: np.ndarray) -> np.ndarray:
+    return keep & te["trusted"] & te["recommended_ba"] & valid_ba_rows(te["ba_var"])
 
 
 def fit_ba_scales(val: Mapping[str, np.ndarray], keep: np.ndarray | None = None) -> dict[str, float]:

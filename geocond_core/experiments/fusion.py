@@ -62,7 +62,7 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
     """
     from geocond_core.backbones import make_backbone
     from geocond_core.control.decisions import REFINE, DecisionPolicy, assess
-    from geocond_core.control.covariance import direction_shift_deg, uses_ba_covariance
+    from geocond_core.control.covariance import uses_ba_covariance
     from geocond_core.control.refine import refine_edges
 
     n_frames = len(images)
@@ -79,9 +79,8 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
             T, refined, ba_var = refine_edges(list(images[ids]), K[ids], ids, a.pairs, a.T_ff,
                                               covariance=uses_ba_covariance(covariance_model))
         flag = refined.astype(np.float64)
-        shift = direction_shift_deg(T, a.T_ff)
-        var = covariance_model.variances(a.phi, a.u, a.g, flag, ba=ba_var, shift_deg=shift)
-        cov = covariance_model.covariance(a.phi, a.u, a.g, flag, T, ba=ba_var, shift_deg=shift)
+        var = covariance_model.variances(a.phi, a.u, a.g, flag, ba=ba_var)
+        cov = covariance_model.covariance(a.phi, a.u, a.g, flag, T, ba=ba_var)
         parts.append({"var_geocond": var, "frame_ids": a.frame_ids.astype(np.int64), "T": T, "tuple_id": np.full(len(a.u), k),
                       "u": a.u, "weight": a.weight, "decision": a.decision, "num_inliers": n_inl.astype(np.float64),
                       "cov_geocond": cov, "phi": a.phi, "refined": refined})

@@ -125,20 +125,3 @@ def test_refined_edges_carry_bundle_adjustments_own_covariance():
                                res.ba_var[has, :3] * cov_model.ba_scales["rotation"], rtol=1e-12)
     np.testing.assert_array_equal(C[~has], C0[~has])
     assert not np.allclose(C[has], C0[has])
-    # an edge whose direction BA had moved by 34 deg: its direction is published as unknown, its rotation is BA's
-    from dataclasses import replace
-
-    from geocond_core.control.covariance import DIRECTION_UNKNOWN_VAR
-    from geocond_core.geometry import so3_exp
-
-    k = int(np.flatnonzero(has)[0])
-    t = res.T_refined[k, :3, 3]
-    axis = np.cross(t, [1.0, 0.0, 0.0])
-    T_moved = res.T_refined.copy()
-    T_moved[k, :3, 3] = so3_exp(axis / np.linalg.norm(axis) * 0.6) @ t
-    Cm = edge_covariances(replace(res, T_refined=T_moved), cov_model).reshape(-1, 6, 6)
-    np.testing.assert_array_equal(Cm[k, 3:, 3:], C[k, 3:, 3:])
-    # the translation block: (2 tangents x DIRECTION_UNKNOWN_VAR + scale_std^2 along t) |t|^2, from (small + scale_std^2) |t|^2
-    expected = (2 * DIRECTION_UNKNOWN_VAR + cov_model.scale_std**2) * (t @ t)
-    assert np.trace(Cm[k, :3, :3]) == pytest.approx(expected, rel=1e-9) and np.trace(C[k, :3, :3]) < expected / 2.5
-    np.testing.assert_array_equal(np.delete(Cm, k, 0), np.delete(C, k, 0))

@@ -226,9 +226,6 @@ def test_model_uses_ba_variances_for_refined_edges_and_keeps_them_on_disk(fitted
     scales = C.fit_ba_scales(te)
     for s in scales.values():
         assert 3.0 < s < 5.5
-    # rows whose direction BA moved beyond the model's limit are not BA's to calibrate: gross errors there change nothing
-    wild = dict(te, shift_deg=np.where(np.arange(P) % 5 == 0, 45.0, 1.0), e_ba=np.where((np.arange(P) % 5 == 0)[:, None], 1.0, err))
-    assert C.fit_ba_scales(wild) == C.fit_ba_scales(dict(te, shift_deg=wild["shift_deg"]))
     mb = replace(m, ba_scales=scales)
     refined = (np.arange(P) % 2).astype(float)
     ba_some = ba.copy()
@@ -251,38 +248,6 @@ def test_model_uses_ba_variances_for_refined_edges_and_keeps_them_on_disk(fitted
         C.load_covariance_model(tmp_path / "bad.json")
     with pytest.raises(C.CovarianceError, match="ba: expected"):
         mb.variances(*args, ba=ba[:3])
-    # a refined edge whose direction BA moved beyond max_refinement_shift_deg: direction unknown, rotation BA's
-    shift = np.where(np.arange(P) % 3 == 0, 25.0, 3.0)
-    vs = mb.variances(*args, ba=ba_some, shift_deg=shift)
-    lost = (refined > 0.5) & (shift > 10.0)
-    assert lost.any() and (~lost & (refined > 0.5)).any()
-    assert np.all(vs[lost, 3:] == C.DIRECTION_UNKNOWN_VAR)
-    np.testing.assert_array_equal(vs[:, :3], v[:, :3])
-    np.testing.assert_array_equal(vs[~lost], v[~lost])  # unrefined rows never, whatever their shift
-    never = replace(mb, max_refinement_shift_deg=float("inf"))
-    np.testing.assert_array_equal(never.variances(*args, ba=ba_some, shift_deg=shift), v)
-    assert C.load_covariance_model(C.save_covariance_model(never, tmp_path / "n.cov.json")).max_refinement_shift_deg \
-        == float("inf")  # stored as null
-    old = {k: val for k, val in d.items() if k != "max_refinement_shift_deg"}  # a file written before the field
-    (tmp_path / "old.json").write_text(json.dumps(old))
-    assert C.load_covariance_model(tmp_path / "old.json").max_refinement_shift_deg == 10.0
-    (tmp_path / "bad.json").write_text(json.dumps(dict(d, max_refinement_shift_deg=-1)))
-    with pytest.raises(C.CovarianceError, match="max_refinement_shift_deg"):
-        C.load_covariance_model(tmp_path / "bad.json")
-    with pytest.raises(C.CovarianceError, match="shift_deg: expected"):
-        mb.variances(*args, ba=ba_some, shift_deg=shift[:3])
-
-
-def test_direction_shift_is_the_angle_between_the_two_translations():
-    rng = np.random.default_rng(5)
-    T_a = np.stack([_random_pose(rng) for _ in range(10)])
-    T_b = T_a.copy()
-    axis = np.cross(T_a[:, :3, 3], rng.normal(size=(10, 3)))
-    ang = np.radians(np.linspace(1, 170, 10))
-    for k in range(10):  # rotate t about an axis orthogonal to it: the direction moves by ang[k]
-        T_b[k, :3, 3] = so3_exp(axis[k] / np.linalg.norm(axis[k]) * ang[k]) @ T_a[k, :3, 3] * 2.0
-    np.testing.assert_allclose(C.direction_shift_deg(T_b, T_a), np.degrees(ang), atol=1e-6)
-    np.testing.assert_allclose(C.direction_shift_deg(pose_encoding(T_b), pose_encoding(T_a)), np.degrees(ang), atol=1e-5)
 
 
 def test_load_head_and_covariance_reads_the_file_beside_the_checkpoint_and_checks_its_head():
