@@ -35,7 +35,7 @@ FREE_SCALE_PRIOR_STDS = (10.0, 1.0)
 
 
 def pose_covariances(graph: Any, values: Any, keys: dict[int, int], R_wc: dict[int, np.ndarray],
-                      scale_keys: list[int]) -> tuple[dict[int, np.ndarray], float]:
+                     scale_keys: list[int]) -> tuple[dict[int, np.ndarray], float]:
     """ROS-order world-axes 6x6 marginals of the nodes ``keys`` (id -> graph key) of the joint graph at
     ``values`` (``R_wc``: id -> world-from-camera rotation ``(3, 3)``), and the std of the weak priors on
     the log-scales ``scale_keys`` (the non-gauge tuples) they needed (0: none); nodes whose marginal
