@@ -440,8 +440,8 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
         graph.add(prior)
         graph.add(gtsam.PriorFactorDouble(scale_key[anchor], float(np.log(scales[anchor])),
                                           gtsam.noiseModel.Isotropic.Sigma(1, 1e-6)))
+        ok_e = idx[np.asarray(factor_edges, np.int64)[inlier]]  # the inlier edges: inflation and the global test
         if tuple_correlation:
-            ok_e = idx[np.asarray(factor_edges, np.int64)[inlier]]
             inflation = tuple_inflation(f[ok_e], tid[ok_e])
         for m, ok in zip(factor_edges, inlier):  # GNC's outliers stay, at 1e-6 of their weight
             e = idx[m]
@@ -455,7 +455,6 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
         for n in held:
             T_wc[n] = vals.atPose3(int(local[n])).matrix()
         scales = {k: float(np.exp(vals.atDouble(scale_key[k]))) for k in tuples}
-        ok_e = idx[np.asarray(factor_edges, np.int64)[inlier]]
         fit = variance_factor(2.0 * sum(float(graph.at(2 + m).error(vals)) for m in np.flatnonzero(inlier)),
                               np.column_stack([kj, ki])[ok_e], tid[ok_e], inflation, (int(comp[0]), anchor),
                               global_test)

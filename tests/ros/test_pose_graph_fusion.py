@@ -25,6 +25,19 @@ def _edge(i: int, j: int, T_ij: np.ndarray, u: float, weight: float, decision: i
     return x
 
 
+def _publish_tuples(probe, pub, frame_ids, T, tuple_id, decision: int, weights=None, covariances=None) -> None:
+    """One EdgeReliabilityArray per tuple (batch id = tuple id) of the edges ``frame_ids (P, 2)``, ``T (P, 4, 4)``:
+    u 0.1, weight 0.9 (or ``weights[e]``), ``decision``, covariance ``covariances[e]`` (default: :func:`_edge`'s)."""
+    from msg_defs.msg import EdgeReliabilityArray
+
+    for k in np.unique(tuple_id):
+        edges = [_edge(frame_ids[e, 0], frame_ids[e, 1], T[e], 0.1, 0.9 if weights is None else float(weights[e]),
+                       decision, covariance=None if covariances is None else covariances[e])
+                 for e in np.flatnonzero(tuple_id == k)]
+        pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
+        probe.spin_for(0.2)
+
+
 def _edges_publisher(probe, proc, outputs):
     """Collect ``outputs`` ({topic: type}) and return a publisher of /geocond/edges the node subscribes to."""
     from geocond_ros.qos import latched_qos, output_qos
@@ -50,7 +63,7 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
     from nav_msgs.msg import Path as PathMsg
 
     from geocond_ros.qos import latched_qos
-    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray, PoseGraphEstimate
+    from msg_defs.msg import EdgeReliability, PoseGraphEstimate
     from node_harness import Probe, start_node, stop
 
     T = trajectory(10)
@@ -63,10 +76,7 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
         pub = _edges_publisher(probe, proc, {"/geocond/path": PathMsg, "/geocond/poses": PoseArray,
                                              "/geocond/pose_graph": PoseGraphEstimate,
                                              "/geocond/pose": PoseWithCovarianceStamped})
-        for k in np.unique(tid):  # one array per tuple (batch id = tuple)
-            edges = [_edge(f[e, 0], f[e, 1], Tr[e], 0.1, 0.9, EdgeReliability.KEEP) for e in np.flatnonzero(tid == k)]
-            pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
-            probe.spin_for(0.2)
+        _publish_tuples(probe, pub, f, Tr, tid, EdgeReliability.KEEP)
 
         def complete() -> bool:
             p = probe.got["/geocond/path"]
@@ -122,7 +132,7 @@ def test_pose_graph_node_scales_the_pose_covariance_of_edges_noisier_than_they_s
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
     from geocond_core.control.fusion import fuse
-    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
+    from msg_defs.msg import EdgeReliability
     from node_harness import Probe, start_node, stop
 
     T = trajectory(10)
@@ -133,11 +143,7 @@ def test_pose_graph_node_scales_the_pose_covariance_of_edges_noisier_than_they_s
     probe = Probe(rclpy_context)
     try:
         pub = _edges_publisher(probe, proc, {"/geocond/pose": PoseWithCovarianceStamped})
-        for k in np.unique(tid):
-            edges = [_edge(f[e, 0], f[e, 1], Tr[e], 0.1, 0.9, EdgeReliability.KEEP, covariance=cov)
-                     for e in np.flatnonzero(tid == k)]
-            pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
-            probe.spin_for(0.2)
+        _publish_tuples(probe, pub, f, Tr, tid, EdgeReliability.KEEP, covariances=np.broadcast_to(cov, (len(f), 6, 6)))
 
         def scaled() -> bool:
             return "marginals scaled by the variance factor" in str(probe.last_diag("/pose_graph").get("pose", ""))
@@ -145,10 +151,9 @@ def test_pose_graph_node_scales_the_pose_covariance_of_edges_noisier_than_they_s
         assert probe.spin_until(scaled, 120, proc), probe.last_diag("/pose_graph")
         assert probe.spin_until(lambda: bool(probe.got["/geocond/pose"]), 10, proc)
         C = np.array(probe.got["/geocond/pose"][-1].pose.covariance).reshape(6, 6)
-        core = fuse(f, Tr, tid, np.full(len(f), 0.9), np.broadcast_to(cov, (len(f), 6, 6)), mode="full",
-                    covariance_of=[newest])
-        plain = fuse(f, Tr, tid, np.full(len(f), 0.9), np.broadcast_to(cov, (len(f), 6, 6)), mode="full",
-                     covariance_of=[newest], global_test=None)
+        args = (f, Tr, tid, np.full(len(f), 0.9), np.broadcast_to(cov, (len(f), 6, 6)))
+        core = fuse(*args, mode="full", covariance_of=[newest])
+        plain = fuse(*args, mode="full", covariance_of=[newest], global_test=None)
         assert core.covariance_scale > 5.0 and core.covariance_scale == core.variance_factor
         np.testing.assert_allclose(C, core.pose_covariance[newest], rtol=1e-3, atol=1e-12)
         np.testing.assert_allclose(C, plain.pose_covariance[newest] * core.covariance_scale, rtol=1e-3, atol=1e-12)
@@ -169,7 +174,7 @@ def test_pose_graph_node_publishes_the_pose_of_a_piece_whose_scale_is_free(rclpy
 
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
-    from msg_defs.msg import EdgeReliability, EdgeReliabilityArray
+    from msg_defs.msg import EdgeReliability
     from node_harness import Probe, start_node, stop
 
     z = np.load(Path(__file__).parents[1] / "core" / "control" / "data" / "outdoor_9_refined_edges.npz")
@@ -178,12 +183,8 @@ def test_pose_graph_node_publishes_the_pose_of_a_piece_whose_scale_is_free(rclpy
     probe = Probe(rclpy_context)
     try:
         pub = _edges_publisher(probe, proc, {"/geocond/pose": PoseWithCovarianceStamped})
-        for k in np.unique(z["tuple_id"]):
-            edges = [_edge(z["frame_ids"][e, 0], z["frame_ids"][e, 1], z["T"][e], 0.1, float(z["weights"][e]),
-                           EdgeReliability.REFINE, covariance=z["covariance"][e])
-                     for e in np.flatnonzero(z["tuple_id"] == k)]
-            pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
-            probe.spin_for(0.2)
+        _publish_tuples(probe, pub, z["frame_ids"], z["T"], z["tuple_id"], EdgeReliability.REFINE, z["weights"],
+                        z["covariance"])
         newest = int(z["frame_ids"].max())
 
         def prior_named() -> bool:
@@ -217,10 +218,7 @@ def test_pose_graph_node_full_mode_restores_every_batchs_estimate_from_its_journ
     try:
         pub = _edges_publisher(probe, proc, {"/geocond/pose_graph": PoseGraphEstimate})
         est = probe.got["/geocond/pose_graph"]
-        for k in np.unique(tid):
-            edges = [_edge(f[e, 0], f[e, 1], Tr[e], 0.1, 0.9, EdgeReliability.KEEP) for e in np.flatnonzero(tid == k)]
-            pub.publish(EdgeReliabilityArray(batch_id=int(k), model_id="test", failure_threshold_deg=30.0, edges=edges))
-            probe.spin_for(0.2)
+        _publish_tuples(probe, pub, f, Tr, tid, EdgeReliability.KEEP)
         assert probe.spin_until(lambda: bool(est) and est[-1].edges_used + est[-1].edges_pruned == len(f), 120, proc), \
             probe.last_diag("/pose_graph")
         before = est[-1]
