@@ -7,10 +7,12 @@ per tuple (untimed) and :func:`geocond_core.control.refine.bundle_adjust` is tim
 (median per tuple; median / p90 / max over tuples). Problem sizes and the reprojection error
 before / after are reported alongside.
 
-``--covariance`` times it with bundle adjustment's relative-pose covariances (what the predictor
-asks for when its covariance model has ``ba_scales``).
+``--covariance [hessian|half_sample]`` times it with the variances of the refined poses the predictor asks
+for when its covariance model has ``ba_scales`` (``ba_source``): BA's Hessian covariance (``hessian``, the
+default of a bare ``--covariance``) or the half-sample variances
+(:func:`geocond_core.control.half_sample.half_sample_variances`, BA first, then its half samples).
 
-Usage: ``python benchmarks/bench_refine.py [--runs 3] [--seeds 2] [--covariance]``
+Usage: ``python benchmarks/bench_refine.py [--runs 3] [--seeds 2] [--covariance [hessian|half_sample]]``
 """
 
 from __future__ import annotations
@@ -29,7 +31,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core.backbones.classical import ClassicalBackbone  # noqa: E402
+from geocond_core.control.half_sample import half_sample_variances  # noqa: E402
 from geocond_core.control.refine import bundle_adjust  # noqa: E402
+from geocond_core.learn.features import all_pairs  # noqa: E402
 from geocond_core.data.synth import render_scene  # noqa: E402
 
 
@@ -37,7 +41,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=2)
-    ap.add_argument("--covariance", action="store_true", help="also estimate the relative-pose covariances")
+    ap.add_argument("--covariance", nargs="?", const="hessian", default=None, choices=["hessian", "half_sample"],
+                    help="also estimate the refined poses' variances (bare: hessian)")
     args = ap.parse_args()
     bb = ClassicalBackbone()
     results = []
@@ -52,7 +57,9 @@ def main() -> None:
         ts, ba = [], None
         for _ in range(args.runs):
             t = time.perf_counter()
-            ba = bundle_adjust(res, covariance=args.covariance)
+            ba = bundle_adjust(res, covariance=args.covariance == "hessian")
+            if args.covariance == "half_sample":
+                half_sample_variances(res, ba, all_pairs(len(res.features)))
             ts.append(time.perf_counter() - t)
         ms = statistics.median(ts) * 1e3
         times.append(ms)
@@ -67,7 +74,7 @@ def main() -> None:
         "frames": 5,
         "tuples": len(results),
         "runs_per_tuple": args.runs,
-        "covariance": bool(args.covariance),
+        "covariance": args.covariance,
         "median_ms": round(statistics.median(times), 1),
         "p90_ms": round(float(np.percentile(times, 90)), 1),
         "max_ms": round(max(times), 1),

@@ -46,6 +46,9 @@ ba_var                 (P, 5)    bundle adjustment's own variances of ``psi_ba``
                                  noise (``rx, ry, rz, b1, b2``, rad^2,
                                  :func:`geocond_core.control.ba_covariance.ba_variances`; NaN
                                  where BA placed no pose)
+ba_hs_var              (P, 5)    half-sample variances of ``psi_ba`` (the same five, from BA
+                                 re-run on halves of the tuple's tracks,
+                                 :func:`geocond_core.control.half_sample.half_sample_variances`)
 =====================  ========  ===========================================================
 """
 
@@ -94,6 +97,7 @@ COLUMNS: Mapping[str, tuple[tuple[int, ...], str]] = {
 OPTIONAL_COLUMNS: Mapping[str, tuple[tuple[int, ...], str]] = {
     "psi_gt": ((7,), "f8"),
     "ba_var": ((5,), "f8"),
+    "ba_hs_var": ((5,), "f8"),
 }
 
 

@@ -39,8 +39,8 @@ class BatchInputError(InputError):
 class BatchResult:
     """``assessment`` of ``prediction``; ``T_refined (P,4,4)`` and ``refined (P,)``: the bundle-adjusted
     relative pose of each edge whose two frames BA placed (elsewhere the feed-forward pose, False);
-    ``ba_var (P, 5)``: BA's own unit-noise variances of the refined poses
-    (:func:`geocond_core.control.ba_covariance.pair_ba_variances`; NaN elsewhere or when not asked for)."""
+    ``ba_var (P, 5)``: the bundle adjustment variances of the refined poses that were asked for
+    (:func:`geocond_core.control.refine.refine_edges`'s ``covariance``; NaN elsewhere or when not asked for)."""
 
     batch_id: int
     prediction: Prediction
@@ -64,9 +64,10 @@ def _image_intrinsics(pred: Prediction, K_batch: np.ndarray | None, image_hw: tu
 
 
 def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionPolicy, refinement: str = "gated",
-                 *, stride: int | None = None, ba_covariance: bool = False) -> BatchResult:
+                 *, stride: int | None = None, ba_covariance: bool | str | None = False) -> BatchResult:
     """Assess one matched batch; raises :class:`BatchInputError` for bad input. ``ba_covariance``: also
-    estimate bundle adjustment's covariance of the refined poses (:func:`uses_ba_covariance`)."""
+    estimate these bundle adjustment variances of the refined poses (:func:`uses_ba_covariance`: ``"hessian"``,
+    ``"half_sample"``, or None / False: none)."""
     try:
         arrays = image_batch_to_arrays(batch, copy=False)  # pixels copied only to refine
         pred = backbone_output_to_prediction(output)
@@ -76,7 +77,7 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
 
 
 def assess_prediction(batch: Any, pred: Prediction, batch_id: int, model: GeoCondModel, policy: DecisionPolicy,
-                      refinement: str = "gated", *, stride: int | None = None, ba_covariance: bool = False) -> BatchResult:
+                      refinement: str = "gated", *, stride: int | None = None, ba_covariance: bool | str | None = False) -> BatchResult:
     """:func:`assess_batch` with the backbone's ``Prediction`` in hand (the assessor: its own pass,
     :func:`geocond_ros.conversions.as_transmitted`, so the result equals the predictor's on the
     published message); ``batch`` an ``ImageBatch`` (or a message with its fields)."""
@@ -89,7 +90,7 @@ def assess_prediction(batch: Any, pred: Prediction, batch_id: int, model: GeoCon
 
 def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred: Prediction, batch_id: int,
             model: GeoCondModel, policy: DecisionPolicy, refinement: str, stride: int | None,
-            ba_covariance: bool = False) -> BatchResult:
+            ba_covariance: bool | str | None = False) -> BatchResult:
     frame_ids, images, K_batch = arrays
     if not np.array_equal(frame_ids, pred.frame_ids):
         raise BatchInputError(f"BackboneOutput.frame_ids: {pred.frame_ids.tolist()} do not match "

@@ -27,6 +27,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("table", type=Path, help="pair table with psi_gt and ba_var")
     ap.add_argument("--model", type=Path, required=True, help="head checkpoint (its .cov.json beside it)")
+    ap.add_argument("--covariance", type=Path, default=None, help="covariance model (default: <model>.cov.json)")
     args = ap.parse_args()
 
     from scipy.optimize import minimize
@@ -35,12 +36,12 @@ def main() -> int:
     from geocond_core.control import covariance as cov
     from geocond_core.pairtable import load_table
 
-    head, model = cov.load_head_and_covariance(args.model)
+    head, model = cov.load_head_and_covariance(args.model, args.covariance)
     table = load_table(args.table)
     data = {}
     for split in ("train", "val", "test"):
         t = table.split(split)
-        te = cov.table_errors(t, head)
+        te = cov.table_errors(t, head, ba_source=model.ba_source)
         e, static, uses_ba = cov.recommended_variances(te, model)
         phi, delta = cov.error_vectors(t["psi_ba"], t["psi"])
         data[split] = {"e": e, "static": static, "ba": te["ba_var"], "use_ba": te["trusted"] & uses_ba,

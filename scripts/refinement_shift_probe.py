@@ -26,6 +26,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("table", type=Path, help="pair table with psi_gt and ba_var")
     ap.add_argument("--model", type=Path, required=True, help="head checkpoint (its .cov.json beside it)")
+    ap.add_argument("--covariance", type=Path, default=None, help="covariance model (default: <model>.cov.json)")
     ap.add_argument("--max-shift-deg", type=float, default=10.0)
     args = ap.parse_args()
 
@@ -33,11 +34,11 @@ def main() -> int:
     from geocond_core.evaluation.covariance_consistency import consistency
     from geocond_core.pairtable import load_table
 
-    head, model = cov.load_head_and_covariance(args.model)
+    head, model = cov.load_head_and_covariance(args.model, args.covariance)
     table = load_table(args.table)
     for split in ("train", "val", "test"):
         t = table.split(split)
-        te = cov.table_errors(t, head)
+        te = cov.table_errors(t, head, ba_source=model.ba_source)
         e, var, _ = cov.recommended_variances(te, model)
         keep = te["trusted"]
         shift = np.degrees(np.linalg.norm(cov.error_vectors(t["psi_ba"], t["psi"])[1], axis=1))

@@ -45,6 +45,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("table", type=Path, help="pair table with psi_gt and ba_var (e.g. build/tables/real-tuples5)")
     ap.add_argument("--model", type=Path, required=True, help="head checkpoint (its .cov.json beside it)")
+    ap.add_argument("--covariance", type=Path, default=None, help="covariance model (default: <model>.cov.json)")
     ap.add_argument("--min-repeats", type=int, default=5, help="repeated pairs a scene factor needs")
     args = ap.parse_args()
 
@@ -53,13 +54,13 @@ def main() -> int:
     from geocond_core.control import covariance as cov
     from geocond_core.pairtable import load_table
 
-    head, model = cov.load_head_and_covariance(args.model)
+    head, model = cov.load_head_and_covariance(args.model, args.covariance)
     table = load_table(args.table)
     blocks = list(cov.BLOCKS.items())
     data = {}
     for split in ("val", "test"):
         t = table.split(split)
-        te = cov.table_errors(t, head)
+        te = cov.table_errors(t, head, ba_source=model.ba_source)
         e, static, uses_ba = cov.recommended_variances(te, model)
         use = te["trusted"] & uses_ba
         scene, tup = np.asarray(t["scene"]), np.asarray(t["tuple_index"])

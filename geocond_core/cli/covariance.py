@@ -3,9 +3,10 @@
 * ``fit TABLE --model CKPT``: trains :class:`geocond_core.control.covariance.CovarianceModel` on the
   table's train split (the head's ``u, g`` as inputs), early-stops and calibrates it on the val
   split, writes ``--out`` (default: beside the checkpoint, ``X.pt`` -> ``X.cov.json``, where the
-  predictor finds it). When the table has the ``ba_var`` column it also calibrates bundle
-  adjustment's own covariance of the refined edges (``ba_scales``); ``--ba-only`` does only that,
-  on the existing model file (its learned part unchanged).
+  predictor finds it). When the table has the column of ``--ba-source`` (``half_sample``: ``ba_hs_var``,
+  the half-sample variances; ``hessian``: ``ba_var``, BA's own for unit pixel noise) it also calibrates
+  those variances for the refined edges (``ba_scales``); ``--ba-only`` does only that, on the existing
+  model file (its learned part unchanged).
 * ``eval TABLE --model CKPT --report DIR``: NEES and ellipsoid coverage per split and family
   (:func:`geocond_core.evaluation.covariance_consistency.covariance_consistency`), ``report.md``, ``metrics.json`` and plots;
   with ``ba_scales`` also the learned part alone on the same edges.
@@ -40,8 +41,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--seed", type=int, default=0, help="seed of the fit")
     f.add_argument("--hidden", type=int, default=16, help="hidden width of the covariance model")
     f.add_argument("--ba-only", action="store_true",
-                   help="only calibrate the BA covariance of refined edges (needs the ba_var column) on the "
-                        "val split, into the existing model file (default: <model>.cov.json)")
+                   help="only calibrate the BA variances of refined edges (--ba-source) on the val split, into "
+                        "the existing model file (default: <model>.cov.json)")
+    f.add_argument("--ba-source", default="half_sample", choices=["half_sample", "hessian"],
+                   help="the BA variances refined edges publish: half-sample (table column ba_hs_var) or BA's "
+                        "Hessian for unit pixel noise (ba_var); default half_sample")
     f.set_defaults(func=run_fit)
     e = cmd.add_parser("eval", help="NEES / coverage per split")
     e.add_argument("table", type=Path)
@@ -95,8 +99,9 @@ def _table(path: Path, families: list[str] | None):
 
 
 def run_fit(args: argparse.Namespace) -> int:
-    from geocond_core.control.covariance import (fit_ba_scales, fit_covariance_model, load_covariance_model,
-                                                 save_covariance_model, sidecar_path, table_errors)
+    from geocond_core.control.covariance import (BA_SOURCES, fit_ba_scales, fit_covariance_model,
+                                                 load_covariance_model, save_covariance_model, sidecar_path,
+                                                 table_errors)
     from geocond_core.learn.head import load_checkpoint
 
     head = load_checkpoint(args.model)
@@ -104,18 +109,22 @@ def run_fit(args: argparse.Namespace) -> int:
     argv = sys.argv[sys.argv.index("fit") + 1:] if "fit" in sys.argv else []
     command = "geocond covariance fit " + " ".join(shlex.quote(a) for a in argv)
     out = args.out or sidecar_path(args.model)
+    column = BA_SOURCES[args.ba_source]
     if args.ba_only:
-        if "ba_var" not in t.columns:
-            raise SystemExit(f"geocond covariance fit --ba-only: {args.table} has no ba_var column (rebuild it)")
+        if column not in t.columns:
+            raise SystemExit(f"geocond covariance fit --ba-only: {args.table} has no {column} column "
+                             f"(--ba-source {args.ba_source}; rebuild the table)")
         old = load_covariance_model(out, head.model_id)
         val = t.split("val")
-        model = replace(old, ba_scales=fit_ba_scales(table_errors(val, head), ~np.asarray(val["lost"], bool)),
+        te = table_errors(val, head, ba_source=args.ba_source)
+        model = replace(old, ba_scales=fit_ba_scales(te, ~np.asarray(val["lost"], bool)), ba_source=args.ba_source,
                         data={**old.data, "ba_command": command})
     else:
-        model = fit_covariance_model(t.split("train"), t.split("val"), head, seed=args.seed, hidden=args.hidden)
+        model = fit_covariance_model(t.split("train"), t.split("val"), head, seed=args.seed, hidden=args.hidden,
+                                     ba_source=args.ba_source)
         model.data["command"] = command  # type: ignore[index]
     save_covariance_model(model, out)
-    print(f"covariance model {out}: calibration scales {model.scales}, BA scales {model.ba_scales}, "
+    print(f"covariance model {out}: calibration scales {model.scales}, BA scales ({model.ba_source}) {model.ba_scales}, "
           f"{model.data.get('train_pairs')} training pairs, {model.data.get('val_trusted')} trusted validation pairs")
     return 0
 
@@ -133,7 +142,7 @@ def run_eval(args: argparse.Namespace) -> int:
     write_covariance_report(args.report, res, head.model_id, dict(cov_model.scales),
                             args.title or f"Edge covariance: {args.table.name}",
                             "geocond covariance eval " + " ".join(shlex.quote(a) for a in argv), cov_model.ba_scales,
-                            learned_only=learned)
+                            learned_only=learned, ba_source=cov_model.ba_source)
     for split, r in res.items():
         a = r["all"]
         if a["n"]:

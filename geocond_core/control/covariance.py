@@ -38,12 +38,15 @@ direction variance can grow as parallax falls. Calibration: one scale per block
 (rotation, direction) from the validation split's trusted edges (KEEP / REFINE),
 :func:`calibration_scale`.
 
-Refined edges: bundle adjustment's own covariance of the refined pose
-(:attr:`geocond_core.control.refine.BAResult.relative_covariance`, unit pixel noise) in the five
-variances above (:func:`geocond_core.control.ba_covariance.ba_variances`), times one pixel variance per block
-(:attr:`CovarianceModel.ba_scales`, :func:`fit_ba_scales` on the validation split's trusted refined
-edges, the same rule), replaces the learned variances where the model has ``ba_scales`` and the
-edge has them (tables: the ``ba_var`` column).
+Refined edges: bundle adjustment's variances of the refined pose, in the five variances above, times
+one factor per block (:attr:`CovarianceModel.ba_scales`, :func:`fit_ba_scales` on the validation split's
+trusted refined edges, the same rule), replace the learned variances where the model has ``ba_scales``
+and the edge has them. Which variances is the model's :attr:`~CovarianceModel.ba_source`
+(:data:`BA_SOURCES`): ``"half_sample"``, BA re-run on halves of the tuple's tracks
+(:func:`geocond_core.control.half_sample.half_sample_variances`; tables: the ``ba_hs_var`` column), or
+``"hessian"``, BA's own covariance for unit pixel noise
+(:attr:`geocond_core.control.refine.BAResult.relative_covariance`,
+:func:`geocond_core.control.ba_covariance.ba_variances`, the factor a pixel variance; ``ba_var``).
 
 Serialisation: its own versioned JSON file (:func:`save_covariance_model`,
 :func:`load_covariance_model`), by default beside the head's checkpoint
@@ -69,7 +72,7 @@ __all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError
            "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
            "nees", "coverage", "fit_ba_scales", "table_errors", "fit_covariance_model", "save_covariance_model",
            "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "valid_ba_rows",
-           "uses_ba_covariance", "recommended_variances", "load_head_and_covariance"]
+           "uses_ba_covariance", "recommended_variances", "load_head_and_covariance", "BA_SOURCES"]
 
 FORMAT = "geocond-covariance"
 FORMAT_VERSION = 1
@@ -82,6 +85,10 @@ CHI2_MEDIAN: Mapping[str, float] = {"rotation": 2.365973884375338, "direction": 
 #: model inputs: the conditioning features (some log1p-transformed), u, g, refined flag
 INPUT_NAMES: tuple[str, ...] = tuple(FEATURE_NAMES) + ("u", "g", "refined")
 _LOG1P = ("parallax", "baseline", "rel_rotation", "head_corr_rot", "head_corr_trans")
+#: the bundle adjustment variances a model's ``ba_scales`` can apply to, and the table column of each:
+#: BA's Hessian for unit pixel noise (:mod:`geocond_core.control.ba_covariance`), the half-sample
+#: variances (:mod:`geocond_core.control.half_sample`)
+BA_SOURCES: Mapping[str, str] = {"hessian": "ba_var", "half_sample": "ba_hs_var"}
 #: ROS (x, y, z, rx, ry, rz) -> gtsam Pose3 tangent (rx, ry, rz, x, y, z)
 gtsam_permutation = np.array([3, 4, 5, 0, 1, 2])
 
@@ -96,10 +103,14 @@ def valid_ba_rows(ba: np.ndarray) -> np.ndarray:
     return np.isfinite(b).all(1) & (b > 0).all(1)
 
 
-def uses_ba_covariance(covariance_model: Any) -> bool:
-    """Whether ``covariance_model`` (a :class:`CovarianceModel` or None) publishes bundle adjustment's own
-    covariance for refined edges (it has ``ba_scales``): then the caller asks BA for it."""
-    return getattr(covariance_model, "ba_scales", None) is not None
+def uses_ba_covariance(covariance_model: Any) -> str | None:
+    """The bundle adjustment variances ``covariance_model`` (a :class:`CovarianceModel` or None) publishes for
+    refined edges (its :attr:`~CovarianceModel.ba_source`, one of :data:`BA_SOURCES`) when it has
+    ``ba_scales``, else None: the caller asks BA for them
+    (:func:`geocond_core.control.refine.refine_edges`'s ``covariance``)."""
+    if getattr(covariance_model, "ba_scales", None) is None:
+        return None
+    return str(getattr(covariance_model, "ba_source", "hessian"))
 
 
 # --------------------------------------------------------------------------- geometry
@@ -228,9 +239,11 @@ class CovarianceModel:
     ``mean``/``std (10,)`` input standardisation, ``W1 (H, 10)``, ``b1 (H,)``, ``W2 (5, H)``,
     ``b2 (5,)``, ``scales``: calibration factor per block, ``scale_std``: relative length std,
     ``head_model_id``: the head whose outputs it reads; ``data``: provenance and metrics;
-    ``ba_scales``: per block, the factor (pixel variance) on bundle adjustment's own unit-noise
-    variances (:func:`geocond_core.control.ba_covariance.ba_variances`), used for refined edges that
-    have them (None: the MLP for all).
+    ``ba_scales``: per block, the factor on the bundle adjustment variances ``ba_source`` names
+    (:data:`BA_SOURCES`: ``"hessian"``, BA's own for unit pixel noise,
+    :func:`geocond_core.control.ba_covariance.ba_variances`, the factor a pixel variance; ``"half_sample"``,
+    :func:`geocond_core.control.half_sample.half_sample_variances`), used for refined edges that have them
+    (None: the MLP for all).
     """
 
     mean: np.ndarray
@@ -246,6 +259,7 @@ class CovarianceModel:
     min_log_var: float = math.log(1e-10)
     max_log_var: float = math.log(10.0)
     ba_scales: Mapping[str, float] | None = None
+    ba_source: str = "hessian"
 
     def raw_log_variances(self, x: np.ndarray) -> np.ndarray:
         """Uncalibrated log-variances ``(P, 5)`` of raw inputs ``x (P, 10)``."""
@@ -257,7 +271,7 @@ class CovarianceModel:
                   calibrated: bool = True, ba: np.ndarray | None = None) -> np.ndarray:
         """Variances ``(P, 5)`` [rad^2]: ``rx, ry, rz`` (camera-i axes), direction ``b1, b2``.
 
-        ``ba (P, 5)``: bundle adjustment's unit-noise variances of the refined poses (NaN rows
+        ``ba (P, 5)``: the bundle adjustment variances (:attr:`ba_source`) of the refined poses (NaN rows
         elsewhere); with :attr:`ba_scales` (and ``calibrated``) the refined rows that have them get
         ``ba * ba_scales`` instead of the MLP's.
         """
@@ -313,7 +327,8 @@ def save_covariance_model(model: CovarianceModel, path: str | Path) -> Path:
                "W1": model.W1.tolist(), "b1": model.b1.tolist(), "W2": model.W2.tolist(), "b2": model.b2.tolist(),
                "scales": dict(model.scales), "scale_std": model.scale_std, "head_model_id": model.head_model_id,
                "min_log_var": model.min_log_var, "max_log_var": model.max_log_var, "data": dict(model.data),
-               "ba_scales": dict(model.ba_scales) if model.ba_scales is not None else None}
+               "ba_scales": dict(model.ba_scales) if model.ba_scales is not None else None,
+               "ba_source": model.ba_source}
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(payload, indent=1) + "\n")
     tmp.replace(path)
@@ -342,6 +357,7 @@ def load_covariance_model(path: str | Path, head_model_id: str | None = None) ->
         scales = {b: float(d["scales"][b]) for b in BLOCKS}
         scale_std = float(d["scale_std"])
         ba_scales = None if d.get("ba_scales") is None else {b: float(d["ba_scales"][b]) for b in BLOCKS}
+        ba_source = str(d.get("ba_source", "hessian"))  # files before the half-sample variances: hessian
     except (KeyError, TypeError, ValueError) as exc:
         raise CovarianceError(f"{path}: missing or malformed field ({type(exc).__name__}: {exc})") from exc
     n_in, H = len(INPUT_NAMES), len(arr["b1"])
@@ -357,9 +373,12 @@ def load_covariance_model(path: str | Path, head_model_id: str | None = None) ->
         raise CovarianceError(f"{path}: scales {scales} and scale_std {scale_std} must be finite and > 0")
     if ba_scales is not None and not all(math.isfinite(s) and s > 0 for s in ba_scales.values()):
         raise CovarianceError(f"{path}: ba_scales {ba_scales} must be finite and > 0")
+    if ba_source not in BA_SOURCES:
+        raise CovarianceError(f"{path}: ba_source {ba_source!r}, expected one of {list(BA_SOURCES)}")
     model = CovarianceModel(scales=scales, scale_std=scale_std, head_model_id=str(d.get("head_model_id", "")),
                             data=dict(d.get("data", {})), min_log_var=float(d.get("min_log_var", math.log(1e-10))),
-                            max_log_var=float(d.get("max_log_var", math.log(10.0))), ba_scales=ba_scales, **arr)
+                            max_log_var=float(d.get("max_log_var", math.log(10.0))), ba_scales=ba_scales,
+                            ba_source=ba_source, **arr)
     if head_model_id is not None:
         model.check_head(head_model_id)
     return model
@@ -376,20 +395,23 @@ def load_head_and_covariance(checkpoint: str | Path, covariance: str | Path | No
 
 
 # --------------------------------------------------------------------------- table
-def table_errors(table: Any, head: Any, policy: Any = None) -> dict[str, np.ndarray]:
+def table_errors(table: Any, head: Any, policy: Any = None, ba_source: str = "hessian") -> dict[str, np.ndarray]:
     """Per-row model inputs and errors of a pair table with the ``psi_gt`` column.
 
     Returns ``x_ff``/``x_ba (P, 10)`` inputs (``refined`` 0 / 1), ``e_ff``/``e_ba (P, 5)`` errors
     (``phi`` then ``delta``, rad) of the feed-forward and bundle-adjusted poses, ``decision (P,)``,
     ``trusted (P,)`` (KEEP / REFINE), ``recommended_ba (P,)`` (REFINE: the BA pose is the one
-    recommended), ``u``, ``g``, and ``ba_var (P, 5)``: the table's ``ba_var`` column (NaN when it
-    has none).
+    recommended), ``u``, ``g``, and ``ba_var (P, 5)``: the table's column of the BA variances ``ba_source``
+    names (:data:`BA_SOURCES`; NaN when it has none).
     """
     from geocond_core.control.decisions import KEEP, REFINE, DecisionPolicy, decide
 
     if "psi_gt" not in table.columns:
         raise CovarianceError("table has no psi_gt column (ground-truth relative pose): rebuild it with this "
                               "version of geocond dataset build")
+    if ba_source not in BA_SOURCES:
+        raise CovarianceError(f"ba_source: expected one of {list(BA_SOURCES)}, got {ba_source!r}")
+    column = BA_SOURCES[ba_source]
     policy = (policy or DecisionPolicy()).for_model(head)
     out = head.predict(table["phi"], table["psi"])
     u, g = out.uncertainty, out.gate
@@ -401,7 +423,8 @@ def table_errors(table: Any, head: Any, policy: Any = None) -> dict[str, np.ndar
             "e_ff": np.column_stack([phi_ff, d_ff]), "e_ba": np.column_stack([phi_ba, d_ba]),
             "decision": decision, "trusted": (decision == KEEP) | (decision == REFINE),
             "recommended_ba": decision == REFINE, "u": u, "g": g,
-            "ba_var": np.asarray(table["ba_var"], np.float64) if "ba_var" in table.columns else np.full((len(u), 5), np.nan)}
+            "ba_var": (np.asarray(table[column], np.float64) if column in table.columns
+                       else np.full((len(u), 5), np.nan))}
 
 
 def _recommended(te: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -422,12 +445,13 @@ def recommended_variances(te: Mapping[str, np.ndarray],
 
 def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, seed: int = 0, max_epochs: int = 3000,
                          lr: float = 1e-2, weight_decay: float = 1e-3, patience: int = 300, scale_std: float = 1.0,
-                         policy: Any = None, rows: str = "trusted") -> CovarianceModel:
+                         policy: Any = None, rows: str = "trusted", ba_source: str = "half_sample") -> CovarianceModel:
     """Train on ``train`` (FF and BA poses of its ``rows``: ``"trusted"`` KEEP / REFINE pairs, the ones a
-    consumer fuses, or ``"all"`` non-lost pairs), early-stop and calibrate on ``val``."""
+    consumer fuses, or ``"all"`` non-lost pairs), early-stop and calibrate on ``val``; where ``val`` has the
+    column of the BA variances ``ba_source`` names (:data:`BA_SOURCES`), their ``ba_scales`` too."""
     import torch
 
-    tr, va = table_errors(train, head, policy), table_errors(val, head, policy)
+    tr, va = table_errors(train, head, policy, ba_source), table_errors(val, head, policy, ba_source)
     if rows not in ("trusted", "all"):
         raise CovarianceError(f"rows: expected 'trusted' or 'all', got {rows!r}")
     keep_tr = ~np.asarray(train["lost"], bool) & (tr["trusted"] if rows == "trusted" else True)
@@ -489,7 +513,7 @@ def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, s
     if ba_scales is not None:
         data["val_ba"] = int(_ba_rows(va, keep_va).sum())
     return CovarianceModel(mean=mean, std=std, W1=W1, b1=b1, W2=W2, b2=b2, scales=scales, scale_std=scale_std,
-                           head_model_id=head.model_id, data=data, ba_scales=ba_scales)
+                           head_model_id=head.model_id, data=data, ba_scales=ba_scales, ba_source=ba_source)
 
 
 def _ba_rows(te: Mapping[str, np.ndarray], keep: np.ndarray) -> np.ndarray:

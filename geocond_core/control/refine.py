@@ -362,7 +362,7 @@ def bundle_adjust(result, **kwargs) -> BAResult:
 
 
 def refine_from_images(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids: Sequence[int] | np.ndarray,
-                       backbone=None, **kwargs) -> BAResult:
+                       backbone=None, return_tracks: bool = False, **kwargs):
     """Refine a tuple from its images alone: classical tracks + bundle adjustment.
 
     The REFINE action of the ROS predictor, which sees images and any backbone's output but not
@@ -371,41 +371,54 @@ def refine_from_images(images: Sequence[np.ndarray], intrinsics: np.ndarray, fra
     reconstruction anchored on frame 0, and :func:`bundle_adjust` refines it. For the classical
     backbone this is exactly its feed-forward pass followed by BA, as in the training table.
     Refined poses are in that reconstruction's frame and scale (relative rotations and
-    translation directions are what consumers compare).
+    translation directions are what consumers compare). Returns the :class:`BAResult`, with
+    ``return_tracks`` also the front-end's result (its tracks: :mod:`geocond_core.control.half_sample`).
     """
     from geocond_core.backbones.classical import ClassicalBackbone
 
     backbone = backbone or ClassicalBackbone()
     result = backbone.run(list(images), intrinsics, frame_ids)
-    return bundle_adjust(result, **kwargs)
+    ba = bundle_adjust(result, **kwargs)
+    return (ba, result) if return_tracks else ba
 
 
 def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids: Sequence[int] | np.ndarray,
-                 pairs: np.ndarray, T_ff: np.ndarray, *, covariance: bool = False,
+                 pairs: np.ndarray, T_ff: np.ndarray, *, covariance: bool | str | None = False,
                  backbone=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The REFINE action on one tuple's edges: :func:`refine_from_images`, then each edge's pose.
 
     ``pairs (P, 2)`` indices into the tuple, ``T_ff (P, 4, 4)`` their feed-forward ``j_from_i``.
     Returns ``T_refined (P, 4, 4)``: the bundle-adjusted relative pose of every edge whose two frames
     BA placed, rescaled to the feed-forward translation length (only directions are comparable), the
-    feed-forward pose elsewhere; ``refined (P,)`` bool; ``ba_var (P, 5)``: with ``covariance``, BA's
-    unit-noise variances of the refined poses
-    (:func:`geocond_core.control.ba_covariance.pair_ba_variances`), NaN elsewhere.
+    feed-forward pose elsewhere; ``refined (P,)`` bool; ``ba_var (P, 5)``: the variances of the refined
+    poses that ``covariance`` names (a key of :data:`geocond_core.control.covariance.BA_SOURCES`; ``True``: ``"hessian"``, BA's own for
+    unit pixel noise, :func:`geocond_core.control.ba_covariance.pair_ba_variances`; ``"half_sample"``:
+    :func:`geocond_core.control.half_sample.half_sample_variances`; ``False`` / ``None``: none), NaN elsewhere.
     """
+    from geocond_core.control.covariance import BA_SOURCES
+
+    kind = "hessian" if covariance is True else (covariance or None)
+    if kind is not None and kind not in BA_SOURCES:
+        raise ValueError(f"covariance: expected one of {list(BA_SOURCES)}, True, False or None, got {covariance!r}")
     pairs = np.asarray(pairs, np.int64)
     T_ref = np.array(T_ff, np.float64)
     refined = np.zeros(len(pairs), bool)
     ba_var = np.full((len(pairs), 5), np.nan)
-    ba = refine_from_images(images, intrinsics, frame_ids, backbone=backbone, covariance=covariance)
+    ba, result = refine_from_images(images, intrinsics, frame_ids, backbone=backbone, covariance=kind == "hessian",
+                                    return_tracks=True)
     if not (ba.success and ba.prediction is not None):
         return T_ref, refined, ba_var
-    from geocond_core.control.ba_covariance import pair_ba_variances
-
     placed = ~ba.prediction.lost
     refined = placed[pairs[:, 0]] & placed[pairs[:, 1]]
     T_ba = relative_poses(ba.extrinsics, pairs)
-    if covariance:  # scale-free (rotation, direction): BA's own poses
+    if kind == "hessian":  # scale-free (rotation, direction): BA's own poses
+        from geocond_core.control.ba_covariance import pair_ba_variances
+
         ba_var = np.where(refined[:, None], pair_ba_variances(ba.relative_covariance, pairs, T_ba), np.nan)
+    elif kind == "half_sample":
+        from geocond_core.control.half_sample import half_sample_variances
+
+        ba_var = np.where(refined[:, None], half_sample_variances(result, ba, pairs), np.nan)
     n_ff = np.linalg.norm(T_ref[:, :3, 3], axis=1)
     n_ba = np.linalg.norm(T_ba[:, :3, 3], axis=1)
     T_ba[:, :3, 3] *= np.where(n_ba > 0, n_ff / np.where(n_ba > 0, n_ba, 1.0), 0.0)[:, None]

@@ -127,6 +127,7 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     from geocond_core.learn import teachers
     from geocond_core.backbones.base import FeatureCachingBackbone
     from geocond_core.control.ba_covariance import pair_ba_variances
+    from geocond_core.control.half_sample import half_sample_variances
     from geocond_core.control.refine import bundle_adjust, refine_from_images
 
     classical = isinstance(backbone, FeatureCachingBackbone)
@@ -146,11 +147,14 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     T_ff = relative_poses(pred.extrinsics, pairs)
     T_gt = relative_poses(gt_T, pairs)
     err_ff, rot_ff, trans_ff = pose_error_deg(T_ff, T_gt, return_components=True)
-    ba = bundle_adjust(result, covariance=True) if classical else \
-        refine_from_images(list(images), K, frame_ids, covariance=True)
+    if classical:
+        ba = bundle_adjust(result, covariance=True)
+    else:
+        ba, result = refine_from_images(list(images), K, frame_ids, covariance=True, return_tracks=True)
     T_ba = relative_poses(ba.extrinsics, pairs) if ba.success else T_ff
     err_ba = pose_error_deg(T_ba, T_gt)
-    ba_var = pair_ba_variances(ba.relative_covariance, pairs, T_ba)  # None when BA failed
+    ba_var = pair_ba_variances(ba.relative_covariance, pairs, T_ba)  # NaN rows when BA failed
+    ba_hs_var = half_sample_variances(result, ba, pairs, seed=seed)
     if classical or cycle:
         edges = (teachers.pairwise_edges_from_result(result, pairs) if classical
                  else teachers.pairwise_edges(backbone, list(images), K, pairs))
@@ -167,7 +171,7 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     return {
         "frame_i": frame_ids[pairs[:, 0]].astype(np.int64), "frame_j": frame_ids[pairs[:, 1]].astype(np.int64),
         "phi": phi, "psi": pose_encoding(T_ff), "psi_ba": pose_encoding(T_ba), "psi_gt": pose_encoding(T_gt),
-        "ba_var": ba_var,
+        "ba_var": ba_var, "ba_hs_var": ba_hs_var,
         "native": phi[:, 6].copy(),
         "inlier_ratio": inlier.astype(np.float64), "err_ff": err_ff, "err_ba": err_ba,
         "rot_err_ff": rot_ff, "trans_err_ff": trans_ff, "orbit": orbit_u,

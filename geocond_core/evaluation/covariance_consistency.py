@@ -114,7 +114,7 @@ def covariance_consistency(table: PairTable, model: GeoCondModel, covariance_mod
     out: dict[str, Any] = {}
     for split in [s for s in ("train", "val", "test") if (table["split"] == s).any()]:
         t = table.split(split)
-        te = table_errors(t, model, policy)
+        te = table_errors(t, model, policy, covariance_model.ba_source)
         e, var, use_ba = recommended_variances(te, covariance_model)
         keep = te["trusted"]
         pf = model.failure_probability(te["u"]) if model.calibration else None

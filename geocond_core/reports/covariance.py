@@ -16,23 +16,29 @@ __all__ = ["write_covariance_report", "write_fusion_report"]
 
 def write_covariance_report(out_dir: str | Path, res: Mapping[str, Any], model_id: str, scales: Mapping[str, float],
                             title: str, command: str = "", ba_scales: Mapping[str, float] | None = None,
-                            learned_only: Mapping[str, Any] | None = None) -> dict[str, Path]:
+                            learned_only: Mapping[str, Any] | None = None,
+                            ba_source: str = "hessian") -> dict[str, Path]:
     """``report.md``, ``metrics.json`` and the NEES / coverage plots of
     :func:`geocond_core.evaluation.covariance_consistency.covariance_consistency` (``res``: per split; ``learned_only``:
-    the same for the model without ``ba_scales``, a second table)."""
+    the same for the model without ``ba_scales``, a second table; ``ba_source``: the BA variances ``ba_scales``
+    apply to, :data:`geocond_core.control.covariance.BA_SOURCES`)."""
     paths = report_folder(out_dir)
     plots = covariance_plots(out_dir, res)
     write_metrics(paths["metrics"], {"covariance": {s: public(r) for s, r in res.items()}, "scales": dict(scales),
-                                     "ba_scales": dict(ba_scales) if ba_scales else None, "model_id": model_id,
+                                     "ba_scales": dict(ba_scales) if ba_scales else None,
+                                     "ba_source": ba_source if ba_scales else None, "model_id": model_id,
                                      "learned_only": {s: public(r) for s, r in (learned_only or {}).items()} or None},
                   private=True)
     lines = report_header(title, command)
     lines += [f"Head `{model_id}`; calibration scales (fitted on the val split): "
               + ", ".join(f"{k} {v:.3g}" for k, v in scales.items()) + "."]
     if ba_scales:
-        lines += ["Refined edges with bundle adjustment's own covariance (unit-noise Schur-complement estimate, "
+        what = ("half-sample variances: BA re-run on halves of the tuple's tracks" if ba_source == "half_sample"
+                else "unit-noise Schur-complement estimate")
+        unit = "" if ba_source == "half_sample" else " px^2"
+        lines += [f"Refined edges with bundle adjustment's covariance ({what}, "
                   "times the val split's scales " + ", ".join(f"{k} {v:.3g}" for k, v in ba_scales.items())
-                  + " px^2): " + ", ".join(f"{s} {r['all'].get('n_ba', 0)} of {r['all']['n']}" for s, r in res.items())
+                  + f"{unit}): " + ", ".join(f"{s} {r['all'].get('n_ba', 0)} of {r['all']['n']}" for s, r in res.items())
                   + " trusted edges; the others use the learned model."]
     lines += [""]
     lines += covariance_report_lines(res)

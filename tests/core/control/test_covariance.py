@@ -250,6 +250,37 @@ def test_model_uses_ba_variances_for_refined_edges_and_keeps_them_on_disk(fitted
         mb.variances(*args, ba=ba[:3])
 
 
+def test_the_ba_source_names_the_variances_a_model_publishes_and_the_table_column_it_reads(fitted, head, tmp_path):
+    """``ba_source`` is stored and read back (files without it: ``"hessian"``), an unknown one is refused,
+    :func:`uses_ba_covariance` tells the caller which variances to ask BA for, and :func:`table_errors`
+    reads that source's column."""
+    from dataclasses import replace
+
+    t, m = fitted
+    assert C.uses_ba_covariance(None) is None and C.uses_ba_covariance(m) is None  # no ba_scales: none
+    mh = replace(m, ba_scales={"rotation": 2.0, "direction": 3.0}, ba_source="hessian")
+    mhs = replace(mh, ba_source="half_sample")
+    assert C.uses_ba_covariance(mh) == "hessian" and C.uses_ba_covariance(mhs) == "half_sample"
+    path = C.save_covariance_model(mhs, tmp_path / "hs.cov.json")
+    assert C.load_covariance_model(path).ba_source == "half_sample"
+    d = json.loads(path.read_text())
+    del d["ba_source"]
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    assert C.load_covariance_model(tmp_path / "old.json").ba_source == "hessian"
+    (tmp_path / "bad.json").write_text(json.dumps(dict(d, ba_source="jackknife")))
+    with pytest.raises(C.CovarianceError, match="ba_source 'jackknife'"):
+        C.load_covariance_model(tmp_path / "bad.json")
+    val = t.split("val")
+    hs = np.full((len(val), 5), 1e-6)
+    cols = dict(val.columns, ba_var=np.full((len(val), 5), 1e-4), ba_hs_var=hs)
+    tv = type(val)(cols, val.meta)
+    np.testing.assert_array_equal(C.table_errors(tv, head, ba_source="half_sample")["ba_var"], hs)
+    np.testing.assert_array_equal(C.table_errors(tv, head)["ba_var"], cols["ba_var"])
+    assert np.isnan(C.table_errors(val, head, ba_source="half_sample")["ba_var"]).all()  # no column: NaN
+    with pytest.raises(C.CovarianceError, match="ba_source"):
+        C.table_errors(val, head, ba_source="jackknife")
+
+
 def test_load_head_and_covariance_reads_the_file_beside_the_checkpoint_and_checks_its_head():
     from pathlib import Path
 

@@ -54,6 +54,10 @@ def test_rows_have_every_column_and_sane_values(tiny_table: Path):
     np.testing.assert_array_equal(t["native"], t["phi"][:, 6])
     ok = ~t["lost"]
     assert np.median(t["err_ff"][ok]) < 30.0  # most pairs of these short windows are well conditioned
+    # BA's two variance sources (the covariance model's ba_source): positive where present, NaN elsewhere
+    for col in ("ba_var", "ba_hs_var"):
+        assert t[col].shape == (len(t), 5) and (np.isnan(t[col]) | (t[col] > 0)).all()
+    assert np.isfinite(t["ba_hs_var"]).all(1).any()
 
 
 def test_build_is_deterministic_and_resumable(tmp_path: Path, tiny_table: Path):
