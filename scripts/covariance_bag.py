@@ -4,9 +4,9 @@
     python scripts/covariance_bag.py bags/demo/demo.mcap --model geocond_core/models/geocond_general.pt
 
 Runs the predictor's computation over the bag (geocond_ros.offline.evaluate_bag: the same
-messages, through CDR): with the covariance model beside the checkpoint ("covariance model":
-bundle adjustment's own covariance for refined edges when the file has BA scales, else the learned
-one), with its learned part alone ("learned only", when it has BA scales) and with the u-derived
+messages, through CDR): with the covariance model beside the checkpoint, or ``--covariance`` ("covariance
+model": bundle adjustment's variances, the file's ``ba_source``, for refined edges when it has BA scales,
+else the learned one), with its learned part alone ("learned only", when it has BA scales) and with the u-derived
 fallback, and prints, for the trusted edges (KEEP / REFINE), the rotation and
 translation-direction NEES median and 95 % coverage of the recommended pose (refined when refined)
 as JSON. The covariance is read back from the messages.
@@ -44,13 +44,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("bag", type=Path)
     ap.add_argument("--model", type=Path, required=True)
+    ap.add_argument("--covariance", type=Path, default=None, help="covariance model (default: <model>.cov.json)")
     ap.add_argument("--refinement", default="gated", choices=["off", "gated", "always"])
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
     from dataclasses import replace
 
     head = load_checkpoint(args.model)
-    model = resolve_covariance_model(args.model, "", head.model_id)
+    model = resolve_covariance_model(args.model, str(args.covariance or ""), head.model_id)
     if model is None:
         raise SystemExit(f"no covariance model beside {args.model}")
     settings = [("covariance model", model)]

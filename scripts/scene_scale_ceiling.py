@@ -36,7 +36,7 @@ def main() -> int:
 
     head, model = cov.load_head_and_covariance(args.model, args.covariance)
     table = load_table(args.table)
-    for split in ("val", "test"):
+    for split in ("train", "val", "test"):
         t = table.split(split)
         te = cov.table_errors(t, head, ba_source=model.ba_source)
         e, v, uses_ba = cov.recommended_variances(te, model)

@@ -59,7 +59,7 @@ def half_sample_variances(result: Any, ba: Any, pairs: np.ndarray, *, samples: i
     keypoints = [f.keypoints for f in result.features]
     points = np.asarray(ba.points3d, np.float64)
     alive = np.flatnonzero(np.isfinite(points).all(1))
-    if len(alive) < 2 * 3:
+    if len(alive) < 6:  # halves of at least 3 points, the fewest bundle_adjust_tracks adjusts
         return out
     T_full = relative_poses(ba.extrinsics, pairs)
     rng = np.random.default_rng(seed)

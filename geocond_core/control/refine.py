@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -362,7 +362,7 @@ def bundle_adjust(result, **kwargs) -> BAResult:
 
 
 def refine_from_images(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids: Sequence[int] | np.ndarray,
-                       backbone=None, return_tracks: bool = False, **kwargs):
+                       backbone=None, return_tracks: bool = False, **kwargs) -> BAResult | tuple[BAResult, Any]:
     """Refine a tuple from its images alone: classical tracks + bundle adjustment.
 
     The REFINE action of the ROS predictor, which sees images and any backbone's output but not

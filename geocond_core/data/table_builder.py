@@ -148,13 +148,13 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     T_gt = relative_poses(gt_T, pairs)
     err_ff, rot_ff, trans_ff = pose_error_deg(T_ff, T_gt, return_components=True)
     if classical:
-        ba = bundle_adjust(result, covariance=True)
-    else:
-        ba, result = refine_from_images(list(images), K, frame_ids, covariance=True, return_tracks=True)
+        ba, tracks = bundle_adjust(result, covariance=True), result
+    else:  # the classical front-end's tracks, as the predictor refines any backbone's tuple
+        ba, tracks = refine_from_images(list(images), K, frame_ids, covariance=True, return_tracks=True)
     T_ba = relative_poses(ba.extrinsics, pairs) if ba.success else T_ff
     err_ba = pose_error_deg(T_ba, T_gt)
     ba_var = pair_ba_variances(ba.relative_covariance, pairs, T_ba)  # NaN rows when BA failed
-    ba_hs_var = half_sample_variances(result, ba, pairs, seed=seed)
+    ba_hs_var = half_sample_variances(tracks, ba, pairs, seed=seed)
     if classical or cycle:
         edges = (teachers.pairwise_edges_from_result(result, pairs) if classical
                  else teachers.pairwise_edges(backbone, list(images), K, pairs))
