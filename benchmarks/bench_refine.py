@@ -10,7 +10,7 @@ before / after are reported alongside.
 ``--covariance [hessian|half_sample]`` times it with the variances of the refined poses the predictor asks
 for when its covariance model has ``ba_scales`` (``ba_source``): BA's Hessian covariance (``hessian``, the
 default of a bare ``--covariance``) or the half-sample variances
-(:func:`geocond_core.control.half_sample.half_sample_variances`, BA first, then its half samples).
+(:func:`geocond_core.control.refine.half_sample_variances`, BA first, then its half samples).
 
 Usage: ``python benchmarks/bench_refine.py [--runs 3] [--seeds 2] [--covariance [hessian|half_sample]]``
 """
@@ -31,8 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core.backbones.classical import ClassicalBackbone  # noqa: E402
-from geocond_core.control.half_sample import half_sample_variances  # noqa: E402
-from geocond_core.control.refine import bundle_adjust  # noqa: E402
+from geocond_core.control.refine import bundle_adjust, half_sample_variances  # noqa: E402
 from geocond_core.learn.features import all_pairs  # noqa: E402
 from geocond_core.data.synth import render_scene  # noqa: E402
 

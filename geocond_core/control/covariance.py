@@ -43,7 +43,7 @@ one factor per block (:attr:`CovarianceModel.ba_scales`, :func:`fit_ba_scales` o
 trusted refined edges, the same rule), replace the learned variances where the model has ``ba_scales``
 and the edge has them. Which variances is the model's :attr:`~CovarianceModel.ba_source`
 (:data:`BA_SOURCES`): ``"half_sample"``, BA re-run on halves of the tuple's tracks
-(:func:`geocond_core.control.half_sample.half_sample_variances`; tables: the ``ba_hs_var`` column), or
+(:func:`geocond_core.control.refine.half_sample_variances`; tables: the ``ba_hs_var`` column), or
 ``"hessian"``, BA's own covariance for unit pixel noise
 (:attr:`geocond_core.control.refine.BAResult.relative_covariance`,
 :func:`geocond_core.control.ba_covariance.ba_variances`, the factor a pixel variance; ``ba_var``).
@@ -87,7 +87,7 @@ INPUT_NAMES: tuple[str, ...] = tuple(FEATURE_NAMES) + ("u", "g", "refined")
 _LOG1P = ("parallax", "baseline", "rel_rotation", "head_corr_rot", "head_corr_trans")
 #: the bundle adjustment variances a model's ``ba_scales`` can apply to, and the table column of each:
 #: BA's Hessian for unit pixel noise (:mod:`geocond_core.control.ba_covariance`), the half-sample
-#: variances (:mod:`geocond_core.control.half_sample`)
+#: variances (:func:`geocond_core.control.refine.half_sample_variances`)
 BA_SOURCES: Mapping[str, str] = {"hessian": "ba_var", "half_sample": "ba_hs_var"}
 #: ROS (x, y, z, rx, ry, rz) -> gtsam Pose3 tangent (rx, ry, rz, x, y, z)
 gtsam_permutation = np.array([3, 4, 5, 0, 1, 2])
@@ -242,7 +242,7 @@ class CovarianceModel:
     ``ba_scales``: per block, the factor on the bundle adjustment variances ``ba_source`` names
     (:data:`BA_SOURCES`: ``"hessian"``, BA's own for unit pixel noise,
     :func:`geocond_core.control.ba_covariance.ba_variances`, the factor a pixel variance; ``"half_sample"``,
-    :func:`geocond_core.control.half_sample.half_sample_variances`), used for refined edges that have them
+    :func:`geocond_core.control.refine.half_sample_variances`), used for refined edges that have them
     (None: the MLP for all).
     """
 
@@ -521,9 +521,10 @@ def _ba_rows(te: Mapping[str, np.ndarray], keep: np.ndarray) -> np.ndarray:
 
 
 def fit_ba_scales(val: Mapping[str, np.ndarray], keep: np.ndarray | None = None) -> dict[str, float]:
-    """Per block, the factor on bundle adjustment's unit-noise variances (``ba_var``) of the trusted,
-    refined rows of :func:`table_errors` ``val`` (and ``keep``), by :func:`calibration_scale`: the
-    pixel variance those variances need, with the same 50 % / 95 % rule as the learned model's."""
+    """Per block, the factor on the bundle adjustment variances (``ba_var`` of :func:`table_errors`, the
+    source it read) of the trusted, refined rows of ``val`` (and ``keep``), by :func:`calibration_scale`,
+    with the same 50 % / 95 % rule as the learned model's (for the Hessian's unit-noise variances: the
+    pixel variance they need)."""
     rows = _ba_rows(val, np.ones(len(val["u"]), bool) if keep is None else np.asarray(keep, bool))
     if rows.sum() < 5:
         raise CovarianceError(f"too few refined trusted validation pairs with BA variances ({int(rows.sum())})")

@@ -1,5 +1,5 @@
 """Bundle adjustment: exact recovery on synthetic tracks, lower reprojection error on rendered
-tuples, gauge / lost-frame handling, input errors."""
+tuples, gauge / lost-frame handling, input errors; the half-sample variances of its relative poses."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import pytest
 
 from geocond_core.backbones.classical import ClassicalBackbone
 from geocond_core.geometry import axis_angle_to_matrix, look_at, make_se3
-from geocond_core.control.refine import bundle_adjust, bundle_adjust_tracks, mean_reprojection_error
+from geocond_core.control.refine import (MIN_HALF_SAMPLES, bundle_adjust, bundle_adjust_tracks, half_sample_variances,
+                                         mean_reprojection_error)
 from geocond_core.data.synth import render_scene
 from geocond_core.learn.teachers import gt_pose_error
 
@@ -17,7 +18,8 @@ K0 = np.array([[280.0, 0.0, 159.5], [0.0, 280.0, 119.5], [0.0, 0.0, 1.0]])
 
 
 def _synthetic(S=5, n=300, noise_px=0.0, seed=0):
-    """GT poses looking at a point cloud, exact (or noisy) projections, full tracks."""
+    """GT poses looking at a point cloud, exact (or noisy: ``noise_px`` a std, or one per track ``(n,)``)
+    projections, full tracks."""
     rng = np.random.default_rng(seed)
     X = rng.uniform([-1.5, -1.0, 3.0], [1.5, 1.0, 6.0], (n, 3))
     eyes = np.c_[np.linspace(0, 1.2, S), rng.normal(0, 0.05, S), np.linspace(0, 0.3, S)]
@@ -26,7 +28,8 @@ def _synthetic(S=5, n=300, noise_px=0.0, seed=0):
     X = X @ E[0, :3, :3].T + E[0, :3, 3]
     Xc = np.einsum("sij,nj->nsi", E[:, :3, :3], X) + E[None, :, :3, 3]
     uv = (Xc @ K0.T)[..., :2] / Xc[..., 2:3]
-    uv = uv + rng.normal(0, noise_px, uv.shape)
+    sigma = np.asarray(noise_px, np.float64)
+    uv = uv + rng.normal(0, sigma[:, None, None] if sigma.ndim else sigma, uv.shape)
     keypoints = [uv[:, s] for s in range(S)]
     tracks = np.tile(np.arange(n)[:, None], (1, S))
     observed = (Xc[..., 2] > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
@@ -203,3 +206,82 @@ def test_refine_edges_keeps_feed_forward_lengths_and_marks_what_ba_placed(tuples
     np.testing.assert_array_equal(T2, T)
     np.testing.assert_array_equal(refined2, refined)
     assert np.isnan(var2).all()
+
+
+# --------------------------------------------------------------------------- half-sample variances
+PAIRS = np.array([(0, 1), (0, 2), (1, 2)])
+
+
+def _half_sample_problem(noise_px, S=3, seed=0, lost=()):
+    """BA of a synthetic tuple from the true poses (with its Hessian) and the front-end result the half samples read."""
+    from types import SimpleNamespace
+
+    E, K, kp, tr, ob, X = _synthetic(S=S, n=300, noise_px=noise_px, seed=seed)
+    lost_mask = np.isin(np.arange(S), lost)
+    ba = bundle_adjust_tracks(E, K, kp, tr, ob, X, (H, W), covariance=True, registered=~lost_mask)
+    result = SimpleNamespace(prediction=SimpleNamespace(H=H, W=W, lost=lost_mask),
+                             features=[SimpleNamespace(keypoints=k) for k in kp], tracks=tr, observed=ob)
+    return result, ba
+
+
+def _hessian(ba, pairs, sigma):
+    from geocond_core.control.ba_covariance import pair_ba_variances
+    from geocond_core.geometry import relative_poses
+
+    return pair_ba_variances(ba.relative_covariance, pairs, relative_poses(ba.extrinsics, pairs)) * sigma**2
+
+
+def test_half_sample_variances_agree_with_the_hessian_under_gaussian_pixel_noise():
+    ratios = []
+    for seed in range(3):
+        result, ba = _half_sample_problem(0.5, seed=seed)
+        assert ba.success
+        hs = half_sample_variances(result, ba, PAIRS, samples=16, seed=seed)
+        assert hs.shape == (3, 5) and np.isfinite(hs).all() and (hs > 0).all()
+        ratios.append(hs / _hessian(ba, PAIRS, 0.5))
+    r = np.concatenate(ratios)
+    assert 0.5 < np.median(r[:, :3]) < 2.0 and 0.5 < np.median(r[:, 3:]) < 2.0
+
+
+def test_half_sample_variances_grow_where_a_few_tracks_carry_larger_errors():
+    """10 % of the tracks with 2 px noise among 0.3 px ones: the Hessian at the inliers' pixel variance misses
+    them, the half samples see them (the mixture's variance is 5.3 x the inliers')."""
+    result, ba = _half_sample_problem(np.where(np.arange(300) % 10 == 0, 2.0, 0.3), seed=4)
+    hs = half_sample_variances(result, ba, PAIRS, samples=16, seed=0)
+    assert np.median(hs / _hessian(ba, PAIRS, 0.3)) > 2.0
+
+
+def test_half_sample_variances_are_seeded_and_nan_where_nothing_can_be_said():
+    from types import SimpleNamespace
+
+    result, ba = _half_sample_problem(0.5, seed=1)
+    a = half_sample_variances(result, ba, PAIRS, seed=3)
+    np.testing.assert_array_equal(a, half_sample_variances(result, ba, PAIRS, seed=3))
+    assert not np.array_equal(a, half_sample_variances(result, ba, PAIRS, seed=4))
+    assert np.isnan(half_sample_variances(result, SimpleNamespace(success=False), PAIRS)).all()  # BA failed
+    assert half_sample_variances(result, ba, np.zeros((0, 2), np.int64)).shape == (0, 5)
+    with pytest.raises(ValueError, match="samples"):
+        half_sample_variances(result, ba, PAIRS, samples=MIN_HALF_SAMPLES - 1)
+    # a frame BA did not place (lost): its pairs get no variance, the others do
+    result4, ba4 = _half_sample_problem(0.5, S=4, seed=2, lost=(3,))
+    v = half_sample_variances(result4, ba4, np.array([(0, 1), (1, 2), (0, 3), (2, 3)]))
+    assert np.isfinite(v[:2]).all() and np.isnan(v[2:]).all()
+
+
+def test_refine_edges_returns_half_sample_variances_of_the_refined_edges(tuples):
+    from geocond_core.control.refine import refine_edges
+    from geocond_core.geometry import relative_poses
+    from geocond_core.learn.features import all_pairs
+
+    seq, res = tuples[0]
+    pairs = all_pairs(len(seq.images))
+    T_ff = relative_poses(res.prediction.extrinsics, pairs)
+    ids = np.arange(len(seq.images))
+    T, refined, var = refine_edges(list(seq.images), seq.K, ids, pairs, T_ff, covariance="half_sample")
+    assert refined.any() and np.isfinite(var[refined]).all() and (var[refined] > 0).all()
+    assert np.isnan(var[~refined]).all()
+    T_h, _, var_h = refine_edges(list(seq.images), seq.K, ids, pairs, T_ff, covariance="hessian")
+    np.testing.assert_array_equal(T_h, T)
+    assert not np.allclose(var_h[refined], var[refined])
+    with pytest.raises(ValueError, match="covariance: expected one of"):
+        refine_edges(list(seq.images), seq.K, ids, pairs, T_ff, covariance="jackknife")
