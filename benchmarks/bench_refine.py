@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core.backbones.classical import ClassicalBackbone  # noqa: E402
-from geocond_core.control.refine import bundle_adjust, half_sample_variances  # noqa: E402
+from geocond_core.control.refine import HALF_SAMPLES, bundle_adjust, half_sample_variances  # noqa: E402
 from geocond_core.learn.features import all_pairs  # noqa: E402
 from geocond_core.data.synth import render_scene  # noqa: E402
 
@@ -56,9 +56,10 @@ def main() -> None:
         ts, ba = [], None
         for _ in range(args.runs):
             t = time.perf_counter()
-            ba = bundle_adjust(res, covariance=args.covariance == "hessian")
+            ba = bundle_adjust(res, covariance=args.covariance == "hessian",
+                               half_samples=HALF_SAMPLES if args.covariance == "half_sample" else 0)
             if args.covariance == "half_sample":
-                half_sample_variances(res, ba, all_pairs(len(res.features)))
+                half_sample_variances(ba, all_pairs(len(res.features)))
             ts.append(time.perf_counter() - t)
         ms = statistics.median(ts) * 1e3
         times.append(ms)

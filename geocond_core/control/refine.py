@@ -35,11 +35,12 @@ one known variance. Real tracks break that: a few points carry a pose, matches a
 noise, errors correlate along a track, so on real photos the unit-noise covariance's NEES spans four
 decades between tuples of one scene (``scripts/ba_residual_probe.py``) while the reprojection error
 stays within 0.1-0.2 px. Resampling the tracks measures the spread they actually cause: BA is re-run
-on ``samples`` random halves of the tuple's tracks, and the mean squared deviation of each half's
-relative pose from the full solution is the delete-half jackknife estimate of the full solution's
-variance (Shao & Wu, "A General Theory for Jackknife Variance Estimation", *Ann. Statist.* 17(3),
-1989: for ``d = n / 2`` deleted of ``n`` the factor ``(n - d) / d`` is 1). Their convention: the five
-variances ``(rx, ry, rz, b1, b2)`` [rad^2] of the edge covariance
+on ``half_samples`` random halves of the final tracks (:func:`bundle_adjust_tracks`: each half a copy of
+the solved problem without the other half's points, solved once from the solution), and the mean squared
+deviation of each half's relative pose from the full solution is the delete-half jackknife estimate of
+the full solution's variance (Shao & Wu, "A General Theory for Jackknife Variance Estimation", *Ann.
+Statist.* 17(3), 1989: for ``d = n / 2`` deleted of ``n`` the factor ``(n - d) / d`` is 1). Their
+convention: the five variances ``(rx, ry, rz, b1, b2)`` [rad^2] of the edge covariance
 (:mod:`geocond_core.control.covariance`), the rotation about camera-i axes, the translation direction
 in :func:`~geocond_core.control.covariance.tangent_basis` at the full solution's direction, for the
 relative poses ``T_j inv(T_i)`` of the full solution; scale-free (each half's tuple scale drops out of
@@ -96,6 +97,7 @@ class BAResult:
     num_removed_points: int = 0
     prediction: Prediction | None = None
     relative_covariance: np.ndarray | None = None
+    half_sample_extrinsics: np.ndarray | None = None
 
 
 def _reprojection(E, K, keypoints, tr, ob, X) -> tuple[np.ndarray, np.ndarray]:
@@ -154,6 +156,9 @@ def bundle_adjust_tracks(
     function_tolerance: float = 1e-6,
     num_threads: int = 1,
     covariance: bool = False,
+    half_samples: int = 0,
+    half_sample_seed: int = 0,
+    half_sample_iterations: int = 20,
 ) -> BAResult:
     """Bundle-adjust poses and points given tracks (backbone-agnostic core of :func:`bundle_adjust`).
 
@@ -178,6 +183,10 @@ def bundle_adjust_tracks(
         num_threads: Ceres threads.
         covariance: also estimate the relative-pose covariances of the solution
             (:attr:`BAResult.relative_covariance`, see :func:`_relative_covariances`).
+        half_samples: also solve this many random halves of the final tracks (``half_sample_seed``), each
+            from the solution, once (no outlier passes, at most ``half_sample_iterations`` iterations):
+            :attr:`BAResult.half_sample_extrinsics` ``(B, S, 4, 4)`` of the halves that succeeded (NaN for
+            frames not registered), read by :func:`half_sample_variances`.
     """
     import pycolmap
 
@@ -312,17 +321,49 @@ def bundle_adjust_tracks(
     sel = use[:, fixed_frame]
     z_b = (X[sel] @ E[fixed_frame, :3, :3].T + E[fixed_frame, :3, 3])[:, 2]
     z_a = (X2[sel] @ E2[fixed_frame, :3, :3].T + E2[fixed_frame, :3, 3])[:, 2]
-    if z_b.size and np.median(z_b) > 0 and np.median(z_a) > 0:
-        k = float(np.median(z_a) / np.median(z_b))
+    k = float(np.median(z_a) / np.median(z_b)) if z_b.size and np.median(z_b) > 0 and np.median(z_a) > 0 else 1.0
+    if k != 1.0:
         E2[frames, :3, 3] /= k
         X2 = X2 / k
         if rel_cov is not None:  # translations scaled by 1 / k
             rel_cov[..., 3:, :] /= k
             rel_cov[..., :, 3:] /= k
+    halves = None
+    if half_samples:  # from the normalised solution, as a new problem of the half would start
+        rec.transform(pycolmap.Sim3d(1.0 / k, pycolmap.Rotation3d(), np.zeros(3)))
+        opts.ceres.solver_options.max_num_iterations = int(half_sample_iterations)
+        halves = _half_samples(pycolmap, rec, opts, config, pid, np.flatnonzero(use.any(1)), frames, S,
+                               int(half_samples), int(half_sample_seed))
     E2[~reg] = E[~reg]
     E2[:, 3] = (0.0, 0.0, 0.0, 1.0)
     return BAResult(E2, X2, K2, before, after, int(use.sum()), int(use.any(1).sum()), int(reg.sum()),
-                    time.perf_counter() - t0, True, "", num_removed_points=removed, relative_covariance=rel_cov)
+                    time.perf_counter() - t0, True, "", num_removed_points=removed, relative_covariance=rel_cov,
+                    half_sample_extrinsics=halves)
+
+
+def _half_samples(pycolmap, rec, opts, config, pid: np.ndarray, alive: np.ndarray, frames: np.ndarray, S: int,
+                  samples: int, seed: int) -> np.ndarray:
+    """Camera-from-world poses ``(B, S, 4, 4)`` of the halves of ``alive`` tracks (point ids ``pid``) that
+    solved (NaN rows: frames not in ``frames``): each a copy of the solved ``rec`` without the other half's
+    points, adjusted once with ``opts`` / ``config``; halves drawn as ``permutation(alive)[: n // 2]``."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(samples):
+        keep = np.zeros(len(pid), bool)
+        keep[np.sort(rng.permutation(alive)[: len(alive) // 2])] = True
+        half = pycolmap.Reconstruction(rec)
+        for t in alive[~keep[alive]]:
+            half.delete_point3D(int(pid[t]))
+        summary = pycolmap.create_default_bundle_adjuster(opts, config, half).solve()
+        if hasattr(summary, "is_solution_usable") and not summary.is_solution_usable():
+            continue
+        E = np.full((S, 4, 4), np.nan)
+        for s in frames:
+            E[s] = np.eye(4)
+            E[s, :3, :] = half.image(int(s) + 1).cam_from_world().matrix()
+        if np.isfinite(E[frames]).all():
+            out.append(E)
+    return np.stack(out) if out else np.zeros((0, S, 4, 4))
 
 
 def _relative_covariances(pycolmap, rec, adjuster, frames: np.ndarray, S: int, fixed_frame: int) -> np.ndarray | None:
@@ -377,61 +418,44 @@ def bundle_adjust(result, **kwargs) -> BAResult:
     return BAResult(**{**ba.__dict__, "prediction": refined})
 
 
-#: halves drawn per tuple (each one bundle adjustment from the full solution)
+#: halves the REFINE path and the table builder draw per tuple (``half_samples`` of :func:`bundle_adjust_tracks`)
 HALF_SAMPLES = 8
 #: fewer successful halves than this: no variance (NaN rows)
 MIN_HALF_SAMPLES = 4
 
 
-def half_sample_variances(result: Any, ba: Any, pairs: np.ndarray, *, samples: int = HALF_SAMPLES, seed: int = 0,
-                          max_iterations: int = 20, loss: str = "huber", loss_scale_px: float = 2.0) -> np.ndarray:
-    """Half-sample variances ``(P, 5)`` of the relative poses of ``pairs (P, 2)`` (indices into the tuple).
+def half_sample_variances(ba: Any, pairs: np.ndarray) -> np.ndarray:
+    """Half-sample variances ``(P, 5)`` of the relative poses of ``pairs (P, 2)`` (indices into the tuple):
+    the mean squared deviation of each half's relative pose from the full solution
+    (:attr:`BAResult.half_sample_extrinsics` of a :func:`bundle_adjust_tracks` run with ``half_samples``).
 
-    ``result``: the tuple's :class:`~geocond_core.backbones.classical.ClassicalResult` (tracks, keypoints,
-    the prediction's intrinsics and lost frames); ``ba``: its successful
-    :class:`BAResult` (:func:`bundle_adjust`),
-    whose poses and points start every half (its outlier points, NaN, stay out). Each half keeps a
-    random half of the tracks (``seed``), holds frame 0 and is solved once (no outlier passes). Rows are
-    NaN where a frame of the pair was not placed, where fewer than :data:`MIN_HALF_SAMPLES` halves
-    succeeded, or where a variance is not positive.
+    Rows are NaN where BA failed or has no halves, where fewer than :data:`MIN_HALF_SAMPLES` halves
+    solved, where a frame of the pair was not placed, or where a variance is not positive.
     """
     from geocond_core.control.covariance import error_vectors, valid_ba_rows
 
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     out = np.full((len(pairs), 5), np.nan)
-    if samples < MIN_HALF_SAMPLES:
-        raise ValueError(f"samples: expected >= {MIN_HALF_SAMPLES}, got {samples}")
-    if not getattr(ba, "success", False) or not len(pairs):
-        return out
-    pred = result.prediction
-    keypoints = [f.keypoints for f in result.features]
-    points = np.asarray(ba.points3d, np.float64)
-    alive = np.flatnonzero(np.isfinite(points).all(1))
-    if len(alive) < 6:  # halves of at least 3 points, the fewest bundle_adjust_tracks adjusts
+    halves = getattr(ba, "half_sample_extrinsics", None)
+    if not getattr(ba, "success", False) or halves is None or len(halves) < MIN_HALF_SAMPLES or not len(pairs):
         return out
     T_full = relative_poses(ba.extrinsics, pairs)
-    rng = np.random.default_rng(seed)
-    dev = []
-    for _ in range(int(samples)):
-        keep = np.sort(rng.permutation(alive)[: len(alive) // 2])
-        half = bundle_adjust_tracks(ba.extrinsics, ba.intrinsics, keypoints, result.tracks[keep], result.observed[keep],
-                                    points[keep], (pred.H, pred.W), registered=~pred.lost,
-                                    max_iterations=max_iterations, max_passes=1, loss=loss,
-                                    loss_scale_px=loss_scale_px)
-        if half.success:
-            phi, delta = error_vectors(T_full, relative_poses(half.extrinsics, pairs))
-            dev.append(np.column_stack([phi, delta]))
-    if len(dev) < MIN_HALF_SAMPLES:
+    placed = np.isfinite(halves[0]).all(axis=(1, 2))
+    ok = placed[pairs[:, 0]] & placed[pairs[:, 1]]
+    if not ok.any():
         return out
+    dev = []
+    for E in halves:
+        phi, delta = error_vectors(T_full[ok], relative_poses(E, pairs[ok]))
+        dev.append(np.column_stack([phi, delta]))
     var = np.mean(np.stack(dev) ** 2, axis=0)
-    placed = ~np.asarray(pred.lost, bool)
-    ok = placed[pairs[:, 0]] & placed[pairs[:, 1]] & valid_ba_rows(var)
-    out[ok] = var[ok]
+    good = valid_ba_rows(var)
+    out[np.flatnonzero(ok)[good]] = var[good]
     return out
 
 
 def refine_from_images(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids: Sequence[int] | np.ndarray,
-                       backbone=None, return_tracks: bool = False, **kwargs) -> BAResult | tuple[BAResult, Any]:
+                       backbone=None, **kwargs) -> BAResult:
     """Refine a tuple from its images alone: classical tracks + bundle adjustment.
 
     The REFINE action of the ROS predictor, which sees images and any backbone's output but not
@@ -440,15 +464,13 @@ def refine_from_images(images: Sequence[np.ndarray], intrinsics: np.ndarray, fra
     reconstruction anchored on frame 0, and :func:`bundle_adjust` refines it. For the classical
     backbone this is exactly its feed-forward pass followed by BA, as in the training table.
     Refined poses are in that reconstruction's frame and scale (relative rotations and
-    translation directions are what consumers compare). Returns the :class:`BAResult`, with
-    ``return_tracks`` also the front-end's result (its tracks: :func:`half_sample_variances`).
+    translation directions are what consumers compare).
     """
     from geocond_core.backbones.classical import ClassicalBackbone
 
     backbone = backbone or ClassicalBackbone()
     result = backbone.run(list(images), intrinsics, frame_ids)
-    ba = bundle_adjust(result, **kwargs)
-    return (ba, result) if return_tracks else ba
+    return bundle_adjust(result, **kwargs)
 
 
 def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids: Sequence[int] | np.ndarray,
@@ -460,9 +482,10 @@ def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids
     Returns ``T_refined (P, 4, 4)``: the bundle-adjusted relative pose of every edge whose two frames
     BA placed, rescaled to the feed-forward translation length (only directions are comparable), the
     feed-forward pose elsewhere; ``refined (P,)`` bool; ``ba_var (P, 5)``: the variances of the refined
-    poses that ``covariance`` names (a key of :data:`geocond_core.control.covariance.BA_SOURCES`; ``True``: ``"hessian"``, BA's own for
-    unit pixel noise, :func:`geocond_core.control.ba_covariance.pair_ba_variances`; ``"half_sample"``:
-    :func:`half_sample_variances`; ``False`` / ``None``: none), NaN elsewhere.
+    poses that ``covariance`` names (a key of :data:`geocond_core.control.covariance.BA_SOURCES`;
+    ``True``: ``"hessian"``, BA's own for unit pixel noise,
+    :func:`geocond_core.control.ba_covariance.pair_ba_variances`; ``"half_sample"``:
+    :func:`half_sample_variances` of :data:`HALF_SAMPLES` halves; ``False`` / ``None``: none), NaN elsewhere.
     """
     from geocond_core.control.covariance import BA_SOURCES
 
@@ -473,8 +496,8 @@ def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids
     T_ref = np.array(T_ff, np.float64)
     refined = np.zeros(len(pairs), bool)
     ba_var = np.full((len(pairs), 5), np.nan)
-    ba, result = refine_from_images(images, intrinsics, frame_ids, backbone=backbone, covariance=kind == "hessian",
-                                    return_tracks=True)
+    ba = refine_from_images(images, intrinsics, frame_ids, backbone=backbone, covariance=kind == "hessian",
+                            half_samples=HALF_SAMPLES if kind == "half_sample" else 0)
     if not (ba.success and ba.prediction is not None):
         return T_ref, refined, ba_var
     placed = ~ba.prediction.lost
@@ -485,7 +508,7 @@ def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids
 
         ba_var = np.where(refined[:, None], pair_ba_variances(ba.relative_covariance, pairs, T_ba), np.nan)
     elif kind == "half_sample":
-        ba_var = np.where(refined[:, None], half_sample_variances(result, ba, pairs), np.nan)
+        ba_var = np.where(refined[:, None], half_sample_variances(ba, pairs), np.nan)
     n_ff = np.linalg.norm(T_ref[:, :3, 3], axis=1)
     n_ba = np.linalg.norm(T_ba[:, :3, 3], axis=1)
     T_ba[:, :3, 3] *= np.where(n_ba > 0, n_ff / np.where(n_ba > 0, n_ba, 1.0), 0.0)[:, None]

@@ -127,7 +127,7 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     from geocond_core.learn import teachers
     from geocond_core.backbones.base import FeatureCachingBackbone
     from geocond_core.control.ba_covariance import pair_ba_variances
-    from geocond_core.control.refine import bundle_adjust, half_sample_variances, refine_from_images
+    from geocond_core.control.refine import HALF_SAMPLES, bundle_adjust, half_sample_variances, refine_from_images
 
     classical = isinstance(backbone, FeatureCachingBackbone)
     orbit = None
@@ -146,14 +146,12 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     T_ff = relative_poses(pred.extrinsics, pairs)
     T_gt = relative_poses(gt_T, pairs)
     err_ff, rot_ff, trans_ff = pose_error_deg(T_ff, T_gt, return_components=True)
-    if classical:
-        ba, tracks = bundle_adjust(result, covariance=True), result
-    else:  # the classical front-end's tracks, as the predictor refines any backbone's tuple
-        ba, tracks = refine_from_images(list(images), K, frame_ids, covariance=True, return_tracks=True)
+    ba_args = {"covariance": True, "half_samples": HALF_SAMPLES, "half_sample_seed": seed}
+    ba = bundle_adjust(result, **ba_args) if classical else refine_from_images(list(images), K, frame_ids, **ba_args)
     T_ba = relative_poses(ba.extrinsics, pairs) if ba.success else T_ff
     err_ba = pose_error_deg(T_ba, T_gt)
     ba_var = pair_ba_variances(ba.relative_covariance, pairs, T_ba)  # NaN rows when BA failed
-    ba_hs_var = half_sample_variances(tracks, ba, pairs, seed=seed)
+    ba_hs_var = half_sample_variances(ba, pairs)
     if classical or cycle:
         edges = (teachers.pairwise_edges_from_result(result, pairs) if classical
                  else teachers.pairwise_edges(backbone, list(images), K, pairs))

@@ -87,10 +87,12 @@ def test_pose_graph_node_full_mode_publishes_path_and_positions(rclpy_context, r
         c = np.array([[ps.pose.position.x, ps.pose.position.y, ps.pose.position.z] for ps in path.poses])
         assert ate_sim3(c, camera_centers(T)[ids]) < 0.05
         # the PoseArray and the estimate of the same solve come on topics of their own: they may arrive after the Path
-        assert probe.spin_until(lambda: len(probe.got["/geocond/poses"][-1].poses) == len(ids), 10, proc)
+        assert probe.spin_until(lambda: bool(probe.got["/geocond/poses"]) and
+                                len(probe.got["/geocond/poses"][-1].poses) == len(ids), 10, proc)
         arr = probe.got["/geocond/poses"][-1]
         assert len(arr.poses) == len(ids) and any(p.position.x != 0.0 for p in arr.poses)
-        assert probe.spin_until(lambda: len(probe.got["/geocond/pose_graph"][-1].frame_ids) == len(ids), 10, proc)
+        assert probe.spin_until(lambda: bool(probe.got["/geocond/pose_graph"]) and
+                                len(probe.got["/geocond/pose_graph"][-1].frame_ids) == len(ids), 10, proc)
         est = probe.got["/geocond/pose_graph"][-1]
         assert est.solver == ("full:gnc_tls" if robust == "gnc" else "full:chordal_lm")
         # every window's estimate of a pair that overlapping windows share is a measurement of its own
