@@ -28,7 +28,8 @@ from geocond_ros.conversions import (MessageError, backbone_output_to_prediction
                                      edge_frame_ids, image_batch_to_arrays, transform_to_matrix)
 
 __all__ = ["BatchInputError", "BatchResult", "assess_batch", "assess_prediction", "decision_policy", "edge_array_message", "edge_array_cdr", "markers_message",
-           "edges_from_message", "edge_covariances", "resolve_covariance_model", "uses_ba_covariance"]
+           "edges_from_message", "edge_covariances", "resolve_covariance_model", "uses_ba_covariance",
+           "covariance_source"]
 
 
 class BatchInputError(InputError):
@@ -140,12 +141,25 @@ def resolve_covariance_model(model_path: Any, value: str = "", head_model_id: st
     return load_covariance_model(path, head_model_id)
 
 
+def covariance_source(covariance_model: Any) -> str:
+    """What the edges' covariances are, for a node's diagnostics: ``"u-derived fallback"`` (no model),
+    ``"learned"``, or ``"learned; refined edges: bundle adjustment's half-sample variances"`` / ``"...:
+    bundle adjustment's Hessian"`` (its ``ba_source``, when it has ``ba_scales``)."""
+    kind = uses_ba_covariance(covariance_model)
+    if covariance_model is None:
+        return "u-derived fallback"
+    if kind is None:
+        return "learned"
+    return "learned; refined edges: bundle adjustment's " + ("half-sample variances" if kind == "half_sample"
+                                                             else "Hessian")
+
+
 def edge_covariances(result: BatchResult, covariance_model: Any = None) -> np.ndarray:
     """``(P, 36)`` row-major covariances of the recommended poses (refined when refined), ROS order.
 
     With a :class:`~geocond_core.control.covariance.CovarianceModel`: its calibrated covariance of
-    ``T_true = T_est Exp(xi)`` (bundle adjustment's own for the refined edges that have ``ba_var``,
-    when the model has ``ba_scales``); without one: the u-derived isotropic fallback
+    ``T_true = T_est Exp(xi)`` (bundle adjustment's variances, the model's ``ba_source``, for the refined
+    edges that have ``ba_var``, when the model has ``ba_scales``); without one: the u-derived isotropic fallback
     (:func:`~geocond_ros.conversions.covariance_from_uncertainty`).
     """
     a = result.assessment

@@ -110,7 +110,7 @@ def _node_class() -> type:
     from geocond_core.learn.head import load_checkpoint
     from geocond_ros.conversions import MessageError, as_transmitted, image_batch_to_arrays, make_header
     from geocond_ros.edges import (BatchInputError, assess_batch, assess_prediction, decision_policy, edge_array_message,
-                                   resolve_covariance_model, uses_ba_covariance)
+                                   covariance_source, resolve_covariance_model, uses_ba_covariance)
     from geocond_ros.nodes.base import node_base
     from msg_defs.srv import AssessEdges
 
@@ -141,7 +141,7 @@ def _node_class() -> type:
             self.cov_model = resolve_covariance_model(p["model"], p["covariance_model"], self.model_id)
             self.health.set_value("backbone", name)
             self.health.set_value("model_id", self.model_id)
-            self.health.set_value("covariance", "learned" if self.cov_model is not None else "u-derived fallback")
+            self.health.set_value("covariance", covariance_source(self.cov_model))
             self.health.set_value("service", str(p["service_name"]))
             self.backbone_errors = 0
             from geocond_core.learn.features import warm_up

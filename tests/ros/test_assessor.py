@@ -196,6 +196,8 @@ def test_bad_requests_are_refused_by_field_and_the_node_keeps_serving(rclpy_cont
     assert diag["received"] == str(len(bad) + 1) and diag["rejected"] == str(len(bad)), diag
     assert diag["published"] == "1" and diag["dropped"] == "0", diag
     assert diag["backbone"] == "classical" and diag["last_rejection"].startswith("request.frame_ids"), diag
+    # the shipped covariance file beside the default checkpoint: refined edges get BA's half-sample variances
+    assert diag["covariance"] == "learned; refined edges: bundle adjustment's half-sample variances", diag
 
 
 @pytest.mark.parametrize("args,ros_args,needle", [

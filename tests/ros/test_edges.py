@@ -98,13 +98,16 @@ def test_cdr_refuses_a_non_finite_pose_like_the_message(result):
 
 
 def test_refined_edges_carry_bundle_adjustments_own_covariance():
-    """refinement "always" with ba_covariance: the refined edges get BA's unit-noise variances, and a
-    covariance model with ba_scales publishes them (times the scales) for those edges, the learned
-    covariance for the others; without ba_covariance nothing changes."""
+    """refinement "always" with ba_covariance (the shipped file's source, the half-sample variances): the
+    refined edges get BA's variances, and a covariance model with ba_scales publishes them (times the
+    scales) for those edges, the learned covariance for the others; without ba_covariance nothing changes.
+    The nodes' diagnostics name the source."""
     from geocond_core.backbones.classical import ClassicalBackbone
     from geocond_core.control.covariance import load_covariance_model, sidecar_path
     from geocond_core.data.synth import render_scene
-    from geocond_ros.edges import edge_covariances, uses_ba_covariance
+    from dataclasses import replace
+
+    from geocond_ros.edges import covariance_source, edge_covariances, uses_ba_covariance
 
     seq = render_scene("indoor", 4, "mixed", 11, 160, 120)
     pred = ClassicalBackbone()(list(seq.images), seq.K, np.arange(4) + 10)
@@ -112,10 +115,14 @@ def test_refined_edges_carry_bundle_adjustments_own_covariance():
     bo = prediction_to_backbone_output(pred, 3, make_header(0, "world"), 0.0)
     model = load_checkpoint(DEFAULT_MODEL)
     cov_model = load_covariance_model(sidecar_path(DEFAULT_MODEL), model.model_id)
-    assert uses_ba_covariance(cov_model) and not uses_ba_covariance(None)
+    assert uses_ba_covariance(cov_model) == "half_sample" and uses_ba_covariance(None) is None
+    assert covariance_source(cov_model) == "learned; refined edges: bundle adjustment's half-sample variances"
+    assert covariance_source(replace(cov_model, ba_source="hessian")).endswith("bundle adjustment's Hessian")
+    assert covariance_source(replace(cov_model, ba_scales=None)) == "learned"
+    assert covariance_source(None) == "u-derived fallback"
     policy = DecisionPolicy().for_model(model)
     plain = assess_batch(ib, bo, model, policy, "always", stride=2)
-    res = assess_batch(ib, bo, model, policy, "always", stride=2, ba_covariance=True)
+    res = assess_batch(ib, bo, model, policy, "always", stride=2, ba_covariance=uses_ba_covariance(cov_model))
     assert np.isnan(plain.ba_var).all() and np.array_equal(plain.T_refined, res.T_refined)
     has = np.isfinite(res.ba_var).all(1)
     assert has.any() and not (has & ~res.refined).any() and (res.ba_var[has] > 0).all()
