@@ -145,9 +145,9 @@ def covariance_source(covariance_model: Any) -> str:
     """What the edges' covariances are, for a node's diagnostics: ``"u-derived fallback"`` (no model),
     ``"learned"``, or ``"learned; refined edges: bundle adjustment's half-sample variances"`` / ``"...:
     bundle adjustment's Hessian"`` (its ``ba_source``, when it has ``ba_scales``)."""
-    kind = uses_ba_covariance(covariance_model)
     if covariance_model is None:
         return "u-derived fallback"
+    kind = uses_ba_covariance(covariance_model)
     if kind is None:
         return "learned"
     return "learned; refined edges: bundle adjustment's " + ("half-sample variances" if kind == "half_sample"

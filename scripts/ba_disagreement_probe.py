@@ -41,8 +41,7 @@ def main() -> int:
     data = {}
     for split in ("train", "val", "test"):
         t = table.split(split)
-        te = cov.table_errors(t, head, ba_source=model.ba_source)
-        e, static, uses_ba = cov.recommended_variances(te, model)
+        te, e, static, uses_ba = cov.published_variances(t, head, model)
         phi, delta = cov.error_vectors(t["psi_ba"], t["psi"])
         data[split] = {"e": e, "static": static, "ba": te["ba_var"], "use_ba": te["trusted"] & uses_ba,
                        "trusted": te["trusted"], "d": np.column_stack([phi, delta])}

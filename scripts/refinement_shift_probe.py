@@ -38,8 +38,7 @@ def main() -> int:
     table = load_table(args.table)
     for split in ("train", "val", "test"):
         t = table.split(split)
-        te = cov.table_errors(t, head, ba_source=model.ba_source)
-        e, var, _ = cov.recommended_variances(te, model)
+        te, e, var, _ = cov.published_variances(t, head, model)
         keep = te["trusted"]
         shift = np.degrees(np.linalg.norm(cov.error_vectors(t["psi_ba"], t["psi"])[1], axis=1))
         lost = keep & te["recommended_ba"] & (np.nan_to_num(shift) > args.max_shift_deg)

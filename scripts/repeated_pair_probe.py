@@ -60,8 +60,7 @@ def main() -> int:
     data = {}
     for split in ("val", "test"):
         t = table.split(split)
-        te = cov.table_errors(t, head, ba_source=model.ba_source)
-        e, static, uses_ba = cov.recommended_variances(te, model)
+        te, e, static, uses_ba = cov.published_variances(t, head, model)
         use = te["trusted"] & uses_ba
         scene, tup = np.asarray(t["scene"]), np.asarray(t["tuple_index"])
         fi, fj, psi = np.asarray(t["frame_i"]), np.asarray(t["frame_j"]), np.asarray(t["psi_ba"])

@@ -38,8 +38,7 @@ def main() -> int:
     table = load_table(args.table)
     for split in ("train", "val", "test"):
         t = table.split(split)
-        te = cov.table_errors(t, head, ba_source=model.ba_source)
-        e, v, uses_ba = cov.recommended_variances(te, model)
+        te, e, v, uses_ba = cov.published_variances(t, head, model)
         use = te["trusted"] & uses_ba
         scene = np.asarray(t["scene"])[use]
         for name, cols in cov.BLOCKS.items():

@@ -72,7 +72,8 @@ __all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError
            "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
            "nees", "coverage", "fit_ba_scales", "table_errors", "fit_covariance_model", "save_covariance_model",
            "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "valid_ba_rows",
-           "uses_ba_covariance", "recommended_variances", "load_head_and_covariance", "BA_SOURCES"]
+           "uses_ba_covariance", "recommended_variances", "published_variances", "load_head_and_covariance",
+           "BA_SOURCES"]
 
 FORMAT = "geocond-covariance"
 FORMAT_VERSION = 1
@@ -395,14 +396,14 @@ def load_head_and_covariance(checkpoint: str | Path, covariance: str | Path | No
 
 
 # --------------------------------------------------------------------------- table
-def table_errors(table: Any, head: Any, policy: Any = None, ba_source: str = "hessian") -> dict[str, np.ndarray]:
+def table_errors(table: Any, head: Any, policy: Any = None, ba_source: str = "hessian") -> dict[str, Any]:
     """Per-row model inputs and errors of a pair table with the ``psi_gt`` column.
 
     Returns ``x_ff``/``x_ba (P, 10)`` inputs (``refined`` 0 / 1), ``e_ff``/``e_ba (P, 5)`` errors
     (``phi`` then ``delta``, rad) of the feed-forward and bundle-adjusted poses, ``decision (P,)``,
     ``trusted (P,)`` (KEEP / REFINE), ``recommended_ba (P,)`` (REFINE: the BA pose is the one
     recommended), ``u``, ``g``, and ``ba_var (P, 5)``: the table's column of the BA variances ``ba_source``
-    names (:data:`BA_SOURCES`; NaN when it has none).
+    names (:data:`BA_SOURCES`; NaN when it has none), and ``ba_source`` itself.
     """
     from geocond_core.control.decisions import KEEP, REFINE, DecisionPolicy, decide
 
@@ -424,7 +425,7 @@ def table_errors(table: Any, head: Any, policy: Any = None, ba_source: str = "he
             "decision": decision, "trusted": (decision == KEEP) | (decision == REFINE),
             "recommended_ba": decision == REFINE, "u": u, "g": g,
             "ba_var": (np.asarray(table[column], np.float64) if column in table.columns
-                       else np.full((len(u), 5), np.nan))}
+                       else np.full((len(u), 5), np.nan)), "ba_source": ba_source}
 
 
 def _recommended(te: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -432,15 +433,28 @@ def _recommended(te: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return np.where(ba, te["x_ba"], te["x_ff"]), np.where(ba, te["e_ba"], te["e_ff"])
 
 
-def recommended_variances(te: Mapping[str, np.ndarray],
+def recommended_variances(te: Mapping[str, Any],
                           covariance_model: CovarianceModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """What a covariance model publishes for the rows of :func:`table_errors` ``te``: the errors ``(P, 5)``
     of the pose each row recommends (bundle-adjusted for REFINE, else feed-forward), the model's
-    calibrated variances ``(P, 5)`` of it (BA's own where the model has ``ba_scales``), and ``uses_ba (P,)``,
-    where they are BA's."""
+    calibrated variances ``(P, 5)`` of it (BA's where the model has ``ba_scales``), and ``uses_ba (P,)``,
+    where they are BA's. ``te`` must have read the BA variances of the model's ``ba_source``
+    (:func:`published_variances` reads them so); :class:`CovarianceError` otherwise."""
+    if covariance_model.ba_scales is not None and te.get("ba_source", "hessian") != covariance_model.ba_source:
+        raise CovarianceError(f"table errors read the {te.get('ba_source', 'hessian')!r} BA variances, the covariance "
+                              f"model scales {covariance_model.ba_source!r} ones: table_errors(..., ba_source="
+                              f"{covariance_model.ba_source!r})")
     x, e = _recommended(te)
     return (e, covariance_model.input_variances(x, ba=te["ba_var"]),
             covariance_model.uses_ba(te["ba_var"], x[:, -1]))
+
+
+def published_variances(table: Any, head: Any, covariance_model: CovarianceModel,
+                        policy: Any = None) -> tuple[dict[str, Any], np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`table_errors` of ``table`` with the BA variances of the model's ``ba_source``, and
+    :func:`recommended_variances` of them: ``(te, errors (P, 5), variances (P, 5), uses_ba (P,))``."""
+    te = table_errors(table, head, policy, covariance_model.ba_source)
+    return (te, *recommended_variances(te, covariance_model))
 
 
 def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, seed: int = 0, max_epochs: int = 3000,

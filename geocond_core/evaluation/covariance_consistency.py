@@ -15,7 +15,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from geocond_core.control.covariance import (BLOCKS, CHI2_MEDIAN, CovarianceError, coverage, error_vectors, nees,
-                                             recommended_variances, table_errors, tangent_basis)
+                                             published_variances, tangent_basis)
 from geocond_core.learn.head import GeoCondModel
 from geocond_core.pairtable import PairTable
 
@@ -114,8 +114,7 @@ def covariance_consistency(table: PairTable, model: GeoCondModel, covariance_mod
     out: dict[str, Any] = {}
     for split in [s for s in ("train", "val", "test") if (table["split"] == s).any()]:
         t = table.split(split)
-        te = table_errors(t, model, policy, covariance_model.ba_source)
-        e, var, use_ba = recommended_variances(te, covariance_model)
+        te, e, var, use_ba = published_variances(t, model, covariance_model, policy)
         keep = te["trusted"]
         pf = model.failure_probability(te["u"]) if model.calibration else None
         res = {"all": consistency(e[keep], var[keep], failure_probability=None if pf is None else pf[keep])

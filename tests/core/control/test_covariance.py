@@ -279,6 +279,12 @@ def test_the_ba_source_names_the_variances_a_model_publishes_and_the_table_colum
     assert np.isnan(C.table_errors(val, head, ba_source="half_sample")["ba_var"]).all()  # no column: NaN
     with pytest.raises(C.CovarianceError, match="ba_source"):
         C.table_errors(val, head, ba_source="jackknife")
+    # a model's variances come from the column of its own source; another source's are refused
+    te, e, v, uses = C.published_variances(tv, head, mhs)
+    assert te["ba_source"] == "half_sample" and uses.any()
+    np.testing.assert_array_equal(v[uses], hs[uses] * np.repeat([[2.0, 3.0]], [3, 2], axis=1)[0])
+    with pytest.raises(C.CovarianceError, match="'hessian' BA variances"):
+        C.recommended_variances(C.table_errors(tv, head), mhs)
 
 
 def test_load_head_and_covariance_reads_the_file_beside_the_checkpoint_and_checks_its_head():
