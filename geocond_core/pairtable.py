@@ -49,6 +49,8 @@ ba_var                 (P, 5)    bundle adjustment's own variances of ``psi_ba``
 ba_hs_var              (P, 5)    half-sample variances of ``psi_ba`` (the same five, from BA
                                  re-run on halves of the tuple's tracks,
                                  :func:`geocond_core.control.refine.half_sample_variances`)
+refined                (P,)      bundle adjustment succeeded and placed both frames (bool;
+                                 elsewhere ``psi_ba`` is the feed-forward ``psi``)
 =====================  ========  ===========================================================
 """
 
@@ -98,6 +100,7 @@ OPTIONAL_COLUMNS: Mapping[str, tuple[tuple[int, ...], str]] = {
     "psi_gt": ((7,), "f8"),
     "ba_var": ((5,), "f8"),
     "ba_hs_var": ((5,), "f8"),
+    "refined": ((), "?"),
 }
 
 

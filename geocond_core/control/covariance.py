@@ -401,8 +401,9 @@ def table_errors(table: Any, head: Any, policy: Any = None, ba_source: str = "he
 
     Returns ``x_ff``/``x_ba (P, 10)`` inputs (``refined`` 0 / 1), ``e_ff``/``e_ba (P, 5)`` errors
     (``phi`` then ``delta``, rad) of the feed-forward and bundle-adjusted poses, ``decision (P,)``,
-    ``trusted (P,)`` (KEEP / REFINE), ``recommended_ba (P,)`` (REFINE: the BA pose is the one
-    recommended), ``u``, ``g``, and ``ba_var (P, 5)``: the table's column of the BA variances ``ba_source``
+    ``trusted (P,)`` (KEEP / REFINE), ``refined (P,)`` (BA placed both frames: the table's ``refined``
+    column, all True for tables without it), ``recommended_ba (P,)`` (REFINE and refined: the BA pose is
+    the one recommended, as the predictor publishes it), ``u``, ``g``, and ``ba_var (P, 5)``: the table's column of the BA variances ``ba_source``
     names (:data:`BA_SOURCES`; NaN when it has none), and ``ba_source`` itself.
     """
     from geocond_core.control.decisions import KEEP, REFINE, DecisionPolicy, decide
@@ -420,10 +421,11 @@ def table_errors(table: Any, head: Any, policy: Any = None, ba_source: str = "he
     decision = decide(table["phi"], u, g, p_fail, table["lost"], policy)
     phi_ff, d_ff = error_vectors(table["psi"], table["psi_gt"])
     phi_ba, d_ba = error_vectors(table["psi_ba"], table["psi_gt"])
+    refined = (np.asarray(table["refined"], bool) if "refined" in table.columns else np.ones(len(u), bool))
     return {"x_ff": model_inputs(table["phi"], u, g, 0.0), "x_ba": model_inputs(table["phi"], u, g, 1.0),
             "e_ff": np.column_stack([phi_ff, d_ff]), "e_ba": np.column_stack([phi_ba, d_ba]),
-            "decision": decision, "trusted": (decision == KEEP) | (decision == REFINE),
-            "recommended_ba": decision == REFINE, "u": u, "g": g,
+            "decision": decision, "trusted": (decision == KEEP) | (decision == REFINE), "refined": refined,
+            "recommended_ba": (decision == REFINE) & refined, "u": u, "g": g,
             "ba_var": (np.asarray(table[column], np.float64) if column in table.columns
                        else np.full((len(u), 5), np.nan)), "ba_source": ba_source}
 
@@ -460,9 +462,10 @@ def published_variances(table: Any, head: Any, covariance_model: CovarianceModel
 def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, seed: int = 0, max_epochs: int = 3000,
                          lr: float = 1e-2, weight_decay: float = 1e-3, patience: int = 300, scale_std: float = 1.0,
                          policy: Any = None, rows: str = "trusted", ba_source: str = "half_sample") -> CovarianceModel:
-    """Train on ``train`` (FF and BA poses of its ``rows``: ``"trusted"`` KEEP / REFINE pairs, the ones a
-    consumer fuses, or ``"all"`` non-lost pairs), early-stop and calibrate on ``val``; where ``val`` has the
-    column of the BA variances ``ba_source`` names (:data:`BA_SOURCES`), their ``ba_scales`` too."""
+    """Train on ``train`` (the FF poses of its ``rows``, ``"trusted"`` KEEP / REFINE pairs, the ones a consumer
+    fuses, or ``"all"`` non-lost pairs, and their BA poses where BA placed both frames), early-stop and calibrate
+    on ``val``; where ``val`` has the column of the BA variances ``ba_source`` names (:data:`BA_SOURCES`), their
+    ``ba_scales`` too."""
     import torch
 
     tr, va = table_errors(train, head, policy, ba_source), table_errors(val, head, policy, ba_source)
@@ -470,10 +473,11 @@ def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, s
         raise CovarianceError(f"rows: expected 'trusted' or 'all', got {rows!r}")
     keep_tr = ~np.asarray(train["lost"], bool) & (tr["trusted"] if rows == "trusted" else True)
     keep_va = ~np.asarray(val["lost"], bool) & (va["trusted"] if rows == "trusted" else True)
-    X = np.concatenate([tr["x_ff"][keep_tr], tr["x_ba"][keep_tr]])
-    E = np.concatenate([tr["e_ff"][keep_tr], tr["e_ba"][keep_tr]])
-    Xv = np.concatenate([va["x_ff"][keep_va], va["x_ba"][keep_va]])
-    Ev = np.concatenate([va["e_ff"][keep_va], va["e_ba"][keep_va]])
+    ba_tr, ba_va = keep_tr & tr["refined"], keep_va & va["refined"]  # BA poses where BA placed both frames
+    X = np.concatenate([tr["x_ff"][keep_tr], tr["x_ba"][ba_tr]])
+    E = np.concatenate([tr["e_ff"][keep_tr], tr["e_ba"][ba_tr]])
+    Xv = np.concatenate([va["x_ff"][keep_va], va["x_ba"][ba_va]])
+    Ev = np.concatenate([va["e_ff"][keep_va], va["e_ba"][ba_va]])
     if len(X) < 20 or len(Xv) < 10:
         raise CovarianceError(f"too few pairs to fit a covariance model (train {len(X)}, val {len(Xv)})")
     mean, std = X.mean(0), X.std(0)

@@ -28,6 +28,15 @@ Conventions:
   points with such an observation or with an error > ``outlier_px`` are deleted and BA
   continues from the current state (at most ``max_passes`` passes), as in COLMAP's
   adjust-filter-adjust loop.
+* Collapse: on a near-degenerate tuple LM can slide into another reconstruction (the baseline shrunk
+  to nothing, most points then outliers) in which the few points left fit; its poses are not a
+  refinement of the input. When the passes have deleted more than ``max_removed_fraction`` of the
+  points BA started with (default: half), BA starts again from the input with ``retry_loss``
+  (default Cauchy, which lets the far-off points pull less), and fails if that collapses too. On the
+  rendered table cov-16, 4 of its 192 tuples collapsed with the Huber loss (59-99 % of the points
+  deleted; the next worst tuple 19 %); one of them had translation directions 137-180 deg off with the
+  rotations right, and 6 deg off with the Cauchy retry; the two that collapse again are pure rotations
+  (no direction to refine).
 
 Half-sample variances of the refined poses (:func:`half_sample_variances`): BA's Hessian
 (:mod:`geocond_core.control.ba_covariance`) is the covariance for independent, Gaussian pixel noise of
@@ -50,7 +59,7 @@ rotations and directions).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -77,7 +86,8 @@ class BAResult:
         num_observations, num_points, num_frames: problem size.
         time_s: wall time of building + solving, seconds.
         success: whether BA ran and Ceres reported a usable solution.
-        message: reason when not ``success``.
+        message: reason when not ``success``; on success, empty unless BA collapsed and started again
+            (``retry_loss`` of :func:`bundle_adjust_tracks`).
         num_removed_points: points dropped as outliers between passes.
         prediction: the input prediction with refined extrinsics (``None`` if not given);
             depth / confidence are the feed-forward ones.
@@ -153,6 +163,8 @@ def bundle_adjust_tracks(
     max_iterations: int = 50,
     outlier_px: float = 4.0,
     max_passes: int = 3,
+    max_removed_fraction: float = 0.5,
+    retry_loss: str | None = "cauchy",
     function_tolerance: float = 1e-6,
     num_threads: int = 1,
     covariance: bool = False,
@@ -178,6 +190,10 @@ def bundle_adjust_tracks(
         outlier_px: after a pass, points with an observation behind its camera or reprojecting
             worse than this are deleted and BA continues from the current state.
         max_passes: maximum number of such passes.
+        max_removed_fraction: when the passes have deleted more than this fraction of the points BA
+            started with (it found another reconstruction, not a refinement), BA starts again from the
+            input with ``retry_loss`` (None: fails at once) and fails if that collapses too.
+        retry_loss: the robust loss of that second start.
         function_tolerance: Ceres relative cost-decrease tolerance (the free scale direction
             keeps the gradient criterion from triggering).
         num_threads: Ceres threads.
@@ -218,6 +234,10 @@ def bundle_adjust_tracks(
         raise ValueError(f"fixed_frame: expected in [0, {S}), got {fixed_frame}")
     if loss not in _LOSSES:
         raise ValueError(f"loss: expected one of {_LOSSES}, got {loss!r}")
+    if not 0.0 <= max_removed_fraction <= 1.0:
+        raise ValueError(f"max_removed_fraction: expected in [0, 1], got {max_removed_fraction}")
+    if retry_loss is not None and retry_loss not in _LOSSES:
+        raise ValueError(f"retry_loss: expected one of {_LOSSES} or None, got {retry_loss!r}")
     H, W = int(image_size[0]), int(image_size[1])
 
     use = ob & (tr >= 0) & reg[None, :] & np.isfinite(X).all(1)[:, None]
@@ -290,7 +310,7 @@ def bundle_adjust_tracks(
     # COLMAP gives a zero residual to points behind a camera, so a long LM step can throw an
     # ill-conditioned (low-parallax) point behind its cameras. After each pass such points, and
     # points left with an error > outlier_px, are deleted and BA continues (adjust-filter-adjust).
-    removed = 0
+    removed, started = 0, int(use.any(1).sum())
     for _ in range(max(1, int(max_passes))):
         summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
         usable = bool(summary.is_solution_usable()) if hasattr(summary, "is_solution_usable") else True
@@ -305,6 +325,22 @@ def bundle_adjust_tracks(
             rec.delete_point3D(int(pid[t]))
         use = use & ~bad[:, None]
         removed += int(bad.sum())
+        if removed > max_removed_fraction * started:
+            collapse = (f"the {loss} loss's passes removed {removed} of the {started} points as outliers (more than "
+                        f"max_removed_fraction {max_removed_fraction:g}): not a refinement of the input")
+            if retry_loss is None or retry_loss == loss:
+                return _fail(collapse, use, removed)
+            retry = bundle_adjust_tracks(
+                extrinsics, intrinsics, keypoints, tracks, observed, points3d, image_size, registered=registered,
+                fixed_frame=fixed_frame, refine_intrinsics=refine_intrinsics, loss=retry_loss,
+                loss_scale_px=loss_scale_px, max_iterations=max_iterations, outlier_px=outlier_px,
+                max_passes=max_passes, max_removed_fraction=max_removed_fraction, retry_loss=None,
+                function_tolerance=function_tolerance, num_threads=num_threads, covariance=covariance,
+                half_samples=half_samples, half_sample_seed=half_sample_seed,
+                half_sample_iterations=half_sample_iterations)
+            return replace(retry, time_s=time.perf_counter() - t0,
+                           message=f"{collapse}; {'solved' if retry.success else 'then'} with the {retry_loss} loss"
+                                   + ("" if retry.success else f": {retry.message}"))
         if use.any(1).sum() < 3:
             return _fail("too few points left after removing outliers", use, removed)
     else:

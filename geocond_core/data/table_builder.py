@@ -148,7 +148,9 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     err_ff, rot_ff, trans_ff = pose_error_deg(T_ff, T_gt, return_components=True)
     ba_args = {"covariance": True, "half_samples": HALF_SAMPLES, "half_sample_seed": seed}
     ba = bundle_adjust(result, **ba_args) if classical else refine_from_images(list(images), K, frame_ids, **ba_args)
-    T_ba = relative_poses(ba.extrinsics, pairs) if ba.success else T_ff
+    placed = ~ba.prediction.lost if ba.success and ba.prediction is not None else np.zeros(len(frame_ids), bool)
+    refined = placed[pairs[:, 0]] & placed[pairs[:, 1]]
+    T_ba = np.where(refined[:, None, None], relative_poses(ba.extrinsics, pairs), T_ff)
     err_ba = pose_error_deg(T_ba, T_gt)
     ba_var = pair_ba_variances(ba.relative_covariance, pairs, T_ba)  # NaN rows when BA failed
     ba_hs_var = half_sample_variances(ba, pairs)
@@ -168,7 +170,7 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     return {
         "frame_i": frame_ids[pairs[:, 0]].astype(np.int64), "frame_j": frame_ids[pairs[:, 1]].astype(np.int64),
         "phi": phi, "psi": pose_encoding(T_ff), "psi_ba": pose_encoding(T_ba), "psi_gt": pose_encoding(T_gt),
-        "ba_var": ba_var, "ba_hs_var": ba_hs_var,
+        "ba_var": ba_var, "ba_hs_var": ba_hs_var, "refined": refined,
         "native": phi[:, 6].copy(),
         "inlier_ratio": inlier.astype(np.float64), "err_ff": err_ff, "err_ba": err_ba,
         "rot_err_ff": rot_ff, "trans_err_ff": trans_ff, "orbit": orbit_u,

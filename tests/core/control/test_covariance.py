@@ -285,6 +285,16 @@ def test_the_ba_source_names_the_variances_a_model_publishes_and_the_table_colum
     np.testing.assert_array_equal(v[uses], hs[uses] * np.repeat([[2.0, 3.0]], [3, 2], axis=1)[0])
     with pytest.raises(C.CovarianceError, match="'hessian' BA variances"):
         C.recommended_variances(C.table_errors(tv, head), mhs)
+    # a REFINE row whose BA failed recommends the feed-forward pose, as the predictor publishes it
+    te = C.table_errors(tv, head, ba_source="half_sample")
+    assert te["refined"].all() and te["recommended_ba"].any()  # no refined column: every row refined
+    failed = np.zeros(len(val), bool)
+    failed[np.flatnonzero(te["recommended_ba"])[:2]] = True
+    tf = type(val)(dict(cols, refined=~failed), val.meta)
+    te2, e2, v2, uses2 = C.published_variances(tf, head, mhs)
+    assert not te2["recommended_ba"][failed].any() and not uses2[failed].any()
+    np.testing.assert_array_equal(e2[failed], te2["e_ff"][failed])
+    np.testing.assert_array_equal(te2["recommended_ba"][~failed], te["recommended_ba"][~failed])
 
 
 def test_load_head_and_covariance_reads_the_file_beside_the_checkpoint_and_checks_its_head():

@@ -130,6 +130,51 @@ def test_points_thrown_behind_a_camera_are_removed():
     assert gt_pose_error(ba.extrinsics, E).max() < 1e-3
 
 
+def test_a_pass_that_deletes_most_points_is_a_collapse_not_a_refinement():
+    """More than ``max_removed_fraction`` of the points deleted: BA starts again with ``retry_loss``, and
+    fails naming the collapse when there is none or that collapses too; the input poses come back."""
+    E, K, kp, tr, ob, X = _synthetic(n=100)
+    X0 = X.copy()
+    X0[:60] = -X0[:60]  # 60 of 100 points behind the cameras: deleted by the first pass whatever the loss
+    ok = bundle_adjust_tracks(E, K, kp, tr, ob, X0, (H, W), max_removed_fraction=0.7)
+    assert ok.success and ok.num_removed_points == 60 and ok.message == ""
+    bad = bundle_adjust_tracks(E, K, kp, tr, ob, X0, (H, W), retry_loss=None)
+    assert not bad.success and "removed 60 of the 100 points" in bad.message and "max_removed_fraction" in bad.message
+    np.testing.assert_array_equal(bad.extrinsics, E)
+    again = bundle_adjust_tracks(E, K, kp, tr, ob, X0, (H, W))
+    assert not again.success and "huber loss" in again.message and "then with the cauchy loss" in again.message
+    with pytest.raises(ValueError, match="max_removed_fraction"):
+        bundle_adjust_tracks(E, K, kp, tr, ob, X0, (H, W), max_removed_fraction=1.5)
+    with pytest.raises(ValueError, match="retry_loss"):
+        bundle_adjust_tracks(E, K, kp, tr, ob, X0, (H, W), retry_loss="l2")
+
+
+def test_a_rendered_tuple_that_collapses_with_huber_is_refined_with_the_cauchy_retry():
+    """cov-16's indoor-0009, frames 6-10: with the Huber loss LM shrinks the baseline to nothing and deletes
+    1668 of 1689 points (translation directions 137-180 deg off); the Cauchy retry refines it."""
+    from geocond_core.control.covariance import error_vectors
+    from geocond_core.data.table_builder import BuildConfig, plan_scenes
+    from geocond_core.geometry import relative_poses
+
+    cfg = BuildConfig(families=("indoor", "object", "outdoor"), scenes=16, seed=1)
+    plan = next(p for p in plan_scenes(cfg) if p.scene == "indoor-0009")
+    seq = render_scene(plan.family, cfg.frames_per_scene, cfg.trajectory, plan.seed, cfg.width, cfg.height)
+    w = np.arange(6, 11)
+    res = ClassicalBackbone().run(list(seq.images[w]), seq.K[w], w)
+    pairs = np.array([(i, j) for i in range(5) for j in range(i + 1, 5)])
+
+    def direction_errors_deg(E):
+        return np.degrees(np.linalg.norm(error_vectors(relative_poses(E, pairs),
+                                                       relative_poses(seq.cam_from_world[w], pairs))[1], axis=1))
+
+    collapsed = bundle_adjust(res, retry_loss=None)
+    assert not collapsed.success and collapsed.num_removed_points > 0.9 * (collapsed.num_points + collapsed.num_removed_points)
+    ba = bundle_adjust(res)
+    assert ba.success and "solved with the cauchy loss" in ba.message
+    assert ba.num_removed_points < 0.1 * (ba.num_points + ba.num_removed_points)
+    assert np.median(direction_errors_deg(ba.extrinsics)) < 15.0 < np.median(direction_errors_deg(res.prediction.extrinsics))
+
+
 def test_bad_input_raises():
     E, K, kp, tr, ob, X = _synthetic(S=3, n=20)
     Ks = K.copy()

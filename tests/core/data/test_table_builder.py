@@ -58,6 +58,10 @@ def test_rows_have_every_column_and_sane_values(tiny_table: Path):
     for col in ("ba_var", "ba_hs_var"):
         assert t[col].shape == (len(t), 5) and (np.isnan(t[col]) | (t[col] > 0)).all()
     assert np.isfinite(t["ba_hs_var"]).all(1).any()
+    # refined: BA placed both frames; elsewhere psi_ba is the feed-forward pose and BA has no variances
+    assert t["refined"].dtype == bool and t["refined"].any() and not (t["refined"] & t["lost"]).any()
+    np.testing.assert_array_equal(t["psi_ba"][~t["refined"]], t["psi"][~t["refined"]])
+    assert np.isnan(t["ba_hs_var"][~t["refined"]]).all()
 
 
 def test_build_is_deterministic_and_resumable(tmp_path: Path, tiny_table: Path):
