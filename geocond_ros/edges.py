@@ -29,7 +29,7 @@ from geocond_ros.conversions import (MessageError, backbone_output_to_prediction
 
 __all__ = ["BatchInputError", "BatchResult", "assess_batch", "assess_prediction", "decision_policy", "edge_array_message", "edge_array_cdr", "markers_message",
            "edges_from_message", "edge_covariances", "resolve_covariance_model", "uses_ba_covariance",
-           "covariance_source"]
+           "covariance_source", "record_refinement", "refinement_summary"]
 
 
 class BatchInputError(InputError):
@@ -41,7 +41,9 @@ class BatchResult:
     """``assessment`` of ``prediction``; ``T_refined (P,4,4)`` and ``refined (P,)``: the bundle-adjusted
     relative pose of each edge whose two frames BA placed (elsewhere the feed-forward pose, False);
     ``ba_var (P, 5)``: the bundle adjustment variances of the refined poses that were asked for
-    (:func:`geocond_core.control.refine.refine_edges`'s ``covariance``; NaN elsewhere or when not asked for)."""
+    (:func:`geocond_core.control.refine.refine_edges`'s ``covariance``; NaN elsewhere or when not asked for);
+    ``refinement``: what bundle adjustment did, for diagnostics (empty when it did not run; else how many
+    edges it refined and what it said, :func:`refinement_summary`); ``refinement_failed``: it ran and failed."""
 
     batch_id: int
     prediction: Prediction
@@ -50,6 +52,8 @@ class BatchResult:
     T_refined: np.ndarray
     refined: np.ndarray
     ba_var: np.ndarray | None = None
+    refinement: str = ""
+    refinement_failed: bool = False
 
 
 def _image_intrinsics(pred: Prediction, K_batch: np.ndarray | None, image_hw: tuple[int, int]) -> np.ndarray:
@@ -102,13 +106,34 @@ def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred
         raise BatchInputError(f"BackboneOutput: {exc}") from exc
     T_ref, refined = a.T_ff.copy(), np.zeros(len(a.u), bool)
     ba_var = np.full((len(a.u), 5), np.nan)
+    summary, failed = "", False
     if refinement == "always" or (refinement == "gated" and (a.decision == REFINE).any()):
         from geocond_core.control.refine import refine_edges
 
         K_img = _image_intrinsics(pred, K_batch, images[0].shape[:2])
-        T_ref, refined, ba_var = refine_edges([np.array(im, order="C") for im in images], K_img, frame_ids, a.pairs,
-                                              a.T_ff, covariance=ba_covariance)
-    return BatchResult(int(batch_id), pred, a, policy, T_ref, refined, ba_var)
+        r = refine_edges([np.array(im, order="C") for im in images], K_img, frame_ids, a.pairs, a.T_ff,
+                         covariance=ba_covariance)
+        T_ref, refined, ba_var = r.T_refined, r.refined, r.ba_var
+        summary, failed = refinement_summary(r.refined, r.message), not r.success
+    return BatchResult(int(batch_id), pred, a, policy, T_ref, refined, ba_var, summary, failed)
+
+
+def record_refinement(health: Any, result: BatchResult) -> None:
+    """A batch's bundle adjustment in a node's diagnostics (nothing when it did not run):
+    ``last_refinement`` (the batch id and :attr:`BatchResult.refinement`) and ``refinement_failures``
+    (the runs that failed; their edges keep the feed-forward pose)."""
+    if not result.refinement:
+        return
+    health.set_value("last_refinement", f"batch {result.batch_id}: {result.refinement}")
+    if result.refinement_failed:
+        health.set_value("refinement_failures", str(int(health.value("refinement_failures", "0")) + 1))
+
+
+def refinement_summary(refined: np.ndarray, message: str) -> str:
+    """One line on a bundle adjustment run for diagnostics: ``"3 of 10 edges refined"``, with BA's
+    ``message`` (why it failed, or that it collapsed and started again) after it."""
+    text = f"{int(np.count_nonzero(refined))} of {len(refined)} edges refined"
+    return f"{text}: {message}" if message else text
 
 
 def decision_policy(p: Any, model: GeoCondModel) -> DecisionPolicy:

@@ -60,7 +60,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
@@ -68,7 +68,7 @@ from geocond_core.geometry import relative_poses, reprojection_errors
 from geocond_core.prediction import Prediction
 
 __all__ = ["BAResult", "bundle_adjust", "bundle_adjust_tracks", "mean_reprojection_error", "refine_from_images",
-           "refine_edges", "half_sample_variances", "HALF_SAMPLES", "MIN_HALF_SAMPLES"]
+           "refine_edges", "RefinedEdges", "half_sample_variances", "HALF_SAMPLES", "MIN_HALF_SAMPLES"]
 
 _LOSSES = ("trivial", "huber", "cauchy", "soft_l1")
 
@@ -509,19 +509,37 @@ def refine_from_images(images: Sequence[np.ndarray], intrinsics: np.ndarray, fra
     return bundle_adjust(result, **kwargs)
 
 
+class RefinedEdges(NamedTuple):
+    """What :func:`refine_edges` returns for one tuple's ``P`` edges."""
+
+    #: ``(P, 4, 4)`` the bundle-adjusted ``j_from_i`` where refined, rescaled to the feed-forward
+    #: translation length (only directions are comparable), the feed-forward pose elsewhere
+    T_refined: np.ndarray
+    #: ``(P,)`` bool: BA succeeded and placed both frames
+    refined: np.ndarray
+    #: ``(P, 5)`` the variances of the refined poses that were asked for (NaN elsewhere)
+    ba_var: np.ndarray
+    #: whether BA ran and solved (:attr:`BAResult.success`)
+    success: bool
+    #: what BA said: empty after a clean solve, else why it failed or that it started again
+    #: (:attr:`BAResult.message`)
+    message: str
+
+
 def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids: Sequence[int] | np.ndarray,
                  pairs: np.ndarray, T_ff: np.ndarray, *, covariance: bool | str | None = False,
-                 backbone=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 backbone=None) -> RefinedEdges:
     """The REFINE action on one tuple's edges: :func:`refine_from_images`, then each edge's pose.
 
     ``pairs (P, 2)`` indices into the tuple, ``T_ff (P, 4, 4)`` their feed-forward ``j_from_i``.
-    Returns ``T_refined (P, 4, 4)``: the bundle-adjusted relative pose of every edge whose two frames
-    BA placed, rescaled to the feed-forward translation length (only directions are comparable), the
-    feed-forward pose elsewhere; ``refined (P,)`` bool; ``ba_var (P, 5)``: the variances of the refined
+    Returns :class:`RefinedEdges`: ``T_refined (P, 4, 4)``: the bundle-adjusted relative pose of every
+    edge whose two frames BA placed, rescaled to the feed-forward translation length, the feed-forward
+    pose elsewhere; ``refined (P,)`` bool; ``ba_var (P, 5)``: the variances of the refined
     poses that ``covariance`` names (a key of :data:`geocond_core.control.covariance.BA_SOURCES`;
     ``True``: ``"hessian"``, BA's own for unit pixel noise,
     :func:`geocond_core.control.ba_covariance.pair_ba_variances`; ``"half_sample"``:
-    :func:`half_sample_variances` of :data:`HALF_SAMPLES` halves; ``False`` / ``None``: none), NaN elsewhere.
+    :func:`half_sample_variances` of :data:`HALF_SAMPLES` halves; ``False`` / ``None``: none), NaN elsewhere;
+    ``success`` and ``message``: BA's (:class:`BAResult`).
     """
     from geocond_core.control.covariance import BA_SOURCES
 
@@ -535,7 +553,7 @@ def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids
     ba = refine_from_images(images, intrinsics, frame_ids, backbone=backbone, covariance=kind == "hessian",
                             half_samples=HALF_SAMPLES if kind == "half_sample" else 0)
     if not (ba.success and ba.prediction is not None):
-        return T_ref, refined, ba_var
+        return RefinedEdges(T_ref, refined, ba_var, False, ba.message or "bundle adjustment failed")
     placed = ~ba.prediction.lost
     refined = placed[pairs[:, 0]] & placed[pairs[:, 1]]
     T_ba = relative_poses(ba.extrinsics, pairs)
@@ -549,4 +567,4 @@ def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids
     n_ba = np.linalg.norm(T_ba[:, :3, 3], axis=1)
     T_ba[:, :3, 3] *= np.where(n_ba > 0, n_ff / np.where(n_ba > 0, n_ba, 1.0), 0.0)[:, None]
     T_ref[refined] = T_ba[refined]
-    return T_ref, refined, ba_var
+    return RefinedEdges(T_ref, refined, ba_var, True, ba.message)

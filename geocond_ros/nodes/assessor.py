@@ -30,7 +30,9 @@ answers ``success = false`` with ``message`` naming the field (``request.camera_
 and counts as rejected; a backbone error answers ``success = false`` and counts as dropped (value
 ``backbone_errors``, ``last_backbone_error``). The node keeps serving after any of them.
 ``/diagnostics``: received = requests, published = answered with edges, latency = request in ->
-answer out (inside the node), values ``last_backbone_s`` / ``last_assessment_s``.
+answer out (inside the node), values ``last_backbone_s`` / ``last_assessment_s``, and, where bundle
+adjustment ran, ``last_refinement`` / ``refinement_failures`` as the predictor's (the answer's
+``message`` says what it did: ``refinement: 10 of 10 edges refined``).
 
 Exit status: 0 after SIGINT / SIGTERM; 2 bad parameters (unknown backbone, missing weights,
 refused checkpoint or covariance model).
@@ -110,7 +112,7 @@ def _node_class() -> type:
     from geocond_core.learn.head import load_checkpoint
     from geocond_ros.conversions import MessageError, as_transmitted, image_batch_to_arrays, make_header
     from geocond_ros.edges import (BatchInputError, assess_batch, assess_prediction, decision_policy, edge_array_message,
-                                   covariance_source, resolve_covariance_model, uses_ba_covariance)
+                                   covariance_source, record_refinement, resolve_covariance_model, uses_ba_covariance)
     from geocond_ros.nodes.base import node_base
     from msg_defs.srv import AssessEdges
 
@@ -143,6 +145,8 @@ def _node_class() -> type:
             self.health.set_value("model_id", self.model_id)
             self.health.set_value("covariance", covariance_source(self.cov_model))
             self.health.set_value("service", str(p["service_name"]))
+            if p["refinement"] != "off":
+                self.health.set_value("refinement_failures", self.health.value("refinement_failures", "0"))
             self.backbone_errors = 0
             from geocond_core.learn.features import warm_up
 
@@ -201,7 +205,7 @@ def _node_class() -> type:
                                                ba_covariance=uses_ba_covariance(self.cov_model))
                 except BatchInputError as exc:
                     raise BatchInputError(_request_names(str(exc))) from exc
-                return edge_array_message(header, result, self.model_id, self.cov_model), t_bb, note
+                return self._answer(header, result, "", t_bb)
             output = req.backbone_output
             if len(req.frame_ids) and list(req.frame_ids) != list(output.frame_ids):
                 raise MessageError(f"request.frame_ids: {list(req.frame_ids)} do not match "
@@ -219,6 +223,13 @@ def _node_class() -> type:
                                                                                    == REFINE).any()):
                     note = "refinement skipped: bundle adjustment needs the images (none sent)"
             header = make_header(output.header.stamp, output.header.frame_id)
+            return self._answer(header, result, note, t_bb)
+
+        def _answer(self, header: Any, result: Any, note: str, t_bb: float = 0.0) -> tuple[Any, float, str]:
+            """The response's edges, backbone time and message (what bundle adjustment did, when it ran)."""
+            record_refinement(self.health, result)
+            if result.refinement:
+                note = f"refinement: {result.refinement}"
             return edge_array_message(header, result, self.model_id, self.cov_model), t_bb, note
 
         def _on_request(self, req: Any, resp: Any) -> Any:

@@ -23,8 +23,11 @@ as ``geocond eval BAG``), optional bundle-adjustment refinement, and publishes:
 
 Refinement (``refinement`` parameter): ``off``; ``gated`` (default) runs bundle adjustment on a
 batch when some edge is REFINE; ``always`` runs it on every batch (for BA-always evaluation).
-When it ran, every edge of the batch carries ``refined = true`` and its refined pose, rescaled to
-the feed-forward translation length; the decision says which pose to use.
+When it ran, every edge whose two frames it placed carries ``refined = true`` and its refined pose,
+rescaled to the feed-forward translation length; the decision says which pose to use. When it fails
+(or collapses twice, :func:`geocond_core.control.refine.bundle_adjust_tracks`) the edges keep the
+feed-forward pose; ``/diagnostics`` has ``last_refinement`` (how many edges, what BA said) and
+``refinement_failures``.
 
 Bad input (a message that does not convert, non-finite values, wrong sizes) is rejected and
 counted on ``/diagnostics`` with the field named; the node keeps running.
@@ -134,6 +137,8 @@ def _node_class(managed: bool = False) -> type:
 
             self.cov_model = resolve_covariance_model(p["model"], p["covariance_model"], self.model_id)
             self.health.set_value("covariance", covariance_source(self.cov_model))
+            if p["refinement"] != "off":
+                self.health.set_value("refinement_failures", self.health.value("refinement_failures", "0"))
             if p["retain_freed_memory"]:
                 from geocond_ros.memory import retain_freed_memory
 
@@ -207,7 +212,8 @@ def _node_class(managed: bool = False) -> type:
 
         # -- work ----------------------------------------------------------------------------
         def _process(self, batch: Any, output: Any, t0: float) -> None:
-            from geocond_ros.edges import BatchInputError, assess_batch, edge_array_cdr, markers_message, uses_ba_covariance
+            from geocond_ros.edges import (BatchInputError, assess_batch, edge_array_cdr, markers_message, record_refinement,
+                                           uses_ba_covariance)
 
             try:
                 result = assess_batch(batch, output, self.model, self.policy, self.params["refinement"],
@@ -231,6 +237,7 @@ def _node_class(managed: bool = False) -> type:
             self.health.published(published)
             self.health.set_value("last_batch", str(output.batch_id))
             self.health.set_value("last_decisions", str(result.assessment.summary()))
+            record_refinement(self.health, result)
 
         def _worker(self) -> None:
             while True:

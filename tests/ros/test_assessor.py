@@ -114,6 +114,9 @@ def test_images_through_the_service_equal_the_predictor_in_process(rclpy_context
     try:
         client = _Client(rclpy_context, proc, "/slam/verify_loop")
         resp = client.call(_request(batch))
+        probe = client.probe
+        probe.spin_until(lambda: probe.last_diag("/assessor").get("published") == "1", 10.0, proc)
+        diag = probe.last_diag("/assessor")
     finally:
         if client is not None:
             client.close()
@@ -121,6 +124,14 @@ def test_images_through_the_service_equal_the_predictor_in_process(rclpy_context
     assert rc == 0, out
     assert resp.success, resp.message
     assert resp.backbone_time > 0 and resp.assessment_time > 0
+    # refinement gated: bundle adjustment ran where an edge is REFINE; the answer and the diagnostics say so
+    n_refined = sum(e.refined for e in resp.edges.edges)
+    if any(e.decision == e.REFINE for e in resp.edges.edges):
+        assert resp.message.startswith(f"refinement: {n_refined} of 10 edges refined"), resp.message
+        assert diag["last_refinement"].startswith(f"batch 7: {n_refined} of 10 edges refined"), diag
+    else:
+        assert resp.message == "" and "last_refinement" not in diag, (resp.message, diag)
+    assert diag["refinement_failures"] == "0", diag
     want = _predictor_edges(rclpy_context, batch, output)
     assert resp.edges.header.frame_id == "cam_world" and resp.edges.batch_id == 7
     pairs = [(e.frame_i, e.frame_j) for e in resp.edges.edges]

@@ -132,3 +132,28 @@ def test_refined_edges_carry_bundle_adjustments_own_covariance():
                                res.ba_var[has, :3] * cov_model.ba_scales["rotation"], rtol=1e-12)
     np.testing.assert_array_equal(C[~has], C0[~has])
     assert not np.allclose(C[has], C0[has])
+    # what bundle adjustment did, for the nodes' diagnostics
+    n = int(res.refined.sum())
+    assert res.refinement == f"{n} of {len(res.refined)} edges refined" and not res.refinement_failed
+    off = assess_batch(ib, bo, model, policy, "off", stride=2)
+    assert off.refinement == "" and not off.refinement_failed and not off.refined.any()
+
+
+def test_record_refinement_names_the_batch_and_counts_failures(result):
+    from geocond_ros.diagnostics import NodeHealth
+    from geocond_ros.edges import record_refinement, refinement_summary
+
+    res = result[0]
+    health = NodeHealth("predictor")
+    record_refinement(health, res)  # BA did not run: nothing recorded
+    assert health.value("last_refinement") == "" and health.value("refinement_failures") == ""
+    assert refinement_summary(np.array([True, False, True]), "") == "2 of 3 edges refined"
+    failed = dataclasses.replace(res, refinement=refinement_summary(np.zeros(3, bool), "nothing to adjust"),
+                                 refinement_failed=True)
+    record_refinement(health, failed)
+    record_refinement(health, failed)
+    assert health.value("last_refinement") == f"batch {res.batch_id}: 0 of 3 edges refined: nothing to adjust"
+    assert health.value("refinement_failures") == "2"
+    record_refinement(health, dataclasses.replace(res, refinement="3 of 3 edges refined"))
+    assert health.value("last_refinement").endswith(": 3 of 3 edges refined")
+    assert health.value("refinement_failures") == "2"

@@ -21,9 +21,13 @@ N_BATCHES = 18  # 3 streams x 6 tuples (bags/generate.py)
 
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory, module_ros_domain):
-    """Run the graph once on the bag; returns (edge arrays, pose-graph estimates, recorded bag path)."""
+    """Run the graph once on the bag; returns (edge arrays, pose-graph estimates, recorded bag path, the
+    predictor's diagnostics statuses)."""
+    from diagnostic_msgs.msg import DiagnosticArray
     from msg_defs.msg import EdgeReliabilityArray, PoseGraphEstimate
     from rclpy.context import Context
+
+    from geocond_ros.qos import diagnostics_qos
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=module_ros_domain)
@@ -33,6 +37,10 @@ def live_run(tmp_path_factory, module_ros_domain):
     qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
     node.create_subscription(EdgeReliabilityArray, "/geocond/edges", edges.append, qos)
     node.create_subscription(PoseGraphEstimate, "/geocond/pose_graph", estimates.append, qos)
+    statuses: list = []
+    node.create_subscription(DiagnosticArray, "/diagnostics",
+                             lambda m: statuses.extend(s for s in m.status if s.name.endswith("predictor")),
+                             diagnostics_qos())
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     rec_dir = tmp_path_factory.mktemp("rec") / "outputs"
@@ -63,6 +71,10 @@ def live_run(tmp_path_factory, module_ros_domain):
         deadline = time.monotonic() + 180
         while (len(edges) < N_BATCHES or len(estimates) < N_BATCHES) and time.monotonic() < deadline:
             ex.spin_once(timeout_sec=0.1)
+        n_seen = len(statuses)
+        deadline = time.monotonic() + 10  # one more report of the predictor's, after the last batch
+        while len(statuses) <= n_seen and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.1)
         assert player.stop(timeout=60) == 0, player.output()
         time.sleep(1.5)  # let the recorder take the last arrays
         assert rec.stop() == 0, rec.output()
@@ -75,11 +87,11 @@ def live_run(tmp_path_factory, module_ros_domain):
         ex.shutdown()
         node.destroy_node()
         ctx.try_shutdown()
-    return edges, estimates, rec_dir
+    return edges, estimates, rec_dir, statuses
 
 
 def test_one_edge_array_per_batch_and_a_pose_graph_estimate(live_run):
-    edges, estimates, _ = live_run
+    edges, estimates, *_ = live_run
     assert sorted(m.batch_id for m in edges) == list(range(N_BATCHES))
     assert all(len(m.edges) == 10 for m in edges)  # S = 5: all 10 pairs
     assert len(estimates) >= N_BATCHES
@@ -89,7 +101,7 @@ def test_one_edge_array_per_batch_and_a_pose_graph_estimate(live_run):
 
 
 def test_slam_subscriber_decodes_the_edges(live_run):
-    edges, _, _ = live_run
+    edges, *_ = live_run
     m = edges[0]
     assert m.feature_names[0] == "parallax" and m.failure_threshold_deg == pytest.approx(30.0)
     e = m.edges[0]
@@ -103,6 +115,16 @@ def test_slam_subscriber_decodes_the_edges(live_run):
     assert sum(x.refined for m in edges for x in m.edges) > 0.5 * sum(len(m.edges) for m in edges)
 
 
+def test_predictor_diagnostics_say_what_bundle_adjustment_did(live_run):
+    edges, _, _, statuses = live_run
+    assert statuses, "no diagnostics from the predictor"
+    values = {v.key: v.value for v in statuses[-1].values}
+    batch = int(values["last_refinement"].split(":")[0].removeprefix("batch "))  # the last one it processed
+    n = sum(e.refined for e in next(m for m in edges if m.batch_id == batch).edges)
+    assert values["last_refinement"].startswith(f"batch {batch}: {n} of 10 edges refined"), values
+    assert values["refinement_failures"] == str(sum(not any(e.refined for e in m.edges) for m in edges)), values
+
+
 def test_recording_reopens_with_rosbags_and_mcap(live_run):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -110,7 +132,7 @@ def test_recording_reopens_with_rosbags_and_mcap(live_run):
 
     from geocond_ros.typestore import project_typestore
 
-    _, _, rec_dir = live_run
+    _, _, rec_dir, _ = live_run
     store = project_typestore()
     with Reader(rec_dir) as r:
         arrays = [store.deserialize_cdr(bytes(d), c.msgtype) for c, _, d in r.messages()
@@ -140,7 +162,7 @@ def test_the_summarys_geocond_row_is_what_the_pose_graph_node_fused(live_run, of
     from geocond_core.evaluation.rotation_errors import UNLOCALISED_DEG, coverage_summary, robust_gauge_errors
     from geocond_core.geometry import quat_to_matrix
 
-    _, estimates, _ = live_run
+    _, estimates, *_ = live_run
     offline = offline_run
     last = estimates[-1]
     ids = np.array(last.frame_ids, np.int64)
@@ -170,7 +192,7 @@ def test_live_equals_offline(live_run, offline_run):
     from geocond_ros.edges import edges_from_message
     from geocond_ros.offline import concat_edges, lost_flags_from_bag
 
-    edges, _, _ = live_run
+    edges, *_ = live_run
     live = concat_edges([edges_from_message(m) for m in sorted(edges, key=lambda m: m.batch_id)])
     offline = offline_run
     for key in ("frame_ids", "decision", "refined"):

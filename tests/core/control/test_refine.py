@@ -242,15 +242,22 @@ def test_refine_edges_keeps_feed_forward_lengths_and_marks_what_ba_placed(tuples
     pred = res.prediction
     pairs = all_pairs(len(seq.images))
     T_ff = relative_poses(pred.extrinsics, pairs)
-    T, refined, var = refine_edges(list(seq.images), seq.K, np.arange(len(seq.images)), pairs, T_ff, covariance=True)
-    assert refined.any() and T.shape == T_ff.shape
+    T, refined, var, success, message = refine_edges(list(seq.images), seq.K, np.arange(len(seq.images)), pairs, T_ff,
+                                                     covariance=True)
+    assert success and message == "" and refined.any() and T.shape == T_ff.shape
     np.testing.assert_allclose(np.linalg.norm(T[:, :3, 3], axis=1), np.linalg.norm(T_ff[:, :3, 3], axis=1), rtol=1e-9)
     np.testing.assert_array_equal(T[~refined], T_ff[~refined])
     assert np.isfinite(var[refined]).all() and np.isnan(var[~refined]).all()
-    T2, refined2, var2 = refine_edges(list(seq.images), seq.K, np.arange(len(seq.images)), pairs, T_ff)
+    T2, refined2, var2, *_ = refine_edges(list(seq.images), seq.K, np.arange(len(seq.images)), pairs, T_ff)
     np.testing.assert_array_equal(T2, T)
     np.testing.assert_array_equal(refined2, refined)
     assert np.isnan(var2).all()
+    # nothing to match: BA fails, says why, and every edge keeps its feed-forward pose
+    blank = refine_edges([np.zeros_like(im) for im in seq.images], seq.K, np.arange(len(seq.images)), pairs, T_ff,
+                         covariance="half_sample")
+    assert not blank.success and blank.message and not blank.refined.any()
+    np.testing.assert_array_equal(blank.T_refined, T_ff)
+    assert np.isnan(blank.ba_var).all()
 
 
 # --------------------------------------------------------------------------- half-sample variances
@@ -337,10 +344,10 @@ def test_refine_edges_returns_half_sample_variances_of_the_refined_edges(tuples)
     pairs = all_pairs(len(seq.images))
     T_ff = relative_poses(res.prediction.extrinsics, pairs)
     ids = np.arange(len(seq.images))
-    T, refined, var = refine_edges(list(seq.images), seq.K, ids, pairs, T_ff, covariance="half_sample")
+    T, refined, var, *_ = refine_edges(list(seq.images), seq.K, ids, pairs, T_ff, covariance="half_sample")
     assert refined.any() and np.isfinite(var[refined]).all() and (var[refined] > 0).all()
     assert np.isnan(var[~refined]).all()
-    T_h, _, var_h = refine_edges(list(seq.images), seq.K, ids, pairs, T_ff, covariance="hessian")
+    T_h, _, var_h, *_ = refine_edges(list(seq.images), seq.K, ids, pairs, T_ff, covariance="hessian")
     np.testing.assert_array_equal(T_h, T)
     assert not np.allclose(var_h[refined], var[refined])
     with pytest.raises(ValueError, match="covariance: expected one of"):
