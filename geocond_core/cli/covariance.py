@@ -77,6 +77,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--one-per-pair", action="store_true",
                    help="fuse only the lowest-u estimate of a pair that several tuples estimate (the pose_graph "
                         "node's rotation-mode rule; its full mode fuses them all, as the default here; for comparison)")
+    u.add_argument("--gnc-prior", action="store_true",
+                   help="GeoCond's GNC thresholds per edge from its failure probability (the log odds; "
+                        "geocond_core.control.gnc.inlier_thresholds), the baselines' one threshold for all; for comparison")
     u.add_argument("--val-folder", type=Path, action="append", default=[],
                    help="a scene folder (real photos in file order) as a validation stream instead of rendered "
                         "ones (repeatable; with --test-folder)")
@@ -188,7 +191,7 @@ def run_fusion(args: argparse.Namespace) -> int:
         title, frames = f"Full-pose fusion on rendered {args.family} streams ({backbone})", args.frames
     val, test = streams(val_src), streams(test_src)
     res = {m: ate_comparison(test, val, robust=args.robust, mode=m, tuple_correlation=not args.independent_edges,
-                             one_per_pair=args.one_per_pair) for m in ("sfm", "full")}
+                             one_per_pair=args.one_per_pair, gnc_prior=args.gnc_prior) for m in ("sfm", "full")}
     for r in res.values():
         for row, src in zip(r["streams"], test_src):
             row["name"] = src.name if folders else f"seed {src}"

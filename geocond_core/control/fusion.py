@@ -36,8 +36,9 @@ Route (:func:`fuse`):
    error seen, which Levenberg-Marquardt's damping reached only slowly along a long stream's scale
    drift; its Python factor costs about 0.1 ms per edge and iteration). ``robust="gnc"`` runs the first fast solve under
    ``gtsam.GncLMOptimizer`` (truncated least squares, inlier threshold ``gnc_chi2`` on the 6-dof
-   whitened error; gtsam's GNC clones its factors, which a Python factor cannot do), and the later
-   solves keep its outliers (weight < 0.5) at 1e-6 of their weight. The edges of one tuple are not
+   whitened error; gtsam's GNC clones its factors, which a Python factor cannot do; with
+   ``gnc_thresholds``, one threshold per edge, :func:`geocond_core.control.gnc.gnc_tls` instead), and the
+   later solves keep its outliers (weight < 0.5) at 1e-6 of their weight. The edges of one tuple are not
    independent: its ``E`` pairs among ``n`` frames derive from the backbone's ``n`` poses, so the
    joint solve multiplies their covariances by ``E / (n - 1)`` (:func:`tuple_inflation`; 2.5 for all
    pairs of 5 frames) and counts the tuple's information once; the fast start and GNC's inlier test
@@ -77,7 +78,11 @@ from geocond_core.control.scaled_between import scaled_between_factor
 from geocond_core.geometry import camera_centers
 
 __all__ = ["FusionResult", "fuse", "world_directions", "mfas_inliers", "linear_centres",
-           "recover_centres", "tuple_scales", "tuple_inflation", "fixed_sigma_covariance", "inlier_count_covariance"]
+           "recover_centres", "tuple_scales", "tuple_inflation", "fixed_sigma_covariance", "inlier_count_covariance",
+           "GNC_CHI2"]
+
+#: GNC's TLS inlier threshold on a Pose3 factor's cost (gtsam's ``0.5 ||r||^2``): chi2(6) at 0.99
+GNC_CHI2 = 16.81
 
 
 @dataclass(frozen=True, eq=False)
@@ -300,14 +305,17 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
          mode: Literal["sfm", "full"] = "full", robust: Literal["none", "gnc"] = "none", rounds: int = 3,
          joint_iterations: int = 10,
          joint_solver: Literal["gauss_newton", "lm"] = "gauss_newton",
-         n_projections: int = 48, mfas_threshold: float = 0.1, gnc_chi2: float = 16.81, seed: int = 0,
+         n_projections: int = 48, mfas_threshold: float = 0.1, gnc_chi2: float = GNC_CHI2, seed: int = 0,
          rotation_solver: str | None = None, max_iterations: int = 100, covariance_of: Any = None,
-         tuple_correlation: bool = True, global_test: float | None = GLOBAL_TEST_LEVEL) -> FusionResult:
+         tuple_correlation: bool = True, global_test: float | None = GLOBAL_TEST_LEVEL,
+         gnc_thresholds: Any = None) -> FusionResult:
     """Fuse edges into camera poses (see the module docstring).
 
     ``mode="sfm"`` stops after translation recovery (rotations + centres); ``"full"`` adds the Pose3
     refinement with ``covariance`` (``None``: identity covariance). ``gnc_chi2``: TLS inlier threshold
-    on the squared whitened 6-dof error (default chi2(6) at 0.99). ``rotation_solver``: that of
+    on a factor's cost ``0.5 ||r||^2`` (gtsam's; default :data:`GNC_CHI2`); ``gnc_thresholds (P,)``: one per
+    edge instead (e.g. :func:`geocond_core.control.gnc.inlier_thresholds` of the edges' failure
+    probabilities), solved by :func:`geocond_core.control.gnc.gnc_tls`. ``rotation_solver``: that of
     :func:`~geocond_core.control.posegraph.average_rotations`; ``None``: ``"gnc_tls"`` with
     ``robust="gnc"``, else ``"chordal_lm"``. ``rounds`` / ``joint_iterations``: the fast start's solves and
     the joint solve's iteration cap (module docstring, step 5); ``joint_solver``: its optimiser
@@ -322,6 +330,9 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
     from geocond_core.control.posegraph import average_rotations
 
     f, T, tid, w, cov = _check(frame_ids, T, tuple_id, weights, covariance)
+    gnc_thr = None if gnc_thresholds is None else np.asarray(gnc_thresholds, np.float64)
+    if gnc_thr is not None and (gnc_thr.shape != (len(f),) or not (gnc_thr > 0).all()):
+        raise ValueError(f"gnc_thresholds: expected ({len(f)},) positive values, got shape {gnc_thr.shape}")
     if mode not in ("sfm", "full") or robust not in ("none", "gnc") or joint_solver not in ("gauss_newton", "lm"):
         raise ValueError(f"mode must be sfm or full, robust none or gnc and joint_solver gauss_newton or lm, got "
                          f"{mode!r}, {robust!r}, {joint_solver!r}")
@@ -405,14 +416,29 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
             # fast start (gtsam's C++ BetweenFactorPose3 at fixed scales, closed-form scale updates between
             # solves); robust: GNC-TLS in the first round picks the inliers (gtsam's GNC clones its factors,
             # which a Python CustomFactor cannot do)
-            fixed = gtsam.NonlinearFactorGraph()
-            fixed.add(prior)
-            for m, ok in zip(factor_edges, inlier):
-                e, s = idx[m], scales[int(tid[idx[m]])]
-                C = _scaled_cov(G[m], s) * (1.0 if ok else _OUTLIER_INFLATION)
-                fixed.add(gtsam.BetweenFactorPose3(int(local[kj[e]]), int(local[ki[e]]), _pose3(_scaled(T[e], s)),
-                                                   gtsam.noiseModel.Gaussian.Covariance(C)))
-            if robust == "gnc" and r == 0:
+            def fixed_graph(inflation: np.ndarray) -> Any:  # the graph at the current scales, factor m's covariance
+                g = gtsam.NonlinearFactorGraph()                # times inflation (left out where infinite)
+                g.add(prior)
+                for m, k in zip(factor_edges, inflation):
+                    if np.isfinite(k):
+                        e, s = idx[m], scales[int(tid[idx[m]])]
+                        g.add(gtsam.BetweenFactorPose3(int(local[kj[e]]), int(local[ki[e]]), _pose3(_scaled(T[e], s)),
+                                                       gtsam.noiseModel.Gaussian.Covariance(_scaled_cov(G[m], s) * k)))
+                return g
+
+            fixed = fixed_graph(np.where(inlier, 1.0, _OUTLIER_INFLATION))
+            if robust == "gnc" and r == 0 and gnc_thr is not None:
+                from geocond_core.control.gnc import gnc_tls
+
+                robust_factors = [fixed.at(k) for k in range(1, fixed.size())]
+                init, w_gnc = gnc_tls(lambda wk: fixed_graph(np.where(wk > 0, 1.0 / np.maximum(wk, 1e-300), np.inf)),
+                                      lambda v: np.array([fc.error(v) for fc in robust_factors]), init,
+                                      gnc_thr[idx[factor_edges]],
+                                      solve=lambda g, v: gtsam.LevenbergMarquardtOptimizer(g, v, lm).optimize())
+                gnc_w[:] = 0.0
+                gnc_w[idx[factor_edges]] = w_gnc
+                inlier = w_gnc >= 0.5
+            elif robust == "gnc" and r == 0:
                 gp = gtsam.GncLMParams(lm)
                 gp.setLossType(gtsam.GncLossType.TLS)
                 gp.setKnownInliers([0])

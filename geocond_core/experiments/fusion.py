@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 
 from geocond_core.control.edge_graph import lowest_per_pair
-from geocond_core.control.fusion import fixed_sigma_covariance, fuse, inlier_count_covariance
+from geocond_core.control.fusion import GNC_CHI2, fixed_sigma_covariance, fuse, inlier_count_covariance
+from geocond_core.control.gnc import inlier_thresholds
 from geocond_core.geometry import camera_centers
 from geocond_core.geometry.alignment import align_sim3, ate_sim3
 
@@ -83,7 +84,7 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
         cov = covariance_model.covariance(a.phi, a.u, a.g, flag, T, ba=ba_var)
         parts.append({"var_geocond": var, "frame_ids": a.frame_ids.astype(np.int64), "T": T, "tuple_id": np.full(len(a.u), k),
                       "u": a.u, "weight": a.weight, "decision": a.decision, "num_inliers": n_inl.astype(np.float64),
-                      "cov_geocond": cov, "phi": a.phi, "refined": refined})
+                      "cov_geocond": cov, "phi": a.phi, "refined": refined, "p_fail": a.p_fail})
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     out["gt_cam_from_world"] = np.asarray(cam_from_world, np.float64)
     return out
@@ -192,7 +193,8 @@ def fused_rotation_nees(result: Any, gt_cam_from_world: np.ndarray) -> np.ndarra
 
 def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.ndarray]], *,
                    robust: str = "gnc", mode: str = "full", trusted_only: bool = True,
-                   tuple_correlation: bool = True, one_per_pair: bool = False) -> dict[str, Any]:
+                   tuple_correlation: bool = True, one_per_pair: bool = False,
+                   gnc_prior: bool = False) -> dict[str, Any]:
     """ATE (Sim(3)-aligned RMSE of camera centres, gt units) per stream and setting, every setting's
     covariances scaled to equal coverage on ``val`` (:func:`coverage_scale`); the same edges (KEEP /
     REFINE when ``trusted_only``) for every setting. ``"_trajectories"`` (one per stream): ``gt (N, 3)``
@@ -203,7 +205,9 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
     scaled (and ``"{setting}_rotation_nees"``, ``"{setting}_covariance_scale"`` per stream). ``tuple_correlation``: that of
     :func:`~geocond_core.control.fusion.fuse`. Every tuple's estimate of a pair is fused, as the
     pose_graph node's full mode fuses them; ``one_per_pair`` keeps only the lowest-``u`` one of the
-    pair (:func:`~geocond_core.control.edge_graph.lowest_per_pair`, the node's rotation-mode rule)."""
+    pair (:func:`~geocond_core.control.edge_graph.lowest_per_pair`, the node's rotation-mode rule).
+    ``gnc_prior``: the GeoCond setting's Pose3 GNC takes one threshold per edge from its ``p_fail``
+    (:func:`~geocond_core.control.gnc.inlier_thresholds` around the baselines' one threshold)."""
     from scipy.stats import chi2
 
     from geocond_core.control.decisions import KEEP, REFINE
@@ -224,10 +228,12 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
         traj = {"gt": gt_c}
         for s in SETTINGS:
             cov, w = setting_covariances(e, s, scale_std)
+            thr = (inlier_thresholds(e["p_fail"][m], GNC_CHI2) if gnc_prior and s == "geocond" and "p_fail" in e
+                   else None)
             try:
                 r = fuse(e["frame_ids"][m], e["T"][m], e["tuple_id"][m], w[m], cov[m] * scales[s], mode=mode,
                          robust=robust, tuple_correlation=tuple_correlation,
-                         covariance_of=np.unique(e["frame_ids"][m]) if mode == "full" else None)
+                         covariance_of=np.unique(e["frame_ids"][m]) if mode == "full" else None, gnc_thresholds=thr)
                 if mode == "full":
                     nees[s].append(fused_rotation_nees(r, e["gt_cam_from_world"]))
                     unscaled[s].append(nees[s][-1] * r.covariance_scale)
@@ -247,7 +253,7 @@ def ate_comparison(test: list[dict[str, np.ndarray]], val: list[dict[str, np.nda
     mean = {s: float(np.nanmean([r[s] for r in rows])) for s in SETTINGS}
     out = {"streams": rows, "median_ate": med, "mean_ate": mean, "coverage_scales": scales, "robust": robust,
            "mode": mode, "geocond_scale_std": scale_std, "tuple_correlation": tuple_correlation,
-           "one_per_pair": one_per_pair,
+           "one_per_pair": one_per_pair, "gnc_prior": gnc_prior,
            "_trajectories": trajectories}
     if mode == "full":
         def summary(v: list[np.ndarray]) -> dict[str, Any]:

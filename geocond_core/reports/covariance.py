@@ -61,7 +61,9 @@ def write_fusion_report(out_dir: str | Path, res: Mapping[str, Any], title: str,
     lines += [f"{streams} test streams of {frames} frames (windows of 5, stride 2, the last one ending at the last "
               "frame; trusted edges only, "
               + ("the lowest-u estimate of each pair (`--one-per-pair`)"
-                 if res["full"].get("one_per_pair") else "every tuple's estimate of a pair") + "), "
+                 if res["full"].get("one_per_pair") else "every tuple's estimate of a pair")
+              + ("; GeoCond's GNC thresholds per edge from its failure probability (`--gnc-prior`)"
+                 if res["full"].get("gnc_prior") else "") + "), "
               f"equal-coverage scales from {val_streams} validation streams. ATE: RMSE of camera centres after "
               "Umeyama Sim(3) alignment, ground-truth units.", "",
               "| route | " + " | ".join(f"{s} median ATE" for s in SETTINGS) + " | GeoCond / best baseline |",

@@ -94,3 +94,23 @@ def test_fusion_cli_on_scene_folders_writes_the_report_and_the_trajectory_figure
                  "--test-folder", str(tmp_path / "typo"), "--report", str(tmp_path / "other")]) == 2
     err = capsys.readouterr().err
     assert "not a scene folder" in err and "typo" in err and "stream " not in err  # checked before any pass
+
+
+def test_gnc_prior_changes_only_geocond_and_is_recorded(folders):
+    """``gnc_prior``: GeoCond's Pose3 GNC takes one threshold per edge from the edges' ``p_fail`` (the head's
+    failure probability, carried by the edges); the baselines keep the one threshold, so their ATEs are
+    bit for bit those without it."""
+    from geocond_core.experiments.fusion import ate_comparison
+
+    head = load_checkpoint(MODEL)
+    cov = load_covariance_model(sidecar_path(MODEL), head.model_id)
+    val = [folder_edges(folders / "val", head, cov, backbone="classical-silent")]
+    test = [folder_edges(folders / "test", head, cov, backbone="classical-silent")]
+    e = test[0]
+    np.testing.assert_allclose(e["p_fail"], head.failure_probability(e["u"]), rtol=1e-12)
+    plain = ate_comparison(test, val)
+    prior = ate_comparison(test, val, gnc_prior=True)
+    assert prior["gnc_prior"] and not plain["gnc_prior"]
+    for s in ("fixed", "inliers"):
+        assert prior["streams"][0][s] == plain["streams"][0][s]
+    assert np.isfinite(prior["streams"][0]["geocond"])
