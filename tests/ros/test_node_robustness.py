@@ -210,6 +210,42 @@ def test_predictor_rejects_bad_input_and_loses_no_valid_batch(rclpy_context, bag
         assert int(h["rejected"]) == rejected and int(h["dropped"]) == dropped, h
 
 
+def test_predictor_publishes_the_feed_forward_edges_when_bundle_adjustment_fails(rclpy_context, bag_batches):
+    """refinement always: a batch whose images hold nothing to match (all black) still gets its edge array,
+    nothing refined and the backbone's poses, and ``/diagnostics`` counts the failed refinement and names it;
+    the batches around it are refined as usual."""
+    name, IB, BO = "/predictor", "/geocond/image_batch", "/geocond/backbone_output"
+    with _running(rclpy_context, "predictor", "--refinement", "always") as (proc, probe):
+        probe.collect("/geocond/edges", EdgeReliabilityArray, output_qos(50))
+        edges = probe.got["/geocond/edges"]
+        tx = _Sender(probe, {IB: ImageBatch, BO: BackboneOutput}, proc)
+        assert probe.spin_until(lambda: probe.node.count_publishers("/geocond/edges") >= 1, WAIT, proc)
+
+        def black(m):
+            for im in m.images:
+                im.data = array.array("B", bytes(len(im.data)))
+
+        def send(bid: int, edit_batch=None) -> EdgeReliabilityArray:
+            src = bag_batches[1]
+            tx.send(IB, _renumbered(src["batch"], ImageBatch, bid, edit_batch))
+            tx.send(BO, _renumbered(src["output"], BackboneOutput, bid))
+            assert probe.spin_until(lambda: any(m.batch_id == bid for m in edges), WAIT, proc), _health(probe, name)
+            assert probe.spin_until(lambda: _health(probe, name).get("last_refinement", "").startswith(f"batch {bid}:"),
+                                    WAIT, proc), _health(probe, name)
+            return next(m for m in edges if m.batch_id == bid)
+
+        before = send(400)
+        assert any(e.refined for e in before.edges) and _health(probe, name)["refinement_failures"] == "0"
+        failed = send(401, black)
+        h = _health(probe, name)
+        assert not any(e.refined for e in failed.edges) and len(failed.edges) == 10
+        assert h["refinement_failures"] == "1" and h["last_refinement"].startswith("batch 401: 0 of 10 edges refined: "), h
+        for a, b in zip(failed.edges, before.edges):  # the backbone's poses, as the batch before had them
+            assert a.refined_j_from_i == a.ff_j_from_i and a.ff_j_from_i == b.ff_j_from_i
+        after = send(402)
+        assert any(e.refined for e in after.edges) and _health(probe, name)["refinement_failures"] == "1"
+
+
 def test_predictor_survives_random_cdr_mutations(rclpy_context, bag_batches):
     """Seeded random damage to raw BackboneOutput CDR (byte flips in the structural head of the
     message, where lengths and shapes live, and truncations), each followed by a valid batch:
