@@ -9,7 +9,8 @@ model": bundle adjustment's variances, the file's ``ba_source``, for refined edg
 else the learned one), with its learned part alone ("learned only", when it has BA scales) and with the u-derived
 fallback, and prints, for the trusted edges (KEEP / REFINE), the rotation and
 translation-direction NEES median and 95 % coverage of the recommended pose (refined when refined)
-as JSON. The covariance is read back from the messages.
+as JSON (``n`` per block: the direction block leaves out pairs whose ground-truth centres coincide). The
+covariance is read back from the messages.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def main(argv=None) -> int:
     for name, cov in settings:
         run = evaluate_bag(args.bag, head, refinement=args.refinement, covariance_model=cov)
         c = bag_consistency(run)
-        res[name] = {"n": c["n"], **{b: {k: c[b][k] for k in ("nees_median", "coverage95")}
+        res[name] = {"n": c["n"], **{b: {k: c[b][k] for k in ("n", "nees_median", "coverage95")}
                                      for b in ("rotation", "direction")}}
         print(name, json.dumps(res[name]), file=sys.stderr, flush=True)
     text = json.dumps({"bag": str(args.bag), "model": str(args.model), "refinement": args.refinement, **res}, indent=2)

@@ -69,7 +69,8 @@ from geocond_core.learn.features import FEATURE_NAMES
 from geocond_core.geometry import quat_to_matrix, so3_log
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "BLOCKS", "CHI2_MEDIAN", "CovarianceError", "CovarianceModel",
-           "error_vectors", "tangent_basis", "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
+           "UNDEFINED_DIRECTION_PARALLAX_DEG", "UNDEFINED_DIRECTION_TRANSLATION", "error_vectors", "tangent_basis",
+           "assemble_covariance", "to_gtsam_order", "gtsam_permutation",
            "nees", "coverage", "fit_ba_scales", "table_errors", "fit_covariance_model", "save_covariance_model",
            "load_covariance_model", "sidecar_path", "model_inputs", "INPUT_NAMES", "valid_ba_rows",
            "uses_ba_covariance", "recommended_variances", "published_variances", "load_head_and_covariance",
@@ -90,6 +91,13 @@ _LOG1P = ("parallax", "baseline", "rel_rotation", "head_corr_rot", "head_corr_tr
 #: BA's Hessian for unit pixel noise (:mod:`geocond_core.control.ba_covariance`), the half-sample
 #: variances (:func:`geocond_core.control.refine.half_sample_variances`)
 BA_SOURCES: Mapping[str, str] = {"hessian": "ba_var", "half_sample": "ba_hs_var"}
+
+#: a pair whose ground-truth parallax (the table's ``gt_parallax``, deg) is below this has coinciding camera
+#: centres, a pure rotation up to round-off (rendered "mixed" trajectories have such segments; the next
+#: parallax in cov-16 is 0.013 deg): its translation direction is undefined, and its direction errors NaN
+UNDEFINED_DIRECTION_PARALLAX_DEG = 1e-6
+#: the same for a ground-truth relative pose itself: a translation shorter than this (its units) has no direction
+UNDEFINED_DIRECTION_TRANSLATION = 1e-9
 #: ROS (x, y, z, rx, ry, rz) -> gtsam Pose3 tangent (rx, ry, rz, x, y, z)
 gtsam_permutation = np.array([3, 4, 5, 0, 1, 2])
 
@@ -400,11 +408,13 @@ def table_errors(table: Any, head: Any, policy: Any = None, ba_source: str = "he
     """Per-row model inputs and errors of a pair table with the ``psi_gt`` column.
 
     Returns ``x_ff``/``x_ba (P, 10)`` inputs (``refined`` 0 / 1), ``e_ff``/``e_ba (P, 5)`` errors
-    (``phi`` then ``delta``, rad) of the feed-forward and bundle-adjusted poses, ``decision (P,)``,
-    ``trusted (P,)`` (KEEP / REFINE), ``refined (P,)`` (BA placed both frames: the table's ``refined``
-    column, all True for tables without it), ``recommended_ba (P,)`` (REFINE and refined: the BA pose is
-    the one recommended, as the predictor publishes it), ``u``, ``g``, and ``ba_var (P, 5)``: the table's column of the BA variances ``ba_source``
-    names (:data:`BA_SOURCES`; NaN when it has none), and ``ba_source`` itself.
+    (``phi`` then ``delta``, rad) of the feed-forward and bundle-adjusted poses (``delta`` NaN where the
+    ground truth has no direction: ``gt_parallax`` below :data:`UNDEFINED_DIRECTION_PARALLAX_DEG`,
+    ``direction_defined (P,)`` False there), ``decision (P,)``, ``trusted (P,)`` (KEEP / REFINE),
+    ``refined (P,)`` (BA placed both frames: the table's ``refined`` column, all True for tables without
+    it), ``recommended_ba (P,)`` (REFINE and refined: the BA pose is the one recommended, as the predictor
+    publishes it), ``u``, ``g``, and ``ba_var (P, 5)``: the table's column of the BA variances
+    ``ba_source`` names (:data:`BA_SOURCES`; NaN when it has none), and ``ba_source`` itself.
     """
     from geocond_core.control.decisions import KEEP, REFINE, DecisionPolicy, decide
 
@@ -422,8 +432,12 @@ def table_errors(table: Any, head: Any, policy: Any = None, ba_source: str = "he
     phi_ff, d_ff = error_vectors(table["psi"], table["psi_gt"])
     phi_ba, d_ba = error_vectors(table["psi_ba"], table["psi_gt"])
     refined = (np.asarray(table["refined"], bool) if "refined" in table.columns else np.ones(len(u), bool))
+    defined = ~(np.nan_to_num(np.asarray(table["gt_parallax"], np.float64), nan=np.inf)
+                < UNDEFINED_DIRECTION_PARALLAX_DEG)
+    d_ff, d_ba = (np.where(defined[:, None], d, np.nan) for d in (d_ff, d_ba))
     return {"x_ff": model_inputs(table["phi"], u, g, 0.0), "x_ba": model_inputs(table["phi"], u, g, 1.0),
             "e_ff": np.column_stack([phi_ff, d_ff]), "e_ba": np.column_stack([phi_ba, d_ba]),
+            "direction_defined": defined,
             "decision": decision, "trusted": (decision == KEEP) | (decision == REFINE), "refined": refined,
             "recommended_ba": (decision == REFINE) & refined, "u": u, "g": g,
             "ba_var": (np.asarray(table[column], np.float64) if column in table.columns
@@ -483,27 +497,28 @@ def fit_covariance_model(train: Any, val: Any, head: Any, *, hidden: int = 16, s
     mean, std = X.mean(0), X.std(0)
     std = np.where(std > 1e-9, std, 1.0)
     torch.manual_seed(seed)
-    Xt, Et = torch.tensor((X - mean) / std), torch.tensor(E)
-    Xvt, Evt = torch.tensor((Xv - mean) / std), torch.tensor(Ev)
+    # undefined directions (NaN) carry no loss
+    Xt, Et, Mt = (torch.tensor(a) for a in ((X - mean) / std, np.nan_to_num(E), np.isfinite(E) * 1.0))
+    Xvt, Evt, Mvt = (torch.tensor(a) for a in ((Xv - mean) / std, np.nan_to_num(Ev), np.isfinite(Ev) * 1.0))
     lo, hi = math.log(1e-10), math.log(10.0)
     net = torch.nn.Sequential(torch.nn.Linear(X.shape[1], hidden), torch.nn.Tanh(), torch.nn.Linear(hidden, 5)).double()
     with torch.no_grad():
         net[2].weight.mul_(0.1)
-        net[2].bias.copy_(torch.log(Et.pow(2).mean(0).clamp_min(1e-10)))
+        net[2].bias.copy_(torch.log(((Et.pow(2) * Mt).sum(0) / Mt.sum(0).clamp_min(1.0)).clamp_min(1e-10)))
     opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
 
-    def nll(x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+    def nll(x: torch.Tensor, e: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
         s = net(x).clamp(lo, hi)
-        return 0.5 * (e.pow(2) * torch.exp(-s) + s).sum(1).mean()
+        return 0.5 * ((e.pow(2) * torch.exp(-s) + s) * m).sum(1).mean()
 
     best, best_state, since = float("inf"), None, 0
     for epoch in range(max_epochs):
         opt.zero_grad()
-        loss = nll(Xt, Et)
+        loss = nll(Xt, Et, Mt)
         loss.backward()
         opt.step()
         with torch.no_grad():
-            v = float(nll(Xvt, Evt))
+            v = float(nll(Xvt, Evt, Mvt))
         if v < best - 1e-6:
             best, best_state, since = v, [p.detach().clone() for p in net.parameters()], 0
         else:
@@ -550,9 +565,13 @@ def fit_ba_scales(val: Mapping[str, np.ndarray], keep: np.ndarray | None = None)
 
 
 def _block_scales(errors: np.ndarray, variances: np.ndarray) -> dict[str, float]:
-    """:func:`calibration_scale` of each block of errors / raw variances ``(P, 5)``."""
-    return {block: calibration_scale(nees(errors[:, list(cols)], variances[:, list(cols)]), len(cols))
-            for block, cols in BLOCKS.items()}
+    """:func:`calibration_scale` of each block of errors / raw variances ``(P, 5)`` (rows with NaN errors
+    in the block, undefined directions, left out)."""
+    out = {}
+    for block, cols in BLOCKS.items():
+        v = nees(errors[:, list(cols)], variances[:, list(cols)])
+        out[block] = calibration_scale(v[np.isfinite(v)], len(cols))
+    return out
 
 
 #: the NEES median interval the calibration keeps (chi2(3) median 2.37 and chi2(2) median 1.39 lie inside)

@@ -14,8 +14,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from geocond_core.control.covariance import (BLOCKS, CHI2_MEDIAN, CovarianceError, coverage, error_vectors, nees,
-                                             published_variances, tangent_basis)
+from geocond_core.control.covariance import (BLOCKS, CHI2_MEDIAN, UNDEFINED_DIRECTION_TRANSLATION, CovarianceError,
+                                             coverage, error_vectors, nees, published_variances, tangent_basis)
 from geocond_core.learn.head import GeoCondModel
 from geocond_core.pairtable import PairTable
 
@@ -43,12 +43,18 @@ def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[floa
     from scipy.stats import chi2
 
     out: dict[str, Any] = {"n": int(len(errors))}
+    pf_all = None
+    if failure_probability is not None:
+        pf_all = np.asarray(failure_probability, np.float64).reshape(-1)
+        if pf_all.shape != (len(errors),):
+            raise CovarianceError(f"failure_probability: expected ({len(errors)},), got {pf_all.shape}")
     for block, cols in BLOCKS.items():
         c = list(cols)
-        v = nees(errors[:, c], variances[:, c]) if len(errors) else np.zeros(0)
+        ok = np.isfinite(errors[:, c]).all(1)  # NaN: an undefined direction (coinciding ground-truth centres)
+        v = nees(errors[ok][:, c], variances[ok][:, c]) if ok.any() else np.zeros(0)
         cov = coverage(v, len(c), levels)
-        ang = np.degrees(np.linalg.norm(errors[:, c], axis=1)) if len(errors) else np.zeros(0)
-        out[block] = {"dof": len(c), "nees_median": float(np.median(v)) if len(v) else float("nan"),
+        ang = np.degrees(np.linalg.norm(errors[ok][:, c], axis=1)) if ok.any() else np.zeros(0)
+        out[block] = {"dof": len(c), "n": int(ok.sum()), "nees_median": float(np.median(v)) if len(v) else float("nan"),
                       "chi2_median": CHI2_MEDIAN[block],
                       "error_deg_p50": float(np.median(ang)) if len(ang) else float("nan"),
                       "error_deg_p95": float(np.quantile(ang, 0.95)) if len(ang) else float("nan"),
@@ -58,10 +64,8 @@ def consistency(errors: np.ndarray, variances: np.ndarray, levels: Sequence[floa
         out[block] |= {"gate_failure_deg": GATE_FAILURE_DEG[block], "n_gross": int(bad.sum()),
                        "gate_rejected": float(np.mean(~inside[bad])) if bad.any() else float("nan"),
                        "gate_accepted": float(np.mean(inside[~bad])) if (~bad).any() else float("nan")}
-        if failure_probability is not None:
-            pf = np.asarray(failure_probability, np.float64).reshape(-1)
-            if pf.shape != (len(errors),):
-                raise CovarianceError(f"failure_probability: expected ({len(errors)},), got {pf.shape}")
+        if pf_all is not None:
+            pf = pf_all[ok]
             out[block] |= {"p_fail_gross": float(np.median(pf[bad])) if bad.any() else float("nan"),
                            "p_fail_others": float(np.median(pf[~bad])) if (~bad).any() else float("nan")}
     return out
@@ -73,7 +77,9 @@ def covariance_nees(T_est: np.ndarray, T_true: np.ndarray, cov: np.ndarray) -> d
 
     The direction block is the translation block seen in the tangent basis at ``t_est``:
     ``Sigma_dir = U^T Sigma_rho U / |t|^2`` with ``U = R_est^T B`` (``rho = |t| R^T B delta``).
-    Used for published messages (e.g. the u-derived fallback) as for the learned model.
+    Used for published messages (e.g. the u-derived fallback) as for the learned model. The direction
+    NEES is NaN where ``T_true``'s translation is shorter than :data:`UNDEFINED_DIRECTION_TRANSLATION`
+    (coinciding centres: no direction).
     """
     C = np.asarray(cov, np.float64).reshape(-1, 6, 6)
     T_est = np.asarray(T_est, np.float64)
@@ -85,6 +91,7 @@ def covariance_nees(T_est: np.ndarray, T_true: np.ndarray, cov: np.ndarray) -> d
     U = np.swapaxes(T_est[:, :3, :3], 1, 2) @ B
     S = np.swapaxes(U, 1, 2) @ C[:, :3, :3] @ U / np.maximum(n, 1e-300)[:, None, None] ** 2
     dirn = np.einsum("pa,pab,pb->p", delta, np.linalg.inv(S), delta)
+    dirn[np.linalg.norm(np.asarray(T_true, np.float64)[:, :3, 3], axis=1) < UNDEFINED_DIRECTION_TRANSLATION] = np.nan
     return {"rotation": rot, "direction": dirn}
 
 
@@ -93,8 +100,10 @@ def consistency_from_nees(values: Mapping[str, np.ndarray], levels: Sequence[flo
     out: dict[str, Any] = {"n": int(len(next(iter(values.values()))))}
     for block, v in values.items():
         dof = len(BLOCKS[block])
+        v = np.asarray(v, np.float64)
+        v = v[np.isfinite(v)]  # NaN: an undefined direction
         cov = coverage(v, dof, levels)
-        out[block] = {"dof": dof, "nees_median": float(np.median(v)) if len(v) else float("nan"),
+        out[block] = {"dof": dof, "n": int(len(v)), "nees_median": float(np.median(v)) if len(v) else float("nan"),
                       "chi2_median": CHI2_MEDIAN[block], "coverage95": float(cov[list(levels).index(0.95)]),
                       "curve": {"levels": list(levels), "coverage": cov.tolist()}}
     return out
@@ -107,7 +116,8 @@ def covariance_consistency(table: PairTable, model: GeoCondModel, covariance_mod
     Trusted edges (KEEP / REFINE under ``policy``, default :class:`~geocond_core.control.decisions.DecisionPolicy`)
     of every split present in ``table`` (which needs the ``psi_gt`` column); the error is that of the
     recommended pose (bundle-adjusted for REFINE, else feed-forward), rotation 3 dof and translation
-    direction 2 dof (:mod:`geocond_core.control.covariance`). Returns ``{split: {"all": block metrics,
+    direction 2 dof (:mod:`geocond_core.control.covariance`; pairs whose ground-truth centres coincide have no
+    direction and are left out of that block, its ``n``). Returns ``{split: {"all": block metrics,
     family: ...}}`` with :func:`consistency` blocks (``nees_median``,
     ``coverage95``, coverage curve) and the per-edge NEES of ``"all"`` under ``"_nees"`` for plots.
     """
@@ -122,6 +132,7 @@ def covariance_consistency(table: PairTable, model: GeoCondModel, covariance_mod
         for fam in sorted(set(t["family"].tolist())):
             m = keep & (t["family"] == fam)
             res[fam] = consistency(e[m], var[m], failure_probability=None if pf is None else pf[m])
-        res["_nees"] = {b: nees(e[keep][:, list(c)], var[keep][:, list(c)]) for b, c in BLOCKS.items()}
+        res["_nees"] = {b: v[np.isfinite(v)] for b, c in BLOCKS.items()
+                        for v in [nees(e[keep][:, list(c)], var[keep][:, list(c)])]}
         out[split] = res
     return out

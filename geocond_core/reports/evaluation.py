@@ -161,7 +161,9 @@ def covariance_report_lines(consistency: Mapping[str, Any], extra: Mapping[str, 
             f"NEES of the recommended pose's error under the calibrated covariance; targets: median in [{lo}, {hi}] "
             f"(chi2(3) median 2.37, chi2(2) median 1.39), 95 % ellipsoid coverage in [{clo}, {chi}].", "",
             "Gating: of the edges off by more than 2 deg in rotation (10 deg in direction), the fraction outside "
-            "the 95 % ellipsoid (rejected by a Mahalanobis gate), and of the others the fraction inside.", ""]
+            "the 95 % ellipsoid (rejected by a Mahalanobis gate), and of the others the fraction inside.", "",
+            "Direction columns: the edges whose ground-truth camera centres coincide (a pure rotation) have no "
+            "translation direction and are left out (their number in brackets after n).", ""]
     lines = (head if heading else []) + [
              "| rows | n | rotation NEES median | rotation 95 % coverage | direction NEES median | direction 95 % coverage "
              "| rotation error p50 / p95 (deg) | direction error p50 / p95 (deg) | rotation gate: gross / rejected / "
@@ -171,7 +173,8 @@ def covariance_report_lines(consistency: Mapping[str, Any], extra: Mapping[str, 
         if not r.get("n"):
             continue
         ro, di = r["rotation"], r["direction"]
-        lines.append(f"| {name} | {r['n']} | {ro['nees_median']:.2f} | {ro['coverage95']:.3f} | "
+        n = r["n"] if di.get("n", r["n"]) == r["n"] else f"{r['n']} ({r['n'] - di['n']})"
+        lines.append(f"| {name} | {n} | {ro['nees_median']:.2f} | {ro['coverage95']:.3f} | "
                      f"{di['nees_median']:.2f} | {di['coverage95']:.3f} | "
                      f"{ro.get('error_deg_p50', float('nan')):.2f} / {ro.get('error_deg_p95', float('nan')):.2f} | "
                      f"{di.get('error_deg_p50', float('nan')):.2f} / {di.get('error_deg_p95', float('nan')):.2f} | "

@@ -307,3 +307,35 @@ def test_load_head_and_covariance_reads_the_file_beside_the_checkpoint_and_check
         C.load_head_and_covariance(models / "geocond_general.pt", models / "geocond_indoor.cov.json")
     with pytest.raises(C.CovarianceError, match="no such covariance model file"):
         C.load_head_and_covariance(models / "geocond_general.pt", models / "missing.cov.json")
+
+
+def test_pairs_whose_ground_truth_centres_coincide_have_no_direction(fitted, head):
+    """gt_parallax below UNDEFINED_DIRECTION_PARALLAX_DEG (a pure rotation, up to round-off): direction errors
+    NaN in table_errors, left out of the direction block's calibration and of the fit's loss; rotations
+    kept; a model fitted with such rows is the same shape and finite."""
+    import torch
+
+    from geocond_core.evaluation.covariance_consistency import consistency
+
+    torch.set_num_threads(1)
+    t, model = fitted
+    gp = np.array(t["gt_parallax"], np.float64)
+    pure = np.random.default_rng(0).random(len(t)) < 0.1
+    gp[pure] = 1e-15
+    tp = type(t)(dict(t.columns, gt_parallax=gp), t.meta)
+    te, te0 = C.table_errors(tp, head), C.table_errors(t, head)
+    assert np.isnan(te["e_ff"][pure, 3:]).all() and np.isnan(te["e_ba"][pure, 3:]).all()
+    np.testing.assert_array_equal(te["e_ff"][:, :3], te0["e_ff"][:, :3])
+    np.testing.assert_array_equal(te["e_ff"][~pure], te0["e_ff"][~pure])
+    np.testing.assert_array_equal(te["direction_defined"], ~pure)
+    e, v, _ = C.recommended_variances(te, model)
+    c = consistency(e, v)
+    assert c["rotation"]["n"] == len(t) and c["direction"]["n"] == int((~pure).sum())
+    assert np.isfinite(c["direction"]["nees_median"]) and np.isfinite(c["direction"]["coverage95"])
+    # the ones left out change the direction figures as if they were not there
+    c0 = consistency(e[~pure], v[~pure])
+    assert c["direction"]["nees_median"] == c0["direction"]["nees_median"]
+    assert c["rotation"]["nees_median"] == consistency(e, v)["rotation"]["nees_median"]
+    m = C.fit_covariance_model(tp.split("train"), tp.split("val"), head, rows="all", max_epochs=200, lr=2e-2)
+    x = C.model_inputs(t["phi"][:5], te["u"][:5], te["g"][:5], 0.0)
+    assert np.isfinite(m.input_variances(x)).all() and all(np.isfinite(s) for s in m.scales.values())

@@ -35,3 +35,21 @@ def test_consistency_from_nees_matches_consistency_on_the_same_edges():
         for key in ("nees_median", "coverage95", "curve"):
             assert short[block][key] == full[block][key]
         assert 0.9 < full[block]["coverage95"] <= 1.0  # drawn from the covariances themselves
+
+
+def test_a_ground_truth_without_translation_has_no_direction_nees():
+    """covariance_nees: a true translation shorter than 1e-9 (coinciding centres) gives a NaN direction NEES,
+    which consistency_from_nees leaves out of the direction block (and its n)."""
+    from geocond_core.geometry import make_se3, so3_exp
+
+    rng = np.random.default_rng(2)
+    T_true = np.stack([make_se3(so3_exp(rng.normal(size=3) * 0.2), rng.normal(size=3)) for _ in range(6)])
+    T_true[:2, :3, 3] = 1e-16 * rng.normal(size=(2, 3))  # a pure rotation, up to round-off
+    T_est = T_true.copy()
+    T_est[:, :3, 3] = rng.normal(size=(6, 3))
+    v = CC.covariance_nees(T_est, T_true, np.tile(np.eye(6) * 1e-2, (6, 1, 1)))
+    assert np.isnan(v["direction"][:2]).all() and np.isfinite(v["direction"][2:]).all()
+    assert np.isfinite(v["rotation"]).all()
+    r = CC.consistency_from_nees(v)
+    assert r["rotation"]["n"] == 6 and r["direction"]["n"] == 4
+    assert r["direction"]["nees_median"] == float(np.median(v["direction"][2:]))
