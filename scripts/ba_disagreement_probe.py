@@ -54,7 +54,7 @@ def main() -> int:
             return v
 
         V = data["val"]
-        m = V["use_ba"]
+        m = V["use_ba"] & np.isfinite(V["e"][:, c]).all(1)  # (pure rotations have no direction)
 
         def nll(p: np.ndarray) -> float:
             v = variances(V, float(np.exp(p[0])), float(np.exp(p[1])))[m]
@@ -66,8 +66,9 @@ def main() -> int:
             s = cov.calibration_scale(cov.nees(V["e"][m][:, c], variances(V, k1, k2)[m]), dof)
             line = {"block": name, "variance": label, "k1": round(k1 * s, 4), "k2": round(k2 * s, 4)}
             for split, D in data.items():
-                n = cov.nees(D["e"][D["trusted"]][:, c], variances(D, k1 * s, k2 * s)[D["trusted"]])
-                line[split] = {"n": int(D["trusted"].sum()), "nees_median": round(float(np.median(n)), 2),
+                keep = D["trusted"] & np.isfinite(D["e"][:, c]).all(1)
+                n = cov.nees(D["e"][keep][:, c], variances(D, k1 * s, k2 * s)[keep])
+                line[split] = {"n": int(keep.sum()), "nees_median": round(float(np.median(n)), 2),
                                "coverage95": round(float(np.mean(n <= chi2.ppf(0.95, dof))), 3)}
             print(json.dumps(line), flush=True)
     return 0
