@@ -44,13 +44,16 @@ def main() -> int:
         for name, cols in cov.BLOCKS.items():
             c, dof = list(cols), len(cols)
             n = cov.nees(e[use][:, c], v[use][:, c])
+            ok = np.isfinite(n)  # pure rotations have no direction (rendered tables)
+            n, scene_b = n[ok], scene[ok]
             q95 = chi2.ppf(0.95, dof)
             line = {"split": split, "block": name, "n": int(len(n)), "scenes": {}}
             for target, key in ((float(chi2.median(dof)), "coverage95_at_chi2_median"), (1.5, "coverage95_at_median_1.5")):
-                pooled = np.concatenate([n[scene == s] * target / np.median(n[scene == s]) for s in np.unique(scene)])
+                pooled = np.concatenate([n[scene_b == s] * target / np.median(n[scene_b == s])
+                                         for s in np.unique(scene_b)])
                 line[key] = round(float(np.mean(pooled <= q95)), 3)
-            for s in np.unique(scene):
-                ns = n[scene == s]
+            for s in np.unique(scene_b):
+                ns = n[scene_b == s]
                 line["scenes"][str(s)] = {
                     "n": int(len(ns)), "nees_median": round(float(np.median(ns)), 2),
                     "coverage95": round(float(np.mean(ns <= q95)), 3),
