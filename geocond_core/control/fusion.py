@@ -412,20 +412,23 @@ def fuse(frame_ids: Any, T: Any, tuple_id: Any, weights: Any = None, covariance:
         lm.setMaxIterations(max_iterations)
         inlier = np.ones(len(factor_edges), bool)
         kk_f, tid_f = kk[factor_edges], tid[idx[factor_edges]]
+
+        def fixed_graph(inflation: np.ndarray) -> Any:
+            """The graph at the current ``scales``, factor m's covariance times ``inflation[m]`` (left out
+            where infinite)."""
+            g = gtsam.NonlinearFactorGraph()
+            g.add(prior)
+            for m, k in zip(factor_edges, inflation):
+                if np.isfinite(k):
+                    e, s = idx[m], scales[int(tid[idx[m]])]
+                    g.add(gtsam.BetweenFactorPose3(int(local[kj[e]]), int(local[ki[e]]), _pose3(_scaled(T[e], s)),
+                                                   gtsam.noiseModel.Gaussian.Covariance(_scaled_cov(G[m], s) * k)))
+            return g
+
         for r in range(max(int(rounds), 1)):
             # fast start (gtsam's C++ BetweenFactorPose3 at fixed scales, closed-form scale updates between
             # solves); robust: GNC-TLS in the first round picks the inliers (gtsam's GNC clones its factors,
             # which a Python CustomFactor cannot do)
-            def fixed_graph(inflation: np.ndarray) -> Any:  # the graph at the current scales, factor m's covariance
-                g = gtsam.NonlinearFactorGraph()                # times inflation (left out where infinite)
-                g.add(prior)
-                for m, k in zip(factor_edges, inflation):
-                    if np.isfinite(k):
-                        e, s = idx[m], scales[int(tid[idx[m]])]
-                        g.add(gtsam.BetweenFactorPose3(int(local[kj[e]]), int(local[ki[e]]), _pose3(_scaled(T[e], s)),
-                                                       gtsam.noiseModel.Gaussian.Covariance(_scaled_cov(G[m], s) * k)))
-                return g
-
             fixed = fixed_graph(np.where(inlier, 1.0, _OUTLIER_INFLATION))
             if robust == "gnc" and r == 0 and gnc_thr is not None:
                 from geocond_core.control.gnc import gnc_tls

@@ -78,7 +78,7 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
         T, refined, ba_var = a.T_ff, np.zeros(len(a.u), bool), None
         if refine and (a.decision == REFINE).any():
             T, refined, ba_var, *_ = refine_edges(list(images[ids]), K[ids], ids, a.pairs, a.T_ff,
-                                              covariance=uses_ba_covariance(covariance_model))
+                                                  covariance=uses_ba_covariance(covariance_model))
         flag = refined.astype(np.float64)
         var = covariance_model.variances(a.phi, a.u, a.g, flag, ba=ba_var)
         cov = covariance_model.covariance(a.phi, a.u, a.g, flag, T, ba=ba_var)
