@@ -34,8 +34,9 @@ Conventions:
   points BA started with (default: half), BA starts again from the input with ``retry_loss``
   (default Cauchy, which lets the far-off points pull less), and fails if that collapses too. On the
   rendered table cov-16, 4 of its 192 tuples collapsed with the Huber loss (59-99 % of the points
-  deleted; the next worst tuple 19 %; ``scripts/ba_collapse_probe.py``); one of them had translation directions 137-180 deg off with the
-  rotations right, and 6 deg off with the Cauchy retry; the two that collapse again are pure rotations
+  deleted; the next worst tuple 19 %; ``scripts/ba_collapse_probe.py``); one of them had translation
+  directions 167.5 deg off (median over its pairs) with the rotations right, and 6 deg off with the Cauchy
+  retry; the two that collapse again are pure rotations
   (no direction to refine).
 
 Half-sample variances of the refined poses (:func:`half_sample_variances`): BA's Hessian

@@ -151,7 +151,7 @@ def test_a_pass_that_deletes_most_points_is_a_collapse_not_a_refinement():
 
 def test_a_rendered_tuple_that_collapses_with_huber_is_refined_with_the_cauchy_retry():
     """cov-16's indoor-0009, frames 6-10: with the Huber loss LM shrinks the baseline to nothing and deletes
-    1668 of 1689 points (translation directions 137-180 deg off); the Cauchy retry refines it."""
+    1668 of 1689 points (translation directions 167.5 deg off, median); the Cauchy retry refines it."""
     from geocond_core.control.covariance import error_vectors
     from geocond_core.data.table_builder import BuildConfig, plan_scenes
     from geocond_core.geometry import relative_poses
