@@ -93,8 +93,8 @@ _LOG1P = ("parallax", "baseline", "rel_rotation", "head_corr_rot", "head_corr_tr
 BA_SOURCES: Mapping[str, str] = {"hessian": "ba_var", "half_sample": "ba_hs_var"}
 
 #: a pair whose ground-truth parallax (the table's ``gt_parallax``, deg) is below this has coinciding camera
-#: centres, a pure rotation up to round-off (rendered "mixed" trajectories have such segments; the next
-#: parallax in cov-16 is 0.013 deg): its translation direction is undefined, and its direction errors NaN
+#: centres, a pure rotation up to round-off (rendered "mixed" trajectories have such segments; a real
+#: baseline's parallax is orders of magnitude above): its translation direction is undefined, its errors NaN
 UNDEFINED_DIRECTION_PARALLAX_DEG = 1e-6
 #: the same for a ground-truth relative pose itself: a translation shorter than this (its units) has no direction
 UNDEFINED_DIRECTION_TRANSLATION = 1e-9
