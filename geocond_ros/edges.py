@@ -29,7 +29,7 @@ from geocond_ros.conversions import (MessageError, backbone_output_to_prediction
 
 __all__ = ["BatchInputError", "BatchResult", "assess_batch", "assess_prediction", "decision_policy", "edge_array_message", "edge_array_cdr", "markers_message",
            "edges_from_message", "edge_covariances", "resolve_covariance_model", "uses_ba_covariance",
-           "covariance_source", "record_refinement", "refinement_summary"]
+           "covariance_source", "announce_refinement", "record_refinement", "refinement_summary"]
 
 
 class BatchInputError(InputError):
@@ -116,6 +116,13 @@ def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred
         T_ref, refined, ba_var = r.T_refined, r.refined, r.ba_var
         summary, failed = refinement_summary(r.refined, r.message), not r.success
     return BatchResult(int(batch_id), pred, a, policy, T_ref, refined, ba_var, summary, failed)
+
+
+def announce_refinement(health: Any, refinement: str) -> None:
+    """``refinement_failures`` on a node's diagnostics from its configuration on (0, or the count so far after
+    a reconfigure) when it refines (``refinement`` not ``"off"``); :func:`record_refinement` counts them."""
+    if refinement != "off":
+        health.set_value("refinement_failures", health.value("refinement_failures", "0"))
 
 
 def record_refinement(health: Any, result: BatchResult) -> None:

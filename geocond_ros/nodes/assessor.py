@@ -112,7 +112,8 @@ def _node_class() -> type:
     from geocond_core.learn.head import load_checkpoint
     from geocond_ros.conversions import MessageError, as_transmitted, image_batch_to_arrays, make_header
     from geocond_ros.edges import (BatchInputError, assess_batch, assess_prediction, decision_policy, edge_array_message,
-                                   covariance_source, record_refinement, resolve_covariance_model, uses_ba_covariance)
+                                   announce_refinement, covariance_source, record_refinement, resolve_covariance_model,
+                                   uses_ba_covariance)
     from geocond_ros.nodes.base import node_base
     from msg_defs.srv import AssessEdges
 
@@ -145,8 +146,7 @@ def _node_class() -> type:
             self.health.set_value("model_id", self.model_id)
             self.health.set_value("covariance", covariance_source(self.cov_model))
             self.health.set_value("service", str(p["service_name"]))
-            if p["refinement"] != "off":
-                self.health.set_value("refinement_failures", self.health.value("refinement_failures", "0"))
+            announce_refinement(self.health, p["refinement"])
             self.backbone_errors = 0
             from geocond_core.learn.features import warm_up
 

@@ -133,12 +133,11 @@ def _node_class(managed: bool = False) -> type:
             self.policy = decision_policy(p, self.model)
             self.model_id = self.model.model_id  # a hash of the weights (0.2 ms): once, not per batch
             self.health.set_value("model_id", self.model_id)
-            from geocond_ros.edges import covariance_source, resolve_covariance_model
+            from geocond_ros.edges import announce_refinement, covariance_source, resolve_covariance_model
 
             self.cov_model = resolve_covariance_model(p["model"], p["covariance_model"], self.model_id)
             self.health.set_value("covariance", covariance_source(self.cov_model))
-            if p["refinement"] != "off":
-                self.health.set_value("refinement_failures", self.health.value("refinement_failures", "0"))
+            announce_refinement(self.health, p["refinement"])
             if p["retain_freed_memory"]:
                 from geocond_ros.memory import retain_freed_memory
 
