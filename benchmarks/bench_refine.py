@@ -10,9 +10,11 @@ before / after are reported alongside.
 ``--covariance [hessian|half_sample]`` times it with the variances of the refined poses the predictor asks
 for when its covariance model has ``ba_scales`` (``ba_source``): BA's Hessian covariance (``hessian``, the
 default of a bare ``--covariance``) or the half-sample variances
-(:func:`geocond_core.control.refine.half_sample_variances`, BA first, then its half samples).
+(:func:`geocond_core.control.refine.half_sample_variances`, BA first, then its half samples;
+``--half-samples`` how many, default :data:`~geocond_core.control.refine.HALF_SAMPLES`).
 
-Usage: ``python benchmarks/bench_refine.py [--runs 3] [--seeds 2] [--covariance [hessian|half_sample]]``
+Usage: ``python benchmarks/bench_refine.py [--runs 3] [--seeds 2] [--covariance [hessian|half_sample]]
+[--half-samples N]``
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--covariance", nargs="?", const="hessian", default=None, choices=["hessian", "half_sample"],
                     help="also estimate the refined poses' variances (bare: hessian)")
+    ap.add_argument("--half-samples", type=int, default=HALF_SAMPLES,
+                    help=f"halves per tuple with --covariance half_sample (default {HALF_SAMPLES})")
     args = ap.parse_args()
     bb = ClassicalBackbone()
     results = []
@@ -57,7 +61,7 @@ def main() -> None:
         for _ in range(args.runs):
             t = time.perf_counter()
             ba = bundle_adjust(res, covariance=args.covariance == "hessian",
-                               half_samples=HALF_SAMPLES if args.covariance == "half_sample" else 0)
+                               half_samples=args.half_samples if args.covariance == "half_sample" else 0)
             if args.covariance == "half_sample":
                 half_sample_variances(ba, all_pairs(len(res.features)))
             ts.append(time.perf_counter() - t)
@@ -75,6 +79,7 @@ def main() -> None:
         "tuples": len(results),
         "runs_per_tuple": args.runs,
         "covariance": args.covariance,
+        "half_samples": args.half_samples if args.covariance == "half_sample" else 0,
         "median_ms": round(statistics.median(times), 1),
         "p90_ms": round(float(np.percentile(times, 90)), 1),
         "max_ms": round(max(times), 1),

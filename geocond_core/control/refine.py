@@ -455,8 +455,13 @@ def bundle_adjust(result, **kwargs) -> BAResult:
     return BAResult(**{**ba.__dict__, "prediction": refined})
 
 
-#: halves the REFINE path and the table builder draw per tuple (``half_samples`` of :func:`bundle_adjust_tracks`)
-HALF_SAMPLES = 8
+#: halves the REFINE path and the table builder draw per tuple (``half_samples`` of :func:`bundle_adjust_tracks`).
+#: The mean of ``B`` squared deviations is itself an estimate with about ``B`` degrees of freedom (relative
+#: std ``sqrt(2 / B)``), and a consumer's NEES under it is heavier-tailed than chi2 the fewer halves there are:
+#: with 8 the rendered test split's 95 % coverage (rotation) ranged over 0.847-0.913 between draws of the
+#: halves, with 32 over 0.907-0.913 (``scripts/half_sample_noise_probe.py``); each half costs about a fifth of
+#: the BA it resamples (``benchmarks/bench_refine.py --covariance half_sample --half-samples B``)
+HALF_SAMPLES = 32
 #: fewer successful halves than this: no variance (NaN rows)
 MIN_HALF_SAMPLES = 4
 
@@ -529,7 +534,7 @@ class RefinedEdges(NamedTuple):
 
 def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids: Sequence[int] | np.ndarray,
                  pairs: np.ndarray, T_ff: np.ndarray, *, covariance: bool | str | None = False,
-                 backbone=None) -> RefinedEdges:
+                 backbone=None, half_samples: int = HALF_SAMPLES) -> RefinedEdges:
     """The REFINE action on one tuple's edges: :func:`refine_from_images`, then each edge's pose.
 
     ``pairs (P, 2)`` indices into the tuple, ``T_ff (P, 4, 4)`` their feed-forward ``j_from_i``.
@@ -539,7 +544,8 @@ def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids
     poses that ``covariance`` names (a key of :data:`geocond_core.control.covariance.BA_SOURCES`;
     ``True``: ``"hessian"``, BA's own for unit pixel noise,
     :func:`geocond_core.control.ba_covariance.pair_ba_variances`; ``"half_sample"``:
-    :func:`half_sample_variances` of :data:`HALF_SAMPLES` halves; ``False`` / ``None``: none), NaN elsewhere;
+    :func:`half_sample_variances` of ``half_samples`` halves, default :data:`HALF_SAMPLES`; ``False`` / ``None``:
+    none), NaN elsewhere;
     ``success`` and ``message``: BA's (:class:`BAResult`).
     """
     from geocond_core.control.covariance import BA_SOURCES
@@ -552,7 +558,7 @@ def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids
     refined = np.zeros(len(pairs), bool)
     ba_var = np.full((len(pairs), 5), np.nan)
     ba = refine_from_images(images, intrinsics, frame_ids, backbone=backbone, covariance=kind == "hessian",
-                            half_samples=HALF_SAMPLES if kind == "half_sample" else 0)
+                            half_samples=int(half_samples) if kind == "half_sample" else 0)
     if not (ba.success and ba.prediction is not None):
         return RefinedEdges(T_ref, refined, ba_var, False, ba.message or "bundle adjustment failed")
     placed = ~ba.prediction.lost

@@ -352,3 +352,27 @@ def test_refine_edges_returns_half_sample_variances_of_the_refined_edges(tuples)
     assert not np.allclose(var_h[refined], var[refined])
     with pytest.raises(ValueError, match="covariance: expected one of"):
         refine_edges(list(seq.images), seq.K, ids, pairs, T_ff, covariance="jackknife")
+    # fewer halves than a variance needs: the same refined poses, no variances
+    T_few, refined_few, var_few, *_ = refine_edges(list(seq.images), seq.K, ids, pairs, T_ff, covariance="half_sample",
+                                                   half_samples=MIN_HALF_SAMPLES - 1)
+    np.testing.assert_array_equal(T_few, T)
+    assert np.array_equal(refined_few, refined) and np.isnan(var_few).all()
+
+
+def test_half_sample_variances_scatter_less_between_draws_the_more_halves():
+    """The mean of ``B`` squared deviations has about ``B`` degrees of freedom: between draws of the halves
+    its log scatters about ``sqrt(2 / B)``, so 32 halves scatter about half as much as 8 (0.67 x here: the
+    halves are drawn from one pool of tracks; the reason :data:`HALF_SAMPLES` is 32), around the same value
+    (the log of a mean of fewer squares lies lower by Jensen's inequality, about ``1 / B``)."""
+    from geocond_core.control.refine import HALF_SAMPLES
+
+    def draws(b):
+        return np.log(np.stack([half_sample_variances(_half_sample_problem(0.5, seed=1, half_samples=b,
+                                                                           half_sample_seed=s), PAIRS)
+                                for s in range(12)]))
+
+    few, many = draws(8), draws(HALF_SAMPLES)
+    assert HALF_SAMPLES == 32
+    spread_few, spread_many = np.median(few.std(0)), np.median(many.std(0))
+    assert 0.2 < spread_few < 0.8 and spread_many < 0.8 * spread_few
+    assert abs(np.median(few.mean(0) - many.mean(0))) < 0.3
