@@ -459,7 +459,7 @@ def bundle_adjust(result, **kwargs) -> BAResult:
 #: The mean of ``B`` squared deviations is itself an estimate with about ``B`` degrees of freedom (relative
 #: std ``sqrt(2 / B)``), and a consumer's NEES under it is heavier-tailed than chi2 the fewer halves there are:
 #: with 8 the rendered test split's 95 % coverage (rotation) ranged over 0.847-0.913 between draws of the
-#: halves, with 32 over 0.907-0.913 (``scripts/half_sample_noise_probe.py``); each half costs about a fifth of
+#: halves, with 32 over 0.907-0.913 (``scripts/half_sample_noise_probe.py``); each half costs about a quarter of
 #: the BA it resamples (``benchmarks/bench_refine.py --covariance half_sample --half-samples B``)
 HALF_SAMPLES = 32
 #: fewer successful halves than this: no variance (NaN rows)
