@@ -150,8 +150,11 @@ def test_a_pass_that_deletes_most_points_is_a_collapse_not_a_refinement():
 
 
 def test_a_rendered_tuple_that_collapses_with_huber_is_refined_with_the_cauchy_retry():
-    """cov-16's indoor-0009, frames 6-10: with the Huber loss LM shrinks the baseline to nothing and deletes
-    1668 of 1689 points (translation directions 167.5 deg off, median); the Cauchy retry refines it."""
+    """cov-16's indoor-0009, frames 6-10: on the host of 2026-12-22 LM with the Huber loss shrank the baseline
+    to nothing and deleted 1668 of 1689 points (translation directions 167.5 deg off, median) and the Cauchy
+    retry refined it; on the host of 2026-12-24 the Huber passes keep all but 29 (round-off decides which
+    points a pass deletes). Either way the shipped bundle adjustment refines it: directions within 15 deg
+    (median), from feed-forward ones beyond, by the retry where Huber collapses and as Huber's solve elsewhere."""
     from geocond_core.control.covariance import error_vectors
     from geocond_core.data.table_builder import BuildConfig, plan_scenes
     from geocond_core.geometry import relative_poses
@@ -167,12 +170,15 @@ def test_a_rendered_tuple_that_collapses_with_huber_is_refined_with_the_cauchy_r
         return np.degrees(np.linalg.norm(error_vectors(relative_poses(E, pairs),
                                                        relative_poses(seq.cam_from_world[w], pairs))[1], axis=1))
 
-    collapsed = bundle_adjust(res, retry_loss=None)
-    assert not collapsed.success and collapsed.num_removed_points > 0.9 * (collapsed.num_points + collapsed.num_removed_points)
     ba = bundle_adjust(res)
-    assert ba.success and "solved with the cauchy loss" in ba.message
-    assert ba.num_removed_points < 0.1 * (ba.num_points + ba.num_removed_points)
+    assert ba.success and ba.num_removed_points < 0.1 * (ba.num_points + ba.num_removed_points)
     assert np.median(direction_errors_deg(ba.extrinsics)) < 15.0 < np.median(direction_errors_deg(res.prediction.extrinsics))
+    huber = bundle_adjust(res, retry_loss=None)
+    if huber.success:  # no collapse on this host: the shipped BA is Huber's
+        assert ba.message == "" and np.array_equal(ba.extrinsics, huber.extrinsics)
+    else:
+        assert huber.num_removed_points > 0.9 * (huber.num_points + huber.num_removed_points)
+        assert "solved with the cauchy loss" in ba.message
 
 
 def test_bad_input_raises():
