@@ -69,20 +69,23 @@ def _image_intrinsics(pred: Prediction, K_batch: np.ndarray | None, image_hw: tu
 
 
 def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionPolicy, refinement: str = "gated",
-                 *, stride: int | None = None, ba_covariance: bool | str | None = False) -> BatchResult:
+                 *, stride: int | None = None, ba_covariance: bool | str | None = False,
+                 half_samples: int | None = None) -> BatchResult:
     """Assess one matched batch; raises :class:`BatchInputError` for bad input. ``ba_covariance``: also
     estimate these bundle adjustment variances of the refined poses (:func:`uses_ba_covariance`: ``"hessian"``,
-    ``"half_sample"``, or None / False: none)."""
+    ``"half_sample"``, or None / False: none); ``half_samples``: the halves of the half-sample variances
+    (None: :data:`geocond_core.control.refine.HALF_SAMPLES`)."""
     try:
         arrays = image_batch_to_arrays(batch, copy=False)  # pixels copied only to refine
         pred = backbone_output_to_prediction(output)
     except MessageError as exc:
         raise BatchInputError(str(exc)) from exc
-    return _assess(arrays, pred, int(output.batch_id), model, policy, refinement, stride, ba_covariance)
+    return _assess(arrays, pred, int(output.batch_id), model, policy, refinement, stride, ba_covariance, half_samples)
 
 
 def assess_prediction(batch: Any, pred: Prediction, batch_id: int, model: GeoCondModel, policy: DecisionPolicy,
-                      refinement: str = "gated", *, stride: int | None = None, ba_covariance: bool | str | None = False) -> BatchResult:
+                      refinement: str = "gated", *, stride: int | None = None, ba_covariance: bool | str | None = False,
+                      half_samples: int | None = None) -> BatchResult:
     """:func:`assess_batch` with the backbone's ``Prediction`` in hand (the assessor: its own pass,
     :func:`geocond_ros.conversions.as_transmitted`, so the result equals the predictor's on the
     published message); ``batch`` an ``ImageBatch`` (or a message with its fields)."""
@@ -90,12 +93,12 @@ def assess_prediction(batch: Any, pred: Prediction, batch_id: int, model: GeoCon
         arrays = image_batch_to_arrays(batch, copy=False)
     except MessageError as exc:
         raise BatchInputError(str(exc)) from exc
-    return _assess(arrays, pred, batch_id, model, policy, refinement, stride, ba_covariance)
+    return _assess(arrays, pred, batch_id, model, policy, refinement, stride, ba_covariance, half_samples)
 
 
 def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred: Prediction, batch_id: int,
             model: GeoCondModel, policy: DecisionPolicy, refinement: str, stride: int | None,
-            ba_covariance: bool | str | None = False) -> BatchResult:
+            ba_covariance: bool | str | None = False, half_samples: int | None = None) -> BatchResult:
     frame_ids, images, K_batch = arrays
     if not np.array_equal(frame_ids, pred.frame_ids):
         raise BatchInputError(f"BackboneOutput.frame_ids: {pred.frame_ids.tolist()} do not match "
@@ -108,11 +111,11 @@ def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred
     ba_var = np.full((len(a.u), 5), np.nan)
     summary, failed = "", False
     if refinement == "always" or (refinement == "gated" and (a.decision == REFINE).any()):
-        from geocond_core.control.refine import refine_edges
+        from geocond_core.control.refine import HALF_SAMPLES, refine_edges
 
         K_img = _image_intrinsics(pred, K_batch, images[0].shape[:2])
         r = refine_edges([np.array(im, order="C") for im in images], K_img, frame_ids, a.pairs, a.T_ff,
-                         covariance=ba_covariance)
+                         covariance=ba_covariance, half_samples=HALF_SAMPLES if half_samples is None else half_samples)
         T_ref, refined, ba_var = r.T_refined, r.refined, r.ba_var
         summary, failed = refinement_summary(r.refined, r.message), not r.success
     return BatchResult(int(batch_id), pred, a, policy, T_ref, refined, ba_var, summary, failed)

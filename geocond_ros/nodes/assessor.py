@@ -56,7 +56,7 @@ NODE_NAME = "assessor"
 
 _FRONTEND_PARAMS = ("backbone", "weights", "device", "backbone_options", "needs_intrinsics", "world_frame",
                     "backbone_version")
-_PREDICTOR_PARAMS = ("model", "covariance_model", "refinement", "gate_threshold", "prune_probability",
+_PREDICTOR_PARAMS = ("model", "covariance_model", "refinement", "half_samples", "gate_threshold", "prune_probability",
                      "prune_uncertainty", "min_parallax_deg", "min_covisibility", "gamma", "min_trusted_edges",
                      "capture_threshold", "feature_stride", "retain_freed_memory")
 
@@ -202,7 +202,8 @@ def _node_class() -> type:
                 try:
                     result = assess_prediction(req, pred, int(req.batch_id), self.model, self.policy, p["refinement"],
                                                stride=int(p["feature_stride"]),
-                                               ba_covariance=uses_ba_covariance(self.cov_model))
+                                               ba_covariance=uses_ba_covariance(self.cov_model),
+                                               half_samples=int(p["half_samples"]))
                 except BatchInputError as exc:
                     raise BatchInputError(_request_names(str(exc))) from exc
                 return self._answer(header, result, "", t_bb)

@@ -45,6 +45,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from geocond_core.control.refine import HALF_SAMPLES, MIN_HALF_SAMPLES
 from geocond_ros.nodes import Limit, run_node
 from geocond_ros.nodes.params import AUTOSTART, DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
 
@@ -72,6 +73,10 @@ SPEC = Parameters([
           Limit(0, 86_400, lo_open=True)),
     Param("refinement", "gated", "Bundle adjustment: off, gated (when an edge is REFINE) or always.",
           Limit(choices=REFINEMENT_MODES), flag=True),
+    Param("half_samples", HALF_SAMPLES, "Halves of a refined tuple's tracks that bundle adjustment re-solves for the "
+                                        "half-sample variances of its edges (when the covariance model publishes "
+                                        "them; control.refine.HALF_SAMPLES): fewer are faster and noisier, about "
+                                        "8 ms each.", Limit(MIN_HALF_SAMPLES, 1024)),
     Param("gate_threshold", -1.0, "REFINE when the gate g >= this; negative: the checkpoint's threshold (chosen on "
                                   "its validation split).", Limit(None, 1.0)),
     Param("prune_probability", 0.5, "PRUNE when the calibrated failure probability >= this.", Limit(0.0, 1.0)),
@@ -217,7 +222,8 @@ def _node_class(managed: bool = False) -> type:
             try:
                 result = assess_batch(batch, output, self.model, self.policy, self.params["refinement"],
                                       stride=int(self.params["feature_stride"]),
-                                      ba_covariance=uses_ba_covariance(self.cov_model))
+                                      ba_covariance=uses_ba_covariance(self.cov_model),
+                                      half_samples=int(self.params["half_samples"]))
             except BatchInputError as exc:
                 self.health.rejected(str(exc))
                 return

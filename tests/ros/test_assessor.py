@@ -31,19 +31,22 @@ def tuple5():
     return batch, output
 
 
-def _predictor_edges(context, batch, output, refinement="gated"):
+def _predictor_edges(context, batch, output, refinement="gated", **params):
     """What the predictor publishes for (batch, output): its own model, policy and covariance model
-    (a predictor node built in-process with the default parameters), assess_batch, edge_array_message."""
+    (a predictor node built in-process with the default parameters but ``params``), assess_batch,
+    edge_array_message."""
     from rclpy.parameter import Parameter
 
     from geocond_ros.conversions import make_header
     from geocond_ros.edges import assess_batch, edge_array_message, uses_ba_covariance
     from geocond_ros.nodes import predictor
 
-    node = predictor._node_class()(context, [Parameter("retain_freed_memory", value=False)])
+    node = predictor._node_class()(context, [Parameter("retain_freed_memory", value=False),
+                                             *(Parameter(k, value=v) for k, v in params.items())])
     try:
         result = assess_batch(batch, output, node.model, node.policy, refinement,
-                              stride=int(node.params["feature_stride"]), ba_covariance=uses_ba_covariance(node.cov_model))
+                              stride=int(node.params["feature_stride"]), ba_covariance=uses_ba_covariance(node.cov_model),
+                              half_samples=int(node.params["half_samples"]))
         header = make_header(output.header.stamp, output.header.frame_id)
         return edge_array_message(header, result, node.model_id, node.cov_model)
     finally:
@@ -139,6 +142,33 @@ def test_images_through_the_service_equal_the_predictor_in_process(rclpy_context
     assert_same_edges(resp.edges, want)
 
 
+def test_the_half_samples_parameter_sets_the_refined_edges_variances(rclpy_context, tuple5):
+    """``half_samples`` (default ``control.refine.HALF_SAMPLES``) is how many halves the refined edges'
+    half-sample variances come from: the answer equals the predictor's with the same value, and its
+    refined edges' covariances differ from those of the default."""
+    from geocond_core.control.refine import MIN_HALF_SAMPLES
+    from geocond_ros.edges import edges_from_message
+
+    batch, output = tuple5
+    proc = start_node("assessor", ros_args=("-p", f"half_samples:={MIN_HALF_SAMPLES}", "-p", "refinement:=always"))
+    client = None
+    try:
+        client = _Client(rclpy_context, proc)
+        resp = client.call(_request(batch))
+    finally:
+        if client is not None:
+            client.close()
+        rc, out = stop(proc)
+    assert rc == 0, out
+    assert resp.success, resp.message
+    assert_same_edges(resp.edges, _predictor_edges(rclpy_context, batch, output, "always", half_samples=MIN_HALF_SAMPLES))
+    few, default = edges_from_message(resp.edges), edges_from_message(_predictor_edges(rclpy_context, batch, output,
+                                                                                       "always"))
+    assert few["refined"].all() and np.array_equal(few["refined"], default["refined"])
+    np.testing.assert_allclose(few["T_refined"], default["T_refined"], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(few["covariance"], default["covariance"], rtol=1e-3)
+
+
 def test_backbone_output_path_runs_no_backbone(rclpy_context, tuple5):
     batch, output = tuple5
     proc = start_node("assessor", ros_args=("-p", "diagnostics_period:=0.2"))
@@ -215,6 +245,7 @@ def test_bad_requests_are_refused_by_field_and_the_node_keeps_serving(rclpy_cont
     (("--backbone", "vggt"), (), "weights: backbone 'vggt' needs"),
     (("--model", "/nonexistent/model.pt"), (), "does not exist"),
     ((), ("-p", "feature_stride:=0"), "feature_stride: must be"),
+    ((), ("-p", "half_samples:=3"), "half_samples: must be"),
 ])
 def test_bad_parameters_exit_2(args, ros_args, needle):
     proc = start_node("assessor", *args, ros_args=ros_args)
