@@ -37,7 +37,8 @@ Conventions:
   deleted; the next worst tuple 19 %; ``scripts/ba_collapse_probe.py``); one of them had translation
   directions 167.5 deg off (median over its pairs) with the rotations right, and 6 deg off with the Cauchy
   retry; the two that collapse again are pure rotations
-  (no direction to refine).
+  (no direction to refine). Which tuples collapse turns on round-off (which points a pass deletes): on
+  another host 1 of the 176 that BA adjusts did, a pure rotation.
 
 Half-sample variances of the refined poses (:func:`half_sample_variances`): BA's Hessian
 (:mod:`geocond_core.control.ba_covariance`) is the covariance for independent, Gaussian pixel noise of
