@@ -9,7 +9,7 @@ A refined edge carries two estimates of its pose, the backbone's and BA's; their
 costs nothing at run time. This fits, per block on the val split's trusted BA-covariance edges, the
 variance ``k1 * ba_var + k2 * |d_block|^2 / dof`` by maximum likelihood (Gaussian NLL of the
 ground-truth error; ``k2 = 0``: BA's covariance alone), then the covariance file's 50 / 95 % scale
-(:func:`~geocond_core.control.covariance.calibration_scale`), and prints, as JSON lines, the NEES median
+(:func:`~geocond_core.control.covariance_fit.calibration_scale`), and prints, as JSON lines, the NEES median
 and 95 % coverage of the trusted edges per split (the other trusted edges keep the file's
 covariance). No fitted value is written anywhere: an exploration of a lead, not a model.
 """
@@ -34,6 +34,7 @@ def main() -> int:
     from scipy.stats import chi2
 
     from geocond_core.control import covariance as cov
+    from geocond_core.control import covariance_fit as cfit
     from geocond_core.pairtable import load_table
 
     head, model = cov.load_head_and_covariance(args.model, args.covariance)
@@ -41,7 +42,7 @@ def main() -> int:
     data = {}
     for split in ("train", "val", "test"):
         t = table.split(split)
-        te, e, static, uses_ba = cov.published_variances(t, head, model)
+        te, e, static, uses_ba = cfit.published_variances(t, head, model)
         phi, delta = cov.error_vectors(t["psi_ba"], t["psi"])
         data[split] = {"e": e, "static": static, "ba": te["ba_var"], "use_ba": te["trusted"] & uses_ba,
                        "trusted": te["trusted"], "d": np.column_stack([phi, delta])}
@@ -63,7 +64,7 @@ def main() -> int:
         alone = minimize(lambda p: nll(np.array([p[0], -700.0])), [0.0], method="Nelder-Mead").x[0]
         both = minimize(nll, [alone, -3.0], method="Nelder-Mead").x
         for label, (k1, k2) in (("ba", (float(np.exp(alone)), 0.0)), ("ba+disagreement", tuple(np.exp(both)))):
-            s = cov.calibration_scale(cov.nees(V["e"][m][:, c], variances(V, k1, k2)[m]), dof)
+            s = cfit.calibration_scale(cov.nees(V["e"][m][:, c], variances(V, k1, k2)[m]), dof)
             line = {"block": name, "variance": label, "k1": round(k1 * s, 4), "k2": round(k2 * s, 4)}
             for split, D in data.items():
                 keep = D["trusted"] & np.isfinite(D["e"][:, c]).all(1)

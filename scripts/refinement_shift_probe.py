@@ -31,6 +31,7 @@ def main() -> int:
     args = ap.parse_args()
 
     from geocond_core.control import covariance as cov
+    from geocond_core.control import covariance_fit as cfit
     from geocond_core.evaluation.covariance_consistency import consistency
     from geocond_core.pairtable import load_table
 
@@ -38,7 +39,7 @@ def main() -> int:
     table = load_table(args.table)
     for split in ("train", "val", "test"):
         t = table.split(split)
-        te, e, var, _ = cov.published_variances(t, head, model)
+        te, e, var, _ = cfit.published_variances(t, head, model)
         keep = te["trusted"]
         shift = np.degrees(np.linalg.norm(cov.error_vectors(t["psi_ba"], t["psi"])[1], axis=1))
         lost = keep & te["recommended_ba"] & (np.nan_to_num(shift) > args.max_shift_deg)

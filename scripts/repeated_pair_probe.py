@@ -52,6 +52,7 @@ def main() -> int:
     from scipy.stats import chi2
 
     from geocond_core.control import covariance as cov
+    from geocond_core.control import covariance_fit as cfit
     from geocond_core.pairtable import load_table
 
     head, model = cov.load_head_and_covariance(args.model, args.covariance)
@@ -60,7 +61,7 @@ def main() -> int:
     data = {}
     for split in ("val", "test"):
         t = table.split(split)
-        te, e, static, uses_ba = cov.published_variances(t, head, model)
+        te, e, static, uses_ba = cfit.published_variances(t, head, model)
         use = te["trusted"] & uses_ba
         scene, tup = np.asarray(t["scene"]), np.asarray(t["tuple_index"])
         fi, fj, psi = np.asarray(t["frame_i"]), np.asarray(t["frame_j"]), np.asarray(t["psi_ba"])
@@ -103,7 +104,7 @@ def main() -> int:
             if fit.sum() < 5:
                 print(json.dumps({"mode": mode, "block": name, "adaptive": "too few val rows with a factor"}))
                 continue
-            kappa = cov.calibration_scale(cov.nees(e_v[fit][:, cols], ba_v[fit][:, cols] * f_v[mode][fit, k, None]),
+            kappa = cfit.calibration_scale(cov.nees(e_v[fit][:, cols], ba_v[fit][:, cols] * f_v[mode][fit, k, None]),
                                           len(cols))
             for split, (e, static, ba, use, f) in data.items():
                 var = static[:, cols].copy()

@@ -32,13 +32,14 @@ def main() -> int:
     from scipy.stats import chi2
 
     from geocond_core.control import covariance as cov
+    from geocond_core.control import covariance_fit as cfit
     from geocond_core.pairtable import load_table
 
     head, model = cov.load_head_and_covariance(args.model, args.covariance)
     table = load_table(args.table)
     for split in ("train", "val", "test"):
         t = table.split(split)
-        te, e, v, uses_ba = cov.published_variances(t, head, model)
+        te, e, v, uses_ba = cfit.published_variances(t, head, model)
         use = te["trusted"] & uses_ba
         scene = np.asarray(t["scene"])[use]
         for name, cols in cov.BLOCKS.items():

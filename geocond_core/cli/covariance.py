@@ -102,9 +102,8 @@ def _table(path: Path, families: list[str] | None):
 
 
 def run_fit(args: argparse.Namespace) -> int:
-    from geocond_core.control.covariance import (BA_SOURCES, fit_ba_scales, fit_covariance_model,
-                                                 load_covariance_model, save_covariance_model, sidecar_path,
-                                                 table_errors)
+    from geocond_core.control.covariance import BA_SOURCES, load_covariance_model, save_covariance_model, sidecar_path
+    from geocond_core.control.covariance_fit import fit_ba_scales, fit_covariance_model, table_errors
     from geocond_core.learn.head import load_checkpoint
 
     head = load_checkpoint(args.model)

@@ -15,7 +15,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from geocond_core.control.covariance import (BLOCKS, CHI2_MEDIAN, UNDEFINED_DIRECTION_TRANSLATION, CovarianceError,
-                                             coverage, error_vectors, nees, published_variances, tangent_basis)
+                                             coverage, error_vectors, nees, tangent_basis)
+from geocond_core.control.covariance_fit import published_variances
 from geocond_core.learn.head import GeoCondModel
 from geocond_core.pairtable import PairTable
 

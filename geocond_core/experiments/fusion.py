@@ -103,7 +103,7 @@ def relative_length_std(edge_sets: list[dict[str, np.ndarray]]) -> float:
     """Std of the relative translation-length error of trusted edges once each tuple's scale is fitted to
     ground truth (least squares), fitted as the covariance blocks' scales are (the chi2(1) curve at its
     50 % and 95 % points, geometric mean; the median interval of
-    :func:`geocond_core.control.covariance.calibration_scale` is for 3 / 2 dof and not applied): the
+    :func:`geocond_core.control.covariance_fit.calibration_scale` is for 3 / 2 dof and not applied): the
     along-``t`` ``scale_std`` a consumer that estimates the tuple scales can use (measured on validation
     streams)."""
     from scipy.stats import chi2

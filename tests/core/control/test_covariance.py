@@ -11,6 +11,7 @@ import pytest
 from scipy.stats import chi2
 
 from geocond_core.control import covariance as C
+from geocond_core.control import covariance_fit as F
 from geocond_core.evaluation.covariance_consistency import covariance_consistency, covariance_nees
 from geocond_core.learn.features import pose_encoding
 from geocond_core.geometry import make_se3, so3_exp
@@ -135,13 +136,13 @@ def fitted(head):
 
     torch.set_num_threads(1)
     t = _cov_table(n_scenes=20, per_scene=30)
-    m = C.fit_covariance_model(t.split("train"), t.split("val"), head, rows="all", max_epochs=1000, lr=2e-2)
+    m = F.fit_covariance_model(t.split("train"), t.split("val"), head, rows="all", max_epochs=1000, lr=2e-2)
     return t, m
 
 
 def test_learned_model_is_anisotropic_with_parallax_and_calibrated_on_held_out(fitted, head):
     t, m = fitted
-    te = C.table_errors(t.split("test"), head)
+    te = F.table_errors(t.split("test"), head)
     var = m.variances(t.split("test")["phi"], te["u"], te["g"], te["recommended_ba"].astype(float))
     par = t.split("test")["phi"][:, 0]
     lo, hi = par < 1.0, par > 8.0
@@ -162,7 +163,7 @@ def test_serialisation_round_trip_and_errors(fitted, head, tmp_path):
     t, m = fitted
     path = C.save_covariance_model(m, tmp_path / "x.cov.json")
     m2 = C.load_covariance_model(path, head.model_id)
-    te = C.table_errors(t.split("val"), head)
+    te = F.table_errors(t.split("val"), head)
     args = (t.split("val")["phi"], te["u"], te["g"], np.zeros(len(te["u"])))
     np.testing.assert_allclose(m2.variances(*args), m.variances(*args), rtol=1e-12)
     assert C.sidecar_path("/a/b/geocond_general.pt").name == "geocond_general.cov.json"
@@ -185,9 +186,9 @@ def test_serialisation_round_trip_and_errors(fitted, head, tmp_path):
 def test_calibration_scale_keeps_the_median_in_range():
     rng = np.random.default_rng(3)
     gauss = chi2.rvs(3, size=20000, random_state=rng) * 7.0
-    assert C.calibration_scale(gauss, 3) == pytest.approx(7.0, rel=0.05)
+    assert F.calibration_scale(gauss, 3) == pytest.approx(7.0, rel=0.05)
     heavy = np.concatenate([gauss[:18000], gauss[18000:] * 1e4])  # 10 % gross failures
-    c = C.calibration_scale(heavy, 3)
+    c = F.calibration_scale(heavy, 3)
     assert 1.5 - 1e-9 <= np.median(heavy / c) <= 3.5 + 1e-9
 
 
@@ -202,7 +203,7 @@ def test_table_without_psi_gt_loads_and_is_refused_by_the_model(tmp_path, head):
     mixed = load_table(tmp_path)
     assert len(mixed) == len(t) and "psi_gt" not in mixed.columns
     with pytest.raises(C.CovarianceError, match="psi_gt"):
-        C.table_errors(mixed, head)
+        F.table_errors(mixed, head)
     write_shard(tmp_path, t.scenes[0], dict(t.select(t["scene"] == t.scenes[0]).columns))
     full = load_table(tmp_path)
     np.testing.assert_array_equal(full["psi_gt"], t["psi_gt"])
@@ -216,14 +217,14 @@ def test_model_uses_ba_variances_for_refined_edges_and_keeps_them_on_disk(fitted
 
     t, m = fitted
     val = t.split("val")
-    te = C.table_errors(val, head)
+    te = F.table_errors(val, head)
     P = len(val)
     rng = np.random.default_rng(2)
     # BA's unit-noise variances, and errors drawn from 4 x them: the fitted pixel variance is about 4
     ba = np.exp(rng.uniform(np.log(1e-8), np.log(1e-4), (P, 5)))
     err = rng.normal(size=(P, 5)) * np.sqrt(4.0 * ba)
     te = dict(te, ba_var=ba, e_ba=err, trusted=np.ones(P, bool), recommended_ba=np.ones(P, bool))
-    scales = C.fit_ba_scales(te)
+    scales = F.fit_ba_scales(te)
     for s in scales.values():
         assert 3.0 < s < 5.5
     mb = replace(m, ba_scales=scales)
@@ -274,24 +275,24 @@ def test_the_ba_source_names_the_variances_a_model_publishes_and_the_table_colum
     hs = np.full((len(val), 5), 1e-6)
     cols = dict(val.columns, ba_var=np.full((len(val), 5), 1e-4), ba_hs_var=hs)
     tv = type(val)(cols, val.meta)
-    np.testing.assert_array_equal(C.table_errors(tv, head, ba_source="half_sample")["ba_var"], hs)
-    np.testing.assert_array_equal(C.table_errors(tv, head)["ba_var"], cols["ba_var"])
-    assert np.isnan(C.table_errors(val, head, ba_source="half_sample")["ba_var"]).all()  # no column: NaN
+    np.testing.assert_array_equal(F.table_errors(tv, head, ba_source="half_sample")["ba_var"], hs)
+    np.testing.assert_array_equal(F.table_errors(tv, head)["ba_var"], cols["ba_var"])
+    assert np.isnan(F.table_errors(val, head, ba_source="half_sample")["ba_var"]).all()  # no column: NaN
     with pytest.raises(C.CovarianceError, match="ba_source"):
-        C.table_errors(val, head, ba_source="jackknife")
+        F.table_errors(val, head, ba_source="jackknife")
     # a model's variances come from the column of its own source; another source's are refused
-    te, e, v, uses = C.published_variances(tv, head, mhs)
+    te, e, v, uses = F.published_variances(tv, head, mhs)
     assert te["ba_source"] == "half_sample" and uses.any()
     np.testing.assert_array_equal(v[uses], hs[uses] * np.repeat([[2.0, 3.0]], [3, 2], axis=1)[0])
     with pytest.raises(C.CovarianceError, match="'hessian' BA variances"):
-        C.recommended_variances(C.table_errors(tv, head), mhs)
+        F.recommended_variances(F.table_errors(tv, head), mhs)
     # a REFINE row whose BA failed recommends the feed-forward pose, as the predictor publishes it
-    te = C.table_errors(tv, head, ba_source="half_sample")
+    te = F.table_errors(tv, head, ba_source="half_sample")
     assert te["refined"].all() and te["recommended_ba"].any()  # no refined column: every row refined
     failed = np.zeros(len(val), bool)
     failed[np.flatnonzero(te["recommended_ba"])[:2]] = True
     tf = type(val)(dict(cols, refined=~failed), val.meta)
-    te2, e2, v2, uses2 = C.published_variances(tf, head, mhs)
+    te2, e2, v2, uses2 = F.published_variances(tf, head, mhs)
     assert not te2["recommended_ba"][failed].any() and not uses2[failed].any()
     np.testing.assert_array_equal(e2[failed], te2["e_ff"][failed])
     np.testing.assert_array_equal(te2["recommended_ba"][~failed], te["recommended_ba"][~failed])
@@ -323,12 +324,12 @@ def test_pairs_whose_ground_truth_centres_coincide_have_no_direction(fitted, hea
     pure = np.random.default_rng(0).random(len(t)) < 0.1
     gp[pure] = 1e-15
     tp = type(t)(dict(t.columns, gt_parallax=gp), t.meta)
-    te, te0 = C.table_errors(tp, head), C.table_errors(t, head)
+    te, te0 = F.table_errors(tp, head), F.table_errors(t, head)
     assert np.isnan(te["e_ff"][pure, 3:]).all() and np.isnan(te["e_ba"][pure, 3:]).all()
     np.testing.assert_array_equal(te["e_ff"][:, :3], te0["e_ff"][:, :3])
     np.testing.assert_array_equal(te["e_ff"][~pure], te0["e_ff"][~pure])
     np.testing.assert_array_equal(te["direction_defined"], ~pure)
-    e, v, _ = C.recommended_variances(te, model)
+    e, v, _ = F.recommended_variances(te, model)
     c = consistency(e, v)
     assert c["rotation"]["n"] == len(t) and c["direction"]["n"] == int((~pure).sum())
     assert np.isfinite(c["direction"]["nees_median"]) and np.isfinite(c["direction"]["coverage95"])
@@ -336,6 +337,6 @@ def test_pairs_whose_ground_truth_centres_coincide_have_no_direction(fitted, hea
     c0 = consistency(e[~pure], v[~pure])
     assert c["direction"]["nees_median"] == c0["direction"]["nees_median"]
     assert c["rotation"]["nees_median"] == consistency(e, v)["rotation"]["nees_median"]
-    m = C.fit_covariance_model(tp.split("train"), tp.split("val"), head, rows="all", max_epochs=200, lr=2e-2)
+    m = F.fit_covariance_model(tp.split("train"), tp.split("val"), head, rows="all", max_epochs=200, lr=2e-2)
     x = C.model_inputs(t["phi"][:5], te["u"][:5], te["g"][:5], 0.0)
     assert np.isfinite(m.input_variances(x)).all() and all(np.isfinite(s) for s in m.scales.values())
