@@ -108,15 +108,14 @@ def assert_same_edges(got, want, n_frames=5):
         np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-6, err_msg=key)
 
 
-def test_images_through_the_service_equal_the_predictor_in_process(rclpy_context, tuple5):
-    batch, output = tuple5
-    # a remapped service name: the node serves whatever name the launch gives it
-    proc = start_node("assessor", ros_args=("-r", "/geocond/assess_edges:=/slam/verify_loop",
-                                            "-p", "diagnostics_period:=0.2"))
+def _serve_once(context, req, ros_args=(), name="/geocond/assess_edges"):
+    """Start an assessor with ``ros_args``, send ``req`` from an independent client, stop the node (it must exit
+    0): ``(answer, the node's diagnostics after its first answer)``."""
+    proc = start_node("assessor", ros_args=(*ros_args, "-p", "diagnostics_period:=0.2"))
     client = None
     try:
-        client = _Client(rclpy_context, proc, "/slam/verify_loop")
-        resp = client.call(_request(batch))
+        client = _Client(context, proc, name)
+        resp = client.call(req)
         probe = client.probe
         probe.spin_until(lambda: probe.last_diag("/assessor").get("published") == "1", 10.0, proc)
         diag = probe.last_diag("/assessor")
@@ -125,6 +124,14 @@ def test_images_through_the_service_equal_the_predictor_in_process(rclpy_context
             client.close()
         rc, out = stop(proc)
     assert rc == 0, out
+    return resp, diag
+
+
+def test_images_through_the_service_equal_the_predictor_in_process(rclpy_context, tuple5):
+    batch, output = tuple5
+    # a remapped service name: the node serves whatever name the launch gives it
+    resp, diag = _serve_once(rclpy_context, _request(batch), ("-r", "/geocond/assess_edges:=/slam/verify_loop"),
+                             "/slam/verify_loop")
     assert resp.success, resp.message
     assert resp.backbone_time > 0 and resp.assessment_time > 0
     # refinement gated: bundle adjustment ran where an edge is REFINE; the answer and the diagnostics say so
@@ -150,16 +157,8 @@ def test_the_half_samples_parameter_sets_the_refined_edges_variances(rclpy_conte
     from geocond_ros.edges import edges_from_message
 
     batch, output = tuple5
-    proc = start_node("assessor", ros_args=("-p", f"half_samples:={MIN_HALF_SAMPLES}", "-p", "refinement:=always"))
-    client = None
-    try:
-        client = _Client(rclpy_context, proc)
-        resp = client.call(_request(batch))
-    finally:
-        if client is not None:
-            client.close()
-        rc, out = stop(proc)
-    assert rc == 0, out
+    resp, _ = _serve_once(rclpy_context, _request(batch), ("-p", f"half_samples:={MIN_HALF_SAMPLES}",
+                                                           "-p", "refinement:=always"))
     assert resp.success, resp.message
     assert_same_edges(resp.edges, _predictor_edges(rclpy_context, batch, output, "always", half_samples=MIN_HALF_SAMPLES))
     few, default = edges_from_message(resp.edges), edges_from_message(_predictor_edges(rclpy_context, batch, output,
