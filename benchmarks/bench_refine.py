@@ -54,6 +54,7 @@ def main() -> None:
             for s in range(args.seeds):
                 seq = render_scene(fam, 5, tj, s)
                 results.append((tj, bb.run(list(seq.images), seq.K)))
+    halves = args.half_samples if args.covariance == "half_sample" else 0
     bundle_adjust(results[0][1])  # warm-up
     times, by_traj, obs, pts, ratio, passes = [], {}, [], [], [], []
     for tj, res in results:
@@ -61,7 +62,7 @@ def main() -> None:
         for _ in range(args.runs):
             t = time.perf_counter()
             ba = bundle_adjust(res, covariance=args.covariance == "hessian",
-                               half_samples=args.half_samples if args.covariance == "half_sample" else 0)
+                               half_samples=halves)
             if args.covariance == "half_sample":
                 half_sample_variances(ba, all_pairs(len(res.features)))
             ts.append(time.perf_counter() - t)
@@ -79,7 +80,7 @@ def main() -> None:
         "tuples": len(results),
         "runs_per_tuple": args.runs,
         "covariance": args.covariance,
-        "half_samples": args.half_samples if args.covariance == "half_sample" else 0,
+        "half_samples": halves,
         "median_ms": round(statistics.median(times), 1),
         "p90_ms": round(float(np.percentile(times, 90)), 1),
         "max_ms": round(max(times), 1),

@@ -87,9 +87,11 @@ def main() -> int:
             ba = bundle_adjust(res, half_samples=args.halves, half_sample_seed=args.seed + k)
             halves[split][(scene, t)] = (ba, pairs, pos)
 
+    tables = {s: table.split(s) for s in splits}
+
     def column(split: str, group: slice) -> np.ndarray:
         """The ``ba_var`` column of the split's rows from the halves ``group`` of every tuple."""
-        t = table.split(split)
+        t = tables[split]
         rows = {}
         for (scene, ti), (ba, pairs, pos) in halves[split].items():
             h = ba.half_sample_extrinsics
@@ -99,13 +101,14 @@ def main() -> int:
         keys = zip(t["scene"].tolist(), t["tuple_index"].tolist(), t["frame_i"].tolist(), t["frame_j"].tolist())
         return np.array([rows.get(key, np.full(5, np.nan)) for key in keys])
 
-    te = {s: table_errors(table.split(s), head, None, "half_sample") for s in splits}
+    te = {s: table_errors(tables[s], head, None, "half_sample") for s in splits}
+    val_kept = ~np.asarray(tables["val"]["lost"], bool)
     for B in sizes:
         figures, scales = [], []
         for g in range(args.halves // B):
             group = slice(g * B, (g + 1) * B)
             val, test = (te[s] | {"ba_var": column(s, group)} for s in splits)
-            sc = cm.ba_scales if args.fixed_scales else fit_ba_scales(val, ~np.asarray(table.split("val")["lost"], bool))
+            sc = cm.ba_scales if args.fixed_scales else fit_ba_scales(val, val_kept)
             scales.append([sc["rotation"], sc["direction"]])
             e, var, _ = recommended_variances(test, dataclasses.replace(cm, ba_scales=sc))
             keep, row = test["trusted"], []

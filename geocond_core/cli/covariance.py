@@ -71,6 +71,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--refine", action="store_true", help="refine the tuples with a REFINE edge as the predictor does "
                                                          "(fused poses: the refined ones; their covariance BA's own "
                                                          "where the covariance file has ba_scales)")
+    u.add_argument("--half-samples", type=int, default=None,
+                   help="with --refine: halves of the refined edges' half-sample variances (default: the "
+                        "predictor's half_samples, geocond_core.control.refine.HALF_SAMPLES; for comparison)")
     u.add_argument("--independent-edges", action="store_true",
                    help="fuse every edge as an independent measurement (without the per-tuple covariance factor "
                         "E / (n - 1) of geocond_core.control.fusion.tuple_inflation; for comparison)")
@@ -162,6 +165,12 @@ def run_fusion(args: argparse.Namespace) -> int:
 
     if bool(args.val_folder) != bool(args.test_folder):
         raise SystemExit("geocond covariance fusion: --val-folder and --test-folder go together")
+    if args.half_samples is not None:
+        from geocond_core.control.refine import MIN_HALF_SAMPLES
+
+        if not args.refine or args.half_samples < MIN_HALF_SAMPLES:
+            raise SystemExit(f"geocond covariance fusion: --half-samples goes with --refine and needs at least "
+                             f"{MIN_HALF_SAMPLES}, got {args.half_samples}")
     folders = bool(args.test_folder)
     missing = [str(p) for p in [*args.val_folder, *args.test_folder] if not (p / "scene.json").is_file()]
     if missing:  # before any backbone pass: a typo in the last folder would otherwise cost the whole run
@@ -173,10 +182,11 @@ def run_fusion(args: argparse.Namespace) -> int:
         out = []
         for src in sources:
             if folders:
-                out.append(folder_edges(src, head, cov_model, backbone=backbone, refine=args.refine))
+                out.append(folder_edges(src, head, cov_model, backbone=backbone, refine=args.refine,
+                                        half_samples=args.half_samples))
             else:
                 out.append(stream_edges(args.family, src, head, cov_model, n_frames=args.frames, backbone=backbone,
-                                        refine=args.refine))
+                                        refine=args.refine, half_samples=args.half_samples))
             print(f"stream {src}: {len(out[-1]['u'])} edges", file=sys.stderr, flush=True)
         return out
 

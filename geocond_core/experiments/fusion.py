@@ -24,17 +24,18 @@ SETTINGS = ("fixed", "inliers", "geocond")
 
 def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_frames: int = 16, window: int = 5,
                  stride: int = 2, trajectory: str = "mixed", backbone: str = "classical-silent",
-                 policy: Any = None, refine: bool = False) -> dict[str, np.ndarray]:
+                 policy: Any = None, refine: bool = False, half_samples: int | None = None) -> dict[str, np.ndarray]:
     """:func:`frames_edges` of one rendered stream (``render_scene(family, n_frames, trajectory, seed)``)."""
     from geocond_core.data.synth import render_scene
 
     seq = render_scene(family, n_frames, trajectory, seed)
     return frames_edges(seq.images, seq.K, seq.cam_from_world, head, covariance_model, window=window, stride=stride,
-                        backbone=backbone, policy=policy, refine=refine)
+                        backbone=backbone, policy=policy, refine=refine, half_samples=half_samples)
 
 
 def folder_edges(path: Any, head: Any, covariance_model: Any, *, window: int = 5, stride: int = 2,
-                 backbone: str = "classical", policy: Any = None, refine: bool = False) -> dict[str, np.ndarray]:
+                 backbone: str = "classical", policy: Any = None, refine: bool = False,
+                 half_samples: int | None = None) -> dict[str, np.ndarray]:
     """:func:`frames_edges` of a scene folder's frames in file order (a real scene: its photos as a stream)."""
     from geocond_core.data.scene_folder import load_scene_folder
 
@@ -44,12 +45,12 @@ def folder_edges(path: Any, head: Any, covariance_model: Any, *, window: int = 5
         raise ValueError(f"{path}: {len(ids)} frames, fewer than the window {window}")
     images = np.stack([f.image(i) for i in ids])
     return frames_edges(images, f.intrinsics(ids), f.poses(ids), head, covariance_model, window=window,
-                        stride=stride, backbone=backbone, policy=policy, refine=refine)
+                        stride=stride, backbone=backbone, policy=policy, refine=refine, half_samples=half_samples)
 
 
 def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, head: Any, covariance_model: Any, *,
                  window: int = 5, stride: int = 2, backbone: str = "classical-silent", policy: Any = None,
-                 refine: bool = False) -> dict[str, np.ndarray]:
+                 refine: bool = False, half_samples: int | None = None) -> dict[str, np.ndarray]:
     """Run ``backbone`` on overlapping windows of one stream, assess every pair with ``head``.
 
     ``images (N, H, W, 3)`` uint8, ``K (N, 3, 3)``, ground-truth ``cam_from_world (N, 4, 4)``; windows of
@@ -59,12 +60,14 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
     ``decision``, ``num_inliers``, ``refined``, ``cov_geocond (P,6,6)``, and ``gt_cam_from_world
     (N,4,4)``. Without ``refine`` the recommended pose is the feed-forward one; with it a tuple with a
     REFINE edge is refined as the predictor refines it (:func:`geocond_core.control.refine.refine_edges`,
-    the refined edges' covariance bundle adjustment's own where the covariance model has ``ba_scales``).
+    the refined edges' covariance bundle adjustment's own where the covariance model has ``ba_scales``;
+    ``half_samples``: the halves of its half-sample variances, None: the predictor's default,
+    :data:`geocond_core.control.refine.HALF_SAMPLES`).
     """
     from geocond_core.backbones import make_backbone
     from geocond_core.control.decisions import REFINE, DecisionPolicy, assess
     from geocond_core.control.covariance import uses_ba_covariance
-    from geocond_core.control.refine import refine_edges
+    from geocond_core.control.refine import HALF_SAMPLES, refine_edges
 
     n_frames = len(images)
     bb = make_backbone(backbone)
@@ -78,7 +81,8 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
         T, refined, ba_var = a.T_ff, np.zeros(len(a.u), bool), None
         if refine and (a.decision == REFINE).any():
             T, refined, ba_var, *_ = refine_edges(list(images[ids]), K[ids], ids, a.pairs, a.T_ff,
-                                                  covariance=uses_ba_covariance(covariance_model))
+                                                  covariance=uses_ba_covariance(covariance_model),
+                                                  half_samples=HALF_SAMPLES if half_samples is None else half_samples)
         flag = refined.astype(np.float64)
         var = covariance_model.variances(a.phi, a.u, a.g, flag, ba=ba_var)
         cov = covariance_model.covariance(a.phi, a.u, a.g, flag, T, ba=ba_var)

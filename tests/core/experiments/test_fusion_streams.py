@@ -32,6 +32,10 @@ def test_stream_edges_refine_as_the_predictor_does():
     np.testing.assert_array_equal(ref["cov_geocond"][~r & (ff["decision"] == ref["decision"])][:, 3:, 3:],
                                   ff["cov_geocond"][~r][:, 3:, 3:])
     assert not np.allclose(ref["var_geocond"][r], ff["var_geocond"][r])
+    # fewer halves: the same refined poses, other half-sample variances
+    few = stream_edges("outdoor", 501, head, cov, n_frames=7, refine=True, half_samples=4)
+    np.testing.assert_array_equal(few["T"], ref["T"])
+    assert not np.allclose(few["var_geocond"][r], ref["var_geocond"][r])
 
 
 def test_window_starts_cover_every_frame():
@@ -94,6 +98,11 @@ def test_fusion_cli_on_scene_folders_writes_the_report_and_the_trajectory_figure
                  "--test-folder", str(tmp_path / "typo"), "--report", str(tmp_path / "other")]) == 2
     err = capsys.readouterr().err
     assert "not a scene folder" in err and "typo" in err and "stream " not in err  # checked before any pass
+    for extra in (["--half-samples", "8"], ["--refine", "--half-samples", "3"]):  # without --refine; too few
+        assert main(["covariance", "fusion", "--model", MODEL, "--val-folder", str(folders / "val"), "--test-folder",
+                     str(folders / "test"), "--report", str(tmp_path / "other"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert "--half-samples goes with --refine and needs at least 4" in err and "stream " not in err
 
 
 def test_gnc_prior_changes_only_geocond_and_is_recorded(folders):
