@@ -111,11 +111,11 @@ def _assess(arrays: tuple[np.ndarray, list[np.ndarray], np.ndarray | None], pred
     ba_var = np.full((len(a.u), 5), np.nan)
     summary, failed = "", False
     if refinement == "always" or (refinement == "gated" and (a.decision == REFINE).any()):
-        from geocond_core.control.refine import HALF_SAMPLES, refine_edges
+        from geocond_core.control.refine import refine_edges
 
         K_img = _image_intrinsics(pred, K_batch, images[0].shape[:2])
         r = refine_edges([np.array(im, order="C") for im in images], K_img, frame_ids, a.pairs, a.T_ff,
-                         covariance=ba_covariance, half_samples=HALF_SAMPLES if half_samples is None else half_samples)
+                         covariance=ba_covariance, half_samples=half_samples)
         T_ref, refined, ba_var = r.T_refined, r.refined, r.ba_var
         summary, failed = refinement_summary(r.refined, r.message), not r.success
     return BatchResult(int(batch_id), pred, a, policy, T_ref, refined, ba_var, summary, failed)

@@ -535,7 +535,7 @@ class RefinedEdges(NamedTuple):
 
 def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids: Sequence[int] | np.ndarray,
                  pairs: np.ndarray, T_ff: np.ndarray, *, covariance: bool | str | None = False,
-                 backbone=None, half_samples: int = HALF_SAMPLES) -> RefinedEdges:
+                 backbone=None, half_samples: int | None = None) -> RefinedEdges:
     """The REFINE action on one tuple's edges: :func:`refine_from_images`, then each edge's pose.
 
     ``pairs (P, 2)`` indices into the tuple, ``T_ff (P, 4, 4)`` their feed-forward ``j_from_i``.
@@ -545,7 +545,7 @@ def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids
     poses that ``covariance`` names (a key of :data:`geocond_core.control.covariance.BA_SOURCES`;
     ``True``: ``"hessian"``, BA's own for unit pixel noise,
     :func:`geocond_core.control.ba_covariance.pair_ba_variances`; ``"half_sample"``:
-    :func:`half_sample_variances` of ``half_samples`` halves, default :data:`HALF_SAMPLES`; ``False`` / ``None``:
+    :func:`half_sample_variances` of ``half_samples`` halves, None: :data:`HALF_SAMPLES`; ``False`` / ``None``:
     none), NaN elsewhere;
     ``success`` and ``message``: BA's (:class:`BAResult`).
     """
@@ -559,7 +559,8 @@ def refine_edges(images: Sequence[np.ndarray], intrinsics: np.ndarray, frame_ids
     refined = np.zeros(len(pairs), bool)
     ba_var = np.full((len(pairs), 5), np.nan)
     ba = refine_from_images(images, intrinsics, frame_ids, backbone=backbone, covariance=kind == "hessian",
-                            half_samples=int(half_samples) if kind == "half_sample" else 0)
+                            half_samples=(HALF_SAMPLES if half_samples is None else int(half_samples))
+                            if kind == "half_sample" else 0)
     if not (ba.success and ba.prediction is not None):
         return RefinedEdges(T_ref, refined, ba_var, False, ba.message or "bundle adjustment failed")
     placed = ~ba.prediction.lost

@@ -67,7 +67,7 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
     from geocond_core.backbones import make_backbone
     from geocond_core.control.decisions import REFINE, DecisionPolicy, assess
     from geocond_core.control.covariance import uses_ba_covariance
-    from geocond_core.control.refine import HALF_SAMPLES, refine_edges
+    from geocond_core.control.refine import refine_edges
 
     n_frames = len(images)
     bb = make_backbone(backbone)
@@ -82,7 +82,7 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
         if refine and (a.decision == REFINE).any():
             T, refined, ba_var, *_ = refine_edges(list(images[ids]), K[ids], ids, a.pairs, a.T_ff,
                                                   covariance=uses_ba_covariance(covariance_model),
-                                                  half_samples=HALF_SAMPLES if half_samples is None else half_samples)
+                                                  half_samples=half_samples)
         flag = refined.astype(np.float64)
         var = covariance_model.variances(a.phi, a.u, a.g, flag, ba=ba_var)
         cov = covariance_model.covariance(a.phi, a.u, a.g, flag, T, ba=ba_var)
