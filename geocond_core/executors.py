@@ -8,7 +8,9 @@ scene-folder evaluation (one job per tuple)::
             ...
 
 * :class:`LocalExecutor`: ``workers <= 1`` runs the jobs one after the other in this process;
-  more workers use a :class:`concurrent.futures.ProcessPoolExecutor`.
+  more workers use a :class:`concurrent.futures.ProcessPoolExecutor` of *spawned* processes
+  (:data:`POOL_START_METHOD`: a forked worker inherits OpenCV's thread pool from a parent that has run a
+  multi-threaded ``cv2`` call and deadlocks in its first ``cv2.setNumThreads``).
 * :class:`RayExecutor`: one Ray task per job, each requesting :class:`TaskResources`
   (``num_cpus``, and ``num_gpus`` when the job's backbone runs on a GPU, see
   :func:`backbone_resources`). With ``address=None`` it starts a private local Ray instance
@@ -27,17 +29,26 @@ settings (:func:`job_thread_settings`), so ``local`` and ``ray`` builds write id
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import sys
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence, TypeVar
 
-__all__ = ["EXECUTORS", "Executor", "LocalExecutor", "RayExecutor", "TaskResources", "backbone_resources",
-           "job_thread_settings", "make_executor"]
+__all__ = ["EXECUTORS", "POOL_START_METHOD", "Executor", "LocalExecutor", "RayExecutor", "TaskResources",
+           "backbone_resources", "job_thread_settings", "make_executor"]
 
 EXECUTORS: tuple[str, ...] = ("local", "ray")
 """Names accepted by :func:`make_executor` (and the CLIs' ``--executor``)."""
+
+POOL_START_METHOD = "spawn"
+"""How :class:`LocalExecutor` starts its pool's processes. Not ``fork`` (Linux's default before Python 3.14):
+a forked child holds a copy of the parent's OpenCV / OpenMP thread-pool state without its threads, and
+once the parent has run a multi-threaded ``cv2`` call, the child's :func:`job_thread_settings` waits
+forever on a condition variable of a thread it does not have (``geocond dataset build --workers 2``
+hung so; ``tests/core/test_executors.py``). Spawned workers import the job's module afresh (about a
+second each, once per pool)."""
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -132,7 +143,8 @@ class LocalExecutor(Executor):
             for i, item in enumerate(items):
                 yield i, _call(fn, item)
             return
-        with ProcessPoolExecutor(max_workers=min(self.workers, len(items))) as pool:
+        with ProcessPoolExecutor(max_workers=min(self.workers, len(items)),
+                                 mp_context=multiprocessing.get_context(POOL_START_METHOD)) as pool:
             pending = {pool.submit(_call, fn, item): i for i, item in enumerate(items)}
             try:
                 while pending:

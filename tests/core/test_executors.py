@@ -170,3 +170,29 @@ def test_backbone_resources():
         TaskResources(num_gpus=-1)
     with pytest.raises(ValueError):
         LocalExecutor(0)
+
+
+_AFTER_THREADED_CV2 = """
+import math, sys
+import cv2, numpy as np
+from geocond_core.executors import LocalExecutor
+if __name__ == "__main__":
+    cv2.setNumThreads(2)
+    for _ in range(3):  # a multi-threaded OpenCV call in the parent starts OpenCV's thread pool
+        cv2.resize(np.random.default_rng(0).random((2000, 2000), np.float32), (1000, 1000))
+    with LocalExecutor(2) as ex:
+        print(ex.map(math.isqrt, [0, 1, 4, 9, 16]))
+"""
+
+
+def test_the_local_pool_runs_after_a_multi_threaded_opencv_call_in_the_parent(tmp_path: Path):
+    # with forked workers this hangs in every run: the workers' cv2.setNumThreads(1) waits on the
+    # parent's OpenCV thread pool, which a forked child has without its threads (POOL_START_METHOD)
+    import subprocess
+    import sys
+
+    script = tmp_path / "after_cv2.py"
+    script.write_text(_AFTER_THREADED_CV2)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[0, 1, 2, 3, 4]"
