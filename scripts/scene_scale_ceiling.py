@@ -11,6 +11,11 @@ median is the chi2 median (and, second, 1.5, the lowest median the issue's targe
 95 % coverage of the pooled result; plus each scene's own NEES median, coverage and the ratio of its
 95 % quantile to its median against chi2's (1: a Gaussian shape; larger: heavier tails, which no
 scene factor covers). An oracle, not a model: nothing is fitted or written.
+
+Also per scene the median error of those edges (degrees: the norm of the block's error vector), the median ``inlier_ratio`` (the two-view RANSAC inlier fraction, known without ground
+truth) of those edges and the Spearman correlation of NEES and inlier ratio within the scene; the last
+line, per block, the Spearman correlation over all scenes of their NEES median and median inlier ratio
+(a candidate for what a per-scene factor could be read from).
 """
 
 from __future__ import annotations
@@ -36,17 +41,22 @@ def main() -> int:
     from geocond_core.pairtable import load_table
 
     head, model = cov.load_head_and_covariance(args.model, args.covariance)
+    from scipy.stats import spearmanr
+
     table = load_table(args.table)
+    by_scene: dict[str, dict[str, tuple[float, float]]] = {name: {} for name in cov.BLOCKS}
     for split in ("train", "val", "test"):
         t = table.split(split)
         te, e, v, uses_ba = cfit.published_variances(t, head, model)
         use = te["trusted"] & uses_ba
         scene = np.asarray(t["scene"])[use]
+        inlier = np.asarray(t["inlier_ratio"], np.float64)[use]
         for name, cols in cov.BLOCKS.items():
             c, dof = list(cols), len(cols)
             n = cov.nees(e[use][:, c], v[use][:, c])
             ok = np.isfinite(n)  # pure rotations have no direction (rendered tables)
-            n, scene_b = n[ok], scene[ok]
+            err = np.degrees(np.linalg.norm(e[use][:, c], axis=1))[ok]
+            n, scene_b, inlier_b = n[ok], scene[ok], inlier[ok]
             q95 = chi2.ppf(0.95, dof)
             line = {"split": split, "block": name, "n": int(len(n)), "scenes": {}}
             for target, key in ((float(chi2.median(dof)), "coverage95_at_chi2_median"), (1.5, "coverage95_at_median_1.5")):
@@ -54,12 +64,21 @@ def main() -> int:
                                          for s in np.unique(scene_b)])
                 line[key] = round(float(np.mean(pooled <= q95)), 3)
             for s in np.unique(scene_b):
-                ns = n[scene_b == s]
+                ns, inl, es = n[scene_b == s], inlier_b[scene_b == s], err[scene_b == s]
                 line["scenes"][str(s)] = {
-                    "n": int(len(ns)), "nees_median": round(float(np.median(ns)), 2),
+                    "n": int(len(ns)), "error_median_deg": round(float(np.median(es)), 3),
+                    "nees_median": round(float(np.median(ns)), 2),
                     "coverage95": round(float(np.mean(ns <= q95)), 3),
-                    "tail_ratio": round(float(np.quantile(ns, 0.95) / np.median(ns) / (q95 / chi2.median(dof))), 2)}
+                    "tail_ratio": round(float(np.quantile(ns, 0.95) / np.median(ns) / (q95 / chi2.median(dof))), 2),
+                    "inlier_ratio_median": round(float(np.median(inl)), 3),
+                    "spearman_nees_inlier_ratio": round(float(spearmanr(ns, inl).statistic), 2)}
+                by_scene[name][str(s)] = (float(np.median(ns)), float(np.median(inl)))
             print(json.dumps(line), flush=True)
+    for name, scenes in by_scene.items():
+        med, inl = np.array(list(scenes.values())).T
+        print(json.dumps({"block": name, "scenes": len(scenes),
+                          "spearman_over_scenes_nees_median_inlier_ratio_median":
+                              round(float(spearmanr(med, inl).statistic), 2)}), flush=True)
     return 0
 
 
