@@ -21,7 +21,8 @@ scene-folder evaluation (one job per tuple)::
   (the jobs import ``geocond_core``), no shared file system: results come back to the driver,
   which writes every file itself.
 
-Jobs must be picklable module-level functions with picklable arguments and results. Results are
+Jobs must be picklable module-level functions with picklable arguments and results (the local pool's
+workers are spawned: a script that starts one needs the ``if __name__ == "__main__":`` guard). Results are
 the same whatever the executor: a job's output depends only on its arguments (the table builder
 derives every seed from the scene, not from the worker), and every job runs with the same thread
 settings (:func:`job_thread_settings`), so ``local`` and ``ray`` builds write identical tables.
