@@ -10,8 +10,8 @@ before / after are reported alongside.
 ``--covariance [hessian|half_sample]`` times it with the variances of the refined poses the predictor asks
 for when its covariance model has ``ba_scales`` (``ba_source``): BA's Hessian covariance (``hessian``, the
 default of a bare ``--covariance``) or the half-sample variances
-(:func:`geocond_core.control.refine.half_sample_variances`, BA first, then its half samples;
-``--half-samples`` how many, default :data:`~geocond_core.control.refine.HALF_SAMPLES`).
+(:func:`geocond_core.control.half_samples.half_sample_variances`, BA first, then its half samples;
+``--half-samples`` how many, default :data:`~geocond_core.control.half_samples.HALF_SAMPLES`).
 
 Usage: ``python benchmarks/bench_refine.py [--runs 3] [--seeds 2] [--covariance [hessian|half_sample]]
 [--half-samples N]``
@@ -33,7 +33,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geocond_core.backbones.classical import ClassicalBackbone  # noqa: E402
-from geocond_core.control.refine import HALF_SAMPLES, bundle_adjust, half_sample_variances  # noqa: E402
+from geocond_core.control.half_samples import HALF_SAMPLES, half_sample_variances  # noqa: E402
+from geocond_core.control.refine import bundle_adjust  # noqa: E402
 from geocond_core.learn.features import all_pairs  # noqa: E402
 from geocond_core.data.synth import render_scene  # noqa: E402
 

@@ -79,7 +79,7 @@ predictor:
     queue_size: 32  # Matched batches waiting for processing (oldest dropped first when full).
     match_timeout: 10.0  # Seconds a half-matched batch waits before it is dropped.
     refinement: "always"  # demo: BA on every batch, so the summary can compare BA-always with the gate.
-    half_samples: 32  # Halves of a refined tuple's tracks that bundle adjustment re-solves for the half-sample variances of its edges (when the covariance model publishes them; control.refine.HALF_SAMPLES): fewer are faster and noisier, about 8 ms each.
+    half_samples: 32  # Halves of a refined tuple's tracks that bundle adjustment re-solves for the half-sample variances of its edges (when the covariance model publishes them; control.half_samples.HALF_SAMPLES): fewer are faster and noisier, about 8 ms each.
     gate_threshold: -1.0  # REFINE when the gate g >= this; negative: the checkpoint's threshold (chosen on its validation split).
     prune_probability: 0.5  # PRUNE when the calibrated failure probability >= this.
     prune_uncertainty: .inf  # PRUNE when u >= this (used only without calibration).

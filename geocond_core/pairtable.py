@@ -48,7 +48,7 @@ ba_var                 (P, 5)    bundle adjustment's own variances of ``psi_ba``
                                  where BA placed no pose)
 ba_hs_var              (P, 5)    half-sample variances of ``psi_ba`` (the same five, from BA
                                  re-run on halves of the tuple's tracks,
-                                 :func:`geocond_core.control.refine.half_sample_variances`)
+                                 :func:`geocond_core.control.half_samples.half_sample_variances`)
 refined                (P,)      bundle adjustment succeeded and placed both frames (bool;
                                  elsewhere ``psi_ba`` is the feed-forward ``psi``)
 =====================  ========  ===========================================================

@@ -74,7 +74,7 @@ def assess_batch(batch: Any, output: Any, model: GeoCondModel, policy: DecisionP
     """Assess one matched batch; raises :class:`BatchInputError` for bad input. ``ba_covariance``: also
     estimate these bundle adjustment variances of the refined poses (:func:`uses_ba_covariance`: ``"hessian"``,
     ``"half_sample"``, or None / False: none); ``half_samples``: the halves of the half-sample variances
-    (None: :data:`geocond_core.control.refine.HALF_SAMPLES`)."""
+    (None: :data:`geocond_core.control.half_samples.HALF_SAMPLES`)."""
     try:
         arrays = image_batch_to_arrays(batch, copy=False)  # pixels copied only to refine
         pred = backbone_output_to_prediction(output)

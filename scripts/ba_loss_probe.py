@@ -47,7 +47,8 @@ def main() -> int:
 
     from geocond_core.backbones.classical import ClassicalBackbone
     from geocond_core.control.covariance import error_vectors, nees
-    from geocond_core.control.refine import bundle_adjust, half_sample_variances
+    from geocond_core.control.half_samples import half_sample_variances
+    from geocond_core.control.refine import bundle_adjust
     from geocond_core.data.scene_folder import load_scene_folder
     from geocond_core.data.synth import render_scene
     from geocond_core.geometry import relative_poses

@@ -9,7 +9,7 @@ Re-runs the classical backbone and :func:`geocond_core.control.refine.bundle_adj
 table's val and test splits (re-rendered from the table's configuration, or read from its scene folders)
 with ``--halves`` half samples (seeded apart from the table's own draws), cuts them into disjoint groups of
 ``B`` halves for each ``B`` of ``--sizes`` and publishes each group's
-:func:`~geocond_core.control.refine.half_sample_variances` as the table's ``ba_var`` column would be: the
+:func:`~geocond_core.control.half_samples.half_sample_variances` as the table's ``ba_var`` column would be: the
 covariance file's ``ba_scales`` refitted on the val split's group (:func:`~geocond_core.control.covariance_fit.fit_ba_scales`;
 ``--fixed-scales``: the file's own), the rest of the file as shipped. Prints one JSON line per ``B``: the
 test split's trusted edges' rotation / direction NEES median and 95 % coverage, mean / min / max over the
@@ -69,7 +69,8 @@ def main() -> int:
     from geocond_core.backbones import make_backbone
     from geocond_core.control.covariance import BLOCKS, load_head_and_covariance, nees
     from geocond_core.control.covariance_fit import fit_ba_scales, recommended_variances, table_errors
-    from geocond_core.control.refine import bundle_adjust, half_sample_variances
+    from geocond_core.control.half_samples import half_sample_variances
+    from geocond_core.control.refine import bundle_adjust
     from geocond_core.learn.features import conditioning_features
     from geocond_core.pairtable import load_table
 

@@ -73,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                          "where the covariance file has ba_scales)")
     u.add_argument("--half-samples", type=int, default=None,
                    help="with --refine: halves of the refined edges' half-sample variances (default: the "
-                        "predictor's half_samples, geocond_core.control.refine.HALF_SAMPLES; for comparison)")
+                        "predictor's half_samples, geocond_core.control.half_samples.HALF_SAMPLES; for comparison)")
     u.add_argument("--independent-edges", action="store_true",
                    help="fuse every edge as an independent measurement (without the per-tuple covariance factor "
                         "E / (n - 1) of geocond_core.control.fusion.tuple_inflation; for comparison)")
@@ -166,7 +166,7 @@ def run_fusion(args: argparse.Namespace) -> int:
     if bool(args.val_folder) != bool(args.test_folder):
         raise SystemExit("geocond covariance fusion: --val-folder and --test-folder go together")
     if args.half_samples is not None:
-        from geocond_core.control.refine import MIN_HALF_SAMPLES
+        from geocond_core.control.half_samples import MIN_HALF_SAMPLES
 
         if not args.refine or args.half_samples < MIN_HALF_SAMPLES:
             raise SystemExit(f"geocond covariance fusion: --half-samples goes with --refine and needs at least "

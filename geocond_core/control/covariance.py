@@ -44,7 +44,7 @@ one factor per block (:attr:`CovarianceModel.ba_scales`, :func:`~geocond_core.co
 trusted refined edges, the same rule), replace the learned variances where the model has ``ba_scales``
 and the edge has them. Which variances is the model's :attr:`~CovarianceModel.ba_source`
 (:data:`BA_SOURCES`): ``"half_sample"``, BA re-run on halves of the tuple's tracks
-(:func:`geocond_core.control.refine.half_sample_variances`; tables: the ``ba_hs_var`` column), or
+(:func:`geocond_core.control.half_samples.half_sample_variances`; tables: the ``ba_hs_var`` column), or
 ``"hessian"``, BA's own covariance for unit pixel noise
 (:attr:`geocond_core.control.refine.BAResult.relative_covariance`,
 :func:`geocond_core.control.ba_covariance.ba_variances`, the factor a pixel variance; ``ba_var``).
@@ -88,7 +88,7 @@ INPUT_NAMES: tuple[str, ...] = tuple(FEATURE_NAMES) + ("u", "g", "refined")
 _LOG1P = ("parallax", "baseline", "rel_rotation", "head_corr_rot", "head_corr_trans")
 #: the bundle adjustment variances a model's ``ba_scales`` can apply to, and the table column of each:
 #: BA's Hessian for unit pixel noise (:mod:`geocond_core.control.ba_covariance`), the half-sample
-#: variances (:func:`geocond_core.control.refine.half_sample_variances`)
+#: variances (:func:`geocond_core.control.half_samples.half_sample_variances`)
 BA_SOURCES: Mapping[str, str] = {"hessian": "ba_var", "half_sample": "ba_hs_var"}
 
 #: a pair whose ground-truth parallax (the table's ``gt_parallax``, deg) is below this has coinciding camera
@@ -250,7 +250,7 @@ class CovarianceModel:
     ``ba_scales``: per block, the factor on the bundle adjustment variances ``ba_source`` names
     (:data:`BA_SOURCES`: ``"hessian"``, BA's own for unit pixel noise,
     :func:`geocond_core.control.ba_covariance.ba_variances`, the factor a pixel variance; ``"half_sample"``,
-    :func:`geocond_core.control.refine.half_sample_variances`), used for refined edges that have them
+    :func:`geocond_core.control.half_samples.half_sample_variances`), used for refined edges that have them
     (None: the MLP for all).
     """
 

@@ -127,7 +127,8 @@ def rows_for_tuple(images: np.ndarray, K: np.ndarray, gt_T: np.ndarray, depth: n
     from geocond_core.learn import teachers
     from geocond_core.backbones.base import FeatureCachingBackbone
     from geocond_core.control.ba_covariance import pair_ba_variances
-    from geocond_core.control.refine import HALF_SAMPLES, bundle_adjust, half_sample_variances, refine_from_images
+    from geocond_core.control.half_samples import HALF_SAMPLES, half_sample_variances
+    from geocond_core.control.refine import bundle_adjust, refine_from_images
 
     classical = isinstance(backbone, FeatureCachingBackbone)
     orbit = None

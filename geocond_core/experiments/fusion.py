@@ -62,7 +62,7 @@ def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, 
     REFINE edge is refined as the predictor refines it (:func:`geocond_core.control.refine.refine_edges`,
     the refined edges' covariance bundle adjustment's own where the covariance model has ``ba_scales``;
     ``half_samples``: the halves of its half-sample variances, None: the predictor's default,
-    :data:`geocond_core.control.refine.HALF_SAMPLES`).
+    :data:`geocond_core.control.half_samples.HALF_SAMPLES`).
     """
     from geocond_core.backbones import make_backbone
     from geocond_core.control.decisions import REFINE, DecisionPolicy, assess

@@ -45,7 +45,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from geocond_core.control.refine import HALF_SAMPLES, MIN_HALF_SAMPLES
+from geocond_core.control.half_samples import HALF_SAMPLES, MIN_HALF_SAMPLES
 from geocond_ros.nodes import Limit, run_node
 from geocond_ros.nodes.params import AUTOSTART, DIAGNOSTICS_PERIOD, MANAGED, QOS_DEPTH, Param, Parameters
 
@@ -75,7 +75,7 @@ SPEC = Parameters([
           Limit(choices=REFINEMENT_MODES), flag=True),
     Param("half_samples", HALF_SAMPLES, "Halves of a refined tuple's tracks that bundle adjustment re-solves for the "
                                         "half-sample variances of its edges (when the covariance model publishes "
-                                        "them; control.refine.HALF_SAMPLES): fewer are faster and noisier, about "
+                                        "them; control.half_samples.HALF_SAMPLES): fewer are faster and noisier, about "
                                         "8 ms each.", Limit(MIN_HALF_SAMPLES, 1024)),
     Param("gate_threshold", -1.0, "REFINE when the gate g >= this; negative: the checkpoint's threshold (chosen on "
                                   "its validation split).", Limit(None, 1.0)),

@@ -150,10 +150,10 @@ def test_images_through_the_service_equal_the_predictor_in_process(rclpy_context
 
 
 def test_the_half_samples_parameter_sets_the_refined_edges_variances(rclpy_context, tuple5):
-    """``half_samples`` (default ``control.refine.HALF_SAMPLES``) is how many halves the refined edges'
+    """``half_samples`` (default ``control.half_samples.HALF_SAMPLES``) is how many halves the refined edges'
     half-sample variances come from: the answer equals the predictor's with the same value, and its
     refined edges' covariances differ from those of the default."""
-    from geocond_core.control.refine import MIN_HALF_SAMPLES
+    from geocond_core.control.half_samples import MIN_HALF_SAMPLES
     from geocond_ros.edges import edges_from_message
 
     batch, output = tuple5

@@ -1,5 +1,6 @@
 """Bundle adjustment: exact recovery on synthetic tracks, lower reprojection error on rendered
-tuples, gauge / lost-frame handling, input errors; the half-sample variances of its relative poses."""
+tuples, gauge / lost-frame handling, input errors; refine_edges with the half-sample variances
+(the variances themselves: test_half_samples)."""
 
 from __future__ import annotations
 
@@ -7,34 +8,12 @@ import numpy as np
 import pytest
 
 from geocond_core.backbones.classical import ClassicalBackbone
-from geocond_core.geometry import axis_angle_to_matrix, look_at, make_se3
-from geocond_core.control.refine import (MIN_HALF_SAMPLES, bundle_adjust, bundle_adjust_tracks, half_sample_variances,
-                                         mean_reprojection_error)
+from geocond_core.geometry import axis_angle_to_matrix, make_se3
+from geocond_core.control.half_samples import MIN_HALF_SAMPLES
+from geocond_core.control.refine import bundle_adjust, bundle_adjust_tracks, mean_reprojection_error
 from geocond_core.data.synth import render_scene
 from geocond_core.learn.teachers import gt_pose_error
-
-H, W = 240, 320
-K0 = np.array([[280.0, 0.0, 159.5], [0.0, 280.0, 119.5], [0.0, 0.0, 1.0]])
-
-
-def _synthetic(S=5, n=300, noise_px=0.0, seed=0):
-    """GT poses looking at a point cloud, exact (or noisy: ``noise_px`` a std, or one per track ``(n,)``)
-    projections, full tracks."""
-    rng = np.random.default_rng(seed)
-    X = rng.uniform([-1.5, -1.0, 3.0], [1.5, 1.0, 6.0], (n, 3))
-    eyes = np.c_[np.linspace(0, 1.2, S), rng.normal(0, 0.05, S), np.linspace(0, 0.3, S)]
-    E = np.stack([look_at(e, np.array([0.0, 0.0, 4.5])) for e in eyes])
-    E = E @ np.linalg.inv(E[0])  # frame 0 at the origin
-    X = X @ E[0, :3, :3].T + E[0, :3, 3]
-    Xc = np.einsum("sij,nj->nsi", E[:, :3, :3], X) + E[None, :, :3, 3]
-    uv = (Xc @ K0.T)[..., :2] / Xc[..., 2:3]
-    sigma = np.asarray(noise_px, np.float64)
-    uv = uv + rng.normal(0, sigma[:, None, None] if sigma.ndim else sigma, uv.shape)
-    keypoints = [uv[:, s] for s in range(S)]
-    tracks = np.tile(np.arange(n)[:, None], (1, S))
-    observed = (Xc[..., 2] > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
-    return E, np.repeat(K0[None], S, 0), keypoints, tracks, observed, X
-
+from synthetic_tracks import H, W, synthetic_tracks
 
 def _perturb(E, X, rng, deg=1.0, trans=0.03, pts=0.05):
     E2 = E.copy()
@@ -45,7 +24,7 @@ def _perturb(E, X, rng, deg=1.0, trans=0.03, pts=0.05):
 
 
 def test_exact_tracks_are_recovered():
-    E, K, kp, tr, ob, X = _synthetic()
+    E, K, kp, tr, ob, X = synthetic_tracks()
     rng = np.random.default_rng(1)
     E0, X0 = _perturb(E, X, rng)
     before = gt_pose_error(E0, E)
@@ -60,7 +39,7 @@ def test_exact_tracks_are_recovered():
 
 
 def test_noisy_tracks_reduce_pose_error_and_reach_noise_floor():
-    E, K, kp, tr, ob, X = _synthetic(noise_px=0.5, seed=2)
+    E, K, kp, tr, ob, X = synthetic_tracks(noise_px=0.5, seed=2)
     E0, X0 = _perturb(E, X, np.random.default_rng(3), deg=0.5)
     ba = bundle_adjust_tracks(E0, K, kp, tr, ob, X0, (H, W))
     assert ba.success
@@ -77,7 +56,7 @@ def test_relative_covariance_matches_monte_carlo():
     from geocond_core.control.covariance import error_vectors, tangent_basis
 
     sigma, S = 0.5, 3
-    E, K, kp0, tr, ob, X = _synthetic(S=S, n=200)
+    E, K, kp0, tr, ob, X = synthetic_tracks(S=S, n=200)
     rng = np.random.default_rng(7)
     nees = {(0, 2): ([], []), (1, 2): ([], [])}
     for _ in range(80):
@@ -100,14 +79,14 @@ def test_relative_covariance_matches_monte_carlo():
 
 
 def test_mean_reprojection_error_closed_form():
-    E, K, kp, tr, ob, X = _synthetic(S=3, n=50)
+    E, K, kp, tr, ob, X = synthetic_tracks(S=3, n=50)
     assert mean_reprojection_error(E, K, kp, tr, ob, X) < 1e-9
     shifted = [k + np.array([3.0, 4.0]) for k in kp]  # every observation off by 5 px
     np.testing.assert_allclose(mean_reprojection_error(E, K, shifted, tr, ob, X), 5.0, rtol=1e-9)
 
 
 def test_unregistered_frames_are_left_alone():
-    E, K, kp, tr, ob, X = _synthetic()
+    E, K, kp, tr, ob, X = synthetic_tracks()
     E0, X0 = _perturb(E, X, np.random.default_rng(4))
     reg = np.array([True, True, False, True, True])
     ba = bundle_adjust_tracks(E0, K, kp, tr, ob, X0, (H, W), registered=reg)
@@ -121,7 +100,7 @@ def test_unregistered_frames_are_left_alone():
 
 def test_points_thrown_behind_a_camera_are_removed():
     """A point placed behind the cameras reprojects mirrored; it is filtered, not trusted."""
-    E, K, kp, tr, ob, X = _synthetic(n=100)
+    E, K, kp, tr, ob, X = synthetic_tracks(n=100)
     X0 = X.copy()
     X0[0] = -X0[0]  # through the origin: behind frame 0 and the others
     ba = bundle_adjust_tracks(E, K, kp, tr, ob, X0, (H, W))
@@ -133,7 +112,7 @@ def test_points_thrown_behind_a_camera_are_removed():
 def test_a_pass_that_deletes_most_points_is_a_collapse_not_a_refinement():
     """More than ``max_removed_fraction`` of the points deleted: BA starts again with ``retry_loss``, and
     fails naming the collapse when there is none or that collapses too; the input poses come back."""
-    E, K, kp, tr, ob, X = _synthetic(n=100)
+    E, K, kp, tr, ob, X = synthetic_tracks(n=100)
     X0 = X.copy()
     X0[:60] = -X0[:60]  # 60 of 100 points behind the cameras: deleted by the first pass whatever the loss
     ok = bundle_adjust_tracks(E, K, kp, tr, ob, X0, (H, W), max_removed_fraction=0.7)
@@ -182,7 +161,7 @@ def test_a_rendered_tuple_that_collapses_with_huber_is_refined_with_the_cauchy_r
 
 
 def test_bad_input_raises():
-    E, K, kp, tr, ob, X = _synthetic(S=3, n=20)
+    E, K, kp, tr, ob, X = synthetic_tracks(S=3, n=20)
     Ks = K.copy()
     Ks[:, 0, 1] = 1.0
     with pytest.raises(ValueError, match="skew"):
@@ -266,81 +245,6 @@ def test_refine_edges_keeps_feed_forward_lengths_and_marks_what_ba_placed(tuples
     assert np.isnan(blank.ba_var).all()
 
 
-# --------------------------------------------------------------------------- half-sample variances
-PAIRS = np.array([(0, 1), (0, 2), (1, 2)])
-
-
-def _half_sample_problem(noise_px, S=3, seed=0, lost=(), half_samples=16, half_sample_seed=0):
-    """BA of a synthetic tuple from the true poses, with its Hessian and ``half_samples`` halves."""
-    E, K, kp, tr, ob, X = _synthetic(S=S, n=300, noise_px=noise_px, seed=seed)
-    registered = ~np.isin(np.arange(S), lost)
-    return bundle_adjust_tracks(E, K, kp, tr, ob, X, (H, W), covariance=True, registered=registered,
-                                half_samples=half_samples, half_sample_seed=half_sample_seed)
-
-
-def _hessian(ba, pairs, sigma):
-    from geocond_core.control.ba_covariance import pair_ba_variances
-    from geocond_core.geometry import relative_poses
-
-    return pair_ba_variances(ba.relative_covariance, pairs, relative_poses(ba.extrinsics, pairs)) * sigma**2
-
-
-def test_half_sample_variances_agree_with_the_hessian_under_gaussian_pixel_noise():
-    ratios = []
-    for seed in range(3):
-        ba = _half_sample_problem(0.5, seed=seed, half_sample_seed=seed)
-        assert ba.success and ba.half_sample_extrinsics.shape == (16, 3, 4, 4)
-        hs = half_sample_variances(ba, PAIRS)
-        assert hs.shape == (3, 5) and np.isfinite(hs).all() and (hs > 0).all()
-        ratios.append(hs / _hessian(ba, PAIRS, 0.5))
-    r = np.concatenate(ratios)
-    assert 0.5 < np.median(r[:, :3]) < 2.0 and 0.5 < np.median(r[:, 3:]) < 2.0
-
-
-def test_half_sample_variances_grow_where_a_few_tracks_carry_larger_errors():
-    """10 % of the tracks with 2 px noise among 0.3 px ones: the Hessian at the inliers' pixel variance misses
-    them, the half samples see them (the mixture's variance is 5.3 x the inliers')."""
-    ba = _half_sample_problem(np.where(np.arange(300) % 10 == 0, 2.0, 0.3), seed=4)
-    assert np.median(half_sample_variances(ba, PAIRS) / _hessian(ba, PAIRS, 0.3)) > 2.0
-
-
-def test_a_half_is_the_half_problem_solved_from_the_solution():
-    """Each half (a copy of the solved problem without the other half's points) is what bundle adjustment of
-    the kept tracks alone, started from the normalised solution, gives."""
-    from geocond_core.control.covariance import error_vectors
-    from geocond_core.geometry import relative_poses
-
-    E, K, kp, tr, ob, X = _synthetic(S=3, n=300, noise_px=0.5, seed=5)
-    ba = bundle_adjust_tracks(E, K, kp, tr, ob, X, (H, W), half_samples=4, half_sample_seed=7)
-    alive = np.flatnonzero(np.isfinite(ba.points3d).all(1))
-    keep = np.sort(np.random.default_rng(7).permutation(alive)[: len(alive) // 2])
-    alone = bundle_adjust_tracks(ba.extrinsics, ba.intrinsics, kp, tr[keep], ob[keep], ba.points3d[keep], (H, W),
-                                 max_iterations=20, max_passes=1)
-    half = relative_poses(ba.half_sample_extrinsics[0], PAIRS)
-    phi, delta = error_vectors(relative_poses(alone.extrinsics, PAIRS), half)
-    assert np.abs(phi).max() < 1e-7 and np.abs(delta).max() < 1e-7
-    assert np.abs(half[:, :3, :3] - relative_poses(ba.extrinsics, PAIRS)[:, :3, :3]).max() > 1e-6  # not the full one
-
-
-def test_half_sample_variances_are_seeded_and_nan_where_nothing_can_be_said():
-    from types import SimpleNamespace
-
-    a = half_sample_variances(_half_sample_problem(0.5, seed=1, half_samples=8, half_sample_seed=3), PAIRS)
-    np.testing.assert_array_equal(a, half_sample_variances(_half_sample_problem(0.5, seed=1, half_samples=8,
-                                                                                half_sample_seed=3), PAIRS))
-    b = half_sample_variances(_half_sample_problem(0.5, seed=1, half_samples=8, half_sample_seed=4), PAIRS)
-    assert np.isfinite(a).all() and not np.array_equal(a, b)
-    assert np.isnan(half_sample_variances(SimpleNamespace(success=False), PAIRS)).all()  # BA failed
-    few = _half_sample_problem(0.5, seed=1, half_samples=MIN_HALF_SAMPLES - 1)
-    assert np.isnan(half_sample_variances(few, PAIRS)).all()  # too few halves
-    assert _half_sample_problem(0.5, seed=1, half_samples=0).half_sample_extrinsics is None
-    assert half_sample_variances(few, np.zeros((0, 2), np.int64)).shape == (0, 5)
-    # a frame BA did not place (lost): its pairs get no variance, the others do
-    ba4 = _half_sample_problem(0.5, S=4, seed=2, lost=(3,), half_samples=8)
-    v = half_sample_variances(ba4, np.array([(0, 1), (1, 2), (0, 3), (2, 3)]))
-    assert np.isfinite(v[:2]).all() and np.isnan(v[2:]).all()
-
-
 def test_refine_edges_returns_half_sample_variances_of_the_refined_edges(tuples):
     from geocond_core.control.refine import refine_edges
     from geocond_core.geometry import relative_poses
@@ -363,22 +267,3 @@ def test_refine_edges_returns_half_sample_variances_of_the_refined_edges(tuples)
                                                    half_samples=MIN_HALF_SAMPLES - 1)
     np.testing.assert_array_equal(T_few, T)
     assert np.array_equal(refined_few, refined) and np.isnan(var_few).all()
-
-
-def test_half_sample_variances_scatter_less_between_draws_the_more_halves():
-    """The mean of ``B`` squared deviations has about ``B`` degrees of freedom: between draws of the halves
-    its log scatters about ``sqrt(2 / B)``, so 32 halves scatter about half as much as 8 (0.67 x here: the
-    halves are drawn from one pool of tracks; the reason :data:`HALF_SAMPLES` is 32), around the same value
-    (the log of a mean of fewer squares lies lower by Jensen's inequality, about ``1 / B``)."""
-    from geocond_core.control.refine import HALF_SAMPLES
-
-    def draws(b):
-        return np.log(np.stack([half_sample_variances(_half_sample_problem(0.5, seed=1, half_samples=b,
-                                                                           half_sample_seed=s), PAIRS)
-                                for s in range(12)]))
-
-    few, many = draws(8), draws(HALF_SAMPLES)
-    assert HALF_SAMPLES == 32
-    spread_few, spread_many = np.median(few.std(0)), np.median(many.std(0))
-    assert 0.2 < spread_few < 0.8 and spread_many < 0.8 * spread_few
-    assert abs(np.median(few.mean(0) - many.mean(0))) < 0.3
