@@ -12,10 +12,11 @@ median is the chi2 median (and, second, 1.5, the lowest median the issue's targe
 95 % quantile to its median against chi2's (1: a Gaussian shape; larger: heavier tails, which no
 scene factor covers). An oracle, not a model: nothing is fitted or written.
 
-Also per scene the median error of those edges (degrees: the norm of the block's error vector), the median ``inlier_ratio`` (the two-view RANSAC inlier fraction, known without ground
-truth) of those edges and the Spearman correlation of NEES and inlier ratio within the scene; the last
-line, per block, the Spearman correlation over all scenes of their NEES median and median inlier ratio
-(a candidate for what a per-scene factor could be read from).
+Also per scene the median error of those edges (degrees: the norm of the block's error vector), their
+median ``inlier_ratio`` (the two-view RANSAC inlier fraction, known without ground truth) and the Spearman
+correlation of NEES and inlier ratio within the scene; the last line, per block, the Spearman correlation
+over all scenes of their NEES median and median inlier ratio (a candidate for what a per-scene factor could
+be read from).
 """
 
 from __future__ import annotations
@@ -34,15 +35,13 @@ def main() -> int:
     ap.add_argument("--covariance", type=Path, default=None, help="covariance model (default: <model>.cov.json)")
     args = ap.parse_args()
 
-    from scipy.stats import chi2
+    from scipy.stats import chi2, spearmanr
 
     from geocond_core.control import covariance as cov
     from geocond_core.control import covariance_fit as cfit
     from geocond_core.pairtable import load_table
 
     head, model = cov.load_head_and_covariance(args.model, args.covariance)
-    from scipy.stats import spearmanr
-
     table = load_table(args.table)
     by_scene: dict[str, dict[str, tuple[float, float]]] = {name: {} for name in cov.BLOCKS}
     for split in ("train", "val", "test"):
