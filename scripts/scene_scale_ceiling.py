@@ -16,13 +16,17 @@ Also per scene the median error of those edges (degrees: the norm of the block's
 median ``inlier_ratio`` (the two-view RANSAC inlier fraction, known without ground truth) and the Spearman
 correlation of NEES and inlier ratio within the scene; the last line, per block, the Spearman correlation
 over all scenes of their NEES median and median inlier ratio (a candidate for what a per-scene factor could
-be read from).
+be read from), and what that factor would reach where it was not fitted: leave one place out (a place: the
+scene name without a trailing ``-P<number>``, Strecha's naming), the log NEES median of the other places'
+scenes fitted as a line in the median inlier ratio, each held-out scene rescaled so that its predicted median
+is chi2's, and the 95 % coverage and NEES median of the test split and of all scenes so rescaled.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +48,7 @@ def main() -> int:
     head, model = cov.load_head_and_covariance(args.model, args.covariance)
     table = load_table(args.table)
     by_scene: dict[str, dict[str, tuple[float, float]]] = {name: {} for name in cov.BLOCKS}
+    edges: dict[str, list[tuple[np.ndarray, np.ndarray, str]]] = {name: [] for name in cov.BLOCKS}
     for split in ("train", "val", "test"):
         t = table.split(split)
         te, e, v, uses_ba = cfit.published_variances(t, head, model)
@@ -72,12 +77,27 @@ def main() -> int:
                     "inlier_ratio_median": round(float(np.median(inl)), 3),
                     "spearman_nees_inlier_ratio": round(float(spearmanr(ns, inl).statistic), 2)}
                 by_scene[name][str(s)] = (float(np.median(ns)), float(np.median(inl)))
+                edges[name].append((ns, inl, split))
             print(json.dumps(line), flush=True)
     for name, scenes in by_scene.items():
         med, inl = np.array(list(scenes.values())).T
+        dof = len(cov.BLOCKS[name])
+        place = np.array([re.sub(r"-P\d+$", "", s) for s in scenes])
+        rescaled = []
+        for k, (ns, _, split) in enumerate(edges[name]):
+            other = place != place[k]
+            slope, icept = np.polyfit(inl[other], np.log(med[other]), 1)
+            rescaled.append((ns * chi2.median(dof) / np.exp(icept + slope * inl[k]), split))
+        test = np.concatenate([r for r, split in rescaled if split == "test"] or [np.zeros(0)])
+        every = np.concatenate([r for r, _ in rescaled])
+        q95 = chi2.ppf(0.95, dof)
         print(json.dumps({"block": name, "scenes": len(scenes),
                           "spearman_over_scenes_nees_median_inlier_ratio_median":
-                              round(float(spearmanr(med, inl).statistic), 2)}), flush=True)
+                              round(float(spearmanr(med, inl).statistic), 2),
+                          "leave_one_place_out_inlier_factor": {
+                              "test_coverage95": round(float(np.mean(test <= q95)), 3),
+                              "test_nees_median": round(float(np.median(test)), 2) if test.size else None,
+                              "all_coverage95": round(float(np.mean(every <= q95)), 3)}}), flush=True)
     return 0
 
 
