@@ -83,11 +83,12 @@ def main() -> int:
         med, inl = np.array(list(scenes.values())).T
         dof = len(cov.BLOCKS[name])
         place = np.array([re.sub(r"-P\d+$", "", s) for s in scenes])
-        rescaled = []
+        rescaled, predicted = [], {}
         for k, (ns, _, split) in enumerate(edges[name]):
             other = place != place[k]
             slope, icept = np.polyfit(inl[other], np.log(med[other]), 1)
-            rescaled.append((ns * chi2.median(dof) / np.exp(icept + slope * inl[k]), split))
+            predicted[list(scenes)[k]] = float(np.exp(icept + slope * inl[k]))
+            rescaled.append((ns * chi2.median(dof) / predicted[list(scenes)[k]], split))
         test = np.concatenate([r for r, split in rescaled if split == "test"] or [np.zeros(0)])
         every = np.concatenate([r for r, _ in rescaled])
         q95 = chi2.ppf(0.95, dof)
@@ -97,7 +98,9 @@ def main() -> int:
                           "leave_one_place_out_inlier_factor": {
                               "test_coverage95": round(float(np.mean(test <= q95)), 3),
                               "test_nees_median": round(float(np.median(test)), 2) if test.size else None,
-                              "all_coverage95": round(float(np.mean(every <= q95)), 3)}}), flush=True)
+                              "all_coverage95": round(float(np.mean(every <= q95)), 3),
+                              "predicted_nees_median": {k: round(p, 2) for k, p in predicted.items()}}}),
+              flush=True)
     return 0
 
 
