@@ -28,9 +28,9 @@ import numpy as np
 
 from geocond_core.errors import InputError
 from geocond_core.safe_io import write_bytes, write_text
-from geocond_core.data.scene_folder import SCENE_FILE, SceneFolder, load_scene_folder
+from geocond_core.data.scene_folder import MIN_IMAGE_SIDE, SCENE_FILE, SceneFolder, load_scene_folder
 
-__all__ = ["ImportFormatError", "ImportedFrame", "write_imported_scene", "scale_intrinsics",
+__all__ = ["ImportFormatError", "ImportedFrame", "check_max_size", "write_imported_scene", "scale_intrinsics",
            "COLMAP_PIXEL_SHIFT"]
 
 #: File conventions with the top-left pixel's centre at (0.5, 0.5) (COLMAP, nerfstudio,
@@ -89,14 +89,25 @@ def _dump(x: Any) -> Any:
     return x
 
 
+def check_max_size(max_size: int | None) -> None:
+    """Refuse a ``max_size`` (the longer side, pixels) that no image can be downscaled to: :class:`InputError`
+    unless None or an integer of at least :data:`~geocond_core.data.scene_folder.MIN_IMAGE_SIDE`."""
+    if max_size is not None and (isinstance(max_size, bool) or not isinstance(max_size, (int, np.integer))
+                                 or max_size < MIN_IMAGE_SIDE):
+        raise InputError(f"max_size: expected an integer of at least {MIN_IMAGE_SIDE} (pixels of the longer side), "
+                         f"got {max_size!r}")
+
+
 def write_imported_scene(out: str | os.PathLike[str], frames: Sequence[ImportedFrame], *,
                          tuples: Sequence[Sequence[int]] | None = None, meta: dict[str, Any] | None = None,
                          max_size: int | None = None, overwrite: bool = False) -> SceneFolder:
     """Write ``frames`` as the scene folder ``out`` (ids 0..N-1 in the given order) and return it
     loaded. ``max_size``: downscale images whose longer side exceeds it (written as PNG under
-    ``out/images``). ``tuples``: optional explicit tuples (lists of positions). Refuses an
+    ``out/images``; an integer of at least :data:`~geocond_core.data.scene_folder.MIN_IMAGE_SIDE`, checked before
+    anything is written). ``tuples``: optional explicit tuples (lists of positions). Refuses an
     existing ``scene.json`` unless ``overwrite``."""
     root = Path(out)
+    check_max_size(max_size)
     if not frames:
         raise ImportFormatError(f"{root}: nothing to import (no frames)")
     if (root / SCENE_FILE).exists() and not overwrite:
@@ -114,7 +125,7 @@ def write_imported_scene(out: str | os.PathLike[str], frames: Sequence[ImportedF
             if max(h, w) > max_size:
                 img = _read_rgb(fr.image) if img is None else img
                 s = max_size / max(h, w)
-                W, H = int(round(w * s)), int(round(h * s))
+                W, H = max(1, int(round(w * s))), max(1, int(round(h * s)))  # (the loader names a too thin image)
                 img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
                 K = scale_intrinsics(K, W / w, H / h)
         if img is not None:

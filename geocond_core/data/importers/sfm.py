@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from geocond_core.data.scene_folder import SceneFolder
-from geocond_core.data.importers._write import ImportFormatError
+from geocond_core.data.importers._write import ImportFormatError, check_max_size
 from geocond_core.data.importers.colmap import import_colmap
 
 __all__ = ["import_sfm", "SfmRefused", "MIN_REGISTERED", "MAX_REPROJ_PX", "IMAGE_SUFFIXES"]
@@ -43,6 +43,7 @@ def import_sfm(images_dir: str | os.PathLike[str], out: str | os.PathLike[str], 
     import pycolmap
 
     images_dir, out = Path(images_dir), Path(out)
+    check_max_size(max_size)  # before the reconstruction, not after it
     if not images_dir.is_dir():
         raise ImportFormatError(f"{images_dir}: not a folder of images")
     names = sorted(p.name for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)

@@ -47,3 +47,11 @@ def test_sfm_refuses_when_too_few_images_register(scene, tmp_path):
     with pytest.raises(SfmRefused, match=r"of 8 images registered \(\d+ %, need >= 80 %\)"):
         import_sfm(imgs, tmp_path / "out", max_num_features=2048)
     assert not (tmp_path / "out" / "scene.json").exists()
+
+
+def test_sfm_refuses_a_max_size_no_image_fits_before_it_reconstructs(scene, tmp_path):
+    from geocond_core.errors import InputError
+
+    with pytest.raises(InputError, match="max_size: expected an integer of at least 4"):
+        import_sfm(scene.root / "images", tmp_path / "out", max_size=2)
+    assert not (tmp_path / "out").exists()  # no reconstruction was started

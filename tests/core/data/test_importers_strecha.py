@@ -10,6 +10,7 @@ from geocond_core.cli import main
 from geocond_core.data.importers import ImportFormatError, import_strecha
 from geocond_core.data.importers.strecha import place_of
 from geocond_core.data.scene_folder import write_scene_folder
+from geocond_core.errors import InputError
 from geocond_core.data.synth import render_scene
 
 
@@ -69,3 +70,16 @@ def test_strecha_malformed_camera_names_file_and_line(scene, tmp_path, capsys):
     assert main(["import", "strecha", str(d), str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{cam.name}:7: R row 3: not a number" in err[0]
+
+
+@pytest.mark.parametrize("max_size", [0, -5, 3])
+def test_strecha_max_size_below_an_image_is_refused_before_anything_is_written(scene, tmp_path, capsys, max_size):
+    src = _benchmark(scene, tmp_path / "bench", "fountain-P11").parent
+    with pytest.raises(InputError, match=rf"max_size: expected an integer of at least 4 .*got {max_size}"):
+        import_strecha(src, tmp_path / "out", max_size=max_size)
+    assert not (tmp_path / "out").exists()
+    assert main(["import", "strecha", str(src), str(tmp_path / "o"), "--max-size", str(max_size)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "max_size: expected an integer of at least 4" in err[0]
+    assert not (tmp_path / "o").exists()
+
