@@ -160,11 +160,15 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def run_fusion(args: argparse.Namespace) -> int:
     from geocond_core.control.covariance import load_head_and_covariance
-    from geocond_core.experiments.fusion import ate_comparison, folder_edges, stream_edges
+    from geocond_core.experiments.fusion import WINDOW, ate_comparison, folder_edges, stream_edges
     from geocond_core.reports.covariance import write_fusion_report
 
     if bool(args.val_folder) != bool(args.test_folder):
         raise SystemExit("geocond covariance fusion: --val-folder and --test-folder go together")
+    for name, value, least in (("--streams", args.streams, 1), ("--val-streams", args.val_streams, 1),
+                               ("--frames", args.frames, WINDOW)):
+        if value < least:  # no stream, no equal-coverage scale, or no window of WINDOW frames: nothing to compare
+            raise SystemExit(f"geocond covariance fusion: {name} must be at least {least}, got {value}")
     if args.half_samples is not None:
         from geocond_core.control.half_samples import MIN_HALF_SAMPLES
 

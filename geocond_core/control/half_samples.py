@@ -7,14 +7,13 @@ decades between tuples of one scene (``scripts/ba_residual_probe.py``) while the
 stays within 0.1-0.2 px. Resampling the tracks measures the spread they actually cause: BA is re-run
 on ``half_samples`` random halves of the final tracks (:func:`solve_halves`, called by
 :func:`~geocond_core.control.refine.bundle_adjust_tracks`: each half a copy of the solved problem without the
-other half's points, solved once from the solution), and the mean squared deviation of each half's relative pose from the full solution is the delete-half jackknife estimate of
-the full solution's variance (Shao & Wu, "A General Theory for Jackknife Variance Estimation", *Ann.
-Statist.* 17(3), 1989: for ``d = n / 2`` deleted of ``n`` the factor ``(n - d) / d`` is 1). Their
-convention: the five variances ``(rx, ry, rz, b1, b2)`` [rad^2] of the edge covariance
-(:mod:`geocond_core.control.covariance`), the rotation about camera-i axes, the translation direction
-in :func:`~geocond_core.control.covariance.tangent_basis` at the full solution's direction, for the
-relative poses ``T_j inv(T_i)`` of the full solution; scale-free (each half's tuple scale drops out of
-rotations and directions).
+other half's points, solved once from the solution), and the mean squared deviation of each half's relative
+pose from the full solution is the delete-half jackknife estimate of the full solution's variance (Shao & Wu, "A
+General Theory for Jackknife Variance Estimation", *Ann. Statist.* 17(3), 1989: for ``d = n / 2`` deleted of ``n``
+the factor ``(n - d) / d`` is 1). Their convention: the five variances ``(rx, ry, rz, b1, b2)`` [rad^2] of the edge
+covariance (:mod:`geocond_core.control.covariance`), the rotation about camera-i axes, the translation direction in
+:func:`~geocond_core.control.covariance.tangent_basis` at the full solution's direction, for the relative poses
+``T_j inv(T_i)`` of the full solution; scale-free (each half's tuple scale drops out of rotations and directions).
 """
 
 from __future__ import annotations

@@ -14,17 +14,20 @@ from geocond_core.control.gnc import inlier_thresholds
 from geocond_core.geometry import camera_centers
 from geocond_core.geometry.alignment import align_sim3, ate_sim3
 
-__all__ = ["SETTINGS", "stream_edges", "folder_edges", "frames_edges", "window_starts", "setting_covariances",
-           "coverage_scale", "fused_rotation_nees", "ate_comparison"]
+__all__ = ["SETTINGS", "WINDOW", "STRIDE", "stream_edges", "folder_edges", "frames_edges", "window_starts",
+           "setting_covariances", "coverage_scale", "fused_rotation_nees", "ate_comparison"]
 
 
 #: the edge covariance settings compared by :func:`ate_comparison`
 SETTINGS = ("fixed", "inliers", "geocond")
+#: frames per backbone pass of a stream, and the step between passes (windows overlap by WINDOW - STRIDE)
+WINDOW, STRIDE = 5, 2
 
 
-def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_frames: int = 16, window: int = 5,
-                 stride: int = 2, trajectory: str = "mixed", backbone: str = "classical-silent",
-                 policy: Any = None, refine: bool = False, half_samples: int | None = None) -> dict[str, np.ndarray]:
+def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_frames: int = 16,
+                 window: int = WINDOW, stride: int = STRIDE, trajectory: str = "mixed",
+                 backbone: str = "classical-silent", policy: Any = None, refine: bool = False,
+                 half_samples: int | None = None) -> dict[str, np.ndarray]:
     """:func:`frames_edges` of one rendered stream (``render_scene(family, n_frames, trajectory, seed)``)."""
     from geocond_core.data.synth import render_scene
 
@@ -33,7 +36,7 @@ def stream_edges(family: str, seed: int, head: Any, covariance_model: Any, *, n_
                         backbone=backbone, policy=policy, refine=refine, half_samples=half_samples)
 
 
-def folder_edges(path: Any, head: Any, covariance_model: Any, *, window: int = 5, stride: int = 2,
+def folder_edges(path: Any, head: Any, covariance_model: Any, *, window: int = WINDOW, stride: int = STRIDE,
                  backbone: str = "classical", policy: Any = None, refine: bool = False,
                  half_samples: int | None = None) -> dict[str, np.ndarray]:
     """:func:`frames_edges` of a scene folder's frames in file order (a real scene: its photos as a stream)."""
@@ -49,7 +52,7 @@ def folder_edges(path: Any, head: Any, covariance_model: Any, *, window: int = 5
 
 
 def frames_edges(images: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, head: Any, covariance_model: Any, *,
-                 window: int = 5, stride: int = 2, backbone: str = "classical-silent", policy: Any = None,
+                 window: int = WINDOW, stride: int = STRIDE, backbone: str = "classical-silent", policy: Any = None,
                  refine: bool = False, half_samples: int | None = None) -> dict[str, np.ndarray]:
     """Run ``backbone`` on overlapping windows of one stream, assess every pair with ``head``.
 

@@ -103,6 +103,13 @@ def test_fusion_cli_on_scene_folders_writes_the_report_and_the_trajectory_figure
                      str(folders / "test"), "--report", str(tmp_path / "other"), *extra]) == 2
         err = capsys.readouterr().err
         assert "--half-samples goes with --refine and needs at least 4" in err and "stream " not in err
+    for extra, says in ((["--streams", "0"], "--streams must be at least 1, got 0"),
+                        (["--val-streams", "0"], "--val-streams must be at least 1, got 0"),
+                        (["--frames", "4"], "--frames must be at least 5, got 4")):  # (the report was all NaN)
+        assert main(["covariance", "fusion", "--model", MODEL, "--report", str(tmp_path / "refused"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert says in err and "stream " not in err
+    assert not any((tmp_path / "refused").iterdir())  # (the CLI makes every --report folder before any work)
 
 
 def test_gnc_prior_changes_only_geocond_and_is_recorded(folders):
