@@ -51,16 +51,16 @@ def run(args: argparse.Namespace) -> int:
     from geocond_core.metrics import ause
     from geocond_core.pairtable import load_table
 
+    auto = args.teacher == "auto"
+    cfg = TrainConfig(teacher="orbit" if auto else args.teacher, residual=args.residual, seed=args.seed,
+                      max_epochs=args.max_epochs, tau_deg=args.tau,
+                      drop_features=tuple(getattr(args, "drop_feature", None) or ()))  # (checked before any table)
     paths = args.table if isinstance(args.table, list) else [args.table]
     tables = [load_table(p) for p in paths]
     table = tables[0] if len(tables) == 1 else concat_tables(tables)
     if args.family:
         table = table.select(np.isin(table["family"], args.family))
         table = type(table)(table.columns, dict(table.meta, families=sorted(args.family)))
-    auto = args.teacher == "auto"
-    cfg = TrainConfig(teacher="orbit" if auto else args.teacher, residual=args.residual, seed=args.seed,
-                      max_epochs=args.max_epochs, tau_deg=args.tau,
-                      drop_features=tuple(getattr(args, "drop_feature", None) or ()))
     bars: dict[str, object] = {}
 
     def progress(teacher: str, epoch: int, rec: dict) -> None:

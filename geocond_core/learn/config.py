@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from geocond_core.errors import InputError
+
 __all__ = ["DEFAULT_MODEL", "FEATURE_NAMES", "PSI_NAMES", "TEACHERS", "TrainConfig"]
 
 FEATURE_NAMES: tuple[str, ...] = (
@@ -56,3 +58,13 @@ class TrainConfig:
     objective: str = "geocond"
     #: feature names whose input is removed (ablation): their standardised value is always 0.
     drop_features: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        """Refuse values training cannot run with (:class:`~geocond_core.errors.InputError` naming the field)."""
+        for name, ok, want in (
+                ("hidden", self.hidden >= 1, "at least 1"), ("dropout", 0.0 <= self.dropout < 1.0, "in [0, 1)"),
+                ("lr", self.lr > 0, "positive"), ("weight_decay", self.weight_decay >= 0, "non-negative"),
+                ("batch_size", self.batch_size >= 1, "at least 1"), ("max_epochs", self.max_epochs >= 1, "at least 1"),
+                ("patience", self.patience >= 1, "at least 1"), ("tau_deg", self.tau_deg > 0, "positive")):
+            if not ok:  # (NaN compares false: refused too)
+                raise InputError(f"TrainConfig.{name}: expected {want}, got {getattr(self, name)!r}")

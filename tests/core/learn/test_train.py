@@ -175,3 +175,22 @@ def test_cli_trains_on_several_tables_with_dropped_features(table, tmp_path):
     u0 = model.predict(phi, val["psi"]).uncertainty
     phi[:, 6] += 100.0  # native_conf carries nothing
     np.testing.assert_allclose(model.predict(phi, val["psi"]).uncertainty, u0, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("field, value", [("max_epochs", 0), ("patience", 0), ("batch_size", 0), ("hidden", 0),
+                                          ("dropout", 1.0), ("lr", 0.0), ("lr", float("nan")), ("weight_decay", -1e-4),
+                                          ("tau_deg", 0.0)])
+def test_train_config_refuses_values_training_cannot_run_with(field, value):
+    from geocond_core.errors import InputError
+
+    with pytest.raises(InputError, match=rf"TrainConfig\.{field}: expected"):
+        TrainConfig(**{field: value})
+
+
+def test_train_cli_names_a_bad_epoch_count_in_one_line(tmp_path, capsys):
+    from geocond_core.cli import main
+
+    # refused when the configuration is made, before the table is read (this one does not exist)
+    assert main(["train", str(tmp_path / "no-table"), "--out", str(tmp_path / "h.pt"), "--max-epochs", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["geocond train: error: TrainConfig.max_epochs: expected at least 1, got 0"]
