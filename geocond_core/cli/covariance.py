@@ -166,8 +166,8 @@ def run_fusion(args: argparse.Namespace) -> int:
     if bool(args.val_folder) != bool(args.test_folder):
         raise SystemExit("geocond covariance fusion: --val-folder and --test-folder go together")
     for name, value, least in (("--streams", args.streams, 1), ("--val-streams", args.val_streams, 1),
-                               ("--frames", args.frames, WINDOW)):
-        if value < least:  # no stream, no equal-coverage scale, or no window of WINDOW frames: nothing to compare
+                               ("--frames", args.frames, WINDOW)):  # the rendered streams' (scene folders: theirs)
+        if value < least and not args.test_folder:  # no stream, no equal-coverage scale or no window
             raise SystemExit(f"geocond covariance fusion: {name} must be at least {least}, got {value}")
     if args.half_samples is not None:
         from geocond_core.control.half_samples import MIN_HALF_SAMPLES
