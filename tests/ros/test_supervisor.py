@@ -248,6 +248,10 @@ def test_geocond_launch_dry_run_prints_the_graph(small_bag, tmp_path, capsys):
     assert bad.returncode == 2 and "--exit-when-done needs --bag" in bad.stderr
     assert geocond(["launch", "--bag", str(small_bag), "--loop", "--exit-when-done"]) == 2
     assert "--loop needs --bag and cannot be combined with --exit-when-done" in capsys.readouterr().err
+    for flag, value in (("--max-restarts", "-1"), ("--ready-timeout", "nan"), ("--backoff", "-0.5")):
+        assert geocond(["launch", "--bag", str(small_bag), "--dry-run", flag, value]) == 2  # no plan printed
+        out = capsys.readouterr()
+        assert out.out == "" and "must be finite and >= 0" in out.err and flag[2:].replace("-", "_") in out.err
     looped = build_graph(small_bag, loop=True)
     assert looped[-1].name == "bag_player" and "--loop" in looped[-1].argv()
     assert "--loop" not in build_graph(small_bag)[-1].argv()
