@@ -83,8 +83,8 @@ from typing import Any, Callable, Sequence, TextIO
 
 from geocond_ros.node_graph import (BACKBONE_OUTPUT, DEFAULT_CONFIG, RECORD_TOPICS, NodeSpec,  # noqa: F401 - re-exported
                                     bag_topic_types, build_graph, ros_value, to_launch_nodes)
-__all__ = ["DEFAULT_CONFIG", "RECORD_TOPICS", "NodeSpec", "build_graph", "bag_topic_types", "check_settings",
-           "Supervisor", "to_launch_nodes", "add_arguments", "run", "main"]
+__all__ = ["DEFAULT_CONFIG", "RECORD_TOPICS", "NodeSpec", "build_graph", "bag_topic_types", "Supervisor",
+           "to_launch_nodes", "add_arguments", "run", "main"]
 
 CLEAN_EXITS = (0, 130, 143)
 """Exit statuses of a node that stopped cleanly after SIGINT / SIGTERM."""
@@ -158,14 +158,6 @@ class _DiagnosticsMonitor:
         self.ctx.try_shutdown()
 
 
-def check_settings(**values: float) -> None:
-    """Refuse a supervisor setting (restart count, delays, timeouts: ``name=value``) that is not finite and >= 0
-    (:class:`ValueError` naming it)."""
-    for name, v in values.items():
-        if not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"{name}: must be finite and >= 0, got {v}")
-
-
 class Supervisor:
     """Runs ``specs`` as child processes until stopped (see module docstring); :meth:`run` -> exit status."""
 
@@ -179,8 +171,11 @@ class Supervisor:
             raise ValueError(f"specs: node names must be unique, got {names}")
         if not specs:
             raise ValueError("specs: empty graph")
-        check_settings(max_restarts=max_restarts, backoff=backoff, stop_timeout=stop_timeout, drain_quiet=drain_quiet,
-                       drain_timeout=drain_timeout, ready_timeout=ready_timeout, status_period=status_period)
+        for name, v in (("max_restarts", max_restarts), ("backoff", backoff), ("stop_timeout", stop_timeout),
+                        ("drain_quiet", drain_quiet), ("drain_timeout", drain_timeout),
+                        ("ready_timeout", ready_timeout), ("status_period", status_period)):
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: must be finite and >= 0, got {v}")
         if exit_when_done and not any(s.oneshot for s in specs):
             raise ValueError("exit_when_done: needs a one-shot node (the bag player: give a bag)")
         self.children = [_Child(s) for s in specs]
@@ -567,12 +562,6 @@ def run(args: argparse.Namespace) -> int:
         return fail("--managed needs the /diagnostics monitor (its node drives the transitions): drop --no-diagnostics")
     if args.rate is not None and not (math.isfinite(args.rate) and args.rate >= 0):
         return fail(f"--rate: {args.rate} must be >= 0")
-    try:  # before a dry run's plan too: the plan of a graph that would be refused is no plan
-        check_settings(max_restarts=args.max_restarts, backoff=args.backoff, stop_timeout=args.stop_timeout,
-                       drain_quiet=args.drain_quiet, drain_timeout=args.drain_timeout, ready_timeout=args.ready_timeout,
-                       status_period=args.status_period)
-    except ValueError as exc:
-        return fail(str(exc))
     if args.dry_run:
         log_dir = Path(args.log_dir or "<log-dir>")
     else:
@@ -585,11 +574,7 @@ def run(args: argparse.Namespace) -> int:
     if args.bag is not None and not args.frontend and BACKBONE_OUTPUT not in bag_topic_types(args.bag):
         print(f"geocond launch: warning: the bag has no {BACKBONE_OUTPUT} and --no-frontend: the predictor gets "
               "outputs only from another publisher", file=sys.stderr, flush=True)
-    if args.dry_run:
-        for s in specs:
-            print(shlex.join(s.command(config, python="python")))
-        return 0
-    try:
+    try:  # checks the restart count, delays and timeouts: before a dry run's plan too (it starts nothing)
         sup = Supervisor(specs, config=config, max_restarts=args.max_restarts, backoff=args.backoff,
                          stop_timeout=args.stop_timeout, exit_when_done=args.exit_when_done,
                          drain_quiet=args.drain_quiet, drain_timeout=args.drain_timeout,
@@ -597,6 +582,10 @@ def run(args: argparse.Namespace) -> int:
                          use_diagnostics=args.use_diagnostics)
     except ValueError as exc:
         return fail(str(exc))
+    if args.dry_run:
+        for s in specs:
+            print(shlex.join(s.command(config, python="python")))
+        return 0
     return sup.run()
 
 
