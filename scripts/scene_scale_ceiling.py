@@ -47,8 +47,8 @@ def main() -> int:
 
     head, model = cov.load_head_and_covariance(args.model, args.covariance)
     table = load_table(args.table)
-    by_scene: dict[str, dict[str, tuple[float, float]]] = {name: {} for name in cov.BLOCKS}
-    edges: dict[str, list[tuple[np.ndarray, np.ndarray, str]]] = {name: [] for name in cov.BLOCKS}
+    # per block, per scene: its edges' NEES, their inlier ratios and the scene's split
+    per_scene: dict[str, dict[str, tuple[np.ndarray, np.ndarray, str]]] = {name: {} for name in cov.BLOCKS}
     for split in ("train", "val", "test"):
         t = table.split(split)
         te, e, v, uses_ba = cfit.published_variances(t, head, model)
@@ -76,19 +76,19 @@ def main() -> int:
                     "tail_ratio": round(float(np.quantile(ns, 0.95) / np.median(ns) / (q95 / chi2.median(dof))), 2),
                     "inlier_ratio_median": round(float(np.median(inl)), 3),
                     "spearman_nees_inlier_ratio": round(float(spearmanr(ns, inl).statistic), 2)}
-                by_scene[name][str(s)] = (float(np.median(ns)), float(np.median(inl)))
-                edges[name].append((ns, inl, split))
+                per_scene[name][str(s)] = (ns, inl, split)
             print(json.dumps(line), flush=True)
-    for name, scenes in by_scene.items():
-        med, inl = np.array(list(scenes.values())).T
+    for name, scenes in per_scene.items():
+        med = np.array([np.median(ns) for ns, _, _ in scenes.values()])
+        inl = np.array([np.median(i) for _, i, _ in scenes.values()])
         dof = len(cov.BLOCKS[name])
         place = np.array([re.sub(r"-P\d+$", "", s) for s in scenes])
         rescaled, predicted = [], {}
-        for k, (ns, _, split) in enumerate(edges[name]):
+        for k, (s, (ns, _, split)) in enumerate(scenes.items()):
             other = place != place[k]
             slope, icept = np.polyfit(inl[other], np.log(med[other]), 1)
-            predicted[list(scenes)[k]] = float(np.exp(icept + slope * inl[k]))
-            rescaled.append((ns * chi2.median(dof) / predicted[list(scenes)[k]], split))
+            predicted[s] = float(np.exp(icept + slope * inl[k]))
+            rescaled.append((ns * chi2.median(dof) / predicted[s], split))
         test = np.concatenate([r for r, split in rescaled if split == "test"] or [np.zeros(0)])
         every = np.concatenate([r for r, _ in rescaled])
         q95 = chi2.ppf(0.95, dof)
